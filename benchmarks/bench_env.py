@@ -1,0 +1,149 @@
+"""MemTable stepping throughput, on one core, with the baselines measured in the same run.
+
+Measures env-steps/s of the full subgoal-level pipeline (oracle planner, lock-step driver, grounded actor,
+world stepping, and lazy 256x256 rendering of every frame a planner consumes, one every 5th step):
+
+* ``vectorized``: 64 episodes stepped together (the target: >= 20,000 env-steps/s on one core);
+* ``single``: one episode at a time, same code (the baseline the ratio is taken against);
+* ``maniskill``: ManiSkill3 PickCube-v1 on the CPU with a 128x128 camera, when the ``sims`` extra is installed.
+
+Usage: python benchmarks/bench_env.py [--json benchmarks/results/env.json] [--seconds 5] [--episodes 64]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+TARGET = 20_000.0
+
+
+def pin_one_core() -> int | None:
+    try:
+        cpu = sorted(os.sched_getaffinity(0))[0]
+        os.sched_setaffinity(0, {cpu})
+        return cpu
+    except (AttributeError, OSError):
+        return None
+
+
+def measure_memtable(task: str, batch: int, seconds: float) -> dict:
+    from robosteer.planners import make_planner
+    from robosteer.rollout import RolloutStats, rollout
+
+    planner = make_planner("oracle")
+    stats = RolloutStats()
+    seed, episodes, frames = 0, 0, 0
+    rollout(task, list(range(10_000_000 - batch, 10_000_000)), planner)  # warm-up (imports, sprite cache)
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        res = rollout(task, list(range(seed, seed + batch)), planner, stats=stats)
+        seed += batch
+        episodes += len(res)
+    wall = time.perf_counter() - t0
+    frames = stats.env_steps // 5  # approximately: one rendered frame per 5 env steps per episode
+    return {
+        "task": task,
+        "batch": batch,
+        "episodes": episodes,
+        "env_steps": stats.env_steps,
+        "wall_s": wall,
+        "env_steps_per_s": stats.env_steps / wall,
+        "episodes_per_s": episodes / wall,
+        "planner_calls": stats.planner_calls,
+        "frames_rendered_approx": frames,
+    }
+
+
+def measure_maniskill(seconds: float) -> dict:
+    try:
+        import gymnasium as gym
+        import mani_skill.envs  # noqa: F401
+    except Exception as e:  # not installed, or no Vulkan device
+        return {"skipped": f"mani_skill unavailable: {type(e).__name__}: {str(e)[:160]}"}
+    try:
+        env = gym.make("PickCube-v1", obs_mode="rgb", num_envs=1, sim_backend="physx_cpu", render_backend="cpu",
+                       sensor_configs=dict(width=128, height=128))
+        env.reset(seed=0)
+        steps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            _, _, term, trunc, _ = env.step(env.action_space.sample())
+            steps += 1
+            if bool(np.any(term)) or bool(np.any(trunc)):
+                env.reset()
+        wall = time.perf_counter() - t0
+        env.close()
+        return {"env": "PickCube-v1", "camera": "128x128", "env_steps": steps, "wall_s": wall,
+                "env_steps_per_s": steps / wall}
+    except Exception as e:
+        return {"skipped": f"ManiSkill3 failed: {type(e).__name__}: {str(e)[:160]}"}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", default="benchmarks/results/env.json")
+    ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--episodes", type=int, default=64)
+    ap.add_argument("--no-maniskill", action="store_true")
+    args = ap.parse_args()
+    cpu = pin_one_core()
+    from robosteer import __version__
+    from robosteer.envs.memtable.tasks import TASKS
+
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).parent).stdout.strip()
+    except OSError:
+        rev = ""
+    main_task = "ButtonUnmaskSwap"
+    vec = measure_memtable(main_task, args.episodes, args.seconds)
+    single = measure_memtable(main_task, 1, args.seconds)
+    per_task = {t: measure_memtable(t, args.episodes, max(1.0, args.seconds / 2)) for t in TASKS}
+    ms = {"skipped": "--no-maniskill"} if args.no_maniskill else measure_maniskill(args.seconds)
+    out = {
+        "benchmark": "memtable_env",
+        "machine": {"python": platform.python_version(), "platform": platform.platform(),
+                    "cpu_pinned": cpu, "numpy": np.__version__, "robosteer": __version__, "git": rev},
+        "vectorized": vec,
+        "single": single,
+        "per_task": per_task,
+        "maniskill": ms,
+        "ratios": {
+            "vectorized_over_single": vec["env_steps_per_s"] / single["env_steps_per_s"],
+            "vectorized_over_maniskill": (vec["env_steps_per_s"] / ms["env_steps_per_s"]
+                                          if "env_steps_per_s" in ms else None),
+        },
+        "target_env_steps_per_s": TARGET,
+        "meets_target": vec["env_steps_per_s"] >= TARGET,
+    }
+    p = Path(args.json)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"MemTable {main_task}, 1 core: {vec['env_steps_per_s']:,.0f} env-steps/s with {args.episodes} episodes "
+          f"(target {TARGET:,.0f}: {'met' if out['meets_target'] else 'MISSED'}); "
+          f"{single['env_steps_per_s']:,.0f} with 1 (x{out['ratios']['vectorized_over_single']:.1f})")
+    for t, r in per_task.items():
+        print(f"  {t:18s} {r['env_steps_per_s']:>10,.0f} env-steps/s")
+    if "env_steps_per_s" in ms:
+        print(f"ManiSkill3 PickCube-v1 CPU 128x128: {ms['env_steps_per_s']:,.1f} env-steps/s "
+              f"(MemTable x{out['ratios']['vectorized_over_maniskill']:,.0f})")
+    else:
+        print(f"ManiSkill3: {ms['skipped']}")
+    print(f"wrote {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

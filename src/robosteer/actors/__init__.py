@@ -1,0 +1,3 @@
+from robosteer.actors.grounded import GroundedActor
+
+__all__ = ["GroundedActor"]

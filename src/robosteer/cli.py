@@ -1,0 +1,183 @@
+"""robosteer <command>: one entry point for tasks, evaluation, videos and benchmarks."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from robosteer.errors import RobosteerError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Train the small things that steer a frozen robot policy, and measure whether they help.")
+bench_app = typer.Typer(no_args_is_help=True, help="Throughput benchmarks (programs in benchmarks/, JSON out).")
+app.add_typer(bench_app, name="bench")
+console = Console(width=None if sys.stdout.isatty() else 160)
+
+
+def _oracle_stages(text: str) -> frozenset[str]:
+    from robosteer.envs.memtable.spec import VERBS
+    from robosteer.registry import did_you_mean
+
+    if text.strip().lower() in ("", "none"):
+        return frozenset()
+    out = set()
+    for v in (p.strip() for p in text.split(",")):
+        if v not in VERBS:
+            raise RobosteerError(f"unknown stage verb {v!r} in --oracle-stages{did_you_mean(v, list(VERBS))}")
+        out.add(v)
+    return frozenset(out)
+
+
+def _out_path(path: Optional[Path], suffix: str | None = None, flag: str = "--json") -> Optional[Path]:
+    if path is None:
+        return None
+    if path.exists() and path.is_dir():
+        raise RobosteerError(f"{flag} {path} is a directory; give a file path")
+    if suffix and path.suffix.lower() != suffix:
+        raise RobosteerError(f"{flag} {path} must end in {suffix}")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not (parent.stat().st_mode & 0o222):
+        raise RobosteerError(f"cannot write {flag} {path}: {parent} is not a writable directory")
+    return path
+
+
+@app.command()
+def tasks() -> None:
+    """List tasks with their suite and difficulties."""
+    from robosteer.envs.memtable.tasks import TASKS, get_task
+
+    table = Table(title="MemTable tasks")
+    for col in ("task", "suite", "difficulties", "default", "stages (default difficulty)"):
+        table.add_column(col)
+    for name in TASKS:
+        t = get_task(name)
+        spec = t.spec(0)
+        table.add_row(name, t.suite, ", ".join(t.difficulties), t.default_difficulty,
+                      " > ".join(s.verb for s in spec.stages))
+    console.print(table)
+
+
+@app.command("eval")
+def eval_cmd(
+    task: str = typer.Option(..., "--task", help="Task name (see `robosteer tasks`)."),
+    planner: str = typer.Option("oracle", "--planner", help="oracle | memoryless | none"),
+    episodes: int = typer.Option(200, "--episodes", help="Episodes (first N seeds of the split)."),
+    split: str = typer.Option("test", "--split", help="train | val | test (held out)."),
+    seeds: Optional[str] = typer.Option(None, "--seeds", help="Explicit inclusive range A-B; overrides --split."),
+    difficulty: Optional[str] = typer.Option(None, "--difficulty", help="easy | medium | hard (task default)."),
+    memory: str = typer.Option("standard", "--memory", help="standard | reset | no-fifo | none"),
+    oracle_stages: str = typer.Option("press,place", "--oracle-stages",
+                                      help="Stage verbs the oracle drives ('none': the planner drives all)."),
+    batch_size: int = typer.Option(64, "--batch-size", help="Episodes stepped in lock-step."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the full result here."),
+) -> None:
+    """Evaluate a planner on held-out seeds; prints a table and writes JSON."""
+    from robosteer.envs.memtable.tasks import get_task, parse_seed_range, split_seeds
+    from robosteer.eval.evaluator import EvalSpec, evaluate, write_json
+    from robosteer.memory.window import MemoryMode
+    from robosteer.planners import make_planner
+    from robosteer.rollout.driver import RolloutConfig
+
+    t = get_task(task)
+    diff = t.check_difficulty(difficulty)
+    if batch_size < 1:
+        raise RobosteerError(f"--batch-size must be >= 1, got {batch_size}")
+    if seeds is not None:
+        seed_list, split_name = parse_seed_range(seeds), "custom"
+    else:
+        seed_list, split_name = split_seeds(split, episodes), split
+    pl = make_planner(planner)
+    cfg = RolloutConfig(memory=MemoryMode.parse(memory), oracle_stages=_oracle_stages(oracle_stages))
+    out = _out_path(json_path)
+    spec = EvalSpec(task, planner, seed_list, split_name, diff, batch_size)
+    with Progress(TextColumn(f"eval {task} / {planner}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, transient=True, disable=not console.is_terminal) as bar:
+        job = bar.add_task("episodes", total=len(seed_list))
+        res = evaluate(spec, pl, cfg, progress=lambda k: bar.advance(job, k))
+    _print_eval([res])
+    if out is not None:
+        write_json(out, res)
+        console.print(f"wrote {out}")
+
+
+def _print_eval(rows: list[dict]) -> None:
+    table = Table()
+    for col in ("task", "planner", "memory", "split", "episodes", "valid", "success", "95% CI", "progress",
+                "env steps/s"):
+        table.add_column(col, justify="right" if col not in ("task", "planner", "memory", "split") else "left")
+    for r in rows:
+        lo, hi = r["success_ci95"]
+        table.add_row(r["task"], r["planner"], r["memory"], f"{r['split']} {r['seeds']}", str(r["episodes"]),
+                      str(r["valid_episodes"]), f"{r['success_rate']:.3f}", f"[{lo:.3f}, {hi:.3f}]",
+                      f"{r['mean_progress']:.3f}", f"{r['env_steps_per_s']:,.0f}")
+    console.print(table)
+
+
+@app.command()
+def render(
+    task: str = typer.Option(..., "--task"),
+    seed: int = typer.Option(..., "--seed", min=0),
+    planner: str = typer.Option("oracle", "--planner"),
+    out: Path = typer.Option(Path("episode.gif"), "--out", help="GIF path."),
+    difficulty: Optional[str] = typer.Option(None, "--difficulty"),
+    memory: str = typer.Option("standard", "--memory"),
+    oracle_stages: str = typer.Option("press,place", "--oracle-stages"),
+    fps: int = typer.Option(20, "--fps", min=1, max=60),
+) -> None:
+    """Write an episode video: the frame, the current subgoal, the recent window and the keyframe buffer."""
+    from robosteer.envs.memtable.tasks import get_task
+    from robosteer.eval.video import write_gif
+    from robosteer.memory.window import MemoryMode
+    from robosteer.planners import make_planner
+    from robosteer.rollout.driver import RolloutConfig, rollout
+
+    t = get_task(task)
+    diff = t.check_difficulty(difficulty)
+    path = _out_path(out, ".gif", "--out")
+    cfg = RolloutConfig(memory=MemoryMode.parse(memory), oracle_stages=_oracle_stages(oracle_stages))
+    res = rollout(task, [seed], make_planner(planner), cfg, diff, keep_frames=True, record_every=1)[0]
+    write_gif(res, path, fps=fps)
+    console.print(f"{task} seed {seed}: {res.status} ({res.reason}), progress {res.progress:.2f}, "
+                  f"{res.steps} steps -> {path}")
+
+
+def _benchmarks_dir() -> Path:
+    d = Path(__file__).resolve().parents[2] / "benchmarks"
+    if not (d / "bench_env.py").exists():
+        raise RobosteerError("benchmarks/ not found: run `robosteer bench` from a source checkout (pip install -e .)")
+    return d
+
+
+@bench_app.command("env")
+def bench_env(
+    json_path: Path = typer.Option(Path("benchmarks/results/env.json"), "--json"),
+    episodes: int = typer.Option(64, "--episodes", min=1),
+    seconds: float = typer.Option(5.0, "--seconds", min=0.5, help="Time budget per measurement."),
+    maniskill: bool = typer.Option(True, "--maniskill/--no-maniskill", help="Also time ManiSkill3 if installed."),
+) -> None:
+    """MemTable stepping throughput (64 vectorized episodes, 1 core, rendering the planner's frames)."""
+    out = _out_path(json_path)
+    cmd = [sys.executable, str(_benchmarks_dir() / "bench_env.py"), "--json", str(out), "--episodes",
+           str(episodes), "--seconds", str(seconds)] + ([] if maniskill else ["--no-maniskill"])
+    raise typer.Exit(subprocess.call(cmd))
+
+
+def main() -> None:
+    try:
+        app()
+    except RobosteerError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

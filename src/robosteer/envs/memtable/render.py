@@ -1,0 +1,143 @@
+"""Lazy 256x256 rendering of MemTable episodes (numpy slicing only; called where a frame is consumed)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from robosteer.envs.memtable.spec import BUTTON, COLORS, CONTAINER, CUBE
+from robosteer.envs.memtable.world import World
+
+SIZE = 256
+LIFT_PX = 22  # a lifted container is drawn this far above its slot (its cube shows below)
+
+_TABLE = (205, 185, 150)
+_CONTAINER = np.array((139, 112, 84), np.uint8)
+_CONTAINER_EDGE = np.array((88, 66, 46), np.uint8)
+_SHADOW = np.array((170, 150, 118), np.uint8)
+_BUTTON = np.array((200, 40, 40), np.uint8)
+_BUTTON_DONE = np.array((120, 70, 70), np.uint8)
+_GRIPPER = np.array((45, 45, 55), np.uint8)
+_RGB = {name: np.array(c, np.uint8) for name, c in COLORS.items()}
+
+
+def _base() -> np.ndarray:
+    rng = np.random.default_rng(0)  # fixed texture: identical for every episode
+    img = np.empty((SIZE, SIZE, 3), np.int16)
+    img[:] = _TABLE
+    img += rng.integers(-6, 7, size=(SIZE, SIZE, 1), dtype=np.int16)
+    img[:, ::32] -= 10  # plank seams
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+BASE = _base()
+_R = 10
+_yy, _xx = np.mgrid[-_R : _R + 1, -_R : _R + 1]
+_DISC = (_yy**2 + _xx**2) <= _R**2
+
+
+def _paste(img: np.ndarray, y0: int, x0: int, patch: np.ndarray) -> None:
+    """Copy ``patch`` with its top-left corner at (y0, x0), clipped to the image."""
+    h, w = patch.shape[:2]
+    sy, sx = max(0, -y0), max(0, -x0)
+    ey, ex = min(h, SIZE - y0), min(w, SIZE - x0)
+    if ey > sy and ex > sx:
+        img[y0 + sy : y0 + ey, x0 + sx : x0 + ex] = patch[sy:ey, sx:ex]
+
+
+def _fill(img: np.ndarray, y0: int, x0: int, y1: int, x1: int, color) -> None:
+    img[max(y0, 0) : max(min(y1, SIZE), 0), max(x0, 0) : max(min(x1, SIZE), 0)] = color
+
+
+def _square(half: int, edge: np.ndarray, body: np.ndarray, edge_w: int, dot: int = 0) -> np.ndarray:
+    n = 2 * half + 1
+    p = np.empty((n, n, 3), np.uint8)
+    p[:] = edge
+    p[edge_w : n - edge_w, edge_w : n - edge_w] = body
+    if dot:
+        c = half
+        p[c - dot : c + dot + 1, c - dot : c + dot + 1] = edge
+    return p
+
+
+_sprites: dict[tuple, np.ndarray] = {}
+
+
+def _sprite(key: tuple) -> np.ndarray:
+    """Prebuilt patches: ('container', half), ('cube', half, color)."""
+    sp = _sprites.get(key)
+    if sp is None:
+        if key[0] == "container":
+            sp = _square(key[1], _CONTAINER_EDGE, _CONTAINER, 2, dot=3)
+        elif key[0] == "lifted":
+            sp = _square(key[1], _CONTAINER_EDGE, _CONTAINER, 2)
+        elif key[0] == "shadow":
+            sp = _square(key[1], _SHADOW, _SHADOW, 0)
+        else:
+            rgb = _RGB[key[2]]
+            sp = _square(key[1], rgb // 2 + 40, rgb, 1)
+        _sprites[key] = sp
+    return sp
+
+
+def _disc(img: np.ndarray, cy: int, cx: int, color: np.ndarray) -> None:
+    y0, x0 = cy - _R, cx - _R
+    sy0, sx0 = max(0, -y0), max(0, -x0)
+    sy1, sx1 = min(2 * _R + 1, SIZE - y0), min(2 * _R + 1, SIZE - x0)
+    if sy1 <= sy0 or sx1 <= sx0:
+        return
+    view = img[y0 + sy0 : y0 + sy1, x0 + sx0 : x0 + sx1]
+    view[_DISC[sy0:sy1, sx0:sx1]] = color
+
+
+def render(world: World, idx: "list[int] | np.ndarray | None" = None) -> np.ndarray:
+    """Frames of episodes ``idx`` (default all): uint8 [len(idx), 256, 256, 3]."""
+    idx = np.arange(world.n) if idx is None else np.asarray(idx, np.int64)
+    out = np.empty((len(idx), SIZE, SIZE, 3), np.uint8)
+    out[:] = BASE
+    if len(idx) == 0:
+        return out
+    covered = world.covered()[idx].tolist()
+    kinds = world.kind[idx].tolist()
+    pos = np.rint(world.pos[idx]).astype(np.int64).tolist()
+    home = np.rint(world.home[idx]).astype(np.int64).tolist()
+    halves = np.rint(world.half[idx]).astype(np.int64).tolist()
+    raised = np.rint(world.raise_[idx]).astype(np.int64).tolist()
+    pressed = (world.pressed[idx] > 0).tolist()
+    held_all = world.held[idx].tolist()
+    gpos = np.rint(world.gpos[idx]).astype(np.int64).tolist()
+    gclosed = world.gclosed[idx].tolist()
+    for o, i in enumerate(idx.tolist()):
+        img = out[o]
+        kind, p, half, held, cov = kinds[o], pos[o], halves[o], held_all[o], covered[o]
+        colors = world.color[i]
+        conts = [j for j, k in enumerate(kind) if k == CONTAINER]
+        for j, k in enumerate(kind):
+            if k == BUTTON:
+                _disc(img, p[j][0], p[j][1], _BUTTON_DONE if pressed[o][j] else _BUTTON)
+        if held >= 0 and kind[held] == CONTAINER:  # shadow of a lifted container on its slot
+            h = half[held]
+            _paste(img, home[o][held][0] - h, home[o][held][1] - h, _sprite(("shadow", h)))
+        for j, k in enumerate(kind):
+            if k == CUBE and not cov[j]:
+                h = half[j]
+                _paste(img, p[j][0] - h, p[j][1] - h, _sprite(("cube", h, colors[j])))
+        for j in conts:
+            h, r, (y, x) = half[j], raised[o][j], p[j]
+            if j == held:
+                _paste(img, y - LIFT_PX - h, x - h, _sprite(("lifted", h)))
+            elif r > 0:  # open: a hovering outline, contents visible
+                y -= r
+                _fill(img, y - h, x - h, y - h + 3, x + h + 1, _CONTAINER_EDGE)
+                _fill(img, y + h - 2, x - h, y + h + 1, x + h + 1, _CONTAINER_EDGE)
+                _fill(img, y - h, x - h, y + h + 1, x - h + 3, _CONTAINER_EDGE)
+                _fill(img, y - h, x + h - 2, y + h + 1, x + h + 1, _CONTAINER_EDGE)
+            else:
+                _paste(img, y - h, x - h, _sprite(("container", h)))
+        gy, gx = gpos[o]
+        if held >= 0 and kind[held] == CONTAINER:
+            gy -= LIFT_PX
+        w = 5 if gclosed[o] else 9
+        _fill(img, gy - 5, gx - w - 1, gy + 6, gx - w + 2, _GRIPPER)
+        _fill(img, gy - 5, gx + w - 1, gy + 6, gx + w + 2, _GRIPPER)
+        _fill(img, gy - 7, gx - w - 1, gy - 4, gx + w + 2, _GRIPPER)
+    return out

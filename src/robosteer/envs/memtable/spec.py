@@ -1,0 +1,72 @@
+"""Episode specifications: what a task's seeded initializer produces and the world executes.
+
+A task turns ``(seed, difficulty)`` into an :class:`EpisodeSpec` (objects, stages, scripted events, the
+instruction). The vectorized :class:`~robosteer.envs.memtable.world.World` runs any number of specs at once and
+knows nothing task-specific beyond the verbs and event kinds listed here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+# Object kinds. New tasks add kinds at the end; the renderer and the grasp/press rules key on these.
+EMPTY, CUBE, CONTAINER, BUTTON = 0, 1, 2, 3
+KIND_NAMES = {CUBE: "cube", CONTAINER: "container", BUTTON: "button"}
+GRASPABLE = (CUBE, CONTAINER)
+
+# Stage verbs the world can check, and the actor can execute.
+VERBS = ("press", "pick", "place")
+
+COLORS: dict[str, tuple[int, int, int]] = {
+    "red": (220, 40, 40),
+    "green": (40, 170, 60),
+    "blue": (40, 80, 220),
+    "yellow": (235, 200, 30),
+    "purple": (150, 60, 190),
+    "orange": (245, 130, 20),
+}
+COLOR_NAMES = list(COLORS)
+
+
+@dataclass(frozen=True)
+class ObjectSpec:
+    kind: int
+    y: float
+    x: float
+    half: float
+    color: str = ""
+    covers: int = -1  # container: slot index of the cube it hides (-1: empty)
+    raised: bool = False  # container: starts open (lifted above its cube, contents visible)
+
+
+@dataclass(frozen=True)
+class Stage:
+    verb: str  # one of VERBS
+    target: int  # object slot
+    text: str  # plain-language subgoal, e.g. "lift the container hiding the red cube"
+
+
+@dataclass(frozen=True)
+class Event:
+    """A scripted world event. ``kind``: 'close' (raised containers lower), 'swap' (two containers trade
+    places along arcs, their hidden cubes with them), 'wait' (nothing happens for ``steps`` steps)."""
+
+    kind: str
+    steps: int
+    a: int = -1
+    b: int = -1
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    task: str
+    seed: int
+    difficulty: str
+    instruction: str
+    objects: tuple[ObjectSpec, ...]
+    stages: tuple[Stage, ...]
+    gripper: tuple[float, float]
+    max_steps: int
+    # events run when the stage with this index completes; key -1 runs at reset (a video prologue)
+    events: dict[int, tuple[Event, ...]] = field(default_factory=dict)
+    video: bool = False  # frames produced by the reset events are a conditioning video

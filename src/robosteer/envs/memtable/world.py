@@ -1,0 +1,352 @@
+"""The MemTable world: N episodes stepped as numpy arrays in one call.
+
+Geometry is the image plane of the 256x256 front camera: positions are pixel ``(y, x)``. The gripper moves at a
+bounded speed; closing it over an object grasps it (containers, cubes) or presses it (buttons); opening it
+releases what it holds. Task progress is a stage machine (press / pick / place on a target slot) with scripted
+events (containers closing, containers swapping) fired when stages complete.
+
+Determinism: every per-step computation is elementwise IEEE arithmetic (no transcendental functions: the arcs
+of a swap come from a table built with :mod:`math`), and all randomness is drawn from per-episode generators at
+events, so an episode is bit-identical alone or inside any batch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from robosteer.envs.memtable.spec import (
+    BUTTON,
+    CONTAINER,
+    CUBE,
+    EMPTY,
+    GRASPABLE,
+    VERBS,
+    EpisodeSpec,
+    Event,
+)
+
+ONGOING, SUCCESS, FAIL, TIMEOUT = 0, 1, 2, 3
+STATUS_NAMES = ("ongoing", "success", "fail", "timeout")
+
+GRIPPER_SPEED = 6.0  # px per step along each axis (bounded gripper speed)
+RAISE_PX = 14.0  # how high an open container hovers above its cube
+PLACE_TOL = 8.0  # px: a container released farther than this from its slot is misplaced (fail)
+SLIP_BASE = 0.009  # slip probability of a perfectly centred grasp
+SLIP_GAIN = 0.6  # extra slip probability at (offset / half-size) = 1, quadratic in the offset
+EVENT_KINDS = {"close": 1, "swap": 2, "wait": 3}
+
+_ARC_STEPS = 64
+# Smooth 0->1 progress and a 0->1->0 bump, tabulated once so no per-step transcendental call is needed.
+_EASE = np.array([0.5 - 0.5 * math.cos(math.pi * i / _ARC_STEPS) for i in range(_ARC_STEPS + 1)])
+_BUMP = np.array([math.sin(math.pi * i / _ARC_STEPS) for i in range(_ARC_STEPS + 1)])
+
+
+def episode_rng(seed: int, stream: str) -> np.random.Generator:
+    """An independent generator per (episode seed, purpose): layout, env noise, actor noise, planner."""
+    tag = int.from_bytes(stream.encode()[:8].ljust(8, b"\0"), "little")
+    return np.random.default_rng([int(seed) & 0xFFFFFFFFFFFFFFFF, tag])
+
+
+class World:
+    """Vectorized state of ``len(specs)`` episodes. Arrays are ``[N, ...]``; ``M`` object slots, ``S`` stages."""
+
+    def __init__(self, specs: list[EpisodeSpec]):
+        if not specs:
+            raise ValueError("World needs at least one episode spec")
+        self.specs = list(specs)
+        n = len(specs)
+        m = max(len(s.objects) for s in specs)
+        s_max = max(len(s.stages) for s in specs)
+        self.n, self.m = n, m
+        self.kind = np.zeros((n, m), np.int8)
+        self.pos = np.zeros((n, m, 2))
+        self.home = np.zeros((n, m, 2))  # container slot on the table
+        self.half = np.ones((n, m))
+        self.color = [[""] * m for _ in range(n)]
+        self.covers = np.full((n, m), -1, np.int64)
+        self.raise_ = np.zeros((n, m))  # container hover height, px (0: closed on the table)
+        self.pressed = np.zeros((n, m), np.int64)  # button: steps since pressed (0: never)
+        self.gpos = np.zeros((n, 2))
+        self.gclosed = np.zeros(n, bool)
+        self.held = np.full(n, -1, np.int64)
+        self.t = np.zeros(n, np.int64)
+        self.status = np.zeros(n, np.int8)
+        self.reason = [""] * n
+        self.stage = np.zeros(n, np.int64)
+        self.n_stages = np.array([len(s.stages) for s in specs], np.int64)
+        self.stage_verb = np.full((n, s_max), -1, np.int64)
+        self.stage_target = np.full((n, s_max), -1, np.int64)
+        self.max_steps = np.array([s.max_steps for s in specs], np.int64)
+        # animation of the running event
+        self.anim = np.zeros(n, np.int8)
+        self.anim_t = np.zeros(n, np.int64)
+        self.anim_len = np.ones(n, np.int64)
+        self.swap_ab = np.zeros((n, 2), np.int64)
+        self.swap_p0 = np.zeros((n, 2, 2))
+        self.swap_perp = np.zeros((n, 2))
+        self.queue: list[list[Event]] = [[] for _ in range(n)]
+        self.env_rng = [episode_rng(s.seed, "env") for s in specs]
+        for i, spec in enumerate(specs):
+            for j, o in enumerate(spec.objects):
+                self.kind[i, j] = o.kind
+                self.pos[i, j] = (o.y, o.x)
+                self.home[i, j] = (o.y, o.x)
+                self.half[i, j] = o.half
+                self.color[i][j] = o.color
+                self.covers[i, j] = o.covers
+                self.raise_[i, j] = RAISE_PX if o.raised else 0.0
+            for k, st in enumerate(spec.stages):
+                self.stage_verb[i, k] = VERBS.index(st.verb)
+                self.stage_target[i, k] = st.target
+            self.gpos[i] = spec.gripper
+            self.queue[i].extend(spec.events.get(-1, ()))
+            self._start_next_event(i)
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def busy(self) -> np.ndarray:
+        """[N] bool: a scripted event is running (the robot waits)."""
+        return self.anim != 0
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.status != ONGOING
+
+    def progress(self) -> np.ndarray:
+        """[N] completed fraction of the stages, in [0, 1]."""
+        return self.stage / np.maximum(self.n_stages, 1)
+
+    def covered(self) -> np.ndarray:
+        """[N, M] bool: cube slots hidden under a closed, unheld container."""
+        hidden = np.zeros((self.n, self.m), bool)
+        closed = (self.kind == CONTAINER) & (self.raise_ == 0)
+        closed &= np.arange(self.m)[None, :] != self.held[:, None]
+        rows, cols = np.nonzero(closed & (self.covers >= 0))
+        hidden[rows, self.covers[rows, cols]] = True
+        return hidden
+
+    def key_frame(self) -> np.ndarray:
+        """[N] bool: the frame shows a fact a later decision needs (a reveal, or a swap in motion)."""
+        reveal = ((self.kind == CONTAINER) & (self.raise_ > 0) & (self.covers >= 0)).any(axis=1)
+        return reveal | (self.anim == EVENT_KINDS["swap"])
+
+    # ------------------------------------------------------------------ events
+    def _start_next_event(self, i: int) -> None:
+        self.anim[i] = 0
+        if not self.queue[i]:
+            return
+        ev = self.queue[i].pop(0)
+        self.anim[i] = EVENT_KINDS[ev.kind]
+        self.anim_t[i] = 0
+        self.anim_len[i] = max(1, ev.steps)
+        if ev.kind == "swap":
+            a, b = ev.a, ev.b
+            self.swap_ab[i] = (a, b)
+            self.swap_p0[i, 0] = self.home[i, a]
+            self.swap_p0[i, 1] = self.home[i, b]
+            d = self.home[i, b] - self.home[i, a]
+            norm = math.hypot(d[0], d[1]) or 1.0
+            self.swap_perp[i] = (-d[1] / norm * 0.35 * norm, d[0] / norm * 0.35 * norm)
+
+    def _finish_event(self, i: int) -> None:
+        kind = int(self.anim[i])
+        if kind == EVENT_KINDS["close"]:
+            self.raise_[i][self.kind[i] == CONTAINER] = 0.0
+        elif kind == EVENT_KINDS["swap"]:
+            a, b = self.swap_ab[i]
+            ha, hb = self.home[i, a].copy(), self.home[i, b].copy()
+            self.home[i, a], self.home[i, b] = hb, ha
+            self.pos[i, a], self.pos[i, b] = hb, ha
+            for c in (a, b):  # hidden cubes travel with their container
+                if self.covers[i, c] >= 0:
+                    self.pos[i, self.covers[i, c]] = self.pos[i, c]
+        self._start_next_event(i)
+
+    def _animate(self, act: np.ndarray) -> None:
+        idx = np.nonzero(act & (self.anim != 0))[0]
+        if idx.size == 0:
+            return
+        self.anim_t[idx] += 1
+        frac_i = (self.anim_t[idx] * _ARC_STEPS) // self.anim_len[idx]
+        frac_i = np.minimum(frac_i, _ARC_STEPS)
+        close = idx[self.anim[idx] == EVENT_KINDS["close"]]
+        if close.size:
+            fi = np.minimum((self.anim_t[close] * _ARC_STEPS) // self.anim_len[close], _ARC_STEPS)
+            h = RAISE_PX * (1.0 - _EASE[fi])
+            cont = self.kind[close] == CONTAINER
+            self.raise_[close] = np.where(cont & (self.raise_[close] > 0), h[:, None], self.raise_[close])
+        sw = self.anim[idx] == EVENT_KINDS["swap"]
+        if sw.any():
+            j = idx[sw]
+            e, bump = _EASE[frac_i[sw]][:, None], _BUMP[frac_i[sw]][:, None]
+            p0, p1 = self.swap_p0[j, 0], self.swap_p0[j, 1]
+            self.pos[j, self.swap_ab[j, 0]] = p0 + (p1 - p0) * e + self.swap_perp[j] * bump
+            self.pos[j, self.swap_ab[j, 1]] = p1 + (p0 - p1) * e - self.swap_perp[j] * bump
+        for i in idx[self.anim_t[idx] >= self.anim_len[idx]]:
+            self._finish_event(int(i))
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+        """Advance the episodes where ``active`` (default: all ongoing) by one step.
+
+        actions: float [N, 3] -- ``dy, dx`` in [-1, 1] (times the gripper speed) and ``grip`` (> 0 closes).
+        Returns the [N] bool mask of episodes that stepped.
+        """
+        act = ~self.done if active is None else (np.asarray(active, bool) & ~self.done)
+        if not act.any():
+            return act
+        busy = self.anim != 0
+        mv = act & ~busy  # the robot waits while a scripted event runs
+        a = np.asarray(actions, float)
+        delta = np.clip(a[:, :2], -1.0, 1.0) * GRIPPER_SPEED
+        self.gpos = np.where(mv[:, None], np.clip(self.gpos + delta, 0.0, 255.0), self.gpos)
+        want = a[:, 2] > 0
+        close_evt = mv & want & ~self.gclosed
+        open_evt = mv & ~want & self.gclosed
+        self.gclosed = np.where(mv, want, self.gclosed)
+        holding = np.nonzero(mv & (self.held >= 0))[0]
+        if holding.size:
+            self.pos[holding, self.held[holding]] = self.gpos[holding]
+        for i in np.nonzero(open_evt)[0]:
+            self._release(int(i))
+        for i in np.nonzero(close_evt)[0]:
+            self._close(int(i))
+        self.pressed[act] += self.pressed[act] > 0
+        self._animate(act)
+        self.t[act] += 1
+        late = act & (self.status == ONGOING) & (self.t >= self.max_steps)
+        for i in np.nonzero(late)[0]:
+            self._end(int(i), TIMEOUT, "timeout")
+        return act
+
+    def _end(self, i: int, status: int, reason: str) -> None:
+        if self.status[i] == ONGOING:
+            self.status[i] = status
+            self.reason[i] = reason
+
+    def _current(self, i: int) -> tuple[str, int]:
+        k = self.stage[i]
+        if k >= self.n_stages[i]:
+            return "", -1
+        return VERBS[self.stage_verb[i, k]], int(self.stage_target[i, k])
+
+    def _advance(self, i: int) -> None:
+        k = int(self.stage[i])
+        self.stage[i] = k + 1
+        if self.stage[i] >= self.n_stages[i]:
+            self._end(i, SUCCESS, "success")
+            return
+        self.queue[i].extend(self.specs[i].events.get(k, ()))
+        if self.anim[i] == 0:
+            self._start_next_event(i)
+
+    def object_under(self, i: int, kinds: tuple[int, ...]) -> int:
+        """Slot of the nearest object of ``kinds`` whose footprint contains the gripper, or -1."""
+        d = np.abs(self.pos[i] - self.gpos[i])
+        inside = (d <= self.half[i][:, None]).all(axis=1) & np.isin(self.kind[i], kinds)
+        inside &= ~self.covered()[i]
+        if self.held[i] >= 0:
+            inside[self.held[i]] = False
+        if not inside.any():
+            return -1
+        dist = ((self.pos[i] - self.gpos[i]) ** 2).sum(axis=1)
+        return int(np.where(inside, dist, np.inf).argmin())
+
+    def _close(self, i: int) -> None:
+        verb, target = self._current(i)
+        button = self.object_under(i, (BUTTON,))
+        if button >= 0:
+            self.pressed[i, button] = 1
+            if verb == "press" and button == target:
+                self._advance(i)
+            return
+        obj = self.object_under(i, GRASPABLE)
+        if obj < 0:
+            return  # closed on nothing: the subgoal simply did not happen
+        if not (verb == "pick" and obj == target):
+            self._end(i, FAIL, 'wrong container' if self.kind[i, obj] == CONTAINER else 'wrong cube')
+            self.held[i] = obj
+            self.raise_[i, obj] = 0.0
+            return
+        offset = float(np.hypot(*(self.pos[i, obj] - self.gpos[i])))
+        p_slip = SLIP_BASE + SLIP_GAIN * (offset / self.half[i, obj]) ** 2
+        rng = self.env_rng[i]
+        if rng.random() < p_slip:
+            ang = rng.random() * 2.0 * math.pi
+            r = 14.0 + 8.0 * rng.random()
+            self.pos[i, obj] += (r * math.sin(ang), r * math.cos(ang))
+            self.pos[i, obj] = np.clip(self.pos[i, obj], 0.0, 255.0)
+            self.raise_[i, obj] = 0.0
+            self._end(i, FAIL, "slipped")
+            return
+        self.held[i] = obj
+        self.raise_[i, obj] = 0.0
+        self._advance(i)
+
+    def _release(self, i: int) -> None:
+        obj = int(self.held[i])
+        if obj < 0:
+            return
+        self.held[i] = -1
+        verb, target = self._current(i)
+        if self.kind[i, obj] == CONTAINER:
+            slot = self.home[i, obj]
+            if float(np.abs(self.pos[i, obj] - slot).max()) <= PLACE_TOL:
+                self.pos[i, obj] = slot
+                if self.covers[i, obj] >= 0:
+                    self.pos[i, self.covers[i, obj]] = slot
+                if verb == "place" and obj == target:
+                    self._advance(i)
+                return
+            self._end(i, FAIL, "misplaced")
+
+    # ------------------------------------------------------------------ oracle and perception
+    def oracle_target(self, i: int) -> tuple[str, str, float, float] | None:
+        """(verb, object name, y, x) of the current stage in pixel space, or None when finished."""
+        from robosteer.envs.memtable.spec import KIND_NAMES
+
+        verb, target = self._current(i)
+        if target < 0:
+            return None
+        y, x = self.home[i, target] if verb == "place" else self.pos[i, target]
+        return verb, KIND_NAMES[int(self.kind[i, target])], float(y), float(x)
+
+    def appearance(self, i: int, j: int, covered: np.ndarray | None = None) -> str:
+        """What the current frame shows of slot ``j`` (equal strings look alike); '' if not visible."""
+        k = int(self.kind[i, j])
+        cov = self.covered()[i] if covered is None else covered
+        if k == EMPTY or (k == CUBE and cov[j]):
+            return ""
+        if k == CONTAINER:
+            if self.held[i] == j:
+                return "container:lifted"
+            if self.raise_[i, j] > 0:
+                c = self.covers[i, j]
+                return f"container:open:{self.color[i][c] if c >= 0 else 'empty'}"
+            return "container"
+        if k == CUBE:
+            return f"cube:{self.color[i][j]}"
+        return "button:pressed" if self.pressed[i, j] else "button"
+
+    def lookalikes(self, i: int) -> list[tuple[float, float]]:
+        """Pixel (y, x) of every visible object that looks like the current stage's target, target included."""
+        verb, target = self._current(i)
+        if target < 0:
+            return []
+        cov = self.covered()[i]
+        want = self.appearance(i, target, cov)
+        if verb == "place":
+            return [tuple(self.home[i, target])]
+        return [tuple(self.pos[i, j]) for j in range(self.m) if want and self.appearance(i, j, cov) == want]
+
+    def visible_objects(self, i: int) -> list[tuple[str, float, float]]:
+        """(appearance, y, x) of every object the current frame shows."""
+        cov = self.covered()[i]
+        out = []
+        for j in range(self.m):
+            ap = self.appearance(i, j, cov)
+            if ap:
+                out.append((ap, float(self.pos[i, j, 0]), float(self.pos[i, j, 1])))
+        return out

@@ -1,0 +1,119 @@
+"""Evaluation on held-out seeds: success over valid and all episodes, Wilson CIs, progress, throughput."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from robosteer.envs.memtable.tasks import get_task, split_of
+from robosteer.eval.stats import wilson
+from robosteer.planners.base import Planner
+from robosteer.rollout.driver import RolloutConfig, RolloutStats, rollout
+from robosteer.rollout.episode import EpisodeResult
+
+
+@dataclass
+class EvalSpec:
+    task: str
+    planner: str
+    seeds: list[int]
+    split: str  # the split the seeds came from ("custom" for an explicit range)
+    difficulty: str | None = None
+    batch_size: int = 64  # episodes stepped in lock-step
+
+
+def seeds_label(seeds: list[int]) -> str:
+    if seeds and seeds == list(range(seeds[0], seeds[0] + len(seeds))):
+        return f"{seeds[0]}-{seeds[-1]}"
+    return ",".join(map(str, seeds))
+
+
+def summarize(results: list[EpisodeResult]) -> dict[str, Any]:
+    n = len(results)
+    valid = [r for r in results if r.valid]
+    k_valid = sum(r.success for r in valid)
+    k_all = sum(r.success for r in results)
+    invalid = Counter()
+    for r in results:
+        invalid.update(r.invalid_kinds)
+    calls = [c for r in results for c in r.calls]
+    return {
+        "episodes": n,
+        "valid_episodes": len(valid),
+        "success_rate": k_valid / len(valid) if valid else 0.0,  # over valid episodes, as the seed reports
+        "success_ci95": list(wilson(k_valid, len(valid))),
+        "success_rate_all": k_all / n if n else 0.0,
+        "success_ci95_all": list(wilson(k_all, n)),
+        "successes": k_all,
+        "mean_progress": sum(r.progress for r in results) / n if n else 0.0,
+        "status": dict(Counter(r.status for r in results)),
+        "failure_reasons": dict(Counter(r.reason for r in results if not r.success)),
+        "invalid_outputs": dict(invalid),
+        "decisions": len(calls),
+        "planner_decisions": sum(c.driver == "planner" for c in calls),
+    }
+
+
+def evaluate(
+    spec: EvalSpec,
+    planner: Planner,
+    cfg: RolloutConfig | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
+    cfg = cfg or RolloutConfig()
+    task = get_task(spec.task)
+    difficulty = task.check_difficulty(spec.difficulty)
+    stats = RolloutStats()
+    results: list[EpisodeResult] = []
+    t0 = time.perf_counter()
+    for lo in range(0, len(spec.seeds), spec.batch_size):
+        chunk = spec.seeds[lo : lo + spec.batch_size]
+        results += rollout(
+            spec.task, chunk, planner, cfg, difficulty, stats=stats,
+            on_done=(lambda r: progress(1)) if progress else None,
+        )
+    wall = time.perf_counter() - t0
+    out = {
+        "task": spec.task,
+        "suite": task.suite,
+        "planner": spec.planner,
+        "split": spec.split,
+        "seeds": seeds_label(spec.seeds),
+        "seed_splits": dict(Counter(split_of(s) for s in spec.seeds)),
+        "difficulty": difficulty,
+        "memory": cfg.memory.value,
+        "oracle_stages": sorted(cfg.oracle_stages),
+        "planner_stages": sorted({c for c in _verbs(spec.task, difficulty)} - set(cfg.oracle_stages)),
+        **summarize(results),
+        "env_steps": stats.env_steps,
+        "planner_calls": stats.planner_calls,
+        "wall_s": wall,
+        "env_steps_per_s": stats.env_steps / wall if wall > 0 else 0.0,
+        "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
+    }
+    out["per_episode"] = [
+        {"seed": r.seed, "success": r.success, "progress": r.progress, "status": r.status, "reason": r.reason,
+         "valid": r.valid, "steps": r.steps}
+        for r in results
+    ]
+    return out
+
+
+def _verbs(task: str, difficulty: str) -> set[str]:
+    t = get_task(task)
+    return {s.verb for s in t.spec(0, difficulty).stages}
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Write atomically (temp file + rename) so a killed run never leaves half a file."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+    os.replace(tmp, p)

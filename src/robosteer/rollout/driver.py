@@ -1,0 +1,86 @@
+"""Lock-step driver: many episode generators, one batched planner call per round, one batched env step."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from robosteer.envs.memtable.env import MemTableVecEnv
+from robosteer.memory.keyframes import KeyframeBuffer
+from robosteer.memory.window import MemoryMode, MemoryState
+from robosteer.planners.base import Planner, PlannerRequest
+from robosteer.rollout.episode import DEFAULT_ORACLE_STAGES, EpisodeResult, SubgoalCommand, run_episode
+
+
+@dataclass
+class RolloutConfig:
+    memory: MemoryMode = MemoryMode.standard  # buffer ablation
+    recent_frames: int = 8  # FIFO window length (subsampled frames)
+    frame_subsample: int = 5  # env steps per subsampled frame
+    merge_distance: int = 8  # keyframe clustering gap, subsampled frames
+    capacity: int = 8  # keyframes kept
+    oracle_stages: frozenset[str] = field(default_factory=lambda: DEFAULT_ORACLE_STAGES)
+    sample: bool = False  # greedy decode for evaluation
+    temperature: float = 1.0
+
+
+@dataclass
+class RolloutStats:
+    planner_calls: int = 0  # batched generate() calls
+    planner_requests: int = 0  # requests answered
+    env_steps: int = 0
+
+
+def rollout(
+    task: str,
+    seeds: list[int],
+    planner: Planner,
+    cfg: RolloutConfig | None = None,
+    difficulty: str | None = None,
+    keep_frames: bool = False,
+    record_every: int | None = None,
+    stats: RolloutStats | None = None,
+    on_done: Callable[[EpisodeResult], None] | None = None,
+) -> list[EpisodeResult]:
+    """Run one episode per seed in lock-step; returns results in seed order."""
+    cfg = cfg or RolloutConfig()
+    stats = stats if stats is not None else RolloutStats()
+    env = MemTableVecEnv(task, difficulty, frame_subsample=cfg.frame_subsample, record_every=record_every)
+    env.reset(seeds)
+    gens = []
+    for i in range(len(seeds)):
+        mem = MemoryState(cfg.memory, cfg.recent_frames, KeyframeBuffer(cfg.merge_distance, cfg.capacity))
+        gens.append(run_episode(env, i, mem, planner.grounded, cfg.oracle_stages, keep_frames))
+    results: list[EpisodeResult | None] = [None] * len(seeds)
+    pending: dict[int, Any] = {}
+
+    def advance(i: int, value: Any) -> None:
+        try:
+            pending[i] = gens[i].send(value)
+        except StopIteration as stop:
+            pending.pop(i, None)
+            results[i] = stop.value
+            if on_done is not None:
+                on_done(stop.value)
+
+    for i in range(len(seeds)):
+        advance(i, None)
+    while pending:
+        reqs = {i: p for i, p in pending.items() if isinstance(p, PlannerRequest)}
+        if reqs:
+            order = list(reqs)
+            outs = planner.generate([reqs[i] for i in order], sample=cfg.sample, temperature=cfg.temperature)
+            if len(outs) != len(order):
+                raise RuntimeError(f"planner {planner.name} returned {len(outs)} completions for {len(order)} requests")
+            stats.planner_calls += 1
+            stats.planner_requests += len(order)
+            for i, c in zip(order, outs):
+                advance(i, c)
+            continue  # answered episodes now want to act (or ask again)
+        cmds = {i: p.subgoal for i, p in pending.items() if isinstance(p, SubgoalCommand)}
+        before = env.env_steps
+        new = env.step(cmds)
+        stats.env_steps += env.env_steps - before
+        for i, frames in new.items():
+            advance(i, frames)
+    return [r for r in results if r is not None]
