@@ -45,7 +45,7 @@ def measure_memtable(task: str, batch: int, seconds: float) -> dict:
 
     planner = make_planner("oracle")
     stats = RolloutStats()
-    seed, episodes, frames = 0, 0, 0
+    seed, episodes = 0, 0
     rollout(task, list(range(10_000_000 - batch, 10_000_000)), planner)  # warm-up (imports, sprite cache)
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < seconds:
@@ -53,7 +53,6 @@ def measure_memtable(task: str, batch: int, seconds: float) -> dict:
         seed += batch
         episodes += len(res)
     wall = time.perf_counter() - t0
-    frames = stats.env_steps // 5  # approximately: one rendered frame per 5 env steps per episode
     return {
         "task": task,
         "batch": batch,
@@ -63,7 +62,7 @@ def measure_memtable(task: str, batch: int, seconds: float) -> dict:
         "env_steps_per_s": stats.env_steps / wall,
         "episodes_per_s": episodes / wall,
         "planner_calls": stats.planner_calls,
-        "frames_rendered_approx": frames,
+        "frames_rendered": stats.frames_rendered,  # 256x256 planner frames (every 5th step) and initial frames
     }
 
 

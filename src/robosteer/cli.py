@@ -150,6 +150,57 @@ def render(
                   f"{res.steps} steps -> {path}")
 
 
+PRESETS = {"quick": 40, "default": 200}  # test episodes per (task, planner)
+
+
+@app.command()
+def demo(
+    preset: str = typer.Option("default", "--preset", help="quick (CI, first contact) | default"),
+    out: Path = typer.Option(Path("runs/demo"), "--out", help="Output folder."),
+    episodes: Optional[int] = typer.Option(None, "--episodes", help="Override the preset's episodes per cell."),
+) -> None:
+    """The main job on the embedded default: oracle, memoryless and no-planner baselines on the Permanence
+    suite (held-out test seeds), a markdown report, JSON and an episode video."""
+    from robosteer.envs.memtable.tasks import TASKS, get_task, split_seeds
+    from robosteer.eval.evaluator import EvalSpec, evaluate, write_json
+    from robosteer.eval.report import baseline_table_md
+    from robosteer.eval.video import write_gif
+    from robosteer.planners import make_planner
+    from robosteer.registry import did_you_mean
+    from robosteer.rollout.driver import rollout
+
+    if preset not in PRESETS:
+        raise RobosteerError(f"unknown preset {preset!r}{did_you_mean(preset, list(PRESETS))}")
+    n = episodes or PRESETS[preset]
+    if n < 1:
+        raise RobosteerError(f"--episodes must be >= 1, got {n}")
+    if out.exists() and not out.is_dir():
+        raise RobosteerError(f"--out {out} exists and is not a directory")
+    tasks_ = [t for t in TASKS if get_task(t).suite == "permanence"]
+    planners = ["oracle", "memoryless", "none"]
+    rows = []
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, disable=not console.is_terminal) as bar:
+        job = bar.add_task("baselines", total=len(tasks_) * len(planners) * n)
+        for t in tasks_:
+            for p in planners:
+                bar.update(job, description=f"{t} / {p}")
+                spec = EvalSpec(t, p, split_seeds("test", n), "test")
+                rows.append(evaluate(spec, make_planner(p), progress=lambda k: bar.advance(job, k)))
+    _print_eval(rows)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "baselines.json", [{k: v for k, v in r.items() if k != "per_episode"} for r in rows])
+    video = rollout("ButtonUnmaskSwap", [split_seeds("test", 1)[0]], make_planner("oracle"), keep_frames=True,
+                    record_every=1)[0]
+    write_gif(video, out / "ButtonUnmaskSwap_oracle.gif")
+    md = ["# robosteer demo: MemTable Permanence baselines", "",
+          f"Held-out test seeds {rows[0]['seeds']}, default difficulty, oracle drives press/place stages.",
+          "Command: `robosteer demo --preset " + preset + (f" --episodes {episodes}" if episodes else "") + "`", "",
+          baseline_table_md(rows), "", "![episode](ButtonUnmaskSwap_oracle.gif)", ""]
+    (out / "report.md").write_text("\n".join(md))
+    console.print(f"wrote {out / 'report.md'}, {out / 'baselines.json'}, {out / 'ButtonUnmaskSwap_oracle.gif'}")
+
+
 def _benchmarks_dir() -> Path:
     d = Path(__file__).resolve().parents[2] / "benchmarks"
     if not (d / "bench_env.py").exists():

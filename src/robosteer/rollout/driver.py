@@ -29,6 +29,7 @@ class RolloutStats:
     planner_calls: int = 0  # batched generate() calls
     planner_requests: int = 0  # requests answered
     env_steps: int = 0
+    frames_rendered: int = 0
 
 
 def rollout(
@@ -78,9 +79,9 @@ def rollout(
                 advance(i, c)
             continue  # answered episodes now want to act (or ask again)
         cmds = {i: p.subgoal for i, p in pending.items() if isinstance(p, SubgoalCommand)}
-        before = env.env_steps
         new = env.step(cmds)
-        stats.env_steps += env.env_steps - before
         for i, frames in new.items():
             advance(i, frames)
+    stats.env_steps += env.env_steps
+    stats.frames_rendered += env.frames_rendered
     return [r for r in results if r is not None]

@@ -54,6 +54,7 @@ class MemTableVecEnv:
         self.record_every = record_every  # None: no per-step video
         self.actor = actor or GroundedActor()
         self.env_steps = 0
+        self.frames_rendered = 0
 
     # -------------------------------------------------------------- episodes
     def reset(self, seeds: list[int]) -> list[list[Frame]]:
@@ -86,6 +87,7 @@ class MemTableVecEnv:
             if due.size == 0:
                 continue
             imgs = render(self.world, due)
+            self.frames_rendered += len(due)
             key = self.world.key_frame()
             for o, i in enumerate(due):
                 frames[i].append(Frame(int(t[i] // self.frame_subsample), int(t[i]), imgs[o], bool(key[i]), False))

@@ -1,0 +1,3 @@
+from robosteer.cli import main
+
+main()

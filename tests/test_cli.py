@@ -1,0 +1,72 @@
+import json
+import subprocess
+import sys
+
+import pytest
+from PIL import Image
+
+
+def run(*args, check=True):
+    p = subprocess.run([sys.executable, "-m", "robosteer", *args], capture_output=True, text=True, timeout=300)
+    if check:
+        assert p.returncode == 0, p.stderr
+    return p
+
+
+def test_tasks_lists_suite_and_difficulties():
+    out = run("tasks").stdout
+    for name in ("ButtonUnmask", "VideoUnmask", "ButtonUnmaskSwap", "VideoUnmaskSwap"):
+        assert name in out
+    assert "permanence" in out and "easy, medium, hard" in out
+
+
+def test_eval_writes_the_promised_json(tmp_path):
+    path = tmp_path / "sub" / "r.json"
+    out = run("eval", "--task", "ButtonUnmaskSwap", "--planner", "oracle", "--episodes", "20", "--json", str(path))
+    assert "ButtonUnmaskSwap" in out.stdout
+    r = json.loads(path.read_text())
+    for key in ("task", "planner", "split", "seeds", "episodes", "valid_episodes", "success_rate", "success_ci95",
+                "mean_progress", "env_steps", "wall_s"):
+        assert key in r
+    assert r["episodes"] == 20 and r["split"] == "test" and r["seeds"] == "20260601-20260620"
+    lo, hi = r["success_ci95"]
+    assert lo <= r["success_rate"] <= hi
+    assert r["env_steps"] > 20 * 50 and r["planner_stages"] == ["pick"]
+    assert len(r["per_episode"]) == 20
+
+
+def test_seeds_override_split_and_memoryless_runs(tmp_path):
+    path = tmp_path / "m.json"
+    run("eval", "--task", "VideoUnmask", "--planner", "memoryless", "--seeds", "100-109", "--difficulty", "hard",
+        "--memory", "none", "--json", str(path))
+    r = json.loads(path.read_text())
+    assert r["split"] == "custom" and r["seeds"] == "100-109" and r["seed_splits"] == {"train": 10}
+    assert r["difficulty"] == "hard" and r["memory"] == "none" and r["episodes"] == 10
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["eval", "--task", "ButonUnmask"], "did you mean 'ButtonUnmask'"),
+        (["eval", "--task", "ButtonUnmask", "--planner", "orcle"], "did you mean 'oracle'"),
+        (["eval", "--task", "ButtonUnmask", "--difficulty", "medum"], "did you mean 'medium'"),
+        (["eval", "--task", "ButtonUnmask", "--seeds", "9-3"], "below start"),
+        (["eval", "--task", "ButtonUnmask", "--split", "tset"], "did you mean 'test'"),
+        (["eval", "--task", "ButtonUnmask", "--oracle-stages", "prss"], "did you mean 'press'"),
+        (["eval", "--task", "ButtonUnmask", "--json", "/"], "is a directory"),
+        (["render", "--task", "ButtonUnmask", "--seed", "1", "--out", "x.mp4"], "must end in .gif"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(args, needle):
+    p = run(*args, check=False)
+    assert p.returncode == 2
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], p.stderr
+
+
+def test_render_writes_an_annotated_gif(tmp_path):
+    path = tmp_path / "ep.gif"
+    out = run("render", "--task", "VideoUnmaskSwap", "--seed", "20260601", "--planner", "oracle", "--out", str(path))
+    assert "->" in out.stdout
+    im = Image.open(path)
+    assert im.n_frames > 40 and im.size[0] > 256  # frame plus the window / buffer panel
