@@ -80,7 +80,7 @@ def measure_maniskill(seconds: float) -> dict:
         while time.perf_counter() - t0 < seconds:
             _, _, term, trunc, _ = env.step(env.action_space.sample())
             steps += 1
-            if bool(np.any(term)) or bool(np.any(trunc)):
+            if bool(term.any()) or bool(trunc.any()):  # torch tensors [num_envs]
                 env.reset()
         wall = time.perf_counter() - t0
         env.close()

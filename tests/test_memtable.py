@@ -93,6 +93,16 @@ def test_reveal_frames_show_the_cubes():
     assert render(env.world, [0]).tobytes() == render(w2, [0]).tobytes()
 
 
+def test_gymnasium_env_passes_the_checker():
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no checker warnings either
+        check_env(gym.make("robosteer/VideoUnmaskSwap-v0").unwrapped)
+
+
 def test_gymnasium_make_and_control_level_stepping():
     env = gym.make("robosteer/ButtonUnmaskSwap-v0")
     obs, info = env.reset(seed=20260601)

@@ -171,7 +171,8 @@ class MemTableEnv(gym.Env):
         self.obs_mode, self.render_mode = obs_mode, render_mode
         self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
         spaces = {
-            "state": gym.spaces.Box(-np.inf, np.inf, (6,), np.float32),
+            # gripper y, x (px), gripper closed, holding, stage index, control step
+            "state": gym.spaces.Box(np.zeros(6, np.float32), np.array([255, 255, 1, 1, 64, 1e6], np.float32)),
             "instruction": gym.spaces.Text(max_length=400, charset=frozenset(gym.spaces.text.alphanumeric) | frozenset(" ,.-'")),
         }
         if obs_mode == "rgb":
