@@ -55,5 +55,49 @@ def register_planner(name: str):
     return deco
 
 
+# Backends whose module imports heavy dependencies (torch, transformers) register on first use.
+LAZY_BACKENDS = {"tiny": "robosteer.planners.tiny"}
+
+
+def _import_backend(name: str) -> None:
+    import importlib
+
+    if name in LAZY_BACKENDS and name not in PLANNERS:
+        importlib.import_module(LAZY_BACKENDS[name])
+
+
+def load_planner(path: str) -> Planner:
+    """A trained planner from a checkpoint folder (``config.json`` names its backend)."""
+    import json
+    from pathlib import Path
+
+    from robosteer.errors import RobosteerError
+
+    d = Path(path)
+    cfg = d / "config.json"
+    if not cfg.is_file():
+        raise RobosteerError(f"checkpoint not found: {d} (expected a folder with config.json, e.g. runs/NAME/last)")
+    try:
+        backend = json.loads(cfg.read_text())["backend"]
+    except (ValueError, KeyError):
+        raise RobosteerError(f"{cfg} is not a planner checkpoint config (no 'backend')") from None
+    _import_backend(backend)
+    cls = PLANNERS.get(backend)
+    try:
+        return cls.load(d)  # type: ignore[attr-defined]
+    except (OSError, ValueError, RuntimeError) as e:
+        raise RobosteerError(f"cannot load {d}: {e}") from None
+
+
 def make_planner(name: str, **kwargs: Any) -> Planner:
+    """``oracle``, ``memoryless``, ``none``, a fresh backend (``tiny``) or ``ckpt:PATH``."""
+    if name.startswith("ckpt:"):
+        return load_planner(name[len("ckpt:"):])
+    _import_backend(name)
+    if name not in PLANNERS:
+        from robosteer.errors import RobosteerError
+        from robosteer.registry import did_you_mean
+
+        choices = sorted(set(PLANNERS.names()) | set(LAZY_BACKENDS)) + ["ckpt:PATH"]
+        raise RobosteerError(f"unknown planner {name!r}{did_you_mean(name, choices)}")
     return PLANNERS.get(name)(**kwargs)

@@ -1,0 +1,98 @@
+"""Optional grammar-constrained decoding for the output contract (off by default).
+
+A small automaton over the compact tokenizer's pieces allows only sequences of the form
+``{"current_subtask": "<verb><object> at <d+, d+>", "keyframe_positions": [d+, ...]}`` followed by EOS.
+Numeric ranges are left to the parser.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from robosteer.planners.tokenizer import EOS, SKELETON, Tokenizer
+
+VERBS = ("pick", "place", "press")
+OBJECTS = (" container", " button", " cube")
+MAX_DIGITS = 4
+
+
+class OutputGrammar:
+    def __init__(self, tok: Tokenizer):
+        self.vocab = len(tok)
+        ids = tok.ids
+        digits = set(tok.digit_ids)
+        self.digits = digits
+        self.digits_zero = tok.digit_ids[0]
+        t0, t1, t2 = (ids[s] for s in SKELETON)
+        self.comma, self.lt, self.gt, self.at = ids[", "], ids[" <"], ids[">"], ids[" at"]
+        self.t1, self.t2 = t1, t2
+        # state -> allowed token ids (digit-count dependent states handled in allowed())
+        self.fixed = {
+            0: {t0},
+            1: {ids[v] for v in VERBS},
+            2: {ids[o] for o in OBJECTS},
+            3: {self.at},
+            4: {self.lt},
+            9: {t1},
+            13: {EOS},
+        }
+        self._cache: dict[tuple[int, int], torch.Tensor] = {}
+
+    def start(self) -> tuple[int, int]:
+        return (0, 0)
+
+    def allowed(self, state: tuple[int, int]) -> set[int]:
+        s, n = state
+        if s in self.fixed:
+            return self.fixed[s]
+        more = self.digits if n < MAX_DIGITS else set()
+        if s in (5, 7, 12):  # a number's first digit
+            return self.digits
+        if s == 6:
+            return more | {self.comma}
+        if s == 8:
+            return more | {self.gt}
+        if s == 10:  # empty list or first position
+            return self.digits | {self.t2}
+        if s == 11:
+            return more | {self.comma, self.t2}
+        return {EOS}
+
+    def advance(self, state: tuple[int, int], token: int) -> tuple[int, int]:
+        s, n = state
+        if token not in self.allowed(state):
+            return (13, 0)  # off-grammar (cannot happen under the mask); finish
+        if s in (0, 1, 2, 3):
+            return (s + 1, 0)
+        if s == 4:
+            return (5, 0)
+        zero = token == self.digits_zero
+        if s == 5:
+            return (6, MAX_DIGITS if zero else 1)  # no leading zeros: JSON would reject them
+        if s == 6:
+            return (6, n + 1) if token in self.digits else (7, 0)
+        if s == 7:
+            return (8, MAX_DIGITS if zero else 1)
+        if s == 8:
+            return (8, n + 1) if token in self.digits else (9, 0)
+        if s == 9:
+            return (10, 0)
+        if s in (10, 12):
+            return (11, MAX_DIGITS if zero else 1) if token in self.digits else (13, 0)
+        if s == 11:
+            if token in self.digits:
+                return (11, n + 1)
+            return (12, 0) if token == self.comma else (13, 0)
+        return (13, 0)
+
+    def mask(self, states: list[tuple[int, int]]) -> torch.Tensor:
+        """[B, V] additive mask: 0 where allowed, -inf elsewhere."""
+        rows = []
+        for st in states:
+            m = self._cache.get(st)
+            if m is None:
+                m = torch.full((self.vocab,), float("-inf"))
+                m[list(self.allowed(st))] = 0.0
+                self._cache[st] = m
+            rows.append(m)
+        return torch.stack(rows)

@@ -1,0 +1,397 @@
+"""The embedded vision-language planner: plain PyTorch, learns MemTable from scratch on a CPU.
+
+Architecture (``TinyConfig``):
+
+* a shared convolutional frame encoder: 64x64 RGB -> an 8x8 grid of ``d_model`` patch tokens, plus a learned
+  2-D position embedding (so coordinates can be read off the grid);
+* frame embeddings for role (keyframe buffer vs recent window), 1-indexed position in its list (what
+  ``keyframe_positions`` refers to), and recency (0 = the current frame);
+* a pre-LN autoregressive text decoder (causal self-attention, cross-attention to every patch token of every
+  frame shown, MLP) over the compact :class:`~robosteer.planners.tokenizer.Tokenizer`.
+
+It implements the whole planner interface: batched ``generate`` (greedy or sampled with temperature; per-token
+log-probabilities), ``logprobs`` with gradient for the RL losses, ``save``/``load`` (safetensors + JSON) and a
+frozen ``reference`` copy.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from robosteer.planners.base import Completion, Planner, PlannerRequest, register_planner
+from robosteer.planners.grammar import OutputGrammar
+from robosteer.planners.prompt import downsample
+from robosteer.planners.tokenizer import EOS, PAD, Tokenizer
+
+MAX_WINDOW = 8
+MAX_KEYFRAMES = 8
+
+
+@dataclass
+class TinyConfig:
+    image_size: int = 64  # frames are average-pooled to this size before the encoder
+    d_model: int = 128  # width of patch tokens and of the decoder
+    n_layers: int = 3  # decoder layers
+    n_heads: int = 4
+    mlp_ratio: int = 4
+    max_len: int = 96  # prompt + completion tokens
+    max_new_tokens: int = 40
+    freeze_encoder: bool = False  # train only the decoder (the frame encoder stays at its initialization)
+    constrained: bool = False  # grammar-constrained decoding (off: format failures are RL's to handle)
+    seed: int = 0  # parameter initialization
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TinyConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown TinyConfig fields {sorted(unknown)}")
+        return cls(**d)
+
+
+class FrameEncoder(nn.Module):
+    """uint8-derived float [N, 3, 64, 64] -> [N, 64, d] patch tokens (8x8 grid)."""
+
+    def __init__(self, cfg: TinyConfig):
+        super().__init__()
+        if cfg.image_size != 64:
+            raise ValueError("the tiny frame encoder is built for 64x64 input")
+        d = cfg.d_model
+        self.net = nn.Sequential(
+            nn.Conv2d(3, 32, 4, stride=4), nn.GELU(),  # 16x16
+            nn.Conv2d(32, 64, 3, padding=1), nn.GELU(),
+            nn.Conv2d(64, d, 2, stride=2),  # 8x8
+        )
+        self.pos = nn.Parameter(torch.randn(64, d) * 0.02)
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = self.net(x).flatten(2).transpose(1, 2)  # [N, 64, d]
+        return self.norm(y + self.pos)
+
+
+class Block(nn.Module):
+    def __init__(self, d: int, heads: int, mlp: int):
+        super().__init__()
+        self.heads = heads
+        self.ln1, self.ln2, self.ln3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
+        self.xq = nn.Linear(d, d)
+        self.xkv = nn.Linear(d, 2 * d)
+        self.xproj = nn.Linear(d, d)
+        self.mlp = nn.Sequential(nn.Linear(d, mlp * d), nn.GELU(), nn.Linear(mlp * d, d))
+
+    def _split(self, x: Tensor) -> Tensor:
+        b, t, d = x.shape
+        return x.view(b, t, self.heads, d // self.heads).transpose(1, 2)
+
+    def memory_kv(self, mem: Tensor) -> tuple[Tensor, Tensor]:
+        k, v = self.xkv(mem).chunk(2, dim=-1)
+        return self._split(k), self._split(v)
+
+    def forward(self, x: Tensor, self_mask: Tensor, mem_kv: tuple[Tensor, Tensor], mem_mask: Tensor,
+                cache: dict | None = None) -> Tensor:
+        """x [B, T, d]; self_mask [B, 1, T, S] bool (True = attend); mem_mask [B, 1, 1, M] bool."""
+        b, t, d = x.shape
+        q, k, v = self.qkv(self.ln1(x)).chunk(3, dim=-1)
+        q, k, v = self._split(q), self._split(k), self._split(v)
+        if cache is not None:
+            if "k" in cache:
+                k = torch.cat([cache["k"], k], dim=2)
+                v = torch.cat([cache["v"], v], dim=2)
+            cache["k"], cache["v"] = k, v
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=self_mask)
+        x = x + self.proj(a.transpose(1, 2).reshape(b, t, d))
+        xq = self._split(self.xq(self.ln2(x)))
+        a = F.scaled_dot_product_attention(xq, mem_kv[0], mem_kv[1], attn_mask=mem_mask)
+        x = x + self.xproj(a.transpose(1, 2).reshape(b, t, d))
+        return x + self.mlp(self.ln3(x))
+
+
+class TinyVLM(nn.Module):
+    def __init__(self, cfg: TinyConfig, vocab: int):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d_model
+        self.encoder = FrameEncoder(cfg)
+        self.role = nn.Embedding(2, d)  # 0: keyframe buffer, 1: recent window
+        self.slot = nn.Embedding(max(MAX_WINDOW, MAX_KEYFRAMES) + 1, d)  # 1-indexed position in its list
+        self.recency = nn.Embedding(MAX_WINDOW + 1, d)  # 0 = current frame (window only)
+        self.tok = nn.Embedding(vocab, d)
+        self.pos = nn.Embedding(cfg.max_len, d)
+        self.blocks = nn.ModuleList(Block(d, cfg.n_heads, cfg.mlp_ratio) for _ in range(cfg.n_layers))
+        self.ln_f = nn.LayerNorm(d)
+        self.head = nn.Linear(d, vocab, bias=False)
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(m: nn.Module) -> None:
+        if isinstance(m, (nn.Linear, nn.Conv2d)):
+            nn.init.normal_(m.weight, std=0.02)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.Embedding):
+            nn.init.normal_(m.weight, std=0.02)
+
+    def memory(self, pixels: Tensor, role: Tensor, slot: Tensor, recency: Tensor, frame_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """pixels [B, F, 3, 64, 64]; role/slot/recency/frame_mask [B, F] -> memory [B, F*64, d], mask [B, F*64]."""
+        b, f = pixels.shape[:2]
+        patches = self.encoder(pixels.flatten(0, 1)).view(b, f, 64, -1)
+        emb = self.role(role) + self.slot(slot) + self.recency(recency)  # [B, F, d]
+        mem = (patches + emb[:, :, None, :]).flatten(1, 2)
+        mask = frame_mask[:, :, None].expand(b, f, 64).flatten(1)
+        return mem, mask
+
+    def decode(self, ids: Tensor, positions: Tensor, self_mask: Tensor, mem_kv: list, mem_mask: Tensor,
+               caches: list | None = None) -> Tensor:
+        x = self.tok(ids) + self.pos(positions)
+        for k, blk in enumerate(self.blocks):
+            x = blk(x, self_mask, mem_kv[k], mem_mask, None if caches is None else caches[k])
+        return self.head(self.ln_f(x))
+
+
+def _pixels(frames: list[Any], size: int) -> np.ndarray:
+    out = []
+    for f in frames:
+        img = f.image if hasattr(f, "image") else f
+        small = getattr(f, "_small", None) if hasattr(f, "image") else None
+        if small is None or small.shape[0] != size:
+            small = downsample(np.asarray(img), size)
+            if hasattr(f, "image"):
+                try:
+                    f._small = small
+                except AttributeError:
+                    pass
+        out.append(small)
+    return np.stack(out) if out else np.zeros((0, size, size, 3), np.uint8)
+
+
+@register_planner("tiny")
+class TinyPlanner(Planner):
+    """The ``tiny`` backend. ``TinyPlanner(cfg)`` builds fresh weights; ``TinyPlanner.load(dir)`` restores."""
+
+    def __init__(self, cfg: TinyConfig | None = None, **overrides: Any):
+        self.cfg = cfg or TinyConfig(**overrides)
+        self.tokenizer = Tokenizer()
+        torch.manual_seed(self.cfg.seed)
+        self.model = TinyVLM(self.cfg, len(self.tokenizer))
+        if self.cfg.freeze_encoder:
+            for p in self.model.encoder.parameters():
+                p.requires_grad_(False)
+        self.grammar = OutputGrammar(self.tokenizer)
+        self._gen = torch.Generator().manual_seed(self.cfg.seed + 1)
+
+    # ------------------------------------------------------------------ inputs
+    def _batch_memory(self, requests: list[PlannerRequest]) -> dict[str, Tensor]:
+        n_f = max(1, max(len(r.keyframes) + len(r.window) for r in requests))
+        size = self.cfg.image_size
+        b = len(requests)
+        pix = np.zeros((b, n_f, size, size, 3), np.uint8)
+        role = np.zeros((b, n_f), np.int64)
+        slot = np.zeros((b, n_f), np.int64)
+        rec = np.zeros((b, n_f), np.int64)
+        mask = np.zeros((b, n_f), bool)
+        for i, r in enumerate(requests):
+            kf, win = r.keyframes[-MAX_KEYFRAMES:], r.window[-MAX_WINDOW:]
+            frames = list(kf) + list(win)
+            if frames:
+                pix[i, : len(frames)] = _pixels(frames, size)
+            nk = len(kf)
+            role[i, nk : nk + len(win)] = 1
+            slot[i, :nk] = np.arange(1, nk + 1)
+            slot[i, nk : nk + len(win)] = np.arange(1, len(win) + 1)
+            rec[i, nk : nk + len(win)] = np.arange(len(win) - 1, -1, -1)
+            mask[i, : len(frames)] = True
+            if not frames:
+                mask[i, 0] = True  # attend to a blank frame rather than to nothing
+        x = torch.from_numpy(pix).permute(0, 1, 4, 2, 3).float().div_(255.0).sub_(0.5)
+        return {"pixels": x, "role": torch.from_numpy(role), "slot": torch.from_numpy(slot),
+                "recency": torch.from_numpy(rec), "frame_mask": torch.from_numpy(mask)}
+
+    def _memory_kv(self, requests: list[PlannerRequest]) -> tuple[list, Tensor]:
+        m = self._batch_memory(requests)
+        mem, mask = self.model.memory(m["pixels"], m["role"], m["slot"], m["recency"], m["frame_mask"])
+        kv = [blk.memory_kv(mem) for blk in self.model.blocks]
+        return kv, mask[:, None, None, :]
+
+    def _prompts(self, requests: list[PlannerRequest]) -> tuple[Tensor, Tensor]:
+        """Left-padded prompt ids [B, P] and their mask."""
+        enc = [self.tokenizer.encode_prompt(r.instruction) for r in requests]
+        p = max(len(e) for e in enc)
+        ids = torch.full((len(enc), p), PAD, dtype=torch.long)
+        mask = torch.zeros((len(enc), p), dtype=torch.bool)
+        for i, e in enumerate(enc):
+            ids[i, p - len(e) :] = torch.tensor(e)
+            mask[i, p - len(e) :] = True
+        return ids, mask
+
+    @staticmethod
+    def _self_mask(key_mask: Tensor, t_new: int) -> Tensor:
+        """Causal mask for the last ``t_new`` positions of a sequence with key padding ``key_mask`` [B, S]."""
+        s = key_mask.shape[1]
+        causal = torch.ones(s, s, dtype=torch.bool).tril()[s - t_new :]  # [t_new, S]
+        return causal[None, None] & key_mask[:, None, None, :]
+
+    # ------------------------------------------------------------------ interface
+    @torch.no_grad()
+    def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0,
+                 seeds: list[int] | None = None) -> list[Completion]:
+        if not requests:
+            return []
+        if sample and temperature <= 0:
+            raise ValueError(f"temperature must be > 0 when sampling, got {temperature}")
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            return self._generate(requests, sample, temperature, seeds)
+        finally:
+            self.model.train(was_training)
+
+    def _generate(self, requests, sample, temperature, seeds) -> list[Completion]:
+        b = len(requests)
+        gens = [torch.Generator().manual_seed(int(s)) for s in seeds] if (sample and seeds is not None) else None
+        mem_kv, mem_mask = self._memory_kv(requests)
+        ids, key_mask = self._prompts(requests)
+        caches: list[dict] = [{} for _ in self.model.blocks]
+        positions = (key_mask.cumsum(1) - 1).clamp(min=0)
+        logits = self.model.decode(ids, positions, self._self_mask(key_mask, ids.shape[1]), mem_kv, mem_mask, caches)
+        last = logits[:, -1]
+        pos = positions[:, -1]
+        out_ids: list[list[int]] = [[] for _ in range(b)]
+        out_lp: list[list[float]] = [[] for _ in range(b)]
+        done = torch.zeros(b, dtype=torch.bool)
+        states = [self.grammar.start() for _ in range(b)] if self.cfg.constrained else None
+        budget = min(self.cfg.max_new_tokens, self.cfg.max_len - ids.shape[1])
+        for _ in range(budget):
+            scaled = last / (temperature if sample else 1.0)
+            if states is not None:
+                scaled = scaled + self.grammar.mask(states)
+            logp = F.log_softmax(scaled, dim=-1)
+            if not sample:
+                nxt = logp.argmax(-1)
+            elif gens is not None:
+                nxt = torch.stack([torch.multinomial(logp[i].exp(), 1, generator=gens[i])[0] for i in range(b)])
+            else:
+                nxt = torch.multinomial(logp.exp(), 1, generator=self._gen)[:, 0]
+            for i in range(b):
+                if not done[i]:
+                    out_ids[i].append(int(nxt[i]))
+                    out_lp[i].append(float(logp[i, nxt[i]]))
+                    if states is not None:
+                        states[i] = self.grammar.advance(states[i], int(nxt[i]))
+            done |= nxt == EOS
+            if bool(done.all()):
+                break
+            key_mask = torch.cat([key_mask, torch.ones(b, 1, dtype=torch.bool)], 1)
+            pos = pos + 1
+            logits = self.model.decode(nxt[:, None], pos[:, None], self._self_mask(key_mask, 1), mem_kv, mem_mask, caches)
+            last = logits[:, -1]
+        return [Completion(self.tokenizer.decode(t), t, lp) for t, lp in zip(out_ids, out_lp)]
+
+    def completion_ids(self, text: str) -> list[int]:
+        """Token ids of a target text (teacher forcing), ``EOS`` appended."""
+        return self.tokenizer.encode(text) + [EOS]
+
+    def logprobs(self, requests: list[PlannerRequest], completions: list[Completion] | list[list[int]],
+                 temperature: float = 1.0) -> Tensor:
+        """Per-token log-probabilities of each completion, with gradient: [B, T] (0 past each length).
+
+        ``completions`` are :class:`Completion` objects (their ``token_ids``) or raw id lists.
+        """
+        seqs = [c.token_ids if isinstance(c, Completion) else list(c) for c in completions]
+        logits, tmask = self._teacher_forced(requests, seqs)
+        logp = F.log_softmax(logits / temperature, dim=-1)
+        tgt = self._pad_targets(seqs, logits.shape[1])
+        lp = logp.gather(-1, tgt.clamp(min=0)[..., None])[..., 0]
+        return lp * tmask
+
+    def token_stats(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> dict[str, Tensor]:
+        """Teacher-forced logits [B, T, V], targets [B, T] (-1 padded) and mask, for SFT losses and metrics."""
+        logits, tmask = self._teacher_forced(requests, seqs)
+        return {"logits": logits, "targets": self._pad_targets(seqs, logits.shape[1]), "mask": tmask}
+
+    @staticmethod
+    def _pad_targets(seqs: list[list[int]], t: int) -> Tensor:
+        tgt = torch.full((len(seqs), t), -1, dtype=torch.long)
+        for i, s in enumerate(seqs):
+            tgt[i, : len(s)] = torch.tensor(s, dtype=torch.long)
+        return tgt
+
+    def _teacher_forced(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> tuple[Tensor, Tensor]:
+        if len(requests) != len(seqs):
+            raise ValueError(f"{len(requests)} requests but {len(seqs)} completions")
+        mem_kv, mem_mask = self._memory_kv(requests)
+        ids, pmask = self._prompts(requests)
+        t = max(1, max(len(s) for s in seqs))
+        b, p = ids.shape
+        if p + t > self.cfg.max_len:
+            t = self.cfg.max_len - p
+            seqs = [s[:t] for s in seqs]
+        comp = torch.full((b, t), PAD, dtype=torch.long)
+        cmask = torch.zeros((b, t), dtype=torch.bool)
+        for i, s in enumerate(seqs):
+            comp[i, : len(s)] = torch.tensor(s[:t], dtype=torch.long)
+            cmask[i, : len(s)] = True
+        # inputs: prompt + completion[:-1]; the prediction at prompt end is completion[0]
+        full = torch.cat([ids, comp[:, :-1]], 1)
+        key_mask = torch.cat([pmask, torch.ones(b, t - 1, dtype=torch.bool)], 1)
+        positions = (key_mask.cumsum(1) - 1).clamp(min=0)
+        logits = self.model.decode(full, positions, self._self_mask(key_mask, full.shape[1]), mem_kv, mem_mask)
+        return logits[:, p - 1 :], cmask.float()
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.model.parameters() if p.requires_grad]
+
+    def parameter_counts(self) -> dict[str, int]:
+        train = sum(p.numel() for p in self.model.parameters() if p.requires_grad)
+        total = sum(p.numel() for p in self.model.parameters())
+        return {"trainable": train, "frozen": total - train, "total": total}
+
+    def reference(self) -> "TinyPlanner":
+        """A frozen copy (for the KL term of the RL losses)."""
+        ref = copy.deepcopy(self)
+        for p in ref.model.parameters():
+            p.requires_grad_(False)
+        ref.model.eval()
+        return ref
+
+    def save(self, directory: str | Path) -> Path:
+        from safetensors.torch import save_file
+
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        tmp = d / "model.safetensors.tmp"
+        save_file({k: v.detach().contiguous() for k, v in self.model.state_dict().items()}, str(tmp))
+        tmp.replace(d / "model.safetensors")
+        cfg_tmp = d / "config.json.tmp"
+        cfg_tmp.write_text(json.dumps({"backend": "tiny", "tiny": asdict(self.cfg),
+                                       "vocab": len(self.tokenizer)}, indent=2))
+        cfg_tmp.replace(d / "config.json")
+        return d
+
+    @classmethod
+    def load(cls, directory: str | Path) -> "TinyPlanner":
+        from safetensors.torch import load_file
+
+        d = Path(directory)
+        meta = json.loads((d / "config.json").read_text())
+        if meta.get("backend") != "tiny":
+            raise ValueError(f"{d} holds a {meta.get('backend')!r} planner, not 'tiny'")
+        planner = cls(TinyConfig.from_dict(meta["tiny"]))
+        if meta.get("vocab") != len(planner.tokenizer):
+            raise ValueError(f"{d}: vocabulary size {meta.get('vocab')} != this tokenizer's {len(planner.tokenizer)}")
+        planner.model.load_state_dict(load_file(str(d / "model.safetensors")))
+        return planner
+
+
+__all__ = ["TinyConfig", "TinyPlanner", "TinyVLM"]

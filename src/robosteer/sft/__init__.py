@@ -1,0 +1,1 @@
+"""Oracle SFT: dataset builder and trainer."""

@@ -1,0 +1,266 @@
+"""Supervised fine-tuning of a planner on oracle rows, resumable.
+
+Run folder (conventions: LeRobot / openpi)::
+
+    runs/NAME/config.json                 the SFTConfig (a resumed run must match it)
+    runs/NAME/metrics.jsonl               train/ and eval/ metrics, one JSON per line
+    runs/NAME/tb/                         TensorBoard events
+    runs/NAME/checkpoints/000500/         model.safetensors + config.json (a loadable planner) + train_state.pt
+    runs/NAME/last -> checkpoints/000500  the newest checkpoint (``--planner ckpt:runs/NAME/last``)
+
+Batch order is a pure function of ``(seed, step)`` and the model has no dropout, so a killed run resumed from
+its last checkpoint continues exactly as if it had not stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from robosteer.errors import RobosteerError
+from robosteer.eval.diagnostics import coord_error, coordinate_spread, jaccard
+from robosteer.planners.contract import parse_output
+from robosteer.planners.tiny import TinyConfig, TinyPlanner
+from robosteer.sft.dataset import SFTSplit, load_dataset
+
+
+@dataclass
+class SFTConfig:
+    data: str = "runs/sft-data"  # dataset folder from `robosteer sft build`
+    steps: int = 1500  # optimizer steps
+    batch_size: int = 32  # rows per step
+    lr: float = 2e-3  # peak learning rate (AdamW)
+    weight_decay: float = 0.01
+    warmup: int = 100  # linear warm-up steps, then cosine decay to 10%
+    grad_clip: float = 1.0
+    eval_every: int = 250  # steps between validation passes (greedy decode on val rows)
+    eval_rows: int = 192  # validation rows decoded per pass
+    save_every: int = 500  # steps between checkpoints (and at the end)
+    max_rows: int = 0  # use only the first N training rows (0: all), for the rows-vs-success curve
+    seed: int = 0  # batch order
+    threads: int = 0  # torch threads (0: torch's default)
+    tiny: TinyConfig = field(default_factory=TinyConfig)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SFTConfig":
+        d = dict(d)
+        tiny = TinyConfig.from_dict(d.pop("tiny", {}))
+        return cls(**d, tiny=tiny)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "quick": dict(steps=120, batch_size=16, eval_every=60, eval_rows=48, save_every=60,
+                  tiny=dict(d_model=64, n_layers=2)),
+    "default": {},
+}
+
+
+def preset(name: str, **overrides: Any) -> SFTConfig:
+    from robosteer.registry import did_you_mean
+
+    if name not in PRESETS:
+        raise RobosteerError(f"unknown preset {name!r}{did_you_mean(name, list(PRESETS))}")
+    base = dict(PRESETS[name])
+    tiny = dict(base.pop("tiny", {}))
+    base.update({k: v for k, v in overrides.items() if v is not None and k != "tiny"})
+    tiny.update(overrides.get("tiny") or {})
+    return SFTConfig(**base, tiny=TinyConfig(**tiny))
+
+
+def _lr(cfg: SFTConfig, step: int) -> float:
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    frac = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
+    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
+
+
+def batch_indices(n_rows: int, batch: int, seed: int, step: int) -> np.ndarray:
+    """Rows of optimizer step ``step``: epochs are seeded permutations, consumed in order."""
+    per_epoch = max(1, n_rows // batch)
+    epoch, k = divmod(step, per_epoch)
+    perm = np.random.default_rng([seed, epoch]).permutation(n_rows)
+    return perm[k * batch : (k + 1) * batch]
+
+
+def sft_loss(planner: TinyPlanner, split: SFTSplit, idx: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
+    rows = [split.rows[i] for i in idx]
+    reqs = [split.request(r) for r in rows]
+    seqs = [planner.completion_ids(r.target) for r in rows]
+    st = planner.token_stats(reqs, seqs)
+    logits, tgt, mask = st["logits"], st["targets"], st["mask"]
+    loss = F.cross_entropy(logits.flatten(0, 1), tgt.flatten().clamp(min=0), reduction="none")
+    loss = (loss * mask.flatten()).sum() / mask.sum()
+    acc = ((logits.argmax(-1) == tgt).float() * mask).sum() / mask.sum()
+    return loss, {"loss": float(loss.detach()), "token_acc": float(acc)}
+
+
+@torch.no_grad()
+def evaluate_rows(planner: TinyPlanner, split: SFTSplit, n: int, batch: int = 64) -> dict[str, float]:
+    """Greedy decode on the first ``n`` rows: validity, coordinate error (Qwen units), keyframe Jaccard."""
+    rows = split.rows[: n or len(split.rows)]
+    errs, jac, coords, valid, empty, exact = [], [], [], 0, 0, 0
+    kinds: dict[str, int] = {}
+    for lo in range(0, len(rows), batch):
+        chunk = rows[lo : lo + batch]
+        outs = planner.generate([split.request(r) for r in chunk])
+        for r, c in zip(chunk, outs):
+            p = parse_output(c.text, len(r.window))
+            if not p.valid:
+                kinds[p.kind] = kinds.get(p.kind, 0) + 1
+                continue
+            valid += 1
+            xy = (p.subgoal.a, p.subgoal.b)
+            coords.append(xy)
+            errs.append(coord_error(xy, tuple(r.qwen_xy)))
+            jac.append(jaccard(p.positions, r.positions))
+            empty += not p.positions
+            exact += c.text == r.target
+    m = len(rows)
+    spread = coordinate_spread(coords)
+    return {
+        "valid_rate": valid / m if m else 0.0,
+        "coord_err_qwen": float(np.mean(errs)) if errs else float("nan"),
+        "coord_err_px": float(np.mean(errs)) * 0.256 if errs else float("nan"),
+        "keyframe_jaccard": float(np.mean(jac)) if jac else float("nan"),
+        "empty_selections": empty,
+        "exact_match": exact / m if m else 0.0,
+        "coord_std_x": spread["std_x"], "coord_std_y": spread["std_y"], "coord_collapsed": spread["collapsed"],
+        **{f"invalid_{k}": v for k, v in kinds.items()},
+    }
+
+
+class _Logger:
+    def __init__(self, run: Path):
+        self.path = run / "metrics.jsonl"
+        self.tb = None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(run / "tb"))
+        except Exception:  # tensorboard not installed: JSONL only
+            self.tb = None
+
+    def log(self, step: int, metrics: dict[str, Any]) -> None:
+        with open(self.path, "a") as fh:
+            fh.write(json.dumps({"step": step, **metrics}) + "\n")
+        if self.tb is not None:
+            for k, v in metrics.items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+                    self.tb.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _save(run: Path, planner: TinyPlanner, opt: torch.optim.Optimizer, step: int) -> Path:
+    ckpt = run / "checkpoints" / f"{step:06d}"
+    tmp = ckpt.with_name(ckpt.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    planner.save(tmp)
+    torch.save({"optimizer": opt.state_dict(), "step": step, "torch_rng": torch.get_rng_state()},
+               tmp / "train_state.pt")
+    if ckpt.exists():
+        shutil.rmtree(ckpt)
+    os.replace(tmp, ckpt)
+    link = run / "last"
+    tmp_link = run / "last.tmp"
+    if tmp_link.is_symlink() or tmp_link.exists():
+        tmp_link.unlink()
+    tmp_link.symlink_to(Path("checkpoints") / ckpt.name)
+    os.replace(tmp_link, link)
+    return ckpt
+
+
+def _check_resume(run: Path, cfg: SFTConfig) -> None:
+    saved = SFTConfig.from_dict(json.loads((run / "config.json").read_text()))
+    a, b = asdict(saved), asdict(cfg)
+    a.pop("steps"), b.pop("steps")  # extending a run is allowed
+    a.pop("threads"), b.pop("threads")
+    diff = [k for k in a if a[k] != b[k]]
+    if diff:
+        raise RobosteerError(f"cannot resume {run}: config differs from the saved run in {', '.join(diff)}")
+
+
+def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
+              progress: Callable[[int, dict], None] | None = None, stop_after: int | None = None) -> dict[str, Any]:
+    """Train (or resume) a tiny planner. ``stop_after``: return after this many steps of this call (tests)."""
+    run = Path(out)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    ds = load_dataset(cfg.data)
+    if cfg.tiny.image_size != ds.manifest["image_size"]:
+        raise RobosteerError(f"dataset frames are {ds.manifest['image_size']}px but the planner takes "
+                             f"{cfg.tiny.image_size}px")
+    train = ds.train if not cfg.max_rows else SFTSplit(ds.train.rows[: cfg.max_rows], ds.train.frames)
+    if len(train) < cfg.batch_size:
+        raise RobosteerError(f"{len(train)} training rows is fewer than one batch of {cfg.batch_size}")
+    start = 0
+    if resume:
+        if not (run / "last").exists():
+            raise RobosteerError(f"nothing to resume in {run} (no {run / 'last'})")
+        _check_resume(run, cfg)
+        ckpt = (run / "last").resolve()
+        planner = TinyPlanner.load(ckpt)
+        opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        state = torch.load(ckpt / "train_state.pt", weights_only=True)
+        opt.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        start = int(state["step"])
+        # drop metrics logged after the checkpoint (the killed tail is recomputed identically)
+        mpath = run / "metrics.jsonl"
+        if mpath.exists():
+            keep = [ln for ln in mpath.read_text().splitlines() if ln and json.loads(ln)["step"] <= start]
+            mpath.write_text("".join(ln + "\n" for ln in keep))
+    else:
+        if (run / "last").exists():
+            raise RobosteerError(f"{run} already holds a run; pass --resume to continue it or choose a new --out")
+        run.mkdir(parents=True, exist_ok=True)
+        planner = TinyPlanner(cfg.tiny)
+        opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    (run / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+    logger = _Logger(run)
+    planner.model.train()
+    t0 = time.perf_counter()
+    last: dict[str, Any] = {}
+    steps_here = 0
+    try:
+        for step in range(start, cfg.steps):
+            for g in opt.param_groups:
+                g["lr"] = _lr(cfg, step)
+            idx = batch_indices(len(train), cfg.batch_size, cfg.seed, step)
+            loss, m = sft_loss(planner, train, idx)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gn = torch.nn.utils.clip_grad_norm_(planner.trainable_parameters(), cfg.grad_clip)
+            opt.step()
+            done = step + 1
+            last = {"train/loss": m["loss"], "train/token_acc": m["token_acc"], "train/grad_norm": float(gn),
+                    "train/lr": _lr(cfg, step), "train/rows_per_s": cfg.batch_size * (done - start)
+                    / max(1e-9, time.perf_counter() - t0)}
+            if done % cfg.eval_every == 0 or done == cfg.steps:
+                ev = evaluate_rows(planner, ds.val, cfg.eval_rows)
+                planner.model.train()
+                last.update({f"eval/{k}": v for k, v in ev.items()})
+            logger.log(done, last)
+            if done % cfg.save_every == 0 or done == cfg.steps:
+                _save(run, planner, opt, done)
+            if progress:
+                progress(done, last)
+            steps_here += 1
+            if stop_after is not None and steps_here >= stop_after:
+                break
+    finally:
+        logger.close()
+    return {"run": str(run), "step": start + steps_here, "wall_s": time.perf_counter() - t0, **last}
