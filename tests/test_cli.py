@@ -70,3 +70,34 @@ def test_render_writes_an_annotated_gif(tmp_path):
     assert "->" in out.stdout
     im = Image.open(path)
     assert im.n_frames > 40 and im.size[0] > 256  # frame plus the window / buffer panel
+
+
+def test_sft_build_train_eval_probe_end_to_end(tmp_path):
+    data, run = tmp_path / "data", tmp_path / "run"
+    out = run("sft", "build", "--out", str(data), "--tasks", "ButtonUnmask,VideoUnmask", "--episodes", "8",
+                        "--val-episodes", "2")
+    assert "train rows" in out.stdout
+    run("sft", "train", "--data", str(data), "--out", str(run), "--preset", "quick", "--steps", "20",
+        "--save-every", "10", "--eval-every", "10")
+    assert (run / "last" / "config.json").exists() and (run / "metrics.jsonl").exists()
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000010", "000020"]
+    again = run("sft", "train", "--data", str(data), "--out", str(run), check=False)
+    assert again.returncode == 2 and "--resume" in again.stderr
+    run("sft", "train", "--out", str(run), "--resume", "--steps", "30")
+    assert (run / "checkpoints" / "000030").exists()
+    path = tmp_path / "e.json"
+    run("eval", "--task", "ButtonUnmask", "--planner", f"ckpt:{run}/last", "--episodes", "6", "--json", str(path))
+    r = json.loads(path.read_text())
+    assert r["episodes"] == 6 and r["valid_episodes"] + sum(r["invalid_outputs"].values()) >= 6
+    assert set(r["invalid_outputs"]) <= {"not_json", "missing_field", "bad_type", "bad_coordinate", "bad_position"}
+    pj = tmp_path / "p.json"
+    run("probe", "--planner", f"ckpt:{run}/last", "--task", "ButtonUnmask", "--episodes", "4", "--shift", "40",
+        "--json", str(pj))
+    p = json.loads(pj.read_text())
+    assert [row["policy"] for row in p["table"]] == ["oracle", "planner", "shifted 40px"]
+
+
+
+def test_missing_checkpoint_is_one_line(tmp_path):
+    p = run("eval", "--task", "ButtonUnmask", "--planner", f"ckpt:{tmp_path}/nope", check=False)
+    assert p.returncode == 2 and "checkpoint not found" in p.stderr and len(p.stderr.strip().splitlines()) == 1

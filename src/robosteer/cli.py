@@ -201,6 +201,141 @@ def demo(
     console.print(f"wrote {out / 'report.md'}, {out / 'baselines.json'}, {out / 'ButtonUnmaskSwap_oracle.gif'}")
 
 
+sft_app = typer.Typer(no_args_is_help=True, help="Oracle SFT: build a dataset, train a planner.")
+app.add_typer(sft_app, name="sft")
+
+
+@sft_app.command("build")
+def sft_build(
+    out: Path = typer.Option(..., "--out", help="New dataset folder."),
+    tasks_: str = typer.Option("suite:permanence", "--tasks", help="Comma-separated tasks or suite:NAME."),
+    episodes: int = typer.Option(480, "--episodes", help="Oracle episodes per task (train seeds)."),
+    val_episodes: int = typer.Option(32, "--val-episodes", help="Oracle episodes per task (val seeds)."),
+    difficulty: Optional[str] = typer.Option(None, "--difficulty"),
+    image_size: int = typer.Option(64, "--image-size", help="Frames are pooled to this size."),
+) -> None:
+    """Run the oracle on train seeds and write a versioned SFT dataset (rows.jsonl + frames.npz + manifest)."""
+    from robosteer.sft.dataset import build_dataset
+
+    names = _task_list(tasks_)
+    if image_size not in (32, 64, 128, 256):
+        raise RobosteerError(f"--image-size must divide 256 into a power of two (32, 64, 128, 256), got {image_size}")
+    with Progress(TextColumn("oracle episodes"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, transient=True, disable=not console.is_terminal) as bar:
+        job = bar.add_task("ep", total=len(names) * (episodes + val_episodes))
+        man = build_dataset(out, tuple(names), episodes, val_episodes, difficulty, image_size,
+                            progress=lambda k: bar.advance(job, k))
+    c = man["counts"]
+    console.print(f"wrote {out}: {c['train']['rows']} train rows ({c['train']['frames']} frames), "
+                  f"{c['val']['rows']} val rows, {man['build_s']:.1f}s")
+
+
+def _task_list(text: str) -> list[str]:
+    from robosteer.envs.memtable.tasks import SUITES, TASKS, get_task
+    from robosteer.registry import did_you_mean
+
+    if text.startswith("suite:"):
+        suite = text[len("suite:"):]
+        if suite != "all" and suite not in SUITES:
+            raise RobosteerError(f"unknown suite {suite!r}{did_you_mean(suite, list(SUITES) + ['all'])}")
+        names = [t for t in TASKS if suite == "all" or get_task(t).suite == suite]
+        if not names:
+            raise RobosteerError(f"suite {suite!r} has no tasks yet")
+        return names
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    for t in names:
+        get_task(t)
+    return names
+
+
+@sft_app.command("train")
+def sft_train(
+    out: Path = typer.Option(..., "--out", help="Run folder, e.g. runs/sft."),
+    data: Path = typer.Option(Path("runs/sft-data"), "--data", help="Dataset folder from `sft build`."),
+    preset_: str = typer.Option("default", "--preset", help="quick | default"),
+    steps: Optional[int] = typer.Option(None, "--steps", min=1),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", min=1),
+    lr: Optional[float] = typer.Option(None, "--lr"),
+    max_rows: Optional[int] = typer.Option(None, "--max-rows", min=0, help="Use only the first N rows."),
+    save_every: Optional[int] = typer.Option(None, "--save-every", min=1),
+    eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1),
+    seed: Optional[int] = typer.Option(None, "--seed"),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
+) -> None:
+    """Train the tiny planner on oracle rows; checkpoints, metrics.jsonl, TensorBoard; --resume continues."""
+    import json
+
+    from robosteer.sft.trainer import SFTConfig, preset, train_sft
+
+    if resume and (out / "config.json").exists():
+        cfg = SFTConfig.from_dict(json.loads((out / "config.json").read_text()))
+        if steps:
+            cfg.steps = steps
+    else:
+        cfg = preset(preset_, data=str(data), steps=steps, batch_size=batch_size, lr=lr, max_rows=max_rows,
+                     save_every=save_every, eval_every=eval_every, seed=seed)
+    if lr is not None and lr <= 0:
+        raise RobosteerError(f"--lr must be > 0, got {lr}")
+    with Progress(TextColumn("sft"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TextColumn("{task.fields[info]}"), console=console, disable=not console.is_terminal) as bar:
+        job = bar.add_task("steps", total=cfg.steps, info="")
+
+        def on_step(step: int, m: dict) -> None:
+            info = f"loss {m['train/loss']:.3f} acc {m['train/token_acc']:.3f}"
+            if "eval/coord_err_px" in m:
+                info += f" | val coord err {m['eval/coord_err_px']:.1f}px jaccard {m['eval/keyframe_jaccard']:.2f}"
+                if not console.is_terminal:
+                    console.print(f"step {step}: {info}")
+            bar.update(job, completed=step, info=info)
+
+        res = train_sft(cfg, out, resume=resume, progress=on_step)
+    console.print(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; checkpoint {out / 'last'}")
+
+
+@app.command()
+def probe(
+    planner: str = typer.Option(..., "--planner", help="ckpt:runs/NAME/last (or oracle/memoryless)."),
+    task: str = typer.Option("ButtonUnmaskSwap", "--task"),
+    episodes: int = typer.Option(12, "--episodes"),
+    shift: float = typer.Option(32.0, "--shift", help="Pixels each emitted coordinate is moved by."),
+    split: str = typer.Option("test", "--split"),
+    seeds: Optional[str] = typer.Option(None, "--seeds"),
+    difficulty: Optional[str] = typer.Option(None, "--difficulty"),
+    memory: str = typer.Option("standard", "--memory"),
+    json_path: Optional[Path] = typer.Option(None, "--json"),
+) -> None:
+    """Planner vs oracle ceiling vs shifted-coordinate control on the same held-out seeds (seed 000, table 7)."""
+    from robosteer.envs.memtable.tasks import get_task, parse_seed_range, split_seeds
+    from robosteer.eval.evaluator import write_json
+    from robosteer.eval.probe import probe as run_probe
+    from robosteer.memory.window import MemoryMode
+    from robosteer.planners import make_planner
+    from robosteer.rollout.driver import RolloutConfig
+
+    diff = get_task(task).check_difficulty(difficulty)
+    if shift < 0:
+        raise RobosteerError(f"--shift must be >= 0, got {shift}")
+    seed_list = parse_seed_range(seeds) if seeds else split_seeds(split, episodes)
+    out = _out_path(json_path)
+    pl = make_planner(planner)
+    res = run_probe(task, pl, seed_list, shift, "custom" if seeds else split, diff,
+                    RolloutConfig(memory=MemoryMode.parse(memory)), planner_name="planner")
+    table = Table(title=f"probe {task} seeds {res['seeds']}")
+    for col in ("policy", "episodes (valid)", "success", "95% CI", "mean progress", "% of ceiling"):
+        table.add_column(col)
+    for r in res["table"]:
+        lo, hi = r["success_ci95"]
+        table.add_row(r["policy"], f"{r['episodes']} ({r['valid_episodes']})", f"{r['success_rate']:.3f}",
+                      f"[{lo:.3f}, {hi:.3f}]", f"{r['mean_progress']:.3f}", f"{r['pct_of_ceiling']:.0f}%")
+    console.print(table)
+    h = res["head_to_head"]
+    console.print(f"planner vs shifted: +{res['progress_gain_over_shifted']:.3f} progress; planner won "
+                  f"{h['planner_wins']} of {h['decided']} decided episodes ({h['ties']} ties)")
+    if out is not None:
+        write_json(out, res)
+        console.print(f"wrote {out}")
+
+
 def _benchmarks_dir() -> Path:
     d = Path(__file__).resolve().parents[2] / "benchmarks"
     if not (d / "bench_env.py").exists():

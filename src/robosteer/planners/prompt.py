@@ -53,4 +53,5 @@ def downsample(image: np.ndarray, size: int) -> np.ndarray:
     if h % size:
         raise ValueError(f"cannot pool a {h}px frame to {size}px")
     f = h // size
-    return image.reshape(size, f, size, f, 3).mean(axis=(1, 3)).round().astype(np.uint8)
+    total = image.reshape(size, f, size, f, 3).sum(axis=(1, 3), dtype=np.uint32)
+    return ((total + (f * f) // 2) // (f * f)).astype(np.uint8)  # rounded mean, integer arithmetic

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -58,8 +59,22 @@ class TinyConfig:
         return cls(**d)
 
 
+def _fourier(grid: int, bands: int = 6) -> Tensor:
+    """[grid*grid, 4*bands] sin/cos features of each cell centre's (y, x) in [-1, 1]."""
+    c = (torch.arange(grid, dtype=torch.float32) + 0.5) / grid * 2 - 1
+    yy, xx = torch.meshgrid(c, c, indexing="ij")
+    freqs = (2.0 ** torch.arange(bands, dtype=torch.float32)) * math.pi / 2
+    ang = torch.stack([yy.flatten(), xx.flatten()], -1)[..., None] * freqs  # [G*G, 2, bands]
+    return torch.cat([ang.sin(), ang.cos()], -1).flatten(1)
+
+
 class FrameEncoder(nn.Module):
-    """uint8-derived float [N, 3, 64, 64] -> [N, 64, d] patch tokens (8x8 grid)."""
+    """float [N, 3, 64, 64] -> [N, 64, d] patch tokens on an 8x8 grid.
+
+    Two coordinate channels are appended to the pixels (CoordConv) so features can carry where an object sits
+    inside its cell, and every token gets a learned projection of Fourier features of its cell centre: the
+    decoder reads positions off smooth, precise features instead of learning 64 arbitrary embeddings.
+    """
 
     def __init__(self, cfg: TinyConfig):
         super().__init__()
@@ -67,16 +82,21 @@ class FrameEncoder(nn.Module):
             raise ValueError("the tiny frame encoder is built for 64x64 input")
         d = cfg.d_model
         self.net = nn.Sequential(
-            nn.Conv2d(3, 32, 4, stride=4), nn.GELU(),  # 16x16
+            nn.Conv2d(5, 32, 4, stride=4), nn.GELU(),  # 16x16
             nn.Conv2d(32, 64, 3, padding=1), nn.GELU(),
             nn.Conv2d(64, d, 2, stride=2),  # 8x8
         )
-        self.pos = nn.Parameter(torch.randn(64, d) * 0.02)
+        c = torch.linspace(-1, 1, cfg.image_size)
+        yy, xx = torch.meshgrid(c, c, indexing="ij")
+        self.register_buffer("coords", torch.stack([yy, xx])[None], persistent=False)
+        self.register_buffer("fourier", _fourier(8), persistent=False)
+        self.pos = nn.Linear(self.fourier.shape[1], d)
         self.norm = nn.LayerNorm(d)
 
     def forward(self, x: Tensor) -> Tensor:
+        x = torch.cat([x, self.coords.expand(x.shape[0], -1, -1, -1)], 1)
         y = self.net(x).flatten(2).transpose(1, 2)  # [N, 64, d]
-        return self.norm(y + self.pos)
+        return self.norm(y + self.pos(self.fourier))
 
 
 class Block(nn.Module):
@@ -214,7 +234,10 @@ class TinyPlanner(Planner):
             mask[i, : len(frames)] = True
             if not frames:
                 mask[i, 0] = True  # attend to a blank frame rather than to nothing
-        x = torch.from_numpy(pix).permute(0, 1, 4, 2, 3).float().div_(255.0).sub_(0.5)
+        x = torch.from_numpy(pix).permute(0, 1, 4, 2, 3).float().div_(255.0)
+        # subtract each frame's background (per-channel median): the table goes to ~0 and the small objects
+        # that carry the task stand out, which the cross-attention needs to find them early in training
+        x = (x - x.flatten(-2).median(-1).values[..., None, None]) * 4.0
         return {"pixels": x, "role": torch.from_numpy(role), "slot": torch.from_numpy(slot),
                 "recency": torch.from_numpy(rec), "frame_mask": torch.from_numpy(mask)}
 

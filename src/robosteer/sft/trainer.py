@@ -59,7 +59,7 @@ class SFTConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "quick": dict(steps=120, batch_size=16, eval_every=60, eval_rows=48, save_every=60,
+    "quick": dict(steps=120, batch_size=16, warmup=20, eval_every=60, eval_rows=48, save_every=60,
                   tiny=dict(d_model=64, n_layers=2)),
     "default": {},
 }

@@ -1,0 +1,106 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from robosteer.coords import parse_subgoal
+from robosteer.errors import RobosteerError
+from robosteer.sft.dataset import build_dataset, load_dataset
+from robosteer.sft.trainer import preset, train_sft
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sft") / "data"
+    build_dataset(d, ("ButtonUnmask", "ButtonUnmaskSwap"), episodes_per_task=24, val_episodes_per_task=4)
+    return d
+
+
+def test_dataset_rows_and_manifest(data):
+    ds = load_dataset(data)
+    man = ds.manifest
+    assert man["counts"]["train"]["rows"] == len(ds.train.rows)
+    per = man["counts"]["train"]["per_task"]
+    assert per["ButtonUnmask"] == 24 and 40 <= per["ButtonUnmaskSwap"] <= 48  # two picks (slips end some early)
+    assert ds.train.frames.shape[1:] == (64, 64, 3)
+    swap_rows = [r for r in ds.train.rows if r.task == "ButtonUnmaskSwap" and r.decision == 1]
+    assert swap_rows and all(r.keyframes for r in swap_rows)  # the second pick sees the oracle's buffer
+    first = [r for r in ds.train.rows if r.decision == 0]
+    assert all(r.positions for r in first)  # reveal frames are nominated at the first pick
+    for r in ds.train.rows:
+        sg = parse_subgoal(json.loads(r.target)["current_subtask"], "qwen")
+        assert [sg.a, sg.b] == r.qwen_xy and 0 <= sg.a <= 1000 and 0 <= sg.b <= 1000
+
+
+def test_dataset_coordinates_are_qwen_of_the_oracle_pixel_target():
+    from robosteer.coords import to_qwen_xy
+    from robosteer.envs.memtable import MemTableVecEnv
+
+    env = MemTableVecEnv("ButtonUnmask")
+    env.reset([0])
+    env.step({0: env.oracle_subgoal(0)})  # press (oracle stage)
+    y, x = env.oracle_subgoal(0).pixel_yx
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as t:
+        build_dataset(f"{t}/d", ("ButtonUnmask",), episodes_per_task=1, val_episodes_per_task=0, first_seed=0)
+        row = load_dataset(f"{t}/d").train.rows[0]
+    assert row.qwen_xy == list(to_qwen_xy(y, x))
+
+
+def test_dataset_errors(data, tmp_path):
+    with pytest.raises(RobosteerError, match="not empty"):
+        build_dataset(data, ("ButtonUnmask",))
+    with pytest.raises(RobosteerError, match="missing manifest"):
+        load_dataset(tmp_path)
+    (tmp_path / "bad").mkdir()
+    bad = tmp_path / "bad"
+    import shutil
+
+    shutil.copytree(data, bad / "d")
+    with open(bad / "d" / "train" / "rows.jsonl", "a") as fh:
+        fh.write("\n")
+    with pytest.raises(RobosteerError, match="checksum"):
+        load_dataset(bad / "d")
+
+
+def _metrics(run):
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_sft_loss_falls_on_a_tiny_dataset(data, tmp_path):
+    cfg = preset("quick", data=str(data), steps=60, eval_every=60, save_every=60)
+    res = train_sft(cfg, tmp_path / "run")
+    m = _metrics(tmp_path / "run")
+    first = np.mean([x["train/loss"] for x in m[:5]])
+    last = np.mean([x["train/loss"] for x in m[-5:]])
+    assert last < 0.35 * first
+    assert res["eval/valid_rate"] > 0.5  # well-formed JSON on held-out val rows after 60 steps
+    assert (tmp_path / "run" / "last" / "model.safetensors").exists()
+
+
+def test_resume_reproduces_the_uninterrupted_run(data, tmp_path):
+    cfg = preset("quick", data=str(data), steps=8, eval_every=4, save_every=4, batch_size=8)
+    train_sft(cfg, tmp_path / "full")
+    train_sft(cfg, tmp_path / "cut", stop_after=6)  # "killed" after step 6; last checkpoint is step 4
+    train_sft(cfg, tmp_path / "cut", resume=True)
+    a = torch.load  # noqa: F841
+    from safetensors.torch import load_file
+
+    wa = load_file(str(tmp_path / "full" / "last" / "model.safetensors"))
+    wb = load_file(str(tmp_path / "cut" / "last" / "model.safetensors"))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    ma, mb = _metrics(tmp_path / "full"), _metrics(tmp_path / "cut")
+    assert [x["step"] for x in mb] == list(range(1, 9))
+    assert [x["train/loss"] for x in ma] == [x["train/loss"] for x in mb]
+
+
+def test_resume_with_a_different_config_is_refused(data, tmp_path):
+    cfg = preset("quick", data=str(data), steps=4, save_every=4, eval_every=4, batch_size=8)
+    train_sft(cfg, tmp_path / "r")
+    other = preset("quick", data=str(data), steps=4, save_every=4, eval_every=4, batch_size=8, lr=1e-4)
+    with pytest.raises(RobosteerError, match="config differs .* lr"):
+        train_sft(other, tmp_path / "r", resume=True)
+    with pytest.raises(RobosteerError, match="already holds a run"):
+        train_sft(cfg, tmp_path / "r")

@@ -1,0 +1,107 @@
+import numpy as np
+import pytest
+import torch
+
+from robosteer.planners import make_planner, parse_output
+from robosteer.planners.base import PlannerRequest
+from robosteer.planners.tiny import TinyConfig, TinyPlanner
+from robosteer.rollout import rollout
+
+SMALL = dict(d_model=32, n_layers=2, n_heads=2, max_new_tokens=24)
+
+
+def _requests(n=5):
+    """Real decision-point requests from oracle episodes, of varied window / buffer lengths."""
+    captured: list[PlannerRequest] = []
+
+    class Capture:
+        name, grounded = "capture", True
+
+        def generate(self, reqs, sample=False, temperature=1.0):
+            captured.extend(reqs)
+            return make_planner("oracle").generate(reqs)
+
+    rollout("ButtonUnmaskSwap", list(range(20260601, 20260601 + n)), Capture())
+    rollout("VideoUnmask", [20260601], Capture())
+    assert len({len(r.window) for r in captured} | {len(r.keyframes) for r in captured}) > 1
+    return captured
+
+
+@pytest.fixture(scope="module")
+def reqs():
+    return _requests()
+
+
+def test_batched_generate_equals_one_by_one(reqs):
+    p = TinyPlanner(TinyConfig(**SMALL, seed=3))
+    batched = p.generate(reqs)
+    for r, b in zip(reqs, batched):
+        single = p.generate([r])[0]
+        assert single.token_ids == b.token_ids
+        np.testing.assert_allclose(single.logprobs, b.logprobs, rtol=0, atol=1e-5)
+
+
+def test_sampled_batched_equals_one_by_one_with_per_request_seeds(reqs):
+    p = TinyPlanner(TinyConfig(**SMALL, seed=4))
+    seeds = list(range(100, 100 + len(reqs)))
+    batched = p.generate(reqs, sample=True, temperature=1.3, seeds=seeds)
+    for r, s, b in zip(reqs, seeds, batched):
+        assert p.generate([r], sample=True, temperature=1.3, seeds=[s])[0].token_ids == b.token_ids
+    again = p.generate(reqs, sample=True, temperature=1.3, seeds=seeds)
+    assert [c.token_ids for c in again] == [c.token_ids for c in batched]
+
+
+@pytest.mark.parametrize("sample,temp", [(False, 1.0), (True, 0.7)])
+def test_logprobs_of_generated_equal_generate_logprobs(reqs, sample, temp):
+    p = TinyPlanner(TinyConfig(**SMALL, seed=5))
+    outs = p.generate(reqs, sample=sample, temperature=temp, seeds=list(range(len(reqs))))
+    lp = p.logprobs(reqs, outs, temperature=temp if sample else 1.0)
+    assert lp.requires_grad
+    for i, c in enumerate(outs):
+        np.testing.assert_allclose(lp[i, : len(c.token_ids)].detach().numpy(), c.logprobs, rtol=0, atol=1e-4)
+        assert torch.all(lp[i, len(c.token_ids):] == 0)
+
+
+def test_logprobs_have_gradients_and_reference_is_frozen(reqs):
+    p = TinyPlanner(TinyConfig(**SMALL))
+    ref = p.reference()
+    outs = p.generate(reqs[:2])
+    lp = p.logprobs(reqs[:2], outs)
+    lp.sum().backward()
+    assert any(q.grad is not None and q.grad.abs().sum() > 0 for q in p.trainable_parameters())
+    assert ref.trainable_parameters() == []
+    with torch.no_grad():
+        np.testing.assert_allclose(ref.logprobs(reqs[:2], outs).numpy(), lp.detach().numpy(), atol=1e-6)
+
+
+def test_trainable_vs_frozen_counts():
+    full = TinyPlanner(TinyConfig(**SMALL)).parameter_counts()
+    frozen_enc = TinyPlanner(TinyConfig(**SMALL, freeze_encoder=True)).parameter_counts()
+    assert full["frozen"] == 0 and full["trainable"] == full["total"]
+    enc = sum(p.numel() for p in TinyPlanner(TinyConfig(**SMALL)).model.encoder.parameters())
+    assert frozen_enc["frozen"] == enc and frozen_enc["trainable"] == full["total"] - enc
+
+
+def test_save_load_roundtrip(tmp_path, reqs):
+    p = TinyPlanner(TinyConfig(**SMALL, seed=9))
+    p.save(tmp_path / "ck")
+    q = make_planner(f"ckpt:{tmp_path / 'ck'}")
+    assert [c.token_ids for c in q.generate(reqs)] == [c.token_ids for c in p.generate(reqs)]
+    assert q.cfg == p.cfg
+
+
+def test_constrained_decoding_keeps_the_skeleton(reqs):
+    p = TinyPlanner(TinyConfig(**dict(SMALL, max_new_tokens=40), constrained=True, seed=2))
+    outs = p.generate(reqs, sample=True, temperature=2.0, seeds=list(range(len(reqs))))
+    for r, c in zip(reqs, outs):
+        assert c.text.startswith('{"current_subtask": "')
+        kind = parse_output(c.text, len(r.window)).kind
+        # numbers may be out of range or the budget may cut the list short, but the shape is never wrong
+        assert kind not in ("missing_field", "bad_type")
+
+
+def test_untrained_output_is_counted_not_raised():
+    p = TinyPlanner(TinyConfig(**SMALL))
+    res = rollout("ButtonUnmask", [20260601, 20260602], p)
+    assert all(not r.valid and sum(r.invalid_kinds.values()) > 0 for r in res)
+    assert all(r.status in ("stalled", "fail", "timeout", "success") for r in res)
