@@ -18,7 +18,5 @@ SRC
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq -t bookworm-backports mesa-vulkan-drivers libvulkan1 >/dev/null
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libgl1 >/dev/null
 fi
-bash scripts/setup.sh .
-# torch first, pinned to the CPU build: mani-skill would otherwise let pip pick a multi-GB CUDA build
-.venv/bin/python -m pip install --quiet --disable-pip-version-check "torch==${ROBOSTEER_TORCH:-2.13.0}"
+bash scripts/setup.sh .  # installs the CPU torch first, so mani-skill does not pull a CUDA build
 bash scripts/setup.sh ".[sims]"

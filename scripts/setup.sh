@@ -12,6 +12,10 @@ fi
 target=${1:-.}
 stamp=".venv/.installed-$(echo "$target" | tr -c 'a-zA-Z0-9' '_')"
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  # torch first, pinned to the CPU build (ROBOSTEER_TORCH to change): letting pip choose pulls a CUDA build
+  if ! .venv/bin/python -c "import torch" 2>/dev/null; then
+    .venv/bin/python -m pip install --quiet --disable-pip-version-check "torch==${ROBOSTEER_TORCH:-2.13.0}"
+  fi
   .venv/bin/python -m pip install --quiet --disable-pip-version-check -e "$target"
   touch "$stamp"
 fi

@@ -55,6 +55,10 @@ def test_seeds_override_split_and_memoryless_runs(tmp_path):
         (["eval", "--task", "ButtonUnmask", "--oracle-stages", "prss"], "did you mean 'press'"),
         (["eval", "--task", "ButtonUnmask", "--json", "/"], "is a directory"),
         (["render", "--task", "ButtonUnmask", "--seed", "1", "--out", "x.mp4"], "must end in .gif"),
+        (["sft", "train", "--out", "/tmp/rs-x", "--tiny", "d_modle=64"], "did you mean 'd_model'"),
+        (["sft", "train", "--out", "/tmp/rs-x", "--tiny", "d_model=big"], "expected a int"),
+        (["sft", "train", "--out", "/tmp/rs-x", "--data", "/nonexistent"], "missing manifest"),
+        (["sft", "build", "--out", "/tmp/rs-y", "--tasks", "suite:permanense"], "did you mean 'permanence'"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(args, needle):
@@ -73,25 +77,25 @@ def test_render_writes_an_annotated_gif(tmp_path):
 
 
 def test_sft_build_train_eval_probe_end_to_end(tmp_path):
-    data, run = tmp_path / "data", tmp_path / "run"
+    data, rundir = tmp_path / "data", tmp_path / "run"
     out = run("sft", "build", "--out", str(data), "--tasks", "ButtonUnmask,VideoUnmask", "--episodes", "8",
                         "--val-episodes", "2")
     assert "train rows" in out.stdout
-    run("sft", "train", "--data", str(data), "--out", str(run), "--preset", "quick", "--steps", "20",
+    run("sft", "train", "--data", str(data), "--out", str(rundir), "--preset", "quick", "--steps", "20",
         "--save-every", "10", "--eval-every", "10")
-    assert (run / "last" / "config.json").exists() and (run / "metrics.jsonl").exists()
-    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000010", "000020"]
-    again = run("sft", "train", "--data", str(data), "--out", str(run), check=False)
+    assert (rundir / "last" / "config.json").exists() and (rundir / "metrics.jsonl").exists()
+    assert sorted(p.name for p in (rundir / "checkpoints").iterdir()) == ["000010", "000020"]
+    again = run("sft", "train", "--data", str(data), "--out", str(rundir), check=False)
     assert again.returncode == 2 and "--resume" in again.stderr
-    run("sft", "train", "--out", str(run), "--resume", "--steps", "30")
-    assert (run / "checkpoints" / "000030").exists()
+    run("sft", "train", "--out", str(rundir), "--resume", "--steps", "30")
+    assert (rundir / "checkpoints" / "000030").exists()
     path = tmp_path / "e.json"
-    run("eval", "--task", "ButtonUnmask", "--planner", f"ckpt:{run}/last", "--episodes", "6", "--json", str(path))
+    run("eval", "--task", "ButtonUnmask", "--planner", f"ckpt:{rundir}/last", "--episodes", "6", "--json", str(path))
     r = json.loads(path.read_text())
     assert r["episodes"] == 6 and r["valid_episodes"] + sum(r["invalid_outputs"].values()) >= 6
     assert set(r["invalid_outputs"]) <= {"not_json", "missing_field", "bad_type", "bad_coordinate", "bad_position"}
     pj = tmp_path / "p.json"
-    run("probe", "--planner", f"ckpt:{run}/last", "--task", "ButtonUnmask", "--episodes", "4", "--shift", "40",
+    run("probe", "--planner", f"ckpt:{rundir}/last", "--task", "ButtonUnmask", "--episodes", "4", "--shift", "40",
         "--json", str(pj))
     p = json.loads(pj.read_text())
     assert [row["policy"] for row in p["table"]] == ["oracle", "planner", "shifted 40px"]

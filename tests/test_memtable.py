@@ -132,3 +132,14 @@ def test_unknown_verb_executes_nothing():
     t0 = env.info(0)["steps"]
     out = env.step({0: Subgoal("dance", "button", 100, 100)})
     assert out[0] == [] and env.info(0)["steps"] == t0
+
+
+def test_subgoal_level_step_takes_actor_text():
+    env = MemTableVecEnv("ButtonUnmask")
+    env.reset([20260601])
+    text = env.info(0)["grounded_subgoal"]
+    frames = env.step({0: text})[0]
+    assert frames and env.info(0)["stage"] == 1  # the press happened
+    t = env.info(0)["steps"]
+    assert env.step({0: "pick container at <300, 20>"})[0] == [] and env.info(0)["steps"] == t
+    assert env.step({0: "lift it"})[0] == []

@@ -105,3 +105,16 @@ def test_untrained_output_is_counted_not_raised():
     res = rollout("ButtonUnmask", [20260601, 20260602], p)
     assert all(not r.valid and sum(r.invalid_kinds.values()) > 0 for r in res)
     assert all(r.status in ("stalled", "fail", "timeout", "success") for r in res)
+
+
+def test_checkpoints_without_the_conditioner_field_still_load(tmp_path, reqs):
+    import json
+
+    p = TinyPlanner(TinyConfig(**SMALL, text_conditioning=False, seed=1))
+    p.save(tmp_path / "old")
+    meta = json.loads((tmp_path / "old" / "config.json").read_text())
+    del meta["tiny"]["text_conditioning"]  # as written before the field existed
+    (tmp_path / "old" / "config.json").write_text(json.dumps(meta))
+    q = TinyPlanner.load(tmp_path / "old")
+    assert q.cfg.text_conditioning is False and q.model.cond is None
+    assert [c.token_ids for c in q.generate(reqs[:2])] == [c.token_ids for c in p.generate(reqs[:2])]

@@ -209,7 +209,7 @@ app.add_typer(sft_app, name="sft")
 def sft_build(
     out: Path = typer.Option(..., "--out", help="New dataset folder."),
     tasks_: str = typer.Option("suite:permanence", "--tasks", help="Comma-separated tasks or suite:NAME."),
-    episodes: int = typer.Option(480, "--episodes", help="Oracle episodes per task (train seeds)."),
+    episodes: int = typer.Option(2000, "--episodes", help="Oracle episodes per task (train seeds)."),
     val_episodes: int = typer.Option(32, "--val-episodes", help="Oracle episodes per task (val seeds)."),
     difficulty: Optional[str] = typer.Option(None, "--difficulty"),
     image_size: int = typer.Option(64, "--image-size", help="Frames are pooled to this size."),
@@ -261,6 +261,7 @@ def sft_train(
     eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1),
     seed: Optional[int] = typer.Option(None, "--seed"),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
+    tiny: Optional[list[str]] = typer.Option(None, "--tiny", help="Model setting KEY=VALUE (TinyConfig), repeatable."),
 ) -> None:
     """Train the tiny planner on oracle rows; checkpoints, metrics.jsonl, TensorBoard; --resume continues."""
     import json
@@ -273,7 +274,7 @@ def sft_train(
             cfg.steps = steps
     else:
         cfg = preset(preset_, data=str(data), steps=steps, batch_size=batch_size, lr=lr, max_rows=max_rows,
-                     save_every=save_every, eval_every=eval_every, seed=seed)
+                     save_every=save_every, eval_every=eval_every, seed=seed, tiny=_tiny_overrides(tiny or []))
     if lr is not None and lr <= 0:
         raise RobosteerError(f"--lr must be > 0, got {lr}")
     with Progress(TextColumn("sft"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -290,6 +291,34 @@ def sft_train(
 
         res = train_sft(cfg, out, resume=resume, progress=on_step)
     console.print(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; checkpoint {out / 'last'}")
+
+
+def _tiny_overrides(items: list[str]) -> dict:
+    """``["d_model=96", "temporal_attention=true"]`` -> typed TinyConfig overrides; one clear error otherwise."""
+    from dataclasses import fields
+
+    from robosteer.planners.tiny import TinyConfig
+    from robosteer.registry import did_you_mean
+
+    types = {f.name: f.type for f in fields(TinyConfig)}
+    out: dict = {}
+    for item in items:
+        key, sep, val = item.partition("=")
+        if not sep:
+            raise RobosteerError(f"--tiny {item!r}: expected KEY=VALUE")
+        if key not in types:
+            raise RobosteerError(f"unknown TinyConfig field {key!r}{did_you_mean(key, list(types))}")
+        kind = str(types[key])
+        try:
+            if kind == "bool":
+                if val.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                out[key] = val.lower() in ("true", "1")
+            else:
+                out[key] = int(val) if kind == "int" else float(val)
+        except ValueError:
+            raise RobosteerError(f"--tiny {key}={val!r}: expected a {kind}") from None
+    return out
 
 
 @app.command()

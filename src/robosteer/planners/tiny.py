@@ -47,6 +47,8 @@ class TinyConfig:
     max_len: int = 96  # prompt + completion tokens
     max_new_tokens: int = 40
     freeze_encoder: bool = False  # train only the decoder (the frame encoder stays at its initialization)
+    text_conditioning: bool = True  # patch tokens attend to the instruction before the decoder reads them
+    temporal_attention: bool = False  # each grid cell attends to the same cell in every frame shown
     constrained: bool = False  # grammar-constrained decoding (off: format failures are RL's to handle)
     seed: int = 0  # parameter initialization
 
@@ -99,6 +101,58 @@ class FrameEncoder(nn.Module):
         return self.norm(y + self.pos(self.fourier))
 
 
+class TextConditioner(nn.Module):
+    """Every patch token attends to the instruction tokens (one multi-head cross-attention, residual).
+
+    This lets the visual features carry instruction-relative facts ("this cube has the first colour the task
+    names") that the decoder's queries can then find directly; without it the tiny model located cubes but
+    could not bind the named colour (first pick of ButtonUnmaskSwap at chance between the two cubes).
+    """
+
+    def __init__(self, d: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.ln_q, self.ln_t = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.q = nn.Linear(d, d)
+        self.kv = nn.Linear(d, 2 * d)
+        self.proj = nn.Linear(d, d)
+
+    def forward(self, mem: Tensor, text: Tensor, text_mask: Tensor) -> Tensor:
+        """mem [B, M, d]; text [B, P, d]; text_mask [B, P] bool."""
+        b, m, d = mem.shape
+        h = self.heads
+        q = self.q(self.ln_q(mem)).view(b, m, h, d // h).transpose(1, 2)
+        k, v = self.kv(self.ln_t(text)).chunk(2, dim=-1)
+        k = k.view(b, -1, h, d // h).transpose(1, 2)
+        v = v.view(b, -1, h, d // h).transpose(1, 2)
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=text_mask[:, None, None, :])
+        return mem + self.proj(a.transpose(1, 2).reshape(b, m, d))
+
+
+class TemporalAttention(nn.Module):
+    """Divided space-time attention (TimeSformer-style): every grid cell attends across the frames shown at
+    the same cell, so a cell's token can carry its history (a cube seen there in a keyframe, a container
+    leaving it during a swap). Cheap: attention over F frames per cell."""
+
+    def __init__(self, d: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.ln = nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
+
+    def forward(self, x: Tensor, frame_mask: Tensor) -> Tensor:
+        """x [B, F, C, d] (C grid cells); frame_mask [B, F] bool."""
+        b, f, c, d = x.shape
+        h = self.heads
+        y = self.ln(x).transpose(1, 2).reshape(b * c, f, d)
+        q, k, v = (t.view(b * c, f, h, d // h).transpose(1, 2) for t in self.qkv(y).chunk(3, dim=-1))
+        m = frame_mask[:, None, :].expand(b, c, f).reshape(b * c, 1, 1, f)
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=m)
+        a = self.proj(a.transpose(1, 2).reshape(b, c, f, d)).transpose(1, 2)
+        return x + a
+
+
 class Block(nn.Module):
     def __init__(self, d: int, heads: int, mlp: int):
         super().__init__()
@@ -149,6 +203,8 @@ class TinyVLM(nn.Module):
         self.recency = nn.Embedding(MAX_WINDOW + 1, d)  # 0 = current frame (window only)
         self.tok = nn.Embedding(vocab, d)
         self.pos = nn.Embedding(cfg.max_len, d)
+        self.cond = TextConditioner(d, cfg.n_heads) if cfg.text_conditioning else None
+        self.temporal = TemporalAttention(d, cfg.n_heads) if cfg.temporal_attention else None
         self.blocks = nn.ModuleList(Block(d, cfg.n_heads, cfg.mlp_ratio) for _ in range(cfg.n_layers))
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, vocab, bias=False)
@@ -163,12 +219,20 @@ class TinyVLM(nn.Module):
         elif isinstance(m, nn.Embedding):
             nn.init.normal_(m.weight, std=0.02)
 
-    def memory(self, pixels: Tensor, role: Tensor, slot: Tensor, recency: Tensor, frame_mask: Tensor) -> tuple[Tensor, Tensor]:
-        """pixels [B, F, 3, 64, 64]; role/slot/recency/frame_mask [B, F] -> memory [B, F*64, d], mask [B, F*64]."""
+    def memory(self, pixels: Tensor, role: Tensor, slot: Tensor, recency: Tensor, frame_mask: Tensor,
+               prompt: Tensor, prompt_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """pixels [B, F, 3, 64, 64]; role/slot/recency/frame_mask [B, F]; prompt ids [B, P] and mask
+        -> memory [B, F*64, d], mask [B, F*64]."""
         b, f = pixels.shape[:2]
         patches = self.encoder(pixels.flatten(0, 1)).view(b, f, 64, -1)
         emb = self.role(role) + self.slot(slot) + self.recency(recency)  # [B, F, d]
-        mem = (patches + emb[:, :, None, :]).flatten(1, 2)
+        mem = patches + emb[:, :, None, :]
+        if self.temporal is not None:
+            mem = self.temporal(mem, frame_mask)
+        mem = mem.flatten(1, 2)
+        if self.cond is not None:
+            positions = (prompt_mask.cumsum(1) - 1).clamp(min=0)
+            mem = self.cond(mem, self.tok(prompt) + self.pos(positions), prompt_mask)
         mask = frame_mask[:, :, None].expand(b, f, 64).flatten(1)
         return mem, mask
 
@@ -241,9 +305,10 @@ class TinyPlanner(Planner):
         return {"pixels": x, "role": torch.from_numpy(role), "slot": torch.from_numpy(slot),
                 "recency": torch.from_numpy(rec), "frame_mask": torch.from_numpy(mask)}
 
-    def _memory_kv(self, requests: list[PlannerRequest]) -> tuple[list, Tensor]:
+    def _memory_kv(self, requests: list[PlannerRequest], prompt: Tensor, prompt_mask: Tensor) -> tuple[list, Tensor]:
         m = self._batch_memory(requests)
-        mem, mask = self.model.memory(m["pixels"], m["role"], m["slot"], m["recency"], m["frame_mask"])
+        mem, mask = self.model.memory(m["pixels"], m["role"], m["slot"], m["recency"], m["frame_mask"],
+                                      prompt, prompt_mask)
         kv = [blk.memory_kv(mem) for blk in self.model.blocks]
         return kv, mask[:, None, None, :]
 
@@ -283,8 +348,8 @@ class TinyPlanner(Planner):
     def _generate(self, requests, sample, temperature, seeds) -> list[Completion]:
         b = len(requests)
         gens = [torch.Generator().manual_seed(int(s)) for s in seeds] if (sample and seeds is not None) else None
-        mem_kv, mem_mask = self._memory_kv(requests)
         ids, key_mask = self._prompts(requests)
+        mem_kv, mem_mask = self._memory_kv(requests, ids, key_mask)
         caches: list[dict] = [{} for _ in self.model.blocks]
         positions = (key_mask.cumsum(1) - 1).clamp(min=0)
         logits = self.model.decode(ids, positions, self._self_mask(key_mask, ids.shape[1]), mem_kv, mem_mask, caches)
@@ -353,8 +418,8 @@ class TinyPlanner(Planner):
     def _teacher_forced(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> tuple[Tensor, Tensor]:
         if len(requests) != len(seqs):
             raise ValueError(f"{len(requests)} requests but {len(seqs)} completions")
-        mem_kv, mem_mask = self._memory_kv(requests)
         ids, pmask = self._prompts(requests)
+        mem_kv, mem_mask = self._memory_kv(requests, ids, pmask)
         t = max(1, max(len(s) for s in seqs))
         b, p = ids.shape
         if p + t > self.cfg.max_len:
@@ -410,7 +475,10 @@ class TinyPlanner(Planner):
         meta = json.loads((d / "config.json").read_text())
         if meta.get("backend") != "tiny":
             raise ValueError(f"{d} holds a {meta.get('backend')!r} planner, not 'tiny'")
-        planner = cls(TinyConfig.from_dict(meta["tiny"]))
+        saved = dict(meta["tiny"])
+        saved.setdefault("text_conditioning", False)  # checkpoints from before the conditioner existed
+        saved.setdefault("temporal_attention", False)
+        planner = cls(TinyConfig.from_dict(saved))
         if meta.get("vocab") != len(planner.tokenizer):
             raise ValueError(f"{d}: vocabulary size {meta.get('vocab')} != this tokenizer's {len(planner.tokenizer)}")
         planner.model.load_state_dict(load_file(str(d / "model.safetensors")))

@@ -132,7 +132,7 @@ def _write_split(d: Path, rows: list[SFTRow], frames: list[np.ndarray], size: in
             "frames.npz": hashlib.sha256((d / "frames.npz").read_bytes()).hexdigest()}
 
 
-def build_dataset(out: str | Path, tasks: tuple[str, ...] = PERMANENCE, episodes_per_task: int = 480,
+def build_dataset(out: str | Path, tasks: tuple[str, ...] = PERMANENCE, episodes_per_task: int = 2000,
                   val_episodes_per_task: int = 32, difficulty: str | None = None, image_size: int = 64,
                   oracle_stages: frozenset[str] = frozenset({"press", "place"}), first_seed: int | None = None,
                   progress: Callable[[int], None] | None = None) -> dict[str, Any]:

@@ -54,7 +54,10 @@ class SFTConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SFTConfig":
         d = dict(d)
-        tiny = TinyConfig.from_dict(d.pop("tiny", {}))
+        saved_tiny = dict(d.pop("tiny", {}))
+        saved_tiny.setdefault("text_conditioning", False)  # runs from before the conditioner existed
+        saved_tiny.setdefault("temporal_attention", False)
+        tiny = TinyConfig.from_dict(saved_tiny)
         return cls(**d, tiny=tiny)
 
 
@@ -199,17 +202,21 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
     run = Path(out)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    if not resume and (run / "last").exists():
+        raise RobosteerError(f"{run} already holds a run; pass --resume to continue it or choose a new --out")
+    if resume and not (run / "last").exists():
+        raise RobosteerError(f"nothing to resume in {run} (no {run / 'last'})")
     ds = load_dataset(cfg.data)
     if cfg.tiny.image_size != ds.manifest["image_size"]:
         raise RobosteerError(f"dataset frames are {ds.manifest['image_size']}px but the planner takes "
                              f"{cfg.tiny.image_size}px")
-    train = ds.train if not cfg.max_rows else SFTSplit(ds.train.rows[: cfg.max_rows], ds.train.frames)
+    train = ds.train
+    if cfg.max_rows:  # the first episodes of every task (rows sorted by seed, stable), not the first task only
+        train = SFTSplit(sorted(ds.train.rows, key=lambda r: r.seed)[: cfg.max_rows], ds.train.frames)
     if len(train) < cfg.batch_size:
         raise RobosteerError(f"{len(train)} training rows is fewer than one batch of {cfg.batch_size}")
     start = 0
     if resume:
-        if not (run / "last").exists():
-            raise RobosteerError(f"nothing to resume in {run} (no {run / 'last'})")
         _check_resume(run, cfg)
         ckpt = (run / "last").resolve()
         planner = TinyPlanner.load(ckpt)
@@ -224,8 +231,6 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
             keep = [ln for ln in mpath.read_text().splitlines() if ln and json.loads(ln)["step"] <= start]
             mpath.write_text("".join(ln + "\n" for ln in keep))
     else:
-        if (run / "last").exists():
-            raise RobosteerError(f"{run} already holds a run; pass --resume to continue it or choose a new --out")
         run.mkdir(parents=True, exist_ok=True)
         planner = TinyPlanner(cfg.tiny)
         opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)

@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 from robosteer.actors.grounded import GroundedActor
-from robosteer.coords import Subgoal, format_subgoal
+from robosteer.coords import CoordError, Subgoal, format_subgoal, parse_subgoal
 from robosteer.envs.memtable.render import SIZE, render
 from robosteer.envs.memtable.spec import EpisodeSpec
 from robosteer.envs.memtable.tasks import get_task
@@ -33,6 +33,20 @@ class Frame:
     image: np.ndarray  # uint8 [256, 256, 3]
     key: bool  # shows a fact a later decision needs (reveal, swap): the oracle's keyframes
     video: bool  # part of a conditioning video shown before the episode
+
+
+def _stage_info(w: World, i: int) -> dict[str, Any]:
+    """Progress, status and the oracle's subgoal (plain and grounded) of episode ``i``."""
+    k = int(w.stage[i])
+    stages = w.specs[i].stages
+    tgt = w.oracle_target(i)
+    return {
+        "progress": float(w.progress()[i]),
+        "success": bool(w.status[i] == SUCCESS),
+        "status": STATUS_NAMES[w.status[i]],
+        "subgoal": stages[k].text if k < len(stages) else "",
+        "grounded_subgoal": format_subgoal(*tgt) if tgt else "",
+    }
 
 
 class MemTableVecEnv:
@@ -98,15 +112,22 @@ class MemTableVecEnv:
         self._record(stepped)
         return stepped
 
-    def step(self, subgoals: dict[int, Subgoal | None]) -> dict[int, list[Frame]]:
-        """Execute one subgoal (pixel space; ``None``: instruction only) in each named episode.
+    def step(self, subgoals: dict[int, Subgoal | str | None]) -> dict[int, list[Frame]]:
+        """Execute one subgoal in each named episode: a :class:`Subgoal`, actor-facing text
+        (``"pick container at <y, x>"``, pixel space) or ``None`` (the instruction only).
 
-        Returns the new frames of each. A subgoal with a verb the actor does not know executes nothing.
+        Returns the new frames of each. Malformed text, out-of-range coordinates or a verb the actor does not
+        know execute nothing (the caller counts them).
         """
         w = self.world
         start = {i: len(self.frames[i]) for i in subgoals}
         mask = np.zeros(w.n, bool)
         for i, sg in subgoals.items():
+            if isinstance(sg, str):
+                try:
+                    sg = parse_subgoal(sg, "pixel")
+                except CoordError:
+                    continue
             if not w.done[i] and self.actor.begin(w, i, sg):
                 mask[i] = True
         for _ in range(SUBGOAL_TIMEOUT):
@@ -125,22 +146,11 @@ class MemTableVecEnv:
         return bool(self.world.done[i])
 
     def info(self, i: int) -> dict[str, Any]:
-        w = self.world
-        k = int(w.stage[i])
-        spec = w.specs[i]
-        tgt = w.oracle_target(i)
-        return {
-            "progress": float(w.progress()[i]),
-            "success": bool(w.status[i] == SUCCESS),
-            "status": STATUS_NAMES[w.status[i]],
-            "reason": w.reason[i],
-            "stage": k,
-            "n_stages": len(spec.stages),
-            "stage_verb": spec.stages[k].verb if k < len(spec.stages) else "",
-            "subgoal": spec.stages[k].text if k < len(spec.stages) else "",
-            "grounded_subgoal": format_subgoal(tgt[0], tgt[1], tgt[2], tgt[3]) if tgt else "",
-            "steps": int(w.t[i]),
-        }
+        spec = self.world.specs[i]
+        k = int(self.world.stage[i])
+        return {**_stage_info(self.world, i), "reason": self.world.reason[i], "stage": k,
+                "n_stages": len(spec.stages), "stage_verb": spec.stages[k].verb if k < len(spec.stages) else "",
+                "steps": int(self.world.t[i])}
 
     def oracle_subgoal(self, i: int) -> Subgoal | None:
         tgt = self.world.oracle_target(i)
@@ -192,17 +202,7 @@ class MemTableEnv(gym.Env):
         return obs
 
     def _info(self) -> dict[str, Any]:
-        w = self.world
-        k = int(w.stage[0])
-        spec = w.specs[0]
-        tgt = w.oracle_target(0)
-        return {
-            "progress": float(w.progress()[0]),
-            "success": bool(w.status[0] == SUCCESS),
-            "status": STATUS_NAMES[w.status[0]],
-            "subgoal": spec.stages[k].text if k < len(spec.stages) else "",
-            "grounded_subgoal": format_subgoal(*tgt) if tgt else "",
-        }
+        return _stage_info(self.world, 0)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
