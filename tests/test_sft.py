@@ -85,7 +85,6 @@ def test_resume_reproduces_the_uninterrupted_run(data, tmp_path):
     train_sft(cfg, tmp_path / "full")
     train_sft(cfg, tmp_path / "cut", stop_after=6)  # "killed" after step 6; last checkpoint is step 4
     train_sft(cfg, tmp_path / "cut", resume=True)
-    a = torch.load  # noqa: F841
     from safetensors.torch import load_file
 
     wa = load_file(str(tmp_path / "full" / "last" / "model.safetensors"))

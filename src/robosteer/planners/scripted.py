@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from robosteer.coords import format_subgoal, to_qwen_xy
+from robosteer.coords import format_subgoal
 from robosteer.envs.memtable.world import episode_rng
 from robosteer.planners.base import Completion, Planner, PlannerRequest, register_planner
 from robosteer.planners.contract import format_output
@@ -28,10 +28,9 @@ class MemorylessPlanner(Planner):
     def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0) -> list[Completion]:
         out = []
         for r in requests:
-            cands = r.aux["lookalikes"]
+            cands = r.aux["lookalikes_qwen"]
             rng = episode_rng(r.seed * 1009 + r.decision, "memoryless")
-            y, x = cands[int(rng.integers(len(cands)))] if len(cands) > 1 else cands[0]
-            qx, qy = to_qwen_xy(min(max(y, 0.0), 256.0), min(max(x, 0.0), 256.0))
+            qx, qy = cands[int(rng.integers(len(cands)))] if len(cands) > 1 else cands[0]
             out.append(Completion(format_output(format_subgoal(r.aux["stage_verb"], r.aux["stage_object"], qx, qy))))
         return out
 

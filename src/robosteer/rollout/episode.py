@@ -138,13 +138,14 @@ def run_episode(
 
 def _aux(env: Any, i: int, oracle: Subgoal, window: list[Any]) -> dict[str, Any]:
     q = oracle.to_space("qwen")
+    looks = env.lookalikes(i)
     return {
         "oracle_subgoal": q.text(),
         "oracle_keyframes": [p + 1 for p, f in enumerate(window) if f.key],
         "stage_verb": oracle.verb,
         "stage_object": oracle.obj,
-        "lookalikes": env.lookalikes(i),
-        "lookalikes_qwen": [to_qwen_xy(min(max(y, 0), 256), min(max(x, 0), 256)) for y, x in env.lookalikes(i)],
+        "lookalikes": looks,  # pixel (y, x)
+        "lookalikes_qwen": [to_qwen_xy(min(max(y, 0), 256), min(max(x, 0), 256)) for y, x in looks],  # (x, y)
     }
 
 

@@ -22,6 +22,7 @@ from robosteer.envs.memtable.spec import (
     CUBE,
     EMPTY,
     GRASPABLE,
+    KIND_NAMES,
     VERBS,
     EpisodeSpec,
     Event,
@@ -118,13 +119,14 @@ class World:
         """[N] completed fraction of the stages, in [0, 1]."""
         return self.stage / np.maximum(self.n_stages, 1)
 
-    def covered(self) -> np.ndarray:
-        """[N, M] bool: cube slots hidden under a closed, unheld container."""
-        hidden = np.zeros((self.n, self.m), bool)
-        closed = (self.kind == CONTAINER) & (self.raise_ == 0)
-        closed &= np.arange(self.m)[None, :] != self.held[:, None]
-        rows, cols = np.nonzero(closed & (self.covers >= 0))
-        hidden[rows, self.covers[rows, cols]] = True
+    def covered(self, rows: "np.ndarray | slice" = slice(None)) -> np.ndarray:
+        """[N, M] bool (or the given rows): cube slots hidden under a closed, unheld container."""
+        kind, covers = self.kind[rows], self.covers[rows]
+        closed = (kind == CONTAINER) & (self.raise_[rows] == 0)
+        closed &= np.arange(self.m)[None, :] != self.held[rows][:, None]
+        hidden = np.zeros(kind.shape, bool)
+        r, c = np.nonzero(closed & (covers >= 0))
+        hidden[r, covers[r, c]] = True
         return hidden
 
     def key_frame(self) -> np.ndarray:
@@ -147,8 +149,7 @@ class World:
             self.swap_p0[i, 0] = self.home[i, a]
             self.swap_p0[i, 1] = self.home[i, b]
             d = self.home[i, b] - self.home[i, a]
-            norm = math.hypot(d[0], d[1]) or 1.0
-            self.swap_perp[i] = (-d[1] / norm * 0.35 * norm, d[0] / norm * 0.35 * norm)
+            self.swap_perp[i] = (-0.35 * d[1], 0.35 * d[0])  # arc bulge: 35% of the distance, sideways
 
     def _finish_event(self, i: int) -> None:
         kind = int(self.anim[i])
@@ -169,12 +170,11 @@ class World:
         if idx.size == 0:
             return
         self.anim_t[idx] += 1
-        frac_i = (self.anim_t[idx] * _ARC_STEPS) // self.anim_len[idx]
-        frac_i = np.minimum(frac_i, _ARC_STEPS)
-        close = idx[self.anim[idx] == EVENT_KINDS["close"]]
+        frac_i = np.minimum((self.anim_t[idx] * _ARC_STEPS) // self.anim_len[idx], _ARC_STEPS)
+        is_close = self.anim[idx] == EVENT_KINDS["close"]
+        close = idx[is_close]
         if close.size:
-            fi = np.minimum((self.anim_t[close] * _ARC_STEPS) // self.anim_len[close], _ARC_STEPS)
-            h = RAISE_PX * (1.0 - _EASE[fi])
+            h = RAISE_PX * (1.0 - _EASE[frac_i[is_close]])
             cont = self.kind[close] == CONTAINER
             self.raise_[close] = np.where(cont & (self.raise_[close] > 0), h[:, None], self.raise_[close])
         sw = self.anim[idx] == EVENT_KINDS["swap"]
@@ -246,7 +246,7 @@ class World:
         """Slot of the nearest object of ``kinds`` whose footprint contains the gripper, or -1."""
         d = np.abs(self.pos[i] - self.gpos[i])
         inside = (d <= self.half[i][:, None]).all(axis=1) & np.isin(self.kind[i], kinds)
-        inside &= ~self.covered()[i]
+        inside &= ~self.covered(np.array([i]))[0]
         if self.held[i] >= 0:
             inside[self.held[i]] = False
         if not inside.any():
@@ -305,8 +305,6 @@ class World:
     # ------------------------------------------------------------------ oracle and perception
     def oracle_target(self, i: int) -> tuple[str, str, float, float] | None:
         """(verb, object name, y, x) of the current stage in pixel space, or None when finished."""
-        from robosteer.envs.memtable.spec import KIND_NAMES
-
         verb, target = self._current(i)
         if target < 0:
             return None
@@ -316,7 +314,7 @@ class World:
     def appearance(self, i: int, j: int, covered: np.ndarray | None = None) -> str:
         """What the current frame shows of slot ``j`` (equal strings look alike); '' if not visible."""
         k = int(self.kind[i, j])
-        cov = self.covered()[i] if covered is None else covered
+        cov = self.covered(np.array([i]))[0] if covered is None else covered
         if k == EMPTY or (k == CUBE and cov[j]):
             return ""
         if k == CONTAINER:
@@ -335,7 +333,7 @@ class World:
         verb, target = self._current(i)
         if target < 0:
             return []
-        cov = self.covered()[i]
+        cov = self.covered(np.array([i]))[0]
         want = self.appearance(i, target, cov)
         if verb == "place":
             return [tuple(self.home[i, target])]
@@ -343,7 +341,7 @@ class World:
 
     def visible_objects(self, i: int) -> list[tuple[str, float, float]]:
         """(appearance, y, x) of every object the current frame shows."""
-        cov = self.covered()[i]
+        cov = self.covered(np.array([i]))[0]
         out = []
         for j in range(self.m):
             ap = self.appearance(i, j, cov)
