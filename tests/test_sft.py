@@ -103,3 +103,51 @@ def test_resume_with_a_different_config_is_refused(data, tmp_path):
         train_sft(other, tmp_path / "r", resume=True)
     with pytest.raises(RobosteerError, match="already holds a run"):
         train_sft(cfg, tmp_path / "r")
+
+
+def test_without_swaps_keeps_the_timing_and_leaves_the_containers_in_place():
+    from robosteer.envs.memtable import MemTableVecEnv
+    from robosteer.envs.memtable.spec import without_swaps
+    from robosteer.envs.memtable.tasks import get_task
+
+    spec = get_task("ButtonUnmaskSwap").spec(3, "medium")
+    still = without_swaps(spec)
+    swaps = [e for evs in spec.events.values() for e in evs if e.kind == "swap"]
+    assert swaps and not [e for evs in still.events.values() for e in evs if e.kind == "swap"]
+    assert sum(e.steps for evs in still.events.values() for e in evs) == sum(
+        e.steps for evs in spec.events.values() for e in evs)  # same durations: waits in place of swaps
+
+    env = MemTableVecEnv("ButtonUnmaskSwap", "medium", spec_transform=without_swaps)
+    env.reset([3])
+    start = env.world.pos[0].copy()
+    while env.info(0)["stage"] < 3 and not env.done(0):
+        env.step({0: env.oracle_subgoal(0)})
+    assert env.info(0)["stage"] == 3  # at the second pick, after put-back and the (removed) swap
+    target = env.world.specs[0].stages[3].target
+    assert np.allclose(env.world.pos[0, target], start[target])  # the second cube's container never moved
+
+
+def test_swap_free_curriculum_marks_train_rows_of_swap_tasks_only(tmp_path):
+    build_dataset(tmp_path / "c", ("ButtonUnmask", "ButtonUnmaskSwap"), episodes_per_task=16,
+                  val_episodes_per_task=4, swap_free=0.5)
+    ds = load_dataset(tmp_path / "c")
+    marked = [r for r in ds.train.rows if r.variant == "swap-free"]
+    assert marked and all(r.task == "ButtonUnmaskSwap" for r in marked)
+    assert 0 < len({r.seed for r in marked}) < 16  # about half of the 16 episodes
+    assert not [r for r in ds.val.rows if r.variant]  # validation is the task as evaluated
+    assert ds.manifest["swap_free"] == 0.5
+    assert ds.manifest["counts"]["train"]["swap_free_rows"] == len(marked)
+    with pytest.raises(RobosteerError, match="swap-free"):
+        build_dataset(tmp_path / "bad", ("ButtonUnmaskSwap",), episodes_per_task=1, swap_free=1.5)
+
+
+def test_device_names_are_checked():
+    from robosteer.sft.trainer import resolve_device
+
+    assert resolve_device("cpu").type == "cpu"
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(RobosteerError, match="unknown device"):
+        resolve_device("gpu0")
+    if not torch.cuda.is_available():
+        with pytest.raises(RobosteerError, match="no CUDA"):
+            resolve_device("cuda")

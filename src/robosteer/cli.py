@@ -120,6 +120,12 @@ def _print_eval(rows: list[dict]) -> None:
                       str(r["valid_episodes"]), f"{r['success_rate']:.3f}", f"[{lo:.3f}, {hi:.3f}]",
                       f"{r['mean_progress']:.3f}", f"{r['env_steps_per_s']:,.0f}")
     console.print(table)
+    for r in rows:
+        funnel = r.get("stage_funnel") or []
+        if len(funnel) > 1:
+            steps = "  ".join(f"{f['stage']}:{f.get('verb', '')}({f['driver'][:1]}) {f['passed']}/{f['reached']}"
+                              for f in funnel)
+            console.print(f"{r['task']} / {r['planner']} stages passed/reached: {steps}")
 
 
 @app.command()
@@ -213,6 +219,8 @@ def sft_build(
     val_episodes: int = typer.Option(32, "--val-episodes", help="Oracle episodes per task (val seeds)."),
     difficulty: Optional[str] = typer.Option(None, "--difficulty"),
     image_size: int = typer.Option(64, "--image-size", help="Frames are pooled to this size."),
+    swap_free: float = typer.Option(0.0, "--swap-free", help="Curriculum: fraction of training episodes of "
+                                    "swap tasks run with the swaps replaced by waits (validation untouched)."),
 ) -> None:
     """Run the oracle on train seeds and write a versioned SFT dataset (rows.jsonl + frames.npz + manifest)."""
     from robosteer.sft.dataset import build_dataset
@@ -224,7 +232,7 @@ def sft_build(
                   console=console, transient=True, disable=not console.is_terminal) as bar:
         job = bar.add_task("ep", total=len(names) * (episodes + val_episodes))
         man = build_dataset(out, tuple(names), episodes, val_episodes, difficulty, image_size,
-                            progress=lambda k: bar.advance(job, k))
+                            progress=lambda k: bar.advance(job, k), swap_free=swap_free)
     c = man["counts"]
     console.print(f"wrote {out}: {c['train']['rows']} train rows ({c['train']['frames']} frames), "
                   f"{c['val']['rows']} val rows, {man['build_s']:.1f}s")
@@ -262,6 +270,7 @@ def sft_train(
     seed: Optional[int] = typer.Option(None, "--seed"),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
     tiny: Optional[list[str]] = typer.Option(None, "--tiny", help="Model setting KEY=VALUE (TinyConfig), repeatable."),
+    device: Optional[str] = typer.Option(None, "--device", help="auto (cuda when available) | cpu | cuda[:N]."),
 ) -> None:
     """Train the tiny planner on oracle rows; checkpoints, metrics.jsonl, TensorBoard; --resume continues."""
     import json
@@ -272,9 +281,12 @@ def sft_train(
         cfg = SFTConfig.from_dict(json.loads((out / "config.json").read_text()))
         if steps:
             cfg.steps = steps
+        if device:
+            cfg.device = device
     else:
         cfg = preset(preset_, data=str(data), steps=steps, batch_size=batch_size, lr=lr, max_rows=max_rows,
-                     save_every=save_every, eval_every=eval_every, seed=seed, tiny=_tiny_overrides(tiny or []))
+                     save_every=save_every, eval_every=eval_every, seed=seed, device=device,
+                     tiny=_tiny_overrides(tiny or []))
     if lr is not None and lr <= 0:
         raise RobosteerError(f"--lr must be > 0, got {lr}")
     with Progress(TextColumn("sft"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),

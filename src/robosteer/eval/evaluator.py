@@ -57,7 +57,32 @@ def summarize(results: list[EpisodeResult]) -> dict[str, Any]:
         "invalid_outputs": dict(invalid),
         "decisions": len(calls),
         "planner_decisions": sum(c.driver == "planner" for c in calls),
+        "stage_funnel": stage_funnel(results),
     }
+
+
+def stage_funnel(results: list[EpisodeResult]) -> list[dict[str, Any]]:
+    """Per stage: episodes that reached it, that got past it, and why the others ended there.
+
+    Where a multi-stage task is lost (e.g. the second pick of a Swap task) is the first diagnostic of a
+    memory failure; success alone hides it.
+    """
+    last = {}
+    for r in results:
+        if r.calls:
+            last[id(r)] = max(c.stage for c in r.calls)
+    n_stages = 1 + max(last.values(), default=-1)
+    out = []
+    for s in range(n_stages):
+        reached = [r for r in results if r.calls and last[id(r)] >= s]
+        passed = [r for r in reached if r.success or last[id(r)] > s]
+        ok = {id(r) for r in passed}
+        ended = Counter(r.reason for r in reached if id(r) not in ok)
+        drivers = Counter(c.driver for r in reached for c in r.calls if c.stage == s)
+        out.append({"stage": s, "driver": drivers.most_common(1)[0][0] if drivers else "", "reached": len(reached),
+                    "passed": len(passed), "pass_rate": len(passed) / len(reached) if reached else 0.0,
+                    "ended_here": dict(ended)})
+    return out
 
 
 def evaluate(
@@ -97,6 +122,9 @@ def evaluate(
         "env_steps_per_s": stats.env_steps / wall if wall > 0 else 0.0,
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
     }
+    verbs = [st.verb for st in task.spec(spec.seeds[0], difficulty).stages] if spec.seeds else []
+    for row in out["stage_funnel"]:
+        row["verb"] = verbs[row["stage"]] if row["stage"] < len(verbs) else ""
     out["per_episode"] = [
         {"seed": r.seed, "success": r.success, "progress": r.progress, "status": r.status, "reason": r.reason,
          "valid": r.valid, "steps": r.steps}

@@ -69,6 +69,7 @@ def _import_backend(name: str) -> None:
 def load_planner(path: str) -> Planner:
     """A trained planner from a checkpoint folder (``config.json`` names its backend)."""
     import json
+    import os
     from pathlib import Path
 
     from robosteer.errors import RobosteerError
@@ -84,9 +85,13 @@ def load_planner(path: str) -> Planner:
     _import_backend(backend)
     cls = PLANNERS.get(backend)
     try:
-        return cls.load(d)  # type: ignore[attr-defined]
+        planner = cls.load(d)  # type: ignore[attr-defined]
     except (OSError, ValueError, RuntimeError) as e:
         raise RobosteerError(f"cannot load {d}: {e}") from None
+    device = os.environ.get("ROBOSTEER_DEVICE")  # e.g. "cuda": where a loaded torch planner runs
+    if device and hasattr(planner, "to"):
+        planner.to(device)
+    return planner
 
 
 def make_planner(name: str, **kwargs: Any) -> Planner:

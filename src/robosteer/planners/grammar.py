@@ -2,7 +2,8 @@
 
 A small automaton over the compact tokenizer's pieces allows only sequences of the form
 ``{"current_subtask": "<verb><object> at <d+, d+>", "keyframe_positions": [d+, ...]}`` followed by EOS.
-Numeric ranges are left to the parser.
+Coordinates get at most three digits (0..999, inside Qwen's 0..1000 range) and keyframe positions are one
+digit 1..8 (the window's maximum length); a position past a shorter window is still the parser's to catch.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from robosteer.planners.tokenizer import EOS, SKELETON, Tokenizer
 
 VERBS = ("pick", "place", "press")
 OBJECTS = (" container", " button", " cube")
-MAX_DIGITS = 4
+MAX_DIGITS = 3  # coordinate digits
+POSITION_DIGITS = "12345678"
 
 
 class OutputGrammar:
@@ -23,6 +25,7 @@ class OutputGrammar:
         digits = set(tok.digit_ids)
         self.digits = digits
         self.digits_zero = tok.digit_ids[0]
+        self.positions = {tok.ids[d] for d in POSITION_DIGITS}
         t0, t1, t2 = (ids[s] for s in SKELETON)
         self.comma, self.lt, self.gt, self.at = ids[", "], ids[" <"], ids[">"], ids[" at"]
         self.t1, self.t2 = t1, t2
@@ -46,16 +49,18 @@ class OutputGrammar:
         if s in self.fixed:
             return self.fixed[s]
         more = self.digits if n < MAX_DIGITS else set()
-        if s in (5, 7, 12):  # a number's first digit
+        if s in (5, 7):  # a coordinate's first digit
             return self.digits
         if s == 6:
             return more | {self.comma}
         if s == 8:
             return more | {self.gt}
         if s == 10:  # empty list or first position
-            return self.digits | {self.t2}
+            return self.positions | {self.t2}
+        if s == 12:
+            return self.positions
         if s == 11:
-            return more | {self.comma, self.t2}
+            return {self.comma, self.t2}
         return {EOS}
 
     def advance(self, state: tuple[int, int], token: int) -> tuple[int, int]:
@@ -78,10 +83,8 @@ class OutputGrammar:
         if s == 9:
             return (10, 0)
         if s in (10, 12):
-            return (11, MAX_DIGITS if zero else 1) if token in self.digits else (13, 0)
+            return (11, 0) if token in self.positions else (13, 0)
         if s == 11:
-            if token in self.digits:
-                return (11, n + 1)
             return (12, 0) if token == self.comma else (13, 0)
         return (13, 0)
 

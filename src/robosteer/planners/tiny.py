@@ -237,11 +237,13 @@ class TinyVLM(nn.Module):
         return mem, mask
 
     def decode(self, ids: Tensor, positions: Tensor, self_mask: Tensor, mem_kv: list, mem_mask: Tensor,
-               caches: list | None = None) -> Tensor:
+               caches: list | None = None, hidden: bool = False) -> Tensor:
+        """Logits [B, T, V], or the final normed hidden states [B, T, d] when ``hidden``."""
         x = self.tok(ids) + self.pos(positions)
         for k, blk in enumerate(self.blocks):
             x = blk(x, self_mask, mem_kv[k], mem_mask, None if caches is None else caches[k])
-        return self.head(self.ln_f(x))
+        x = self.ln_f(x)
+        return x if hidden else self.head(x)
 
 
 def _pixels(frames: list[Any], size: int) -> np.ndarray:
@@ -274,6 +276,13 @@ class TinyPlanner(Planner):
                 p.requires_grad_(False)
         self.grammar = OutputGrammar(self.tokenizer)
         self._gen = torch.Generator().manual_seed(self.cfg.seed + 1)
+        self.device = torch.device("cpu")
+
+    def to(self, device: str | torch.device) -> "TinyPlanner":
+        """Move the weights (and every tensor built from now on) to ``device``; returns self."""
+        self.device = torch.device(device)
+        self.model.to(self.device)
+        return self
 
     # ------------------------------------------------------------------ inputs
     def _batch_memory(self, requests: list[PlannerRequest]) -> dict[str, Tensor]:
@@ -298,12 +307,13 @@ class TinyPlanner(Planner):
             mask[i, : len(frames)] = True
             if not frames:
                 mask[i, 0] = True  # attend to a blank frame rather than to nothing
-        x = torch.from_numpy(pix).permute(0, 1, 4, 2, 3).float().div_(255.0)
+        x = torch.from_numpy(pix).to(self.device).permute(0, 1, 4, 2, 3).float().div_(255.0)
         # subtract each frame's background (per-channel median): the table goes to ~0 and the small objects
         # that carry the task stand out, which the cross-attention needs to find them early in training
         x = (x - x.flatten(-2).median(-1).values[..., None, None]) * 4.0
-        return {"pixels": x, "role": torch.from_numpy(role), "slot": torch.from_numpy(slot),
-                "recency": torch.from_numpy(rec), "frame_mask": torch.from_numpy(mask)}
+        dev = self.device
+        return {"pixels": x.to(dev), "role": torch.from_numpy(role).to(dev), "slot": torch.from_numpy(slot).to(dev),
+                "recency": torch.from_numpy(rec).to(dev), "frame_mask": torch.from_numpy(mask).to(dev)}
 
     def _memory_kv(self, requests: list[PlannerRequest], prompt: Tensor, prompt_mask: Tensor) -> tuple[list, Tensor]:
         m = self._batch_memory(requests)
@@ -321,13 +331,13 @@ class TinyPlanner(Planner):
         for i, e in enumerate(enc):
             ids[i, p - len(e) :] = torch.tensor(e)
             mask[i, p - len(e) :] = True
-        return ids, mask
+        return ids.to(self.device), mask.to(self.device)
 
     @staticmethod
     def _self_mask(key_mask: Tensor, t_new: int) -> Tensor:
         """Causal mask for the last ``t_new`` positions of a sequence with key padding ``key_mask`` [B, S]."""
         s = key_mask.shape[1]
-        causal = torch.ones(s, s, dtype=torch.bool).tril()[s - t_new :]  # [t_new, S]
+        causal = torch.ones(s, s, dtype=torch.bool, device=key_mask.device).tril()[s - t_new :]  # [t_new, S]
         return causal[None, None] & key_mask[:, None, None, :]
 
     # ------------------------------------------------------------------ interface
@@ -357,30 +367,32 @@ class TinyPlanner(Planner):
         pos = positions[:, -1]
         out_ids: list[list[int]] = [[] for _ in range(b)]
         out_lp: list[list[float]] = [[] for _ in range(b)]
-        done = torch.zeros(b, dtype=torch.bool)
+        done = torch.zeros(b, dtype=torch.bool, device=self.device)
         states = [self.grammar.start() for _ in range(b)] if self.cfg.constrained else None
         budget = min(self.cfg.max_new_tokens, self.cfg.max_len - ids.shape[1])
         for _ in range(budget):
             scaled = last / (temperature if sample else 1.0)
             if states is not None:
-                scaled = scaled + self.grammar.mask(states)
-            logp = F.log_softmax(scaled, dim=-1)
+                scaled = scaled + self.grammar.mask(states).to(scaled.device)
+            logp = F.log_softmax(scaled.float(), dim=-1).cpu()  # sampling stays on the CPU generators
             if not sample:
                 nxt = logp.argmax(-1)
             elif gens is not None:
                 nxt = torch.stack([torch.multinomial(logp[i].exp(), 1, generator=gens[i])[0] for i in range(b)])
             else:
                 nxt = torch.multinomial(logp.exp(), 1, generator=self._gen)[:, 0]
+            ended = done.cpu()
             for i in range(b):
-                if not done[i]:
+                if not ended[i]:
                     out_ids[i].append(int(nxt[i]))
                     out_lp[i].append(float(logp[i, nxt[i]]))
                     if states is not None:
                         states[i] = self.grammar.advance(states[i], int(nxt[i]))
+            nxt = nxt.to(self.device)
             done |= nxt == EOS
             if bool(done.all()):
                 break
-            key_mask = torch.cat([key_mask, torch.ones(b, 1, dtype=torch.bool)], 1)
+            key_mask = torch.cat([key_mask, torch.ones(b, 1, dtype=torch.bool, device=self.device)], 1)
             pos = pos + 1
             logits = self.model.decode(nxt[:, None], pos[:, None], self._self_mask(key_mask, 1), mem_kv, mem_mask, caches)
             last = logits[:, -1]
@@ -399,14 +411,14 @@ class TinyPlanner(Planner):
         seqs = [c.token_ids if isinstance(c, Completion) else list(c) for c in completions]
         logits, tmask = self._teacher_forced(requests, seqs)
         logp = F.log_softmax(logits / temperature, dim=-1)
-        tgt = self._pad_targets(seqs, logits.shape[1])
+        tgt = self._pad_targets(seqs, logits.shape[1]).to(logits.device)
         lp = logp.gather(-1, tgt.clamp(min=0)[..., None])[..., 0]
         return lp * tmask
 
     def token_stats(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> dict[str, Tensor]:
         """Teacher-forced logits [B, T, V], targets [B, T] (-1 padded) and mask, for SFT losses and metrics."""
         logits, tmask = self._teacher_forced(requests, seqs)
-        return {"logits": logits, "targets": self._pad_targets(seqs, logits.shape[1]), "mask": tmask}
+        return {"logits": logits, "targets": self._pad_targets(seqs, logits.shape[1]).to(logits.device), "mask": tmask}
 
     @staticmethod
     def _pad_targets(seqs: list[list[int]], t: int) -> Tensor:
@@ -430,12 +442,25 @@ class TinyPlanner(Planner):
         for i, s in enumerate(seqs):
             comp[i, : len(s)] = torch.tensor(s[:t], dtype=torch.long)
             cmask[i, : len(s)] = True
+        comp, cmask = comp.to(self.device), cmask.to(self.device)
         # inputs: prompt + completion[:-1]; the prediction at prompt end is completion[0]
         full = torch.cat([ids, comp[:, :-1]], 1)
-        key_mask = torch.cat([pmask, torch.ones(b, t - 1, dtype=torch.bool)], 1)
+        key_mask = torch.cat([pmask, torch.ones(b, t - 1, dtype=torch.bool, device=self.device)], 1)
         positions = (key_mask.cumsum(1) - 1).clamp(min=0)
         logits = self.model.decode(full, positions, self._self_mask(key_mask, full.shape[1]), mem_kv, mem_mask)
         return logits[:, p - 1 :], cmask.float()
+
+    def features(self, requests: list[PlannerRequest]) -> Tensor:
+        """[B, d_model]: the decoder's final hidden state at the last prompt token (what a value head reads)."""
+        ids, pmask = self._prompts(requests)
+        mem_kv, mem_mask = self._memory_kv(requests, ids, pmask)
+        positions = (pmask.cumsum(1) - 1).clamp(min=0)
+        h = self.model.decode(ids, positions, self._self_mask(pmask, ids.shape[1]), mem_kv, mem_mask, hidden=True)
+        return h[:, -1]
+
+    @property
+    def feature_dim(self) -> int:
+        return self.cfg.d_model
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.model.parameters() if p.requires_grad]
@@ -459,7 +484,7 @@ class TinyPlanner(Planner):
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         tmp = d / "model.safetensors.tmp"
-        save_file({k: v.detach().contiguous() for k, v in self.model.state_dict().items()}, str(tmp))
+        save_file({k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}, str(tmp))
         tmp.replace(d / "model.safetensors")
         cfg_tmp = d / "config.json.tmp"
         cfg_tmp.write_text(json.dumps({"backend": "tiny", "tiny": asdict(self.cfg),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -30,6 +31,7 @@ class RolloutStats:
     planner_requests: int = 0  # requests answered
     env_steps: int = 0
     frames_rendered: int = 0
+    generate_s: float = 0.0  # wall time inside planner.generate
 
 
 def rollout(
@@ -42,11 +44,20 @@ def rollout(
     record_every: int | None = None,
     stats: RolloutStats | None = None,
     on_done: Callable[[EpisodeResult], None] | None = None,
+    spec_transform: Callable[[Any], Any] | None = None,
+    record: list[list[tuple[PlannerRequest, Any]]] | None = None,
 ) -> list[EpisodeResult]:
-    """Run one episode per seed in lock-step; returns results in seed order."""
+    """Run one episode per seed in lock-step; returns results in seed order.
+
+    ``record``: if given, ``record[i]`` receives every ``(request, completion)`` of episode ``i`` in order (what
+    the RL losses recompute log-probabilities on). ``stats.generate_s`` accumulates time inside the planner.
+    """
+    if record is not None:
+        record[:] = [[] for _ in seeds]
     cfg = cfg or RolloutConfig()
     stats = stats if stats is not None else RolloutStats()
-    env = MemTableVecEnv(task, difficulty, frame_subsample=cfg.frame_subsample, record_every=record_every)
+    env = MemTableVecEnv(task, difficulty, frame_subsample=cfg.frame_subsample, record_every=record_every,
+                         spec_transform=spec_transform)
     env.reset(seeds)
     gens = []
     for i in range(len(seeds)):
@@ -70,12 +81,16 @@ def rollout(
         reqs = {i: p for i, p in pending.items() if isinstance(p, PlannerRequest)}
         if reqs:
             order = list(reqs)
+            t_gen = time.perf_counter()
             outs = planner.generate([reqs[i] for i in order], sample=cfg.sample, temperature=cfg.temperature)
+            stats.generate_s += time.perf_counter() - t_gen
             if len(outs) != len(order):
                 raise RuntimeError(f"planner {planner.name} returned {len(outs)} completions for {len(order)} requests")
             stats.planner_calls += 1
             stats.planner_requests += len(order)
             for i, c in zip(order, outs):
+                if record is not None:
+                    record[i].append((reqs[i], c))
                 advance(i, c)
             continue  # answered episodes now want to act (or ask again)
         cmds = {i: p.subgoal for i, p in pending.items() if isinstance(p, SubgoalCommand)}

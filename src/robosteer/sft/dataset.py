@@ -26,7 +26,9 @@ from typing import Any, Callable
 import numpy as np
 
 from robosteer import __version__
+from robosteer.envs.memtable.spec import without_swaps
 from robosteer.envs.memtable.tasks import SPLITS, get_task
+from robosteer.envs.memtable.world import episode_rng
 from robosteer.errors import RobosteerError
 from robosteer.planners.base import PlannerRequest
 from robosteer.planners.contract import parse_output
@@ -50,6 +52,7 @@ class SFTRow:
     positions: list[int]  # oracle keyframe positions (1-indexed into window)
     qwen_xy: list[int]  # the target coordinate, Qwen <x, y>
     verb: str
+    variant: str = ""  # "" for the task as evaluated; "swap-free" for curriculum episodes (see build_dataset)
 
 
 @dataclass
@@ -84,12 +87,25 @@ class SFTDataset:
     val: SFTSplit
 
 
+def swap_free_seed(seed: int, fraction: float) -> bool:
+    """Whether curriculum episode ``seed`` runs with its swaps replaced by waits (a fixed function of the
+    seed, so a dataset is reproducible)."""
+    return fraction > 0 and float(episode_rng(seed, "curriculum").random()) < fraction
+
+
 def _collect(task: str, seeds: list[int], difficulty: str | None, size: int, cfg: RolloutConfig,
-             frames: list[np.ndarray], progress: Callable[[int], None] | None) -> list[SFTRow]:
+             frames: list[np.ndarray], progress: Callable[[int], None] | None,
+             swap_free: float = 0.0) -> list[SFTRow]:
     rows: list[SFTRow] = []
     results = []
+    still = {s for s in seeds if swap_free_seed(s, swap_free) and _has_swaps(get_task(task).spec(s, difficulty))}
+
+    def transform(spec: Any) -> Any:
+        return without_swaps(spec) if spec.seed in still else spec
+
     for lo in range(0, len(seeds), 64):
-        results += rollout(task, seeds[lo : lo + 64], OraclePlanner(), cfg, difficulty, keep_frames=True)
+        results += rollout(task, seeds[lo : lo + 64], OraclePlanner(), cfg, difficulty, keep_frames=True,
+                           spec_transform=transform if still else None)
         if progress:
             progress(len(seeds[lo : lo + 64]))
     for res in results:
@@ -111,8 +127,13 @@ def _collect(task: str, seeds: list[int], difficulty: str | None, size: int, cfg
                 keyframes=[fid(k) for k in call.keyframes], window=[fid(k) for k in call.window],
                 target=call.output, positions=list(parsed.positions),
                 qwen_xy=[int(parsed.subgoal.a), int(parsed.subgoal.b)], verb=parsed.subgoal.verb,
+                variant="swap-free" if res.seed in still else "",
             ))
     return rows
+
+
+def _has_swaps(spec: Any) -> bool:
+    return any(e.kind == "swap" for evs in spec.events.values() for e in evs)
 
 
 def _instruction(task: str, seed: int, difficulty: str | None) -> str:
@@ -135,8 +156,13 @@ def _write_split(d: Path, rows: list[SFTRow], frames: list[np.ndarray], size: in
 def build_dataset(out: str | Path, tasks: tuple[str, ...] = PERMANENCE, episodes_per_task: int = 2000,
                   val_episodes_per_task: int = 32, difficulty: str | None = None, image_size: int = 64,
                   oracle_stages: frozenset[str] = frozenset({"press", "place"}), first_seed: int | None = None,
-                  progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Run the oracle on train (and val) seeds of ``tasks`` and write the dataset folder."""
+                  progress: Callable[[int], None] | None = None, swap_free: float = 0.0) -> dict[str, Any]:
+    """Run the oracle on train (and val) seeds of ``tasks`` and write the dataset folder.
+
+    ``swap_free``: the fraction of *training* episodes of tasks with swaps that run with every swap replaced
+    by a wait (a curriculum: there the target never moves, so reading the buffer pays off before swap
+    tracking is learned). Validation rows always come from the task as evaluated.
+    """
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise RobosteerError(f"{out} exists and is not empty; choose a new --out (datasets are immutable)")
@@ -144,6 +170,8 @@ def build_dataset(out: str | Path, tasks: tuple[str, ...] = PERMANENCE, episodes
         get_task(t)
     if episodes_per_task < 1 or val_episodes_per_task < 0:
         raise RobosteerError("--episodes must be >= 1 and --val-episodes >= 0")
+    if not 0.0 <= swap_free <= 1.0:
+        raise RobosteerError(f"--swap-free must be in [0, 1], got {swap_free}")
     t0 = time.perf_counter()
     cfg = RolloutConfig(oracle_stages=oracle_stages)
     lo_train = SPLITS["train"][0] if first_seed is None else first_seed
@@ -153,15 +181,16 @@ def build_dataset(out: str | Path, tasks: tuple[str, ...] = PERMANENCE, episodes
         rows: list[SFTRow] = []
         for t in tasks:
             seeds = list(range(lo, lo + n))
-            rows += _collect(t, seeds, difficulty, image_size, cfg, frames, progress)
+            rows += _collect(t, seeds, difficulty, image_size, cfg, frames, progress,
+                             swap_free if split == "train" else 0.0)
             seeds_info.setdefault(split, {})[t] = [seeds[0], seeds[-1]] if seeds else []
         parts[split] = _write_split(out / split, rows, frames, image_size)
-        counts[split] = {"rows": len(rows), "frames": len(frames),
+        counts[split] = {"rows": len(rows), "frames": len(frames), "swap_free_rows": sum(bool(r.variant) for r in rows),
                          "per_task": {t: sum(r.task == t for r in rows) for t in tasks}}
     manifest = {
         "format": "robosteer-sft", "version": DATASET_VERSION, "robosteer": __version__,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "tasks": list(tasks),
-        "difficulty": difficulty, "image_size": image_size, "oracle_stages": sorted(oracle_stages),
+        "difficulty": difficulty, "image_size": image_size, "swap_free": swap_free, "oracle_stages": sorted(oracle_stages),
         "coordinates": "qwen <x, y> 0..1000 (to_qwen_xy at build time)", "seeds": seeds_info,
         "counts": counts, "sha256": parts, "build_s": round(time.perf_counter() - t0, 2),
     }

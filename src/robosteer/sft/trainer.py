@@ -49,6 +49,7 @@ class SFTConfig:
     max_rows: int = 0  # use only the first N training rows (0: all), for the rows-vs-success curve
     seed: int = 0  # batch order
     threads: int = 0  # torch threads (0: torch's default)
+    device: str = "auto"  # "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
     tiny: TinyConfig = field(default_factory=TinyConfig)
 
     @classmethod
@@ -78,6 +79,19 @@ def preset(name: str, **overrides: Any) -> SFTConfig:
     base.update({k: v for k, v in overrides.items() if v is not None and k != "tiny"})
     tiny.update(overrides.get("tiny") or {})
     return SFTConfig(**base, tiny=TinyConfig(**tiny))
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> cuda when available, else cpu; anything else must name a usable torch device."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise RobosteerError(f"unknown device {name!r} (use auto, cpu, cuda or cuda:N)") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise RobosteerError(f"device {name!r} asked for but torch sees no CUDA device")
+    return dev
 
 
 def _lr(cfg: SFTConfig, step: int) -> float:
@@ -166,13 +180,16 @@ class _Logger:
             self.tb.close()
 
 
-def _save(run: Path, planner: TinyPlanner, opt: torch.optim.Optimizer, step: int) -> Path:
+def save_checkpoint(run: Path, planner: Any, opt: torch.optim.Optimizer, step: int,
+                    extra: dict[str, Any] | None = None) -> Path:
+    """``run/checkpoints/NNNNNN`` (a loadable planner + train_state.pt), written to a temp folder and renamed;
+    then ``run/last`` is repointed atomically."""
     ckpt = run / "checkpoints" / f"{step:06d}"
     tmp = ckpt.with_name(ckpt.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
     planner.save(tmp)
-    torch.save({"optimizer": opt.state_dict(), "step": step, "torch_rng": torch.get_rng_state()},
+    torch.save({"optimizer": opt.state_dict(), "step": step, "torch_rng": torch.get_rng_state(), **(extra or {})},
                tmp / "train_state.pt")
     if ckpt.exists():
         shutil.rmtree(ckpt)
@@ -190,7 +207,8 @@ def _check_resume(run: Path, cfg: SFTConfig) -> None:
     saved = SFTConfig.from_dict(json.loads((run / "config.json").read_text()))
     a, b = asdict(saved), asdict(cfg)
     a.pop("steps"), b.pop("steps")  # extending a run is allowed
-    a.pop("threads"), b.pop("threads")
+    for k in ("threads", "device"):  # where it runs is not what it computes
+        a.pop(k), b.pop(k)
     diff = [k for k in a if a[k] != b[k]]
     if diff:
         raise RobosteerError(f"cannot resume {run}: config differs from the saved run in {', '.join(diff)}")
@@ -200,6 +218,7 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
               progress: Callable[[int, dict], None] | None = None, stop_after: int | None = None) -> dict[str, Any]:
     """Train (or resume) a tiny planner. ``stop_after``: return after this many steps of this call (tests)."""
     run = Path(out)
+    device = resolve_device(cfg.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if not resume and (run / "last").exists():
@@ -219,9 +238,9 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
     if resume:
         _check_resume(run, cfg)
         ckpt = (run / "last").resolve()
-        planner = TinyPlanner.load(ckpt)
+        planner = TinyPlanner.load(ckpt).to(device)
         opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        state = torch.load(ckpt / "train_state.pt", weights_only=True)
+        state = torch.load(ckpt / "train_state.pt", weights_only=True, map_location="cpu")
         opt.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["torch_rng"])
         start = int(state["step"])
@@ -232,7 +251,7 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
             mpath.write_text("".join(ln + "\n" for ln in keep))
     else:
         run.mkdir(parents=True, exist_ok=True)
-        planner = TinyPlanner(cfg.tiny)
+        planner = TinyPlanner(cfg.tiny).to(device)
         opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     (run / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
     logger = _Logger(run)
@@ -260,7 +279,7 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
                 last.update({f"eval/{k}": v for k, v in ev.items()})
             logger.log(done, last)
             if done % cfg.save_every == 0 or done == cfg.steps:
-                _save(run, planner, opt, done)
+                save_checkpoint(run, planner, opt, done)
             if progress:
                 progress(done, last)
             steps_here += 1
@@ -268,4 +287,5 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
                 break
     finally:
         logger.close()
-    return {"run": str(run), "step": start + steps_here, "wall_s": time.perf_counter() - t0, **last}
+    return {"run": str(run), "step": start + steps_here, "wall_s": time.perf_counter() - t0,
+            "device": str(device), **last}

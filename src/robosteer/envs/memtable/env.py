@@ -11,7 +11,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import gymnasium as gym
 import numpy as np
@@ -59,6 +59,7 @@ class MemTableVecEnv:
         frame_subsample: int = 5,
         record_every: int | None = None,
         actor: GroundedActor | None = None,
+        spec_transform: Callable[[EpisodeSpec], EpisodeSpec] | None = None,
     ):
         if frame_subsample < 1:
             raise ValueError(f"frame_subsample must be >= 1, got {frame_subsample}")
@@ -67,6 +68,7 @@ class MemTableVecEnv:
         self.frame_subsample = frame_subsample
         self.record_every = record_every  # None: no per-step video
         self.actor = actor or GroundedActor()
+        self.spec_transform = spec_transform  # e.g. a training curriculum (spec.without_swaps)
         self.env_steps = 0
         self.frames_rendered = 0
 
@@ -75,6 +77,8 @@ class MemTableVecEnv:
         """Start one episode per seed. Returns each episode's frames so far (the initial frame, and for video
         tasks the conditioning video)."""
         specs: list[EpisodeSpec] = [self.task.spec(s, self.difficulty) for s in seeds]
+        if self.spec_transform is not None:
+            specs = [self.spec_transform(sp) for sp in specs]
         self.world = World(specs)
         self.actor.reset(self.world)
         self.frames: list[list[Frame]] = [[] for _ in specs]

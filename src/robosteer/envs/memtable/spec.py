@@ -70,3 +70,17 @@ class EpisodeSpec:
     # events run when the stage with this index completes; key -1 runs at reset (a video prologue)
     events: dict[int, tuple[Event, ...]] = field(default_factory=dict)
     video: bool = False  # frames produced by the reset events are a conditioning video
+
+
+def without_swaps(spec: EpisodeSpec) -> EpisodeSpec:
+    """The same episode with every swap replaced by a wait of the same length (containers stay put).
+
+    A training curriculum, never an evaluation setting: with the target left in place, reading the keyframe
+    buffer pays off on its own, before swap tracking is learned (see docs/architecture.md).
+    """
+    from dataclasses import replace
+
+    events = {k: tuple(Event("wait", e.steps) if e.kind == "swap" else e for e in evs)
+              for k, evs in spec.events.items()}
+    return replace(spec, events=events)
+

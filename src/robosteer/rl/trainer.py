@@ -1,0 +1,375 @@
+"""Streaming GRPO / RLOO / PPO for a planner on simulator reward (seed 000 sections 3.2-3.3).
+
+One optimizer step:
+
+1. draw groups: a group is K episodes on the *same* train seed (same initial state and, in MemTable, the same
+   actor and slip noise: the K episodes differ only by what the planner sampled). The lock-step driver runs
+   every episode of the step together, one batched ``generate`` per round;
+2. reward each episode (dense progress in [0, 1] by default, or binary success); DAPO dynamic sampling drops
+   groups whose rewards are all equal (no signal) and keeps drawing until ``groups_per_step`` groups are kept
+   or ``max_groups_drawn`` is spent (GRPO and RLOO; PPO keeps every group);
+3. advantages: GRPO ``r - mean`` (optionally / std), RLOO leave-one-out, PPO ``r - V(state)`` per call from
+   a scalar value head on the planner's pooled features;
+4. the clipped surrogate (asymmetric clip) on every planner call of every kept episode, subgoal and keyframe
+   tokens alike, with Dr.GRPO constant normalization (divide by ``episodes * max_new_tokens``), plus
+   ``beta_kl`` times the k3 KL to the frozen warm start.
+
+Run folder: ``config.json``, ``metrics.jsonl`` (one line per step, with each episode's reward), ``tb/``,
+``checkpoints/NNNNNN`` + ``last``. ``--resume`` restores model, optimizer, value head and sampler state; the
+groups of step ``s`` are a pure function of ``(seed, s)``, so a resumed run continues as if never stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from robosteer.envs.memtable.tasks import SPLITS, get_task, split_seeds
+from robosteer.errors import RobosteerError
+from robosteer.eval.diagnostics import coordinate_spread
+from robosteer.memory.window import MemoryMode
+from robosteer.planners.base import load_planner
+from robosteer.planners.contract import parse_output
+from robosteer.rl.advantages import grpo_advantages, ppo_bandit_advantages, rloo_advantages, zero_variance
+from robosteer.rl.losses import clipped_pg_loss, kl_k3, token_entropy, value_loss
+from robosteer.rollout.driver import RolloutConfig, RolloutStats, rollout
+from robosteer.sft.trainer import _Logger, resolve_device, save_checkpoint
+
+ALGOS = ("grpo", "rloo", "ppo")
+REWARDS = ("progress", "binary")
+
+
+@dataclass
+class RLConfig:
+    algo: str = "grpo"
+    init: str = ""  # warm-start checkpoint folder (runs/SFT/last); also the KL reference
+    task: str = "ButtonUnmaskSwap"
+    difficulty: str | None = None
+    memory: str = "standard"  # standard | reset | no_fifo (buffer ablations trained the same way)
+    steps: int = 30
+    group_size: int = 8  # K episodes per seed
+    groups_per_step: int = 4  # B groups kept per optimizer step
+    max_groups_drawn: int = 12  # DAPO budget: groups sampled per step, dropped ones included
+    dynamic_sampling: bool = True  # drop zero-variance groups (GRPO / RLOO)
+    reward: str = "progress"  # progress (dense, default) | binary
+    temperature: float = 1.0  # sampling temperature of the rollouts (and of the log-probabilities)
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    epochs: int = 1  # passes over each batch (ratios leave 1 after the first)
+    eps_low: float = 0.2
+    eps_high: float = 0.28
+    beta_kl: float = -1.0  # KL weight to the reference; < 0: algorithm default (PPO 0.1, GRPO / RLOO 0)
+    scale_std: bool = False  # GRPO: divide advantages by the group std
+    value_lr: float = 1e-3  # PPO value head
+    minibatch: int = 64  # sequences per forward/backward chunk (gradients accumulate)
+    eval_every: int = 10  # steps between greedy evaluations on val seeds (0: never)
+    eval_episodes: int = 64
+    save_every: int = 10
+    seed: int = 0
+    device: str = "auto"
+    threads: int = 0
+
+    @property
+    def kl_weight(self) -> float:
+        return self.beta_kl if self.beta_kl >= 0 else (0.1 if self.algo == "ppo" else 0.0)
+
+    def check(self) -> None:
+        from robosteer.registry import did_you_mean
+
+        if self.algo not in ALGOS:
+            raise RobosteerError(f"unknown algorithm {self.algo!r}{did_you_mean(self.algo, list(ALGOS))}")
+        if self.reward not in REWARDS:
+            raise RobosteerError(f"unknown reward {self.reward!r}{did_you_mean(self.reward, list(REWARDS))}")
+        get_task(self.task).check_difficulty(self.difficulty)
+        if MemoryMode.parse(self.memory) is MemoryMode.none:
+            raise RobosteerError("--memory none has no buffer to train; use standard, reset or no-fifo")
+        if self.group_size < (2 if self.algo != "ppo" else 1):
+            raise RobosteerError(f"--group-size must be >= 2 for {self.algo}, got {self.group_size}")
+        for name in ("steps", "groups_per_step", "max_groups_drawn", "epochs", "minibatch"):
+            if getattr(self, name) < 1:
+                raise RobosteerError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.max_groups_drawn < self.groups_per_step:
+            raise RobosteerError("--max-groups-drawn must be >= --groups")
+        if self.lr <= 0 or self.temperature <= 0:
+            raise RobosteerError("--lr and --temperature must be > 0")
+
+
+class ValueHead(nn.Module):
+    """Scalar value of a planner call from the planner's pooled features (read detached: the value loss does
+    not move the policy)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(dim, dim), nn.Tanh(), nn.Linear(dim, 1))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net(features.detach())[..., 0]
+
+
+def _train_seed(rng: np.random.Generator) -> int:
+    lo, hi = SPLITS["train"]
+    return int(rng.integers(lo, hi))
+
+
+@dataclass
+class _Group:
+    seed: int
+    results: list[Any]
+    records: list[list[tuple[Any, Any]]]
+    rewards: list[float]
+
+
+def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group], dict[str, Any]]:
+    """Draw groups for optimizer step ``step`` (deterministic in ``(cfg.seed, step)``); DAPO filtering."""
+    rng = np.random.default_rng([cfg.seed, step])
+    rcfg = RolloutConfig(memory=MemoryMode.parse(cfg.memory), sample=True, temperature=cfg.temperature)
+    kept: list[_Group] = []
+    drawn: list[_Group] = []
+    stats = RolloutStats()
+    t0 = time.perf_counter()
+    dropping = cfg.dynamic_sampling and cfg.algo in ("grpo", "rloo")
+    while len(kept) < cfg.groups_per_step and len(drawn) < cfg.max_groups_drawn:
+        n_new = cfg.groups_per_step - len(kept) if not drawn else min(
+            cfg.groups_per_step - len(kept), cfg.max_groups_drawn - len(drawn))
+        seeds = [_train_seed(rng) for _ in range(n_new)]
+        record: list = []
+        res = rollout(cfg.task, [s for s in seeds for _ in range(cfg.group_size)], planner, rcfg, cfg.difficulty,
+                      stats=stats, record=record)
+        k = cfg.group_size
+        for g, s in enumerate(seeds):
+            rs = res[g * k : (g + 1) * k]
+            rewards = [float(r.success) if cfg.reward == "binary" else float(r.progress) for r in rs]
+            grp = _Group(s, rs, record[g * k : (g + 1) * k], rewards)
+            drawn.append(grp)
+            if not dropping or not bool(zero_variance(torch.tensor([rewards]))[0]):
+                kept.append(grp)
+    rollout_s = time.perf_counter() - t0
+    all_r = [r for g in drawn for r in g.rewards]
+    calls = [(req, c) for g in drawn for rec in g.records for req, c in rec]
+    parsed = [parse_output(c.text, len(req.window)) for req, c in calls]
+    coords = [(p.subgoal.a, p.subgoal.b) for p in parsed if p.valid]
+    spread = coordinate_spread(coords)
+    info = {
+        "reward_mean": float(np.mean(all_r)), "reward_std": float(np.std(all_r)),
+        "group_reward_std": float(np.mean([np.std(g.rewards) for g in drawn])),
+        "success": float(np.mean([r.success for g in drawn for r in g.results])),
+        "groups_drawn": len(drawn), "groups_kept": len(kept),
+        "zero_variance_frac": float(np.mean([bool(zero_variance(torch.tensor([g.rewards]))[0]) for g in drawn])),
+        "invalid_rate": float(np.mean([not p.valid for p in parsed])) if parsed else 0.0,
+        "coord_std_x": spread["std_x"], "coord_std_y": spread["std_y"], "coord_collapsed": spread["collapsed"],
+        "planner_calls": len(calls),
+        "time_generate_s": stats.generate_s, "time_env_s": rollout_s - stats.generate_s,
+        "rewards": [round(r, 4) for r in all_r],
+    }
+    return kept, info
+
+
+def _pad(lists: list[list[float]], t: int, device: torch.device) -> torch.Tensor:
+    out = torch.zeros(len(lists), t)
+    for i, v in enumerate(lists):
+        out[i, : min(t, len(v))] = torch.tensor(v[:t])
+    return out.to(device)
+
+
+def rl_step(planner: Any, ref: Any | None, value: ValueHead | None, opt: torch.optim.Optimizer,
+            vopt: torch.optim.Optimizer | None, groups: list[_Group], cfg: RLConfig) -> dict[str, Any]:
+    """The losses and one optimizer step on the kept groups."""
+    if not groups:
+        return {"optimizer_stepped": 0, "loss": 0.0, "grad_norm": 0.0, "kl": 0.0, "entropy": 0.0,
+                "clip_frac": 0.0, "value_loss": 0.0}
+    rewards = torch.tensor([g.rewards for g in groups])  # [G, K]
+    seq_req, seq_comp, seq_ep = [], [], []
+    for gi, g in enumerate(groups):
+        for k, rec in enumerate(g.records):
+            for req, c in rec:
+                if c.token_ids:
+                    seq_req.append(req), seq_comp.append(c), seq_ep.append(gi * len(g.records) + k)
+    if not seq_req:
+        return {"optimizer_stepped": 0, "loss": 0.0, "grad_norm": 0.0, "kl": 0.0, "entropy": 0.0,
+                "clip_frac": 0.0, "value_loss": 0.0}
+    ep_r = rewards.flatten()
+    dev = planner.device
+    if cfg.algo == "grpo":
+        ep_adv = grpo_advantages(rewards, cfg.scale_std).flatten()
+        adv = ep_adv[seq_ep]
+    elif cfg.algo == "rloo":
+        adv = rloo_advantages(rewards).flatten()[seq_ep]
+    n_eps = rewards.numel()
+    norm = float(n_eps * planner.cfg.max_new_tokens)  # Dr.GRPO: a constant, not each sequence's length
+    kl_w = cfg.kl_weight
+    t = max(len(c.token_ids) for c in seq_comp)
+    old = _pad([c.logprobs for c in seq_comp], t, dev)
+    totals = {"kl": 0.0, "entropy": 0.0, "clip": 0.0, "tokens": 0, "vloss": 0.0}
+    gn = torch.tensor(0.0)
+    for _epoch in range(cfg.epochs):
+        if cfg.algo == "ppo":
+            with torch.no_grad():
+                v_all = torch.cat([value(planner.features(seq_req[i : i + cfg.minibatch]))
+                                   for i in range(0, len(seq_req), cfg.minibatch)]).cpu()
+            adv = ppo_bandit_advantages(ep_r[seq_ep], v_all)
+        opt.zero_grad(set_to_none=True)
+        for lo in range(0, len(seq_req), cfg.minibatch):
+            sl = slice(lo, lo + cfg.minibatch)
+            reqs, comps = seq_req[sl], seq_comp[sl]
+            st = planner.token_stats(reqs, [c.token_ids for c in comps])
+            logits, tgt, mask = st["logits"], st["targets"], st["mask"]
+            logp_all = torch.log_softmax(logits / cfg.temperature, dim=-1)
+            logp = logp_all.gather(-1, tgt.clamp(min=0)[..., None])[..., 0] * mask
+            tt = logp.shape[1]
+            o = old[sl, :tt]
+            loss, ls = clipped_pg_loss(logp, o, adv[sl].to(dev).float(), mask, cfg.eps_low, cfg.eps_high, norm)
+            if kl_w > 0 and ref is not None:
+                with torch.no_grad():
+                    ref_lp = ref.logprobs(reqs, [c.token_ids for c in comps], temperature=cfg.temperature)[:, :tt]
+                kl = kl_k3(logp, ref_lp, mask, norm)
+                loss = loss + kl_w * kl
+                totals["kl"] += float(kl_k3(logp.detach(), ref_lp, mask)) * ls.tokens
+            loss.backward()
+            with torch.no_grad():
+                totals["entropy"] += float(token_entropy(logits.detach() / cfg.temperature, mask)) * ls.tokens
+            totals["clip"] += ls.clip_fraction * ls.tokens
+            totals["tokens"] += ls.tokens
+        gn = torch.nn.utils.clip_grad_norm_(planner.trainable_parameters(), cfg.grad_clip)
+        opt.step()
+        if cfg.algo == "ppo":
+            vopt.zero_grad(set_to_none=True)
+            for lo in range(0, len(seq_req), cfg.minibatch):
+                sl = slice(lo, lo + cfg.minibatch)
+                v = value(planner.features(seq_req[sl]))
+                vl = value_loss(v, ep_r[seq_ep][sl].to(dev)) * (len(seq_req[sl]) / len(seq_req))
+                vl.backward()
+                totals["vloss"] += float(vl.detach())
+            vopt.step()
+    n_tok = max(1, totals["tokens"])
+    return {"optimizer_stepped": 1, "loss": float(loss.detach()), "grad_norm": float(gn),
+            "kl": totals["kl"] / n_tok, "entropy": totals["entropy"] / n_tok, "clip_frac": totals["clip"] / n_tok,
+            "value_loss": totals["vloss"] / cfg.epochs, "sequences": len(seq_req),
+            "adv_abs_mean": float(adv.abs().mean())}
+
+
+def evaluate_planner(planner: Any, cfg: RLConfig, episodes: int, split: str = "val") -> dict[str, float]:
+    """Greedy streaming evaluation (the evaluator's protocol) on the first ``episodes`` seeds of ``split``."""
+    from robosteer.eval.evaluator import summarize
+
+    res = rollout(cfg.task, split_seeds(split, episodes), planner,
+                  RolloutConfig(memory=MemoryMode.parse(cfg.memory)), cfg.difficulty)
+    s = summarize(res)
+    return {"success": s["success_rate_all"], "success_valid": s["success_rate"], "progress": s["mean_progress"],
+            "valid_episodes": s["valid_episodes"]}
+
+
+def _check_resume(run: Path, cfg: RLConfig) -> None:
+    saved = asdict(RLConfig(**json.loads((run / "config.json").read_text())))
+    now = asdict(cfg)
+    for k in ("steps", "threads", "device"):
+        saved.pop(k), now.pop(k)
+    diff = [k for k in saved if saved[k] != now[k]]
+    if diff:
+        raise RobosteerError(f"cannot resume {run}: config differs from the saved run in {', '.join(diff)}")
+
+
+def _init_path(init: str) -> str:
+    return init[len("ckpt:"):] if init.startswith("ckpt:") else init
+
+
+def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
+             progress: Callable[[int, dict], None] | None = None, stop_after: int | None = None) -> dict[str, Any]:
+    """Train (or resume) a planner with GRPO / RLOO / PPO. ``stop_after``: return after this many steps of
+    this call (tests of resume)."""
+    cfg.check()
+    if not cfg.init:
+        raise RobosteerError("--init is required (a warm-start checkpoint, e.g. ckpt:runs/sft/last)")
+    run = Path(out)
+    device = resolve_device(cfg.device)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    if not resume and (run / "last").exists():
+        raise RobosteerError(f"{run} already holds a run; pass --resume to continue it or choose a new --out")
+    if resume and not (run / "last").exists():
+        raise RobosteerError(f"nothing to resume in {run} (no {run / 'last'})")
+    init = _init_path(cfg.init)
+    if resume:
+        _check_resume(run, cfg)
+        ckpt = (run / "last").resolve()
+        planner = load_planner(str(ckpt))
+    else:
+        planner = load_planner(init)
+    if not hasattr(planner, "token_stats"):
+        raise RobosteerError(f"planner from {init} has no trainable policy (token_stats); RL needs a model backend")
+    planner.to(device)
+    ref = load_planner(init).to(device).reference() if cfg.kl_weight > 0 else None
+    opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    value = vopt = None
+    if cfg.algo == "ppo":
+        value = ValueHead(planner.feature_dim).to(device)
+        vopt = torch.optim.Adam(value.parameters(), lr=cfg.value_lr)
+    start = 0
+    if resume:
+        state = torch.load((run / "last").resolve() / "train_state.pt", weights_only=True, map_location="cpu")
+        opt.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        planner._gen.set_state(state["sampler"])
+        if value is not None:
+            value.load_state_dict(state["value"])
+            vopt.load_state_dict(state["value_opt"])
+        start = int(state["step"])
+        mpath = run / "metrics.jsonl"
+        if mpath.exists():
+            keep = [ln for ln in mpath.read_text().splitlines() if ln and json.loads(ln)["step"] <= start]
+            mpath.write_text("".join(ln + "\n" for ln in keep))
+    else:
+        run.mkdir(parents=True, exist_ok=True)
+    (run / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+    logger = _Logger(run)
+    t_start = time.perf_counter()
+    last: dict[str, Any] = {}
+    steps_here = 0
+    cum_stepped = 0
+    if resume and (run / "metrics.jsonl").exists():
+        cum_stepped = sum(json.loads(ln).get("optimizer_stepped", 0)
+                          for ln in (run / "metrics.jsonl").read_text().splitlines() if ln)
+    if not resume and cfg.eval_every:
+        ev = evaluate_planner(planner, cfg, cfg.eval_episodes)
+        logger.log(0, {f"eval/{k}": v for k, v in ev.items()})
+    try:
+        for step in range(start, cfg.steps):
+            t0 = time.perf_counter()
+            planner.model.eval()  # no dropout anywhere; eval mode for rollouts, train for the update
+            groups, info = collect_groups(planner, cfg, step)
+            t1 = time.perf_counter()
+            planner.model.train()
+            upd = rl_step(planner, ref, value, opt, vopt, groups, cfg)
+            t2 = time.perf_counter()
+            done = step + 1
+            cum_stepped += upd["optimizer_stepped"]
+            last = {**info, **upd, "cum_optimizer_steps": cum_stepped, "time_learn_s": t2 - t1,
+                    "time_step_s": t2 - t0}
+            if cfg.eval_every and (done % cfg.eval_every == 0 or done == cfg.steps):
+                ev = evaluate_planner(planner, cfg, cfg.eval_episodes)
+                last.update({f"eval/{k}": v for k, v in ev.items()})
+            logger.log(done, last)
+            if done % cfg.save_every == 0 or done == cfg.steps:
+                extra = {"sampler": planner._gen.get_state()}
+                if value is not None:
+                    extra.update(value=value.state_dict(), value_opt=vopt.state_dict())
+                save_checkpoint(run, planner, opt, done, extra)
+            if progress:
+                progress(done, last)
+            steps_here += 1
+            if stop_after is not None and steps_here >= stop_after:
+                break
+    finally:
+        logger.close()
+    return {"run": str(run), "step": start + steps_here, "wall_s": time.perf_counter() - t_start,
+            "device": str(device), **{k: v for k, v in last.items() if k != "rewards"}}
+
+
+__all__ = ["ALGOS", "RLConfig", "ValueHead", "collect_groups", "evaluate_planner", "rl_step", "train_rl"]

@@ -1,0 +1,170 @@
+"""RL pure functions against hand-computed numbers."""
+
+import math
+
+import pytest
+import torch
+
+from robosteer.rl import (clipped_pg_loss, grpo_advantages, kl_k3, ppo_bandit_advantages, rloo_advantages,
+                          token_entropy, value_loss, zero_variance)
+
+
+def test_grpo_advantages_by_hand():
+    r = torch.tensor([[1.0, 0.0, 0.5, 0.5], [0.2, 0.2, 0.2, 0.2]])
+    a = grpo_advantages(r)
+    assert torch.allclose(a, torch.tensor([[0.5, -0.5, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]))
+    s = grpo_advantages(r, scale_std=True)
+    std = math.sqrt((0.25 + 0.25) / 4)  # population std of [1, 0, .5, .5] = 0.35355
+    assert torch.allclose(s[0], torch.tensor([0.5, -0.5, 0.0, 0.0]) / (std + 1e-6))
+    assert torch.allclose(s[1], torch.zeros(4))
+
+
+def test_rloo_advantages_by_hand():
+    r = torch.tensor([[1.0, 0.0, 0.5]])
+    # k=0: 1 - (0 + .5)/2 = .75; k=1: 0 - (1 + .5)/2 = -.75; k=2: .5 - (1 + 0)/2 = 0
+    assert torch.allclose(rloo_advantages(r), torch.tensor([[0.75, -0.75, 0.0]]))
+    assert torch.allclose(rloo_advantages(r), 3 / 2 * grpo_advantages(r))
+    with pytest.raises(ValueError, match="K >= 2"):
+        rloo_advantages(torch.tensor([[1.0]]))
+
+
+def test_ppo_bandit_advantage_detaches_the_value():
+    v = torch.tensor([0.25, 0.5], requires_grad=True)
+    a = ppo_bandit_advantages(torch.tensor([1.0, 0.0]), v)
+    assert torch.allclose(a, torch.tensor([0.75, -0.5])) and not a.requires_grad
+    assert torch.isclose(value_loss(v, torch.tensor([1.0, 0.0])), torch.tensor((0.75**2 + 0.5**2) / 2))
+
+
+def test_zero_variance_groups():
+    r = torch.tensor([[0.5, 0.5, 0.5], [0.0, 1.0, 0.0], [1.0, 1.0, 1.0]])
+    assert zero_variance(r).tolist() == [True, False, True]
+
+
+def test_clipped_loss_by_hand():
+    # two sequences of two tokens; second sequence's last token is padding
+    old = torch.log(torch.tensor([[0.5, 0.5], [0.5, 0.5]]))
+    new = torch.log(torch.tensor([[0.8, 0.5], [0.3, 0.9]])).requires_grad_()
+    mask = torch.tensor([[1.0, 1.0], [1.0, 0.0]])
+    adv = torch.tensor([1.0, -1.0])
+    loss, st = clipped_pg_loss(new, old, adv, mask, eps_low=0.2, eps_high=0.28)
+    # ratios: 1.6 -> clipped to 1.28 (A>0), 1.0, 0.6 -> clipped to 0.8 (A<0: min(-0.6, -0.8) = -0.8)
+    expected = -(1.28 * 1 + 1.0 * 1 + 0.8 * -1) / 3
+    assert math.isclose(float(loss.detach()), expected, rel_tol=1e-6)
+    assert math.isclose(st.clip_fraction, 2 / 3, rel_tol=1e-6) and st.tokens == 3
+    loss.backward()
+    # clipped tokens carry no gradient; the unclipped one has d(-r A)/d logp = -r A / 3 = -1/3
+    assert torch.allclose(new.grad, torch.tensor([[0.0, -1 / 3], [0.0, 0.0]]), atol=1e-6)
+    # Dr.GRPO constant normalization divides by the constant instead of the live-token count
+    loss_c, _ = clipped_pg_loss(new, old, adv, mask, norm_tokens=10.0)
+    assert math.isclose(float(loss_c.detach()), expected * 3 / 10, rel_tol=1e-6)
+
+
+def test_asymmetric_clip_bounds():
+    old = torch.zeros(1, 1)
+    mask = torch.ones(1, 1)
+    for r, adv, want in ((1.27, 1.0, 1.27), (1.29, 1.0, 1.28), (0.81, -1.0, -0.81), (0.79, -1.0, -0.8)):
+        loss, _ = clipped_pg_loss(torch.log(torch.tensor([[r]])), old, torch.tensor([adv]), mask)
+        assert math.isclose(-float(loss), want, rel_tol=1e-5), (r, adv)
+
+
+def test_kl_k3_by_hand():
+    logp = torch.log(torch.tensor([[0.5, 0.25]]))
+    ref = torch.log(torch.tensor([[0.25, 0.25]]))
+    d = math.log(0.25) - math.log(0.5)  # first token; second token d = 0 -> k3 = 0
+    k3 = math.exp(d) - d - 1
+    assert math.isclose(float(kl_k3(logp, ref, torch.ones(1, 2))), k3 / 2, rel_tol=1e-6)
+    assert float(kl_k3(ref, ref, torch.ones(1, 2))) == 0.0
+
+
+def test_token_entropy_by_hand():
+    logits = torch.log(torch.tensor([[[0.5, 0.5], [1.0, 1e-12]]]))
+    ent = token_entropy(logits, torch.tensor([[1.0, 0.0]]))  # only the uniform position counts
+    assert math.isclose(float(ent), math.log(2), rel_tol=1e-6)
+
+
+# ---------------------------------------------------------------------------- trainer
+
+
+@pytest.fixture(scope="module")
+def warm(tmp_path_factory):
+    """A small random-weight planner with grammar-constrained decoding (always well-formed, so episodes run
+    through both picks quickly)."""
+    from robosteer.planners.tiny import TinyConfig, TinyPlanner
+
+    d = tmp_path_factory.mktemp("rl") / "init"
+    TinyPlanner(TinyConfig(d_model=32, n_layers=1, n_heads=2, constrained=True, max_new_tokens=40)).save(d)
+    return d
+
+
+def _cfg(warm, **kw):
+    from robosteer.rl.trainer import RLConfig
+
+    base = dict(init=f"ckpt:{warm}", task="ButtonUnmaskSwap", steps=2, group_size=2, groups_per_step=2,
+                max_groups_drawn=3, eval_every=0, save_every=1, device="cpu", lr=1e-3)
+    base.update(kw)
+    return RLConfig(**base)
+
+
+def _metrics(run):
+    import json
+
+    return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("algo", ["grpo", "rloo", "ppo"])
+def test_rl_trainer_runs_and_logs(warm, tmp_path, algo):
+    from robosteer.planners.base import load_planner
+    from robosteer.rl.trainer import train_rl
+
+    out = train_rl(_cfg(warm, algo=algo), tmp_path / algo)
+    assert out["step"] == 2
+    ms = _metrics(tmp_path / algo)
+    assert [m["step"] for m in ms] == [1, 2]
+    for m in ms:
+        for key in ("reward_mean", "reward_std", "success", "zero_variance_frac", "optimizer_stepped", "grad_norm",
+                    "kl", "entropy", "clip_frac", "invalid_rate", "coord_std_x", "time_env_s",
+                    "time_generate_s", "time_learn_s", "cum_optimizer_steps"):
+            assert key in m, key
+        assert len(m["rewards"]) == m["groups_drawn"] * 2
+        assert 0.0 <= m["reward_mean"] <= 1.0 and m["invalid_rate"] == 0.0  # constrained decoding
+    if algo == "ppo":
+        assert all(m["optimizer_stepped"] == 1 for m in ms)  # PPO never drops a group
+        assert ms[-1]["kl"] >= 0.0
+    before = load_planner(str(warm)).model.state_dict()
+    after = load_planner(str(tmp_path / algo / "last")).model.state_dict()
+    moved = any(not torch.equal(before[k], after[k]) for k in before)
+    assert moved == any(m["optimizer_stepped"] for m in ms)
+
+
+def test_rl_resume_reproduces_the_uninterrupted_run(warm, tmp_path):
+    from robosteer.planners.base import load_planner
+    from robosteer.rl.trainer import train_rl
+
+    cfg = _cfg(warm, algo="ppo", steps=2)
+    train_rl(cfg, tmp_path / "full")
+    train_rl(_cfg(warm, algo="ppo", steps=2), tmp_path / "cut", stop_after=1)
+    train_rl(_cfg(warm, algo="ppo", steps=2), tmp_path / "cut", resume=True)
+    a = load_planner(str(tmp_path / "full" / "last")).model.state_dict()
+    b = load_planner(str(tmp_path / "cut" / "last")).model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    ma, mb = _metrics(tmp_path / "full"), _metrics(tmp_path / "cut")
+    assert [m["rewards"] for m in ma] == [m["rewards"] for m in mb]
+
+
+def test_rl_config_errors(warm, tmp_path):
+    from robosteer.errors import RobosteerError
+    from robosteer.rl.trainer import train_rl
+
+    with pytest.raises(RobosteerError, match="unknown algorithm 'gpro'.*grpo"):
+        train_rl(_cfg(warm, algo="gpro"), tmp_path / "a")
+    with pytest.raises(RobosteerError, match="group-size"):
+        train_rl(_cfg(warm, group_size=1), tmp_path / "b")
+    with pytest.raises(RobosteerError, match="memory none"):
+        train_rl(_cfg(warm, memory="none"), tmp_path / "c")
+    with pytest.raises(RobosteerError, match="checkpoint not found"):
+        train_rl(_cfg(warm, init="ckpt:/nonexistent"), tmp_path / "d")
+    train_rl(_cfg(warm, steps=1), tmp_path / "e")
+    with pytest.raises(RobosteerError, match="already holds a run"):
+        train_rl(_cfg(warm, steps=1), tmp_path / "e")
+    with pytest.raises(RobosteerError, match="differs.*lr"):
+        train_rl(_cfg(warm, steps=2, lr=5e-4), tmp_path / "e", resume=True)
