@@ -59,6 +59,13 @@ def test_seeds_override_split_and_memoryless_runs(tmp_path):
         (["sft", "train", "--out", "/tmp/rs-x", "--tiny", "d_model=big"], "expected a int"),
         (["sft", "train", "--out", "/tmp/rs-x", "--data", "/nonexistent"], "missing manifest"),
         (["sft", "build", "--out", "/tmp/rs-y", "--tasks", "suite:permanense"], "did you mean 'permanence'"),
+        (["sft", "build", "--out", "/tmp/rs-y2", "--swap-free", "2"], "--swap-free must be in [0, 1]"),
+        (["train", "--out", "/tmp/rs-z", "--algo", "grop", "--init", "ckpt:/x"], "did you mean 'grpo'"),
+        (["train", "--out", "/tmp/rs-z", "--init", "ckpt:/nonexistent"], "checkpoint not found"),
+        (["train", "--out", "/tmp/rs-z"], "--init is required"),
+        (["train", "--out", "/tmp/rs-z", "--init", "ckpt:/x", "--memory", "nofifo"], "did you mean 'no_fifo'"),
+        (["train", "--out", "/tmp/rs-z", "--init", "ckpt:/x", "--reward", "dense"], "unknown reward"),
+        (["demo", "--preset", "quik", "--out", "/tmp/rs-d"], "did you mean 'quick'"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(args, needle):

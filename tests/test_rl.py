@@ -168,3 +168,66 @@ def test_rl_config_errors(warm, tmp_path):
         train_rl(_cfg(warm, steps=1), tmp_path / "e")
     with pytest.raises(RobosteerError, match="differs.*lr"):
         train_rl(_cfg(warm, steps=2, lr=5e-4), tmp_path / "e", resume=True)
+
+
+def test_batched_rollout_equals_sequential_with_per_episode_sample_seeds(warm):
+    from robosteer.planners.base import load_planner
+    from robosteer.rollout.driver import RolloutConfig, rollout
+
+    planner = load_planner(str(warm))
+    cfg = RolloutConfig(sample=True, temperature=1.0)
+    seeds, sample_seeds = [11, 11, 12, 13], [101, 102, 103, 104]
+    rec_b: list = []
+    batched = rollout("ButtonUnmaskSwap", seeds, planner, cfg, record=rec_b, sample_seeds=sample_seeds)
+    for i, (s, ss) in enumerate(zip(seeds, sample_seeds)):
+        rec_1: list = []
+        alone = rollout("ButtonUnmaskSwap", [s], planner, cfg, record=rec_1, sample_seeds=[ss])[0]
+        assert [c.token_ids for _, c in rec_1[0]] == [c.token_ids for _, c in rec_b[i]]
+        assert (alone.progress, alone.success, alone.steps) == (batched[i].progress, batched[i].success,
+                                                                batched[i].steps)
+    # the two episodes of seed 11 share the layout but sample differently
+    assert [c.token_ids for _, c in rec_b[0]] != [c.token_ids for _, c in rec_b[1]]
+
+
+def test_sigkilled_run_resumes_to_the_uninterrupted_result(warm, tmp_path):
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from robosteer.planners.base import load_planner
+
+    args = ["train", "--algo", "grpo", "--init", f"ckpt:{warm}", "--steps", "4", "--group-size", "2", "--groups",
+            "2", "--save-every", "1", "--eval-every", "0", "--device", "cpu", "--lr", "1e-3"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    subprocess.run([sys.executable, "-m", "robosteer", *args, "--out", str(full)], check=True, env=env,
+                   capture_output=True, timeout=600)
+    proc = subprocess.Popen([sys.executable, "-m", "robosteer", *args, "--out", str(cut)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while not (cut / "checkpoints" / "000001").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    resumed = subprocess.run([sys.executable, "-m", "robosteer", *args, "--out", str(cut), "--resume"], env=env,
+                             capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    a = load_planner(str(full / "last")).model.state_dict()
+    b = load_planner(str(cut / "last")).model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    ma = [json.loads(x) for x in (full / "metrics.jsonl").read_text().splitlines()]
+    mb = [json.loads(x) for x in (cut / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in mb] == [1, 2, 3, 4]
+    assert [m["rewards"] for m in ma] == [m["rewards"] for m in mb]
+
+
+def test_invalid_outputs_never_get_a_positive_advantage():
+    from robosteer.rl.trainer import _invalid_gets_the_worst
+
+    adv = torch.tensor([0.5, 0.5, -0.25, 0.1])
+    worst = torch.tensor([-0.25, -0.25, -0.25, 0.2])
+    bad = torch.tensor([False, True, True, True])
+    assert _invalid_gets_the_worst(adv, worst, bad).tolist() == [0.5, -0.25, -0.25, 0.0]

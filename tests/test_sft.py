@@ -70,7 +70,9 @@ def _metrics(run):
 
 
 def test_sft_loss_falls_on_a_tiny_dataset(data, tmp_path):
-    cfg = preset("quick", data=str(data), steps=60, eval_every=60, save_every=60)
+    # temporal attention off: this checks the SFT machinery in CI time, not the architecture
+    cfg = preset("quick", data=str(data), steps=60, eval_every=60, save_every=60,
+                 tiny={"temporal_attention": False})
     res = train_sft(cfg, tmp_path / "run")
     m = _metrics(tmp_path / "run")
     first = np.mean([x["train/loss"] for x in m[:5]])

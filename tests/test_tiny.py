@@ -104,7 +104,7 @@ def test_untrained_output_is_counted_not_raised():
     p = TinyPlanner(TinyConfig(**SMALL))
     res = rollout("ButtonUnmask", [20260601, 20260602], p)
     assert all(not r.valid and sum(r.invalid_kinds.values()) > 0 for r in res)
-    assert all(r.status in ("stalled", "fail", "timeout", "success") for r in res)
+    assert all(r.status in ("stalled", "invalid", "fail", "timeout", "success") for r in res)
 
 
 def test_checkpoints_without_the_conditioner_field_still_load(tmp_path, reqs):

@@ -156,55 +156,30 @@ def render(
                   f"{res.steps} steps -> {path}")
 
 
-PRESETS = {"quick": 40, "default": 200}  # test episodes per (task, planner)
-
-
 @app.command()
 def demo(
-    preset: str = typer.Option("default", "--preset", help="quick (CI, first contact) | default"),
-    out: Path = typer.Option(Path("runs/demo"), "--out", help="Output folder."),
-    episodes: Optional[int] = typer.Option(None, "--episodes", help="Override the preset's episodes per cell."),
+    preset: str = typer.Option("default", "--preset", help="quick (about 3 min, CI) | default (at most 20 min)"),
+    out: Path = typer.Option(Path("runs/demo"), "--out", help="Study folder (a rerun resumes it)."),
+    threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: torch's default)."),
 ) -> None:
-    """The main job on the embedded default: oracle, memoryless and no-planner baselines on the Permanence
-    suite (held-out test seeds), a markdown report, JSON and an episode video."""
-    from robosteer.envs.memtable.tasks import TASKS, get_task, split_seeds
-    from robosteer.eval.evaluator import EvalSpec, evaluate, write_json
-    from robosteer.eval.report import baseline_table_md
-    from robosteer.eval.video import write_gif
-    from robosteer.planners import make_planner
-    from robosteer.registry import did_you_mean
-    from robosteer.rollout.driver import rollout
+    """The main job on the embedded default: baselines, SFT warm start, streaming GRPO and the buffer
+    ablations trained the same way, each evaluated on held-out test seeds over 5 seed sets; writes
+    report.md, report.html, PNG plots, videos and study.json. A rerun continues where it stopped."""
+    from rich.table import Table
 
-    if preset not in PRESETS:
-        raise RobosteerError(f"unknown preset {preset!r}{did_you_mean(preset, list(PRESETS))}")
-    n = episodes or PRESETS[preset]
-    if n < 1:
-        raise RobosteerError(f"--episodes must be >= 1, got {n}")
-    if out.exists() and not out.is_dir():
-        raise RobosteerError(f"--out {out} exists and is not a directory")
-    tasks_ = [t for t in TASKS if get_task(t).suite == "permanence"]
-    planners = ["oracle", "memoryless", "none"]
-    rows = []
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console, disable=not console.is_terminal) as bar:
-        job = bar.add_task("baselines", total=len(tasks_) * len(planners) * n)
-        for t in tasks_:
-            for p in planners:
-                bar.update(job, description=f"{t} / {p}")
-                spec = EvalSpec(t, p, split_seeds("test", n), "test")
-                rows.append(evaluate(spec, make_planner(p), progress=lambda k: bar.advance(job, k)))
-    _print_eval(rows)
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "baselines.json", [{k: v for k, v in r.items() if k != "per_episode"} for r in rows])
-    video = rollout("ButtonUnmaskSwap", [split_seeds("test", 1)[0]], make_planner("oracle"), keep_frames=True,
-                    record_every=1)[0]
-    write_gif(video, out / "ButtonUnmaskSwap_oracle.gif")
-    md = ["# robosteer demo: MemTable Permanence baselines", "",
-          f"Held-out test seeds {rows[0]['seeds']}, default difficulty, oracle drives press/place stages.",
-          "Command: `robosteer demo --preset " + preset + (f" --episodes {episodes}" if episodes else "") + "`", "",
-          baseline_table_md(rows), "", "![episode](ButtonUnmaskSwap_oracle.gif)", ""]
-    (out / "report.md").write_text("\n".join(md))
-    console.print(f"wrote {out / 'report.md'}, {out / 'baselines.json'}, {out / 'ButtonUnmaskSwap_oracle.gif'}")
+    from robosteer.demo import run_demo
+
+    study = run_demo(preset, out, log=console.print, threads=threads)
+    table = Table(title=f"{study['task']}: held-out test seeds, {len(study['eval_seed_sets'])} seed sets")
+    for col in ("condition", "memory", "success (mean ± std)", "pooled 95% CI", "valid/episodes", "progress"):
+        table.add_column(col)
+    for r in study["conditions"]:
+        lo, hi = r["pooled_ci95"]
+        table.add_row(r["name"], r["memory"], f"{r['success_mean']:.3f} ± {r['success_std']:.3f}",
+                      f"[{lo:.3f}, {hi:.3f}]", f"{r['valid_episodes']}/{r['episodes']}", f"{r['mean_progress']:.3f}")
+    console.print(table)
+    console.print(f"wrote {out / 'report.md'}, {out / 'report.html'}, {out / 'study.json'} "
+                  f"in {study['wall_s'] / 60:.1f} min")
 
 
 sft_app = typer.Typer(no_args_is_help=True, help="Oracle SFT: build a dataset, train a planner.")
@@ -219,7 +194,7 @@ def sft_build(
     val_episodes: int = typer.Option(32, "--val-episodes", help="Oracle episodes per task (val seeds)."),
     difficulty: Optional[str] = typer.Option(None, "--difficulty"),
     image_size: int = typer.Option(64, "--image-size", help="Frames are pooled to this size."),
-    swap_free: float = typer.Option(0.0, "--swap-free", help="Curriculum: fraction of training episodes of "
+    swap_free: float = typer.Option(0.5, "--swap-free", help="Curriculum: fraction of training episodes of "
                                     "swap tasks run with the swaps replaced by waits (validation untouched)."),
 ) -> None:
     """Run the oracle on train seeds and write a versioned SFT dataset (rows.jsonl + frames.npz + manifest)."""
@@ -331,6 +306,62 @@ def _tiny_overrides(items: list[str]) -> dict:
         except ValueError:
             raise RobosteerError(f"--tiny {key}={val!r}: expected a {kind}") from None
     return out
+
+
+@app.command()
+def train(
+    out: Path = typer.Option(..., "--out", help="Run folder, e.g. runs/grpo."),
+    algo: str = typer.Option("grpo", "--algo", help="grpo | rloo | ppo"),
+    init: str = typer.Option("", "--init", help="Warm start, e.g. ckpt:runs/sft/last (also the KL reference)."),
+    task: str = typer.Option("ButtonUnmaskSwap", "--task"),
+    difficulty: Optional[str] = typer.Option(None, "--difficulty"),
+    steps: int = typer.Option(30, "--steps", min=1, help="Optimizer steps (total, counting resumed ones)."),
+    memory: str = typer.Option("standard", "--memory", help="standard | reset | no-fifo"),
+    group_size: int = typer.Option(8, "--group-size", "-k", help="K episodes per seed."),
+    groups: int = typer.Option(4, "--groups", help="Groups kept per step (B)."),
+    max_groups_drawn: Optional[int] = typer.Option(None, "--max-groups-drawn", help="DAPO budget (default 3B)."),
+    reward: str = typer.Option("progress", "--reward", help="progress (dense) | binary"),
+    lr: float = typer.Option(1e-4, "--lr"),
+    epochs: int = typer.Option(1, "--epochs", min=1, help="Passes over each batch."),
+    beta_kl: float = typer.Option(-1.0, "--beta-kl", help="KL weight to the warm start (< 0: PPO 0.1, else 0)."),
+    temperature: float = typer.Option(1.0, "--temperature"),
+    eval_every: int = typer.Option(10, "--eval-every", min=0, help="Greedy val evaluation every N steps (0: off)."),
+    eval_episodes: int = typer.Option(64, "--eval-episodes", min=1),
+    save_every: int = typer.Option(10, "--save-every", min=1),
+    seed: int = typer.Option(0, "--seed"),
+    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda[:N]"),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
+) -> None:
+    """Streaming GRPO / RLOO / PPO on simulator reward from an SFT warm start; metrics.jsonl, TensorBoard,
+    checkpoints; --resume continues a killed run exactly."""
+    import json
+
+    from robosteer.rl.trainer import RLConfig, train_rl
+
+    if resume and (out / "config.json").exists():
+        cfg = RLConfig(**json.loads((out / "config.json").read_text()))
+        cfg.steps, cfg.device = steps, device
+    else:
+        cfg = RLConfig(algo=algo, init=init, task=task, difficulty=difficulty, memory=memory.replace("-", "_"),
+                       steps=steps, group_size=group_size, groups_per_step=groups,
+                       max_groups_drawn=max_groups_drawn or 3 * groups, reward=reward, lr=lr, epochs=epochs,
+                       beta_kl=beta_kl, temperature=temperature, eval_every=eval_every,
+                       eval_episodes=eval_episodes, save_every=save_every, seed=seed, device=device)
+    with Progress(TextColumn(f"{cfg.algo}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TextColumn("{task.fields[info]}"), console=console, disable=not console.is_terminal) as bar:
+        job = bar.add_task("steps", total=cfg.steps, info="")
+
+        def on_step(step: int, m: dict) -> None:
+            info = (f"reward {m['reward_mean']:.3f}±{m['reward_std']:.3f} success {m['success']:.2f} "
+                    f"kept {m['groups_kept']}/{m['groups_drawn']} stepped {m['cum_optimizer_steps']}")
+            if "eval/success" in m:
+                info += f" | val success {m['eval/success']:.3f}"
+            if not console.is_terminal:
+                console.print(f"step {step}: {info}")
+            bar.update(job, completed=step, info=info)
+
+        res = train_rl(cfg, out, resume=resume, progress=on_step)
+    console.print(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; checkpoint {out / 'last'}")
 
 
 @app.command()

@@ -26,8 +26,9 @@ class ShiftedPlanner(Planner):
         self.inner, self.shift_px = inner, float(shift_px)
         self.name = f"{inner.name}+shift{shift_px:g}px"
 
-    def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0) -> list[Completion]:
-        outs = self.inner.generate(requests, sample=sample, temperature=temperature)
+    def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0,
+                 seeds: list[int] | None = None) -> list[Completion]:
+        outs = self.inner.generate(requests, sample=sample, temperature=temperature, seeds=seeds)
         moved = []
         for r, c in zip(requests, outs):
             p = parse_output(c.text, len(r.window))

@@ -40,7 +40,8 @@ class Planner:
     name = "planner"
     grounded = True
 
-    def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0) -> list[Completion]:
+    def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0,
+                 seeds: list[int] | None = None) -> list[Completion]:
         raise NotImplementedError
 
 

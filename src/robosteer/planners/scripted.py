@@ -12,7 +12,8 @@ from robosteer.planners.contract import format_output
 class OraclePlanner(Planner):
     """The task's grounded subgoal, and the window frames that carry facts a later decision needs."""
 
-    def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0) -> list[Completion]:
+    def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0,
+                 seeds: list[int] | None = None) -> list[Completion]:
         return [Completion(format_output(r.aux["oracle_subgoal"], r.aux["oracle_keyframes"])) for r in requests]
 
 
@@ -25,7 +26,8 @@ class MemorylessPlanner(Planner):
     containers it must guess, uniformly (seeded by episode and decision, so batches do not change it).
     """
 
-    def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0) -> list[Completion]:
+    def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0,
+                 seeds: list[int] | None = None) -> list[Completion]:
         out = []
         for r in requests:
             cands = r.aux["lookalikes_qwen"]
@@ -41,7 +43,8 @@ class NoPlanner(Planner):
 
     grounded = False
 
-    def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0) -> list[Completion]:
+    def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0,
+                 seeds: list[int] | None = None) -> list[Completion]:
         return [Completion("") for _ in requests]
 
 

@@ -48,7 +48,7 @@ class TinyConfig:
     max_new_tokens: int = 40
     freeze_encoder: bool = False  # train only the decoder (the frame encoder stays at its initialization)
     text_conditioning: bool = True  # patch tokens attend to the instruction before the decoder reads them
-    temporal_attention: bool = False  # each grid cell attends to the same cell in every frame shown
+    temporal_attention: bool = True  # each grid cell attends to the same cell in every frame shown
     constrained: bool = False  # grammar-constrained decoding (off: format failures are RL's to handle)
     seed: int = 0  # parameter initialization
 
@@ -246,6 +246,23 @@ class TinyVLM(nn.Module):
         return x if hidden else self.head(x)
 
 
+class _decode_threads:
+    """One intra-op thread for the token-by-token loop on CPU: its matrices are tiny, and extra threads only
+    add wake-up latency (badly so when another process shares the cores). Restores the setting after."""
+
+    def __init__(self, device: torch.device):
+        self.active = device.type == "cpu"
+
+    def __enter__(self) -> None:
+        if self.active:
+            self.saved = torch.get_num_threads()
+            torch.set_num_threads(1)
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.active:
+            torch.set_num_threads(self.saved)
+
+
 def _pixels(frames: list[Any], size: int) -> np.ndarray:
     out = []
     for f in frames:
@@ -310,7 +327,7 @@ class TinyPlanner(Planner):
         x = torch.from_numpy(pix).to(self.device).permute(0, 1, 4, 2, 3).float().div_(255.0)
         # subtract each frame's background (per-channel median): the table goes to ~0 and the small objects
         # that carry the task stand out, which the cross-attention needs to find them early in training
-        x = (x - x.flatten(-2).median(-1).values[..., None, None]) * 4.0
+        x = (x - x[..., ::2, ::2].flatten(-2).median(-1).values[..., None, None]) * 4.0  # median of every 4th px
         dev = self.device
         return {"pixels": x.to(dev), "role": torch.from_numpy(role).to(dev), "slot": torch.from_numpy(slot).to(dev),
                 "recency": torch.from_numpy(rec).to(dev), "frame_mask": torch.from_numpy(mask).to(dev)}
@@ -365,11 +382,17 @@ class TinyPlanner(Planner):
         logits = self.model.decode(ids, positions, self._self_mask(key_mask, ids.shape[1]), mem_kv, mem_mask, caches)
         last = logits[:, -1]
         pos = positions[:, -1]
+        states = [self.grammar.start() for _ in range(b)] if self.cfg.constrained else None
+        budget = min(self.cfg.max_new_tokens, self.cfg.max_len - ids.shape[1])
+        with _decode_threads(self.device):
+            return self._decode_loop(b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, states, budget,
+                                     sample, temperature, gens)
+
+    def _decode_loop(self, b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, states, budget, sample,
+                     temperature, gens) -> list[Completion]:
         out_ids: list[list[int]] = [[] for _ in range(b)]
         out_lp: list[list[float]] = [[] for _ in range(b)]
         done = torch.zeros(b, dtype=torch.bool, device=self.device)
-        states = [self.grammar.start() for _ in range(b)] if self.cfg.constrained else None
-        budget = min(self.cfg.max_new_tokens, self.cfg.max_len - ids.shape[1])
         for _ in range(budget):
             scaled = last / (temperature if sample else 1.0)
             if states is not None:

@@ -140,9 +140,10 @@ def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group]
         n_new = cfg.groups_per_step - len(kept) if not drawn else min(
             cfg.groups_per_step - len(kept), cfg.max_groups_drawn - len(drawn))
         seeds = [_train_seed(rng) for _ in range(n_new)]
+        sample_seeds = [int(x) for x in rng.integers(2**62, size=n_new * cfg.group_size)]
         record: list = []
         res = rollout(cfg.task, [s for s in seeds for _ in range(cfg.group_size)], planner, rcfg, cfg.difficulty,
-                      stats=stats, record=record)
+                      stats=stats, record=record, sample_seeds=sample_seeds)
         k = cfg.group_size
         for g, s in enumerate(seeds):
             rs = res[g * k : (g + 1) * k]
@@ -186,22 +187,23 @@ def rl_step(planner: Any, ref: Any | None, value: ValueHead | None, opt: torch.o
         return {"optimizer_stepped": 0, "loss": 0.0, "grad_norm": 0.0, "kl": 0.0, "entropy": 0.0,
                 "clip_frac": 0.0, "value_loss": 0.0}
     rewards = torch.tensor([g.rewards for g in groups])  # [G, K]
-    seq_req, seq_comp, seq_ep = [], [], []
+    seq_req, seq_comp, seq_ep, seq_bad = [], [], [], []
     for gi, g in enumerate(groups):
         for k, rec in enumerate(g.records):
             for req, c in rec:
                 if c.token_ids:
                     seq_req.append(req), seq_comp.append(c), seq_ep.append(gi * len(g.records) + k)
+                    seq_bad.append(not parse_output(c.text, len(req.window)).valid)
     if not seq_req:
         return {"optimizer_stepped": 0, "loss": 0.0, "grad_norm": 0.0, "kl": 0.0, "entropy": 0.0,
                 "clip_frac": 0.0, "value_loss": 0.0}
     ep_r = rewards.flatten()
     dev = planner.device
-    if cfg.algo == "grpo":
-        ep_adv = grpo_advantages(rewards, cfg.scale_std).flatten()
-        adv = ep_adv[seq_ep]
-    elif cfg.algo == "rloo":
-        adv = rloo_advantages(rewards).flatten()[seq_ep]
+    bad = torch.tensor(seq_bad)
+    if cfg.algo in ("grpo", "rloo"):
+        a = grpo_advantages(rewards, cfg.scale_std) if cfg.algo == "grpo" else rloo_advantages(rewards)
+        adv = _invalid_gets_the_worst(a.flatten()[seq_ep], a.min(dim=1).values[[e // a.shape[1] for e in seq_ep]],
+                                      bad)
     n_eps = rewards.numel()
     norm = float(n_eps * planner.cfg.max_new_tokens)  # Dr.GRPO: a constant, not each sequence's length
     kl_w = cfg.kl_weight
@@ -215,6 +217,7 @@ def rl_step(planner: Any, ref: Any | None, value: ValueHead | None, opt: torch.o
                 v_all = torch.cat([value(planner.features(seq_req[i : i + cfg.minibatch]))
                                    for i in range(0, len(seq_req), cfg.minibatch)]).cpu()
             adv = ppo_bandit_advantages(ep_r[seq_ep], v_all)
+            adv = _invalid_gets_the_worst(adv, torch.minimum(adv.min(), torch.zeros(())).expand_as(adv), bad)
         opt.zero_grad(set_to_none=True)
         for lo in range(0, len(seq_req), cfg.minibatch):
             sl = slice(lo, lo + cfg.minibatch)
@@ -253,6 +256,13 @@ def rl_step(planner: Any, ref: Any | None, value: ValueHead | None, opt: torch.o
             "kl": totals["kl"] / n_tok, "entropy": totals["entropy"] / n_tok, "clip_frac": totals["clip"] / n_tok,
             "value_loss": totals["vloss"] / cfg.epochs, "sequences": len(seq_req),
             "adv_abs_mean": float(adv.abs().mean())}
+
+
+def _invalid_gets_the_worst(adv: torch.Tensor, worst: torch.Tensor, bad: torch.Tensor) -> torch.Tensor:
+    """An invalid output executes nothing, so it earns no share of its episode's outcome: it gets the worst
+    advantage of its group (never a positive one). Without this, a malformed first answer followed by a lucky
+    retry was reinforced, and the invalid rate climbed during GRPO (0% -> 27% in 9 steps)."""
+    return torch.where(bad, torch.minimum(worst, torch.zeros_like(worst)), adv)
 
 
 def evaluate_planner(planner: Any, cfg: RLConfig, episodes: int, split: str = "val") -> dict[str, float]:

@@ -34,6 +34,13 @@ class RolloutStats:
     generate_s: float = 0.0  # wall time inside planner.generate
 
 
+def request_seed(episode_seed: int, decision: int) -> int:
+    """The sampling seed of one planner call: a fixed mix of the episode's sample seed and the call index."""
+    import numpy as np
+
+    return int(np.random.default_rng([int(episode_seed) & 0xFFFFFFFF, int(decision)]).integers(2**62))
+
+
 def rollout(
     task: str,
     seeds: list[int],
@@ -46,12 +53,19 @@ def rollout(
     on_done: Callable[[EpisodeResult], None] | None = None,
     spec_transform: Callable[[Any], Any] | None = None,
     record: list[list[tuple[PlannerRequest, Any]]] | None = None,
+    sample_seeds: list[int] | None = None,
 ) -> list[EpisodeResult]:
     """Run one episode per seed in lock-step; returns results in seed order.
 
     ``record``: if given, ``record[i]`` receives every ``(request, completion)`` of episode ``i`` in order (what
     the RL losses recompute log-probabilities on). ``stats.generate_s`` accumulates time inside the planner.
+
+    ``sample_seeds`` (one per episode, when sampling): decision ``d`` of episode ``i`` samples from its own
+    generator seeded by ``(sample_seeds[i], d)``, so an episode's outputs do not depend on which other episodes
+    share its batch (batched equals sequential).
     """
+    if sample_seeds is not None and len(sample_seeds) != len(seeds):
+        raise ValueError(f"{len(sample_seeds)} sample seeds for {len(seeds)} episodes")
     if record is not None:
         record[:] = [[] for _ in seeds]
     cfg = cfg or RolloutConfig()
@@ -62,7 +76,8 @@ def rollout(
     gens = []
     for i in range(len(seeds)):
         mem = MemoryState(cfg.memory, cfg.recent_frames, KeyframeBuffer(cfg.merge_distance, cfg.capacity))
-        gens.append(run_episode(env, i, mem, planner.grounded, cfg.oracle_stages, keep_frames))
+        gens.append(run_episode(env, i, mem, planner.grounded, cfg.oracle_stages, keep_frames,
+                                retry_invalid=cfg.sample))
     results: list[EpisodeResult | None] = [None] * len(seeds)
     pending: dict[int, Any] = {}
 
@@ -82,7 +97,10 @@ def rollout(
         if reqs:
             order = list(reqs)
             t_gen = time.perf_counter()
-            outs = planner.generate([reqs[i] for i in order], sample=cfg.sample, temperature=cfg.temperature)
+            kw = {}
+            if cfg.sample and sample_seeds is not None:
+                kw["seeds"] = [request_seed(sample_seeds[i], reqs[i].decision) for i in order]
+            outs = planner.generate([reqs[i] for i in order], sample=cfg.sample, temperature=cfg.temperature, **kw)
             stats.generate_s += time.perf_counter() - t_gen
             if len(outs) != len(order):
                 raise RuntimeError(f"planner {planner.name} returned {len(outs)} completions for {len(order)} requests")

@@ -66,8 +66,14 @@ def run_episode(
     oracle_stages: frozenset[str] = DEFAULT_ORACLE_STAGES,
     keep_frames: bool = False,
     max_decisions: int | None = None,
+    retry_invalid: bool = True,
 ) -> Generator[PlannerRequest | SubgoalCommand, Any, EpisodeResult]:
-    """Episode ``i`` of a :class:`~robosteer.envs.memtable.MemTableVecEnv` that has been reset."""
+    """Episode ``i`` of a :class:`~robosteer.envs.memtable.MemTableVecEnv` that has been reset.
+
+    An invalid output executes nothing and the planner is asked again (a sampled planner may do better), up
+    to the decision budget. ``retry_invalid=False`` (greedy decoding: the same input gives the same output)
+    ends the episode at the first invalid output instead, status ``invalid``.
+    """
     frames = {f.index: f for f in env.frames[i]}
     for f in env.frames[i]:
         memory.observe(f.index)
@@ -110,6 +116,8 @@ def run_episode(
                 sg = None
             if grounded and not rec.valid:
                 calls.append(rec)
+                if not retry_invalid:
+                    break
                 continue  # nothing to execute; the next call may do better (sampling) or use up the budget
         calls.append(rec)
         new = yield SubgoalCommand(sg)
@@ -117,7 +125,7 @@ def run_episode(
             frames[f.index] = f
             memory.observe(f.index)
     info = env.info(i)
-    status = info["status"] if env.done(i) else "stalled"
+    status = info["status"] if env.done(i) else ("invalid" if invalid and not retry_invalid else "stalled")
     return EpisodeResult(
         task=env.task.name,
         seed=env.world.specs[i].seed,

@@ -156,7 +156,7 @@ def _write_split(d: Path, rows: list[SFTRow], frames: list[np.ndarray], size: in
 def build_dataset(out: str | Path, tasks: tuple[str, ...] = PERMANENCE, episodes_per_task: int = 2000,
                   val_episodes_per_task: int = 32, difficulty: str | None = None, image_size: int = 64,
                   oracle_stages: frozenset[str] = frozenset({"press", "place"}), first_seed: int | None = None,
-                  progress: Callable[[int], None] | None = None, swap_free: float = 0.0) -> dict[str, Any]:
+                  progress: Callable[[int], None] | None = None, swap_free: float = 0.5) -> dict[str, Any]:
     """Run the oracle on train (and val) seeds of ``tasks`` and write the dataset folder.
 
     ``swap_free``: the fraction of *training* episodes of tasks with swaps that run with every swap replaced

@@ -37,7 +37,7 @@ from robosteer.sft.dataset import SFTSplit, load_dataset
 @dataclass
 class SFTConfig:
     data: str = "runs/sft-data"  # dataset folder from `robosteer sft build`
-    steps: int = 1500  # optimizer steps
+    steps: int = 1250  # optimizer steps (the default preset: ~9.5 min on a 2-core CPU)
     batch_size: int = 32  # rows per step
     lr: float = 2e-3  # peak learning rate (AdamW)
     weight_decay: float = 0.01

@@ -1,0 +1,239 @@
+"""The main job (``robosteer demo``): the whole study of seed 000 on the embedded default, one command.
+
+Stages, each resumable (a rerun skips what is finished and continues what was cut off):
+
+1. baselines: oracle, memoryless and ``none`` planners on the study task;
+2. an oracle SFT dataset (Permanence suite, with the swap-free curriculum) and the SFT warm start;
+3. streaming GRPO from the warm start with the standard buffer, and the buffer ablations (reset, no-FIFO)
+   trained the same way;
+4. every condition evaluated greedily on held-out test seeds in ``eval_sets`` disjoint seed sets: mean +- std
+   across sets and a pooled Wilson interval;
+5. ``report.md`` (tables in the seed's layout), PNG plots, ``report.html`` (plots and episode videos inline),
+   ``study.json`` with every number.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from robosteer.envs.memtable.tasks import SPLITS, get_task
+from robosteer.errors import RobosteerError
+from robosteer.eval.stats import mean_std, wilson
+
+
+@dataclass(frozen=True)
+class DemoPreset:
+    name: str
+    sft_episodes: int  # oracle episodes per Permanence task for the SFT dataset
+    sft_preset: str  # robosteer.sft.trainer preset
+    sft_steps: int
+    rl_steps: int
+    group_size: int
+    groups: int
+    eval_sets: int
+    eval_episodes: int  # per set
+    swap_free: float = 0.5  # SFT curriculum (see sft.dataset.build_dataset)
+    rl_lr: float = 1e-4
+    rl_epochs: int = 1
+    task: str = "ButtonUnmaskSwap"
+    ablations: tuple[str, ...] = ("reset", "no_fifo")
+    videos: int = 2  # episodes rendered per planner in the HTML report
+
+
+PRESETS: dict[str, DemoPreset] = {
+    # CI and first contact: the whole pipeline in about three minutes on two cores; numbers are not meaningful
+    "quick": DemoPreset("quick", sft_episodes=24, sft_preset="quick", sft_steps=120, rl_steps=2, group_size=4,
+                        groups=1, eval_sets=5, eval_episodes=4, videos=1),
+    # the study: at most 20 minutes on this 2-core machine
+    "default": DemoPreset("default", sft_episodes=1000, sft_preset="default", sft_steps=1250, rl_steps=20,
+                          group_size=8, groups=4, eval_sets=5, eval_episodes=100, rl_lr=1e-4, rl_epochs=1),
+}
+
+BASELINES = ("oracle", "memoryless", "none")
+LABELS = {"standard": "standard buffer", "reset": "buffer reset", "no_fifo": "no FIFO window"}
+
+
+def eval_seed_sets(n_sets: int, per_set: int) -> list[list[int]]:
+    """Disjoint consecutive blocks of the test split's first ``n_sets * per_set`` seeds."""
+    lo = SPLITS["test"][0]
+    return [list(range(lo + j * per_set, lo + (j + 1) * per_set)) for j in range(n_sets)]
+
+
+@dataclass
+class Condition:
+    """One evaluated row of the study."""
+
+    name: str  # e.g. "grpo", "sft", "oracle"
+    planner: str  # planner spec (oracle / ckpt:PATH)
+    memory: str = "standard"
+    sets: list[dict[str, Any]] = field(default_factory=list)  # one summary per eval seed set
+
+    def aggregate(self) -> dict[str, Any]:
+        per_set = [s["success_rate"] for s in self.sets]  # over valid episodes, as the seed reports
+        per_set_all = [s["success_rate_all"] for s in self.sets]
+        k = sum(s["successes"] for s in self.sets)
+        n = sum(s["episodes"] for s in self.sets)
+        nv = sum(s["valid_episodes"] for s in self.sets)
+        kv = sum(round(s["success_rate"] * s["valid_episodes"]) for s in self.sets)
+        m, sd = mean_std(per_set)
+        ma, sda = mean_std(per_set_all)
+        return {"name": self.name, "planner": self.planner, "memory": self.memory, "episodes": n,
+                "valid_episodes": nv, "success_mean": m, "success_std": sd, "success_all_mean": ma,
+                "success_all_std": sda, "pooled_success": kv / nv if nv else 0.0,
+                "pooled_ci95": list(wilson(kv, nv)), "pooled_success_all": k / n if n else 0.0,
+                "pooled_ci95_all": list(wilson(k, n)), "per_set": per_set,
+                "mean_progress": sum(s["mean_progress"] * s["episodes"] for s in self.sets) / max(1, n),
+                "invalid_outputs": _merge([s["invalid_outputs"] for s in self.sets]),
+                "stage_funnel": _merge_funnels([s.get("stage_funnel", []) for s in self.sets])}
+
+
+def _merge(dicts: list[dict[str, int]]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for d in dicts:
+        for k, v in d.items():
+            out[k] = out.get(k, 0) + v
+    return out
+
+
+def _merge_funnels(funnels: list[list[dict]]) -> list[dict]:
+    rows: dict[int, dict] = {}
+    for f in funnels:
+        for r in f:
+            row = rows.setdefault(r["stage"], {"stage": r["stage"], "verb": r.get("verb", ""), "driver": r["driver"],
+                                               "reached": 0, "passed": 0})
+            row["reached"] += r["reached"]
+            row["passed"] += r["passed"]
+    return [rows[k] for k in sorted(rows)]
+
+
+class _Stages:
+    """Wall time per stage, for the report."""
+
+    def __init__(self, log: Callable[[str], None]):
+        self.times: dict[str, float] = {}
+        self.log = log
+
+    def run(self, name: str, fn: Callable[[], Any]) -> Any:
+        t0 = time.perf_counter()
+        self.log(f"[demo] {name} ...")
+        out = fn()
+        self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
+        self.log(f"[demo] {name} done in {self.times[name]:.0f}s")
+        return out
+
+
+def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], None] = print,
+             threads: int = 0) -> dict[str, Any]:
+    """Run (or resume) the study into ``out``; returns what ``study.json`` holds."""
+    import torch
+
+    from robosteer.envs.memtable.tasks import TASKS
+    from robosteer.eval.evaluator import EvalSpec, evaluate, write_json
+    from robosteer.memory.window import MemoryMode
+    from robosteer.planners import make_planner
+    from robosteer.rl.trainer import RLConfig, train_rl
+    from robosteer.rollout.driver import RolloutConfig
+    from robosteer.sft.dataset import build_dataset
+    from robosteer.sft.trainer import preset as sft_preset
+    from robosteer.sft.trainer import train_sft
+
+    if isinstance(preset, str) and preset not in PRESETS:
+        from robosteer.registry import did_you_mean
+
+        raise RobosteerError(f"unknown preset {preset!r}{did_you_mean(preset, list(PRESETS))}")
+    p = PRESETS[preset] if isinstance(preset, str) else preset
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RobosteerError(f"--out {out} exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / "preset.json"
+    if saved.exists() and json.loads(saved.read_text()) != json.loads(json.dumps(asdict(p))):
+        raise RobosteerError(f"{out} holds a study with another preset; choose a new --out or delete it")
+    saved.write_text(json.dumps(asdict(p), indent=2) + "\n")
+    if threads:
+        torch.set_num_threads(threads)
+    stages = _Stages(log)
+    t_all = time.perf_counter()
+    sets = eval_seed_sets(p.eval_sets, p.eval_episodes)
+    get_task(p.task)
+
+    def evaluate_condition(c: Condition) -> Condition:
+        planner = make_planner(c.planner)
+        cfg = RolloutConfig(memory=MemoryMode.parse(c.memory))
+        for j, seeds in enumerate(sets):
+            path = out / "evals" / f"{c.name}-set{j}.json"
+            if path.exists():
+                c.sets.append(json.loads(path.read_text()))
+                continue
+            res = evaluate(EvalSpec(p.task, c.planner, seeds, "test"), planner, cfg)
+            res.pop("per_episode", None)
+            write_json(path, res)
+            c.sets.append(res)
+        return c
+
+    conditions: list[Condition] = []
+    for b in BASELINES:
+        conditions.append(stages.run(f"baseline {b}", lambda b=b: evaluate_condition(Condition(b, b))))
+
+    data = out / "sft-data"
+    if not (data / "manifest.json").exists():
+        if data.exists():  # a build cut off mid-way: datasets are immutable, start it again
+            import shutil
+
+            shutil.rmtree(data)
+        perm = tuple(t for t in TASKS if get_task(t).suite == "permanence")
+        stages.run("sft dataset", lambda: build_dataset(data, perm, p.sft_episodes, 16, swap_free=p.swap_free))
+    sft_run = out / "sft"
+    sft_cfg = sft_preset(p.sft_preset, data=str(data), steps=p.sft_steps, threads=threads)
+    stages.run("sft", lambda: _train_or_resume(train_sft, sft_cfg, sft_run, p.sft_steps))
+    conditions.append(stages.run("eval sft", lambda: evaluate_condition(
+        Condition("sft", f"ckpt:{sft_run / 'last'}"))))
+
+    rl_runs = {}
+    for memory in ("standard",) + tuple(p.ablations):
+        name = "grpo" if memory == "standard" else f"grpo-{memory.replace('_', '-')}"
+        run = out / name
+        cfg = RLConfig(algo="grpo", init=f"ckpt:{sft_run / 'last'}", task=p.task, memory=memory, steps=p.rl_steps,
+                       group_size=p.group_size, groups_per_step=p.groups, max_groups_drawn=3 * p.groups,
+                       lr=p.rl_lr, epochs=p.rl_epochs, eval_every=0, save_every=max(1, p.rl_steps // 4), threads=threads)
+        stages.run(f"train {name}", lambda cfg=cfg, run=run: _train_or_resume(train_rl, cfg, run, p.rl_steps))
+        rl_runs[name] = run
+        conditions.append(stages.run(f"eval {name}", lambda name=name, run=run, memory=memory: evaluate_condition(
+            Condition(name, f"ckpt:{run / 'last'}", memory))))
+
+    from robosteer.eval.study_report import write_report
+
+    rows = [c.aggregate() for c in conditions]
+    study = {"preset": asdict(p), "task": p.task, "eval_seed_sets": [[s[0], s[-1]] for s in sets],
+             "conditions": rows, "rl_runs": {k: str(v) for k, v in rl_runs.items()},
+             "stage_seconds": stages.times, "wall_s": time.perf_counter() - t_all,
+             "command": f"robosteer demo --preset {p.name} --out {out}"}
+    stages.run("report", lambda: write_report(out, study, rl_runs, p))
+    study["stage_seconds"] = stages.times
+    write_json(out / "study.json", study)
+    return study
+
+
+def _train_or_resume(fn: Callable[..., Any], cfg: Any, run: Path, steps: int) -> Any:
+    """Train ``run`` to ``steps``: fresh, resumed from its last checkpoint, or skipped when already done."""
+    last = run / "last"
+    if last.exists():
+        state = last.resolve() / "train_state.pt"
+        import torch
+
+        done = int(torch.load(state, weights_only=True, map_location="cpu")["step"]) if state.exists() else 0
+        if done >= steps:
+            return None
+        return fn(cfg, run, resume=True)
+    if run.exists():  # started but never checkpointed: start it again
+        import shutil
+
+        shutil.rmtree(run)
+    return fn(cfg, run)
+
+
+__all__ = ["BASELINES", "DemoPreset", "PRESETS", "eval_seed_sets", "run_demo"]

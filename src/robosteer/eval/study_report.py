@@ -1,0 +1,233 @@
+"""The study report: markdown tables in the seeds' layout, PNG plots, a self-contained HTML page."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _fmt(m: float, sd: float) -> str:
+    return f"{m:.3f} ± {sd:.3f}"
+
+
+def conditions_table_md(rows: list[dict[str, Any]]) -> str:
+    out = ["| condition | planner | memory | success (mean ± std over seed sets) | pooled 95% CI (Wilson) | "
+           "success over all episodes | valid / episodes | mean progress |",
+           "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lo, hi = r["pooled_ci95"]
+        out.append(f"| {r['name']} | {r['planner']} | {r['memory']} | {_fmt(r['success_mean'], r['success_std'])} | "
+                   f"[{lo:.3f}, {hi:.3f}] | {_fmt(r['success_all_mean'], r['success_all_std'])} | "
+                   f"{r['valid_episodes']} / {r['episodes']} | {r['mean_progress']:.3f} |")
+    return "\n".join(out) + "\n"
+
+
+def ablation_table_md(rows: list[dict[str, Any]]) -> str:
+    """Seed 000 table 8: buffer condition vs success, for the RL-trained planners."""
+    from robosteer.demo import LABELS
+
+    out = ["| buffer condition | success (mean ± std) | pooled 95% CI | what the planner sees |", "|---|---|---|---|"]
+    sees = {"standard": "recent window + persistent keyframe buffer",
+            "reset": "recent window; buffer cleared at every decision",
+            "no_fifo": "keyframe buffer + current frame only"}
+    for r in rows:
+        if not r["name"].startswith("grpo"):
+            continue
+        lo, hi = r["pooled_ci95"]
+        out.append(f"| {LABELS.get(r['memory'], r['memory'])} | {_fmt(r['success_mean'], r['success_std'])} | "
+                   f"[{lo:.3f}, {hi:.3f}] | {sees.get(r['memory'], '')} |")
+    return "\n".join(out) + "\n"
+
+
+def funnel_md(rows: list[dict[str, Any]]) -> str:
+    out = ["| condition | " + " | ".join(f"stage {f['stage']}: {f['verb']} ({f['driver']})"
+                                         for f in rows[0]["stage_funnel"]) + " |",
+           "|---|" + "---|" * len(rows[0]["stage_funnel"])]
+    for r in rows:
+        cells = [f"{f['passed']}/{f['reached']}" for f in r["stage_funnel"]]
+        out.append(f"| {r['name']} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
+def _metrics(run: Path) -> list[dict[str, Any]]:
+    p = run / "metrics.jsonl"
+    if not p.exists():
+        return []
+    return [m for m in (json.loads(x) for x in p.read_text().splitlines() if x) if "reward_mean" in m]
+
+
+def rl_table_md(runs: dict[str, Path]) -> str:
+    out = ["| run | steps | optimizer steps | groups kept / drawn | reward first → last step | "
+           "zero-variance groups | invalid outputs | mean KL | mean entropy | step time (env / generate / learn) |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, run in runs.items():
+        ms = _metrics(run)
+        if not ms:
+            continue
+        kept = sum(m["groups_kept"] for m in ms)
+        drawn = sum(m["groups_drawn"] for m in ms)
+        t = [np.mean([m[k] for m in ms]) for k in ("time_env_s", "time_generate_s", "time_learn_s")]
+        out.append(f"| {name} | {len(ms)} | {ms[-1]['cum_optimizer_steps']} | {kept} / {drawn} | "
+                   f"{ms[0]['reward_mean']:.3f} → {ms[-1]['reward_mean']:.3f} | "
+                   f"{np.mean([m['zero_variance_frac'] for m in ms]):.2f} | "
+                   f"{np.mean([m['invalid_rate'] for m in ms]):.3f} | {np.mean([m['kl'] for m in ms]):.4f} | "
+                   f"{np.mean([m['entropy'] for m in ms]):.3f} | {t[0]:.1f}s / {t[1]:.1f}s / {t[2]:.1f}s |")
+    return "\n".join(out) + "\n"
+
+
+def plot_training(runs: dict[str, Path], path: Path) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = {k: _metrics(v) for k, v in runs.items()}
+    data = {k: v for k, v in data.items() if v}
+    if not data:
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    jitter = np.random.default_rng(0)
+    for c, (name, ms) in zip(colors, data.items()):
+        steps = [m["step"] for m in ms]
+        for m in ms:  # every rollout, faded; jittered sideways since progress rewards take few values
+            xs = m["step"] + jitter.uniform(-0.25, 0.25, len(m["rewards"]))
+            ys = np.asarray(m["rewards"]) + jitter.uniform(-0.012, 0.012, len(m["rewards"]))
+            axes[0].scatter(xs, ys, s=7, alpha=0.15, color=c, linewidths=0)
+        axes[0].plot(steps, [m["reward_mean"] for m in ms], color=c, lw=2, label=name)
+        axes[1].step(steps, [m["cum_optimizer_steps"] for m in ms], where="post", color=c, lw=2, label=name)
+    axes[0].set(xlabel="training step", ylabel="episode reward (dense progress)", title="reward per step",
+                ylim=(-0.03, 1.03))
+    axes[1].set(xlabel="training step", ylabel="cumulative optimizer steps",
+                title="optimizer steps (zero-variance steps skip)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_success(rows: list[dict[str, Any]], path: Path, title: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(rows)), 4))
+    x = np.arange(len(rows))
+    means = [r["success_mean"] for r in rows]
+    stds = [r["success_std"] for r in rows]
+    color = ["#999999" if r["name"] in ("oracle", "memoryless", "none") else "#3b75af" for r in rows]
+    ax.bar(x, means, yerr=stds, capsize=4, color=color)
+    for i, r in enumerate(rows):
+        for v in r["per_set"]:
+            ax.scatter(i, v, s=10, color="black", alpha=0.5, zorder=3)
+    ax.set_xticks(x, [r["name"] for r in rows], rotation=20)
+    ax.set(ylabel="success (over valid episodes)", ylim=(0, 1.05), title=title)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_videos(out: Path, study: dict[str, Any], preset: Any) -> list[tuple[str, Path]]:
+    from robosteer.eval.video import write_gif
+    from robosteer.memory.window import MemoryMode
+    from robosteer.planners import make_planner
+    from robosteer.rollout.driver import RolloutConfig, rollout
+
+    seeds = [study["eval_seed_sets"][0][0] + k for k in range(preset.videos)]
+    vids = []
+    for row in study["conditions"]:
+        if row["name"] not in ("oracle", "sft", "grpo"):
+            continue
+        planner = make_planner(row["planner"])
+        res = rollout(study["task"], seeds, planner, RolloutConfig(memory=MemoryMode.parse(row["memory"])),
+                      keep_frames=True, record_every=4)
+        for r in res:
+            p = out / "videos" / f"{row['name']}-seed{r.seed}.gif"
+            p.parent.mkdir(parents=True, exist_ok=True)
+            write_gif(r, p, fps=15, hold_end=10)
+            vids.append((f"{row['name']}, seed {r.seed}: {'success' if r.success else r.reason}", p))
+    return vids
+
+
+def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset: Any) -> None:
+    rows = study["conditions"]
+    plots = [p for p in (plot_training(runs, out / "training.png"),
+                         plot_success(rows, out / "success.png", f"{study['task']}: held-out test seeds")) if p]
+    vids = write_videos(out, study, preset)
+    sets = study["eval_seed_sets"]
+    n_per = sets[0][1] - sets[0][0] + 1
+    intro = (f"Task {study['task']}, held-out test seeds in {len(sets)} disjoint sets of {n_per} "
+             f"({sets[0][0]}-{sets[-1][1]}); greedy decoding; the oracle drives press and put-down, the planner "
+             f"every pick. Success is over valid episodes (well-formed outputs), as the seed reports; mean ± std "
+             f"across the seed sets, with a Wilson interval on the pooled episodes.")
+    md = ["# robosteer demo: streaming GRPO for a memory-augmented planner", "",
+          f"Command: `{study['command']}` (preset `{preset.name}`; wall time {study['wall_s'] / 60:.1f} min).", "",
+          intro, "", "## Main result (seed 000 tables 4 and 6)", "", conditions_table_md(rows),
+          "## Buffer ablation, RL-trained the same way (seed 000 table 8)", "", ablation_table_md(rows),
+          "## Where episodes end (stages passed / reached, pooled)", "", funnel_md(rows),
+          "## RL training", "", rl_table_md(runs), "![training](training.png)", "", "![success](success.png)", "",
+          "## Stage timings", "", "| stage | seconds |", "|---|---|"]
+    md += [f"| {k} | {v:.0f} |" for k, v in study["stage_seconds"].items()]
+    md += ["", "## Episodes", ""] + [f"- {label}: ![{label}]({p.relative_to(out)})" for label, p in vids] + [""]
+    (out / "report.md").write_text("\n".join(md))
+    _write_html(out, md, plots, vids)
+
+
+def _inline(path: Path, mime: str) -> str:
+    return f"data:{mime};base64," + base64.b64encode(path.read_bytes()).decode()
+
+
+def _md_table_html(lines: list[str]) -> str:
+    rows = [[c.strip() for c in ln.strip().strip("|").split("|")] for ln in lines if ln.strip()]
+    head, body = rows[0], [r for r in rows[2:]]
+    h = "".join(f"<th>{html.escape(c)}</th>" for c in head)
+    b = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in body)
+    return f"<table><thead><tr>{h}</tr></thead><tbody>{b}</tbody></table>"
+
+
+def _write_html(out: Path, md: list[str], plots: list[Path], vids: list[tuple[str, Path]]) -> None:
+    parts, table = [], []
+    for ln in "\n".join(md).splitlines():
+        if ln.startswith("|"):
+            table.append(ln)
+            continue
+        if table:
+            parts.append(_md_table_html(table))
+            table = []
+        if ln.startswith("!["):
+            continue  # images are placed below
+        if ln.startswith("## "):
+            parts.append(f"<h2>{html.escape(ln[3:])}</h2>")
+        elif ln.startswith("# "):
+            parts.append(f"<h1>{html.escape(ln[2:])}</h1>")
+        elif ln.startswith("- "):
+            continue
+        elif ln.strip():
+            parts.append(f"<p>{html.escape(ln).replace('`', '')}</p>")
+    if table:
+        parts.append(_md_table_html(table))
+    imgs = "".join(f'<figure><img src="{_inline(p, "image/png")}"><figcaption>{p.name}</figcaption></figure>'
+                   for p in plots)
+    gifs = "".join(f'<figure><img src="{_inline(p, "image/gif")}"><figcaption>{html.escape(label)}</figcaption>'
+                   f"</figure>" for label, p in vids)
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>robosteer demo</title><style>
+body{{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;color:#222}}
+table{{border-collapse:collapse;margin:1em 0;font-size:14px}}td,th{{border:1px solid #ccc;padding:4px 8px}}
+th{{background:#f2f2f2}}figure{{display:inline-block;margin:8px}}img{{max-width:100%}}
+figcaption{{font-size:13px;color:#555}}</style></head><body>{''.join(parts)}<h2>Plots</h2>{imgs}
+<h2>Episodes</h2>{gifs}</body></html>"""
+    (out / "report.html").write_text(page)
+
+
+__all__ = ["ablation_table_md", "conditions_table_md", "plot_success", "plot_training", "write_report"]

@@ -1,0 +1,37 @@
+"""The main job end to end on a micro preset (the quick preset runs the same stages, only bigger)."""
+
+import json
+
+from robosteer.demo import DemoPreset, eval_seed_sets, run_demo
+
+MICRO = DemoPreset("micro", sft_episodes=6, sft_preset="quick", sft_steps=12, rl_steps=1, group_size=2, groups=1,
+                   eval_sets=2, eval_episodes=2, videos=1)
+
+
+def test_eval_seed_sets_are_disjoint_test_seeds():
+    sets = eval_seed_sets(5, 40)
+    flat = [s for block in sets for s in block]
+    assert len(flat) == len(set(flat)) == 200 and flat[0] == 20260601
+
+
+def test_demo_runs_every_stage_and_resumes(tmp_path):
+    out = tmp_path / "demo"
+    logs = []
+    study = run_demo(MICRO, out, log=logs.append)
+    names = [c["name"] for c in study["conditions"]]
+    assert names == ["oracle", "memoryless", "none", "sft", "grpo", "grpo-reset", "grpo-no-fifo"]
+    for c in study["conditions"]:
+        assert c["episodes"] == 4 and len(c["per_set"]) == 2
+        assert 0.0 <= c["success_mean"] <= 1.0 and len(c["pooled_ci95"]) == 2
+    assert {c["name"]: c["memory"] for c in study["conditions"]}["grpo-reset"] == "reset"
+    for f in ("report.md", "report.html", "study.json", "training.png", "success.png"):
+        assert (out / f).stat().st_size > 0, f
+    md = (out / "report.md").read_text()
+    assert "Buffer ablation" in md and "grpo-no-fifo" in md and "robosteer demo --preset micro" in md
+    metrics = [json.loads(x) for x in (out / "grpo" / "metrics.jsonl").read_text().splitlines()]
+    assert metrics[-1]["step"] == 1 and "rewards" in metrics[-1]
+    # a rerun finds every stage done and recomputes nothing but the report
+    logs.clear()
+    again = run_demo(MICRO, out, log=logs.append)
+    assert [c["pooled_success"] for c in again["conditions"]] == [c["pooled_success"] for c in study["conditions"]]
+    assert again["stage_seconds"]["sft"] < 5 and again["stage_seconds"]["train grpo"] < 5
