@@ -231,3 +231,14 @@ def test_invalid_outputs_never_get_a_positive_advantage():
     worst = torch.tensor([-0.25, -0.25, -0.25, 0.2])
     bad = torch.tensor([False, True, True, True])
     assert _invalid_gets_the_worst(adv, worst, bad).tolist() == [0.5, -0.25, -0.25, 0.0]
+
+
+def test_gradient_cosines_are_bounded_and_reproducible(warm):
+    from robosteer.planners.base import load_planner
+    from robosteer.rl.diagnostics import gradient_cosines
+
+    cfg = _cfg(warm, group_size=2, groups_per_step=1, max_groups_drawn=1, dynamic_sampling=False)
+    out = gradient_cosines(load_planner(str(warm)), cfg, n=2, first_step=5)
+    assert len(out["pairwise_cosine"]) == 1 and -1.0 <= out["pairwise_cosine"][0] <= 1.0
+    again = gradient_cosines(load_planner(str(warm)), cfg, n=1, first_step=5)
+    assert again["grad_norms"][0] == pytest.approx(out["grad_norms"][0], rel=1e-5)  # same step seed, same batch

@@ -40,7 +40,7 @@ from robosteer.planners.contract import parse_output
 from robosteer.rl.advantages import grpo_advantages, ppo_bandit_advantages, rloo_advantages, zero_variance
 from robosteer.rl.losses import clipped_pg_loss, kl_k3, token_entropy, value_loss
 from robosteer.rollout.driver import RolloutConfig, RolloutStats, rollout
-from robosteer.sft.trainer import _Logger, resolve_device, save_checkpoint
+from robosteer.sft.trainer import _Logger, open_run, resolve_device, save_checkpoint, truncate_metrics
 
 ALGOS = ("grpo", "rloo", "ppo")
 REWARDS = ("progress", "binary")
@@ -299,12 +299,7 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
         raise RobosteerError("--init is required (a warm-start checkpoint, e.g. ckpt:runs/sft/last)")
     run = Path(out)
     device = resolve_device(cfg.device)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    if not resume and (run / "last").exists():
-        raise RobosteerError(f"{run} already holds a run; pass --resume to continue it or choose a new --out")
-    if resume and not (run / "last").exists():
-        raise RobosteerError(f"nothing to resume in {run} (no {run / 'last'})")
+    open_run(run, resume, cfg.threads)
     init = _init_path(cfg.init)
     if resume:
         _check_resume(run, cfg)
@@ -331,10 +326,7 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
             value.load_state_dict(state["value"])
             vopt.load_state_dict(state["value_opt"])
         start = int(state["step"])
-        mpath = run / "metrics.jsonl"
-        if mpath.exists():
-            keep = [ln for ln in mpath.read_text().splitlines() if ln and json.loads(ln)["step"] <= start]
-            mpath.write_text("".join(ln + "\n" for ln in keep))
+        truncate_metrics(run, start)
     else:
         run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")

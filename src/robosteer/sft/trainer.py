@@ -214,17 +214,30 @@ def _check_resume(run: Path, cfg: SFTConfig) -> None:
         raise RobosteerError(f"cannot resume {run}: config differs from the saved run in {', '.join(diff)}")
 
 
+def open_run(run: Path, resume: bool, threads: int = 0) -> None:
+    """The checks every trainer makes before touching a run folder (one clear line on misuse)."""
+    if threads:
+        torch.set_num_threads(threads)
+    if not resume and (run / "last").exists():
+        raise RobosteerError(f"{run} already holds a run; pass --resume to continue it or choose a new --out")
+    if resume and not (run / "last").exists():
+        raise RobosteerError(f"nothing to resume in {run} (no {run / 'last'})")
+
+
+def truncate_metrics(run: Path, step: int) -> None:
+    """Drop metrics logged after the checkpoint being resumed (the killed tail is recomputed identically)."""
+    mpath = run / "metrics.jsonl"
+    if mpath.exists():
+        keep = [ln for ln in mpath.read_text().splitlines() if ln and json.loads(ln)["step"] <= step]
+        mpath.write_text("".join(ln + "\n" for ln in keep))
+
+
 def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
               progress: Callable[[int, dict], None] | None = None, stop_after: int | None = None) -> dict[str, Any]:
     """Train (or resume) a tiny planner. ``stop_after``: return after this many steps of this call (tests)."""
     run = Path(out)
     device = resolve_device(cfg.device)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    if not resume and (run / "last").exists():
-        raise RobosteerError(f"{run} already holds a run; pass --resume to continue it or choose a new --out")
-    if resume and not (run / "last").exists():
-        raise RobosteerError(f"nothing to resume in {run} (no {run / 'last'})")
+    open_run(run, resume, cfg.threads)
     ds = load_dataset(cfg.data)
     if cfg.tiny.image_size != ds.manifest["image_size"]:
         raise RobosteerError(f"dataset frames are {ds.manifest['image_size']}px but the planner takes "
@@ -244,11 +257,7 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
         opt.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["torch_rng"])
         start = int(state["step"])
-        # drop metrics logged after the checkpoint (the killed tail is recomputed identically)
-        mpath = run / "metrics.jsonl"
-        if mpath.exists():
-            keep = [ln for ln in mpath.read_text().splitlines() if ln and json.loads(ln)["step"] <= start]
-            mpath.write_text("".join(ln + "\n" for ln in keep))
+        truncate_metrics(run, start)
     else:
         run.mkdir(parents=True, exist_ok=True)
         planner = TinyPlanner(cfg.tiny).to(device)
