@@ -125,6 +125,7 @@ class _Group:
     results: list[Any]
     records: list[list[tuple[Any, Any]]]
     rewards: list[float]
+    valid: list[list[bool]]  # per episode, per planner call: the output parsed
 
 
 def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group], dict[str, Any]]:
@@ -148,15 +149,18 @@ def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group]
         for g, s in enumerate(seeds):
             rs = res[g * k : (g + 1) * k]
             rewards = [float(r.success) if cfg.reward == "binary" else float(r.progress) for r in rs]
-            grp = _Group(s, rs, record[g * k : (g + 1) * k], rewards)
+            recs = record[g * k : (g + 1) * k]
+            valid = [[parse_output(c.text, len(req.window)).valid for req, c in rec] for rec in recs]
+            grp = _Group(s, rs, recs, rewards, valid)
             drawn.append(grp)
             if not dropping or not bool(zero_variance(torch.tensor([rewards]))[0]):
                 kept.append(grp)
     rollout_s = time.perf_counter() - t0
     all_r = [r for g in drawn for r in g.rewards]
     calls = [(req, c) for g in drawn for rec in g.records for req, c in rec]
-    parsed = [parse_output(c.text, len(req.window)) for req, c in calls]
-    coords = [(p.subgoal.a, p.subgoal.b) for p in parsed if p.valid]
+    valid = [v for g in drawn for vs in g.valid for v in vs]
+    parsed = [parse_output(c.text, len(req.window)) for (req, c), v in zip(calls, valid) if v]
+    coords = [(p.subgoal.a, p.subgoal.b) for p in parsed]
     spread = coordinate_spread(coords)
     info = {
         "reward_mean": float(np.mean(all_r)), "reward_std": float(np.std(all_r)),
@@ -164,7 +168,7 @@ def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group]
         "success": float(np.mean([r.success for g in drawn for r in g.results])),
         "groups_drawn": len(drawn), "groups_kept": len(kept),
         "zero_variance_frac": float(np.mean([bool(zero_variance(torch.tensor([g.rewards]))[0]) for g in drawn])),
-        "invalid_rate": float(np.mean([not p.valid for p in parsed])) if parsed else 0.0,
+        "invalid_rate": float(np.mean([not v for v in valid])) if valid else 0.0,
         "coord_std_x": spread["std_x"], "coord_std_y": spread["std_y"], "coord_collapsed": spread["collapsed"],
         "planner_calls": len(calls),
         "time_generate_s": stats.generate_s, "time_env_s": rollout_s - stats.generate_s,
@@ -189,11 +193,11 @@ def rl_step(planner: Any, ref: Any | None, value: ValueHead | None, opt: torch.o
     rewards = torch.tensor([g.rewards for g in groups])  # [G, K]
     seq_req, seq_comp, seq_ep, seq_bad = [], [], [], []
     for gi, g in enumerate(groups):
-        for k, rec in enumerate(g.records):
-            for req, c in rec:
+        for k, (rec, valid) in enumerate(zip(g.records, g.valid)):
+            for (req, c), ok in zip(rec, valid):
                 if c.token_ids:
                     seq_req.append(req), seq_comp.append(c), seq_ep.append(gi * len(g.records) + k)
-                    seq_bad.append(not parse_output(c.text, len(req.window)).valid)
+                    seq_bad.append(not ok)
     if not seq_req:
         return {"optimizer_stepped": 0, "loss": 0.0, "grad_norm": 0.0, "kl": 0.0, "entropy": 0.0,
                 "clip_frac": 0.0, "value_loss": 0.0}
