@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from robosteer.rl import (clipped_pg_loss, grpo_advantages, kl_k3, ppo_bandit_advantages, rloo_advantages,
-                          token_entropy, value_loss, zero_variance)
+                          stage_advantages, token_entropy, value_loss, zero_variance)
 
 
 def test_grpo_advantages_by_hand():
@@ -26,6 +26,27 @@ def test_rloo_advantages_by_hand():
     assert torch.allclose(rloo_advantages(r), 3 / 2 * grpo_advantages(r))
     with pytest.raises(ValueError, match="K >= 2"):
         rloo_advantages(torch.tensor([[1.0]]))
+
+
+def test_stage_advantages_by_hand():
+    # one group of three: member 0 failed its first pick (stage 1), member 1 its second (stage 3), member 2
+    # succeeded. Calls: (member, stage) = (0, 1), (1, 1), (1, 3), (2, 1), (2, 3).
+    r = torch.tensor([[0.25, 0.75, 1.0]])
+    reach = torch.tensor([[1.0, 3.0, float("inf")]])
+    grp, mem, stg = torch.tensor([0] * 5), torch.tensor([0, 1, 1, 2, 2]), torch.tensor([1, 1, 3, 1, 3])
+    a = stage_advantages(r, reach, grp, mem, stg)
+    m1, m3 = 2.0 / 3.0, 0.875  # stage 1: everyone; stage 3: members 1 and 2
+    assert torch.allclose(a, torch.tensor([0.25 - m1, 0.75 - m1, 0.75 - m3, 1.0 - m1, 1.0 - m3]))
+    assert a[2] < 0 < a[1]  # the wrong second pick is not credited with the good first pick
+    loo = stage_advantages(r, reach, grp, mem, stg, leave_one_out=True)
+    assert torch.allclose(loo, torch.tensor([0.25 - 0.875, 0.75 - 0.625, 0.75 - 1.0, 1.0 - 0.5, 1.0 - 0.75]))
+    # at the first stage (everyone present) it is GRPO / RLOO
+    assert torch.allclose(a[[0, 1, 3]], grpo_advantages(r)[0])
+    assert torch.allclose(loo[[0, 1, 3]], rloo_advantages(r)[0])
+    # a member alone at its stage gets 0 with leave-one-out
+    alone = stage_advantages(r, torch.tensor([[1.0, 1.0, 3.0]]), torch.tensor([0]), torch.tensor([2]),
+                             torch.tensor([3]), leave_one_out=True)
+    assert alone.tolist() == [0.0]
 
 
 def test_ppo_bandit_advantage_detaches_the_value():
@@ -136,6 +157,21 @@ def test_rl_trainer_runs_and_logs(warm, tmp_path, algo):
     assert moved == any(m["optimizer_stepped"] for m in ms)
 
 
+def test_stage_credit_and_frozen_memory_train_only_the_decoder(warm, tmp_path):
+    from robosteer.planners.base import load_planner
+    from robosteer.rl.trainer import train_rl
+
+    train_rl(_cfg(warm, credit="stage", freeze="memory", steps=2), tmp_path / "st")
+    before = load_planner(str(warm)).model.state_dict()
+    after = load_planner(str(tmp_path / "st" / "last")).model.state_dict()
+    moved = {k.split(".")[0] for k in before if not torch.equal(before[k], after[k])}
+    ms = _metrics(tmp_path / "st")
+    if any(m["optimizer_stepped"] for m in ms):
+        assert moved and moved <= {"tok", "pos", "blocks", "ln_f", "head"}, moved
+    else:
+        assert not moved
+
+
 def test_rl_resume_reproduces_the_uninterrupted_run(warm, tmp_path):
     from robosteer.planners.base import load_planner
     from robosteer.rl.trainer import train_rl
@@ -159,6 +195,10 @@ def test_rl_config_errors(warm, tmp_path):
         train_rl(_cfg(warm, algo="gpro"), tmp_path / "a")
     with pytest.raises(RobosteerError, match="group-size"):
         train_rl(_cfg(warm, group_size=1), tmp_path / "b")
+    with pytest.raises(RobosteerError, match="unknown credit"):
+        train_rl(_cfg(warm, credit="steps"), tmp_path / "f")
+    with pytest.raises(RobosteerError, match="unknown --freeze"):
+        train_rl(_cfg(warm, freeze="vision"), tmp_path / "g")
     with pytest.raises(RobosteerError, match="memory none"):
         train_rl(_cfg(warm, memory="none"), tmp_path / "c")
     with pytest.raises(RobosteerError, match="checkpoint not found"):

@@ -21,10 +21,12 @@ app.add_typer(bench_app, name="bench")
 console = Console(width=None if sys.stdout.isatty() else 160)
 
 
-def _oracle_stages(text: str) -> frozenset[str]:
+def _oracle_stages(text: str) -> frozenset[str] | None:
     from robosteer.envs.memtable.spec import VERBS
     from robosteer.registry import did_you_mean
 
+    if text.strip().lower() == "task":
+        return None  # each task's default
     if text.strip().lower() in ("", "none"):
         return frozenset()
     out = set()
@@ -68,27 +70,30 @@ def tasks() -> None:
 
 @app.command("eval")
 def eval_cmd(
-    task: str = typer.Option(..., "--task", help="Task name (see `robosteer tasks`)."),
+    task: str = typer.Option(..., "--task", help="Task name (see `robosteer tasks`), or suite:all | "
+                                                  "suite:counting | suite:permanence | suite:referential | "
+                                                  "suite:imitation."),
     planner: str = typer.Option("oracle", "--planner", help="oracle | memoryless | none"),
     episodes: int = typer.Option(200, "--episodes", help="Episodes (first N seeds of the split)."),
     split: str = typer.Option("test", "--split", help="train | val | test (held out)."),
     seeds: Optional[str] = typer.Option(None, "--seeds", help="Explicit inclusive range A-B; overrides --split."),
     difficulty: Optional[str] = typer.Option(None, "--difficulty", help="easy | medium | hard (task default)."),
     memory: str = typer.Option("standard", "--memory", help="standard | reset | no-fifo | none"),
-    oracle_stages: str = typer.Option("press,place", "--oracle-stages",
-                                      help="Stage verbs the oracle drives ('none': the planner drives all)."),
+    oracle_stages: str = typer.Option("task", "--oracle-stages",
+                                      help="Stage verbs the oracle drives: 'task' (each task's default: the "
+                                           "stages that need no memory), a list like press,place, or 'none'."),
     batch_size: int = typer.Option(64, "--batch-size", help="Episodes stepped in lock-step."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the full result here."),
 ) -> None:
     """Evaluate a planner on held-out seeds; prints a table and writes JSON."""
-    from robosteer.envs.memtable.tasks import get_task, parse_seed_range, split_seeds
-    from robosteer.eval.evaluator import EvalSpec, evaluate, write_json
+    from robosteer.envs.memtable.tasks import get_task, parse_seed_range, resolve_tasks, split_seeds
+    from robosteer.eval.evaluator import EvalSpec, evaluate, suite_summary, write_json
     from robosteer.memory.window import MemoryMode
     from robosteer.planners import make_planner
     from robosteer.rollout.driver import RolloutConfig
 
-    t = get_task(task)
-    diff = t.check_difficulty(difficulty)
+    tasks = resolve_tasks(task)
+    diffs = {t: get_task(t).check_difficulty(difficulty) for t in tasks}
     if batch_size < 1:
         raise RobosteerError(f"--batch-size must be >= 1, got {batch_size}")
     if seeds is not None:
@@ -98,15 +103,32 @@ def eval_cmd(
     pl = make_planner(planner)
     cfg = RolloutConfig(memory=MemoryMode.parse(memory), oracle_stages=_oracle_stages(oracle_stages))
     out = _out_path(json_path)
-    spec = EvalSpec(task, planner, seed_list, split_name, diff, batch_size)
+    rows = []
     with Progress(TextColumn(f"eval {task} / {planner}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, transient=True, disable=not console.is_terminal) as bar:
-        job = bar.add_task("episodes", total=len(seed_list))
-        res = evaluate(spec, pl, cfg, progress=lambda k: bar.advance(job, k))
-    _print_eval([res])
+        job = bar.add_task("episodes", total=len(seed_list) * len(tasks))
+        for t in tasks:
+            spec = EvalSpec(t, planner, seed_list, split_name, diffs[t], batch_size)
+            rows.append(evaluate(spec, pl, cfg, progress=lambda k: bar.advance(job, k)))
+    _print_eval(rows)
+    res = rows[0]
+    if len(tasks) > 1:
+        res = {"suite": task, "planner": planner, "tasks": rows, "suites": suite_summary(rows)}
+        _print_suites(res["suites"])
     if out is not None:
         write_json(out, res)
         console.print(f"wrote {out}")
+
+
+def _print_suites(suites: dict[str, dict]) -> None:
+    table = Table(title="per suite")
+    for col in ("suite", "tasks", "mean of task success", "pooled success", "95% CI (pooled)"):
+        table.add_column(col, justify="left" if col == "suite" else "right")
+    for name, s in suites.items():
+        lo, hi = s["pooled_ci95"]
+        table.add_row(name, str(s["tasks"]), f"{s['mean_success']:.3f}", f"{s['pooled_success']:.3f}",
+                      f"[{lo:.3f}, {hi:.3f}]")
+    console.print(table)
 
 
 def _print_eval(rows: list[dict]) -> None:
@@ -136,7 +158,7 @@ def render(
     out: Path = typer.Option(Path("episode.gif"), "--out", help="GIF path."),
     difficulty: Optional[str] = typer.Option(None, "--difficulty"),
     memory: str = typer.Option("standard", "--memory"),
-    oracle_stages: str = typer.Option("press,place", "--oracle-stages"),
+    oracle_stages: str = typer.Option("task", "--oracle-stages"),
     fps: int = typer.Option(20, "--fps", min=1, max=60),
 ) -> None:
     """Write an episode video: the frame, the current subgoal, the recent window and the keyframe buffer."""
@@ -325,6 +347,10 @@ def train(
     epochs: int = typer.Option(1, "--epochs", min=1, help="Passes over each batch."),
     beta_kl: float = typer.Option(-1.0, "--beta-kl", help="KL weight to the warm start (< 0: PPO 0.1, else 0)."),
     temperature: float = typer.Option(1.0, "--temperature"),
+    credit: str = typer.Option("episode", "--credit",
+                               help="episode | stage (a call is compared with the group members that reached "
+                                    "its stage; GRPO / RLOO)"),
+    freeze: str = typer.Option("none", "--freeze", help="none | encoder | memory (train the decoder only)"),
     eval_every: int = typer.Option(10, "--eval-every", min=0, help="Greedy val evaluation every N steps (0: off)."),
     eval_episodes: int = typer.Option(64, "--eval-episodes", min=1),
     save_every: int = typer.Option(10, "--save-every", min=1),
@@ -345,7 +371,8 @@ def train(
         cfg = RLConfig(algo=algo, init=init, task=task, difficulty=difficulty, memory=memory.replace("-", "_"),
                        steps=steps, group_size=group_size, groups_per_step=groups,
                        max_groups_drawn=max_groups_drawn or 3 * groups, reward=reward, lr=lr, epochs=epochs,
-                       beta_kl=beta_kl, temperature=temperature, eval_every=eval_every,
+                       beta_kl=beta_kl, temperature=temperature, credit=credit, freeze=freeze,
+                       eval_every=eval_every,
                        eval_episodes=eval_episodes, save_every=save_every, seed=seed, device=device)
     with Progress(TextColumn(f"{cfg.algo}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.fields[info]}"), console=console, disable=not console.is_terminal) as bar:

@@ -14,7 +14,7 @@ from typing import Any, Callable
 from robosteer.envs.memtable.tasks import get_task, split_of
 from robosteer.eval.stats import wilson
 from robosteer.planners.base import Planner
-from robosteer.rollout.driver import RolloutConfig, RolloutStats, rollout
+from robosteer.rollout.driver import RolloutConfig, RolloutStats, oracle_stages_for, rollout
 from robosteer.rollout.episode import EpisodeResult
 
 
@@ -113,8 +113,8 @@ def evaluate(
         "seed_splits": dict(Counter(split_of(s) for s in spec.seeds)),
         "difficulty": difficulty,
         "memory": cfg.memory.value,
-        "oracle_stages": sorted(cfg.oracle_stages),
-        "planner_stages": sorted({c for c in _verbs(spec.task, difficulty)} - set(cfg.oracle_stages)),
+        "oracle_stages": sorted(oracle_stages_for(spec.task, cfg)),
+        "planner_stages": sorted({c for c in _verbs(spec.task, difficulty)} - set(oracle_stages_for(spec.task, cfg))),
         **summarize(results),
         "env_steps": stats.env_steps,
         "planner_calls": stats.planner_calls,
@@ -136,6 +136,23 @@ def evaluate(
 def _verbs(task: str, difficulty: str) -> set[str]:
     t = get_task(task)
     return {s.verb for s in t.spec(0, difficulty).stages}
+
+
+def suite_summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per suite (and ``all``): the mean of the tasks' success rates and the pooled rate with its Wilson CI,
+    over all episodes (invalid ones count as failures)."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(r["suite"], []).append(r)
+    if len(groups) > 1:
+        groups["all"] = list(rows)
+    out = {}
+    for name, rs in groups.items():
+        k = sum(r["successes"] for r in rs)
+        n = sum(r["episodes"] for r in rs)
+        out[name] = {"tasks": len(rs), "mean_success": sum(r["success_rate_all"] for r in rs) / len(rs),
+                     "pooled_success": k / n if n else 0.0, "pooled_ci95": list(wilson(k, n)), "episodes": n}
+    return out
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:

@@ -23,17 +23,21 @@ class MemorylessPlanner(Planner):
 
     It knows the stage (the instruction gives the order) and sees every object in the current frame, so it
     grounds the target exactly when the target is the only object that looks like it; among look-alike closed
-    containers it must guess, uniformly (seeded by episode and decision, so batches do not change it).
+    containers it must guess, uniformly (seeded by episode and decision, so batches do not change it). Where
+    the task says other subgoals look just as right from the frame (count so far unknown: "once more" or
+    "press the button now"; which button comes next), it guesses among those too.
     """
 
     def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0,
                  seeds: list[int] | None = None) -> list[Completion]:
         out = []
         for r in requests:
-            cands = r.aux["lookalikes_qwen"]
+            verb, obj = r.aux["stage_verb"], r.aux["stage_object"]
+            cands = [(verb, obj, qx, qy) for qx, qy in r.aux["lookalikes_qwen"]] + [
+                tuple(a) for a in r.aux.get("alternatives_qwen", ())]
             rng = episode_rng(r.seed * 1009 + r.decision, "memoryless")
-            qx, qy = cands[int(rng.integers(len(cands)))] if len(cands) > 1 else cands[0]
-            out.append(Completion(format_output(format_subgoal(r.aux["stage_verb"], r.aux["stage_object"], qx, qy))))
+            v, o, qx, qy = cands[int(rng.integers(len(cands)))] if len(cands) > 1 else cands[0]
+            out.append(Completion(format_output(format_subgoal(v, o, qx, qy))))
         return out
 
 

@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from robosteer.errors import RobosteerError
 from robosteer.planners.base import Completion, Planner, PlannerRequest, register_planner
 from robosteer.planners.grammar import OutputGrammar
 from robosteer.planners.prompt import downsample
@@ -487,6 +488,26 @@ class TinyPlanner(Planner):
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.model.parameters() if p.requires_grad]
+
+    FREEZE_PARTS = ("none", "encoder", "memory")
+
+    def freeze(self, part: str) -> "TinyPlanner":
+        """Freeze ``encoder`` (the convolutional frame encoder) or ``memory`` (everything that builds the frame
+        memory: encoder, role/slot/recency embeddings, temporal attention, text conditioning), leaving the
+        decoder trainable (its token embeddings, which the text conditioning also reads, included); ``none``
+        changes nothing. Returns self."""
+        if part not in self.FREEZE_PARTS:
+            from robosteer.registry import did_you_mean
+
+            raise RobosteerError(f"unknown --freeze {part!r}{did_you_mean(part, list(self.FREEZE_PARTS))}")
+        m = self.model
+        mods = {"none": [], "encoder": [m.encoder],
+                "memory": [m.encoder, m.role, m.slot, m.recency, m.cond, m.temporal]}[part]
+        for mod in mods:
+            if mod is not None:
+                for q in mod.parameters():
+                    q.requires_grad_(False)
+        return self
 
     def parameter_counts(self) -> dict[str, int]:
         train = sum(p.numel() for p in self.model.parameters() if p.requires_grad)

@@ -36,6 +36,39 @@ def rloo_advantages(rewards: Tensor) -> Tensor:
     return rewards - others
 
 
+def stage_advantages(rewards: Tensor, reach: Tensor, call_group: Tensor, call_member: Tensor, call_stage: Tensor,
+                     leave_one_out: bool = False, scale_std: bool = False, eps: float = 1e-6) -> Tensor:
+    """Per-call advantages with a stage-level baseline (reward-to-go credit; cf. GiGPO's step-level groups).
+
+    A call made at stage ``s`` is compared only with the group members that also reached stage ``s``:
+    ``A = r_k - mean{r_j : reach_j >= s}`` (``leave_one_out``: the mean over ``j != k``; a member alone at its
+    stage gets 0). The baseline depends only on which stage the call was made at, not on the call's own
+    output, so the estimate stays unbiased; what it removes is the noise of earlier stages' outcomes: with
+    the episode baseline a wrong second pick after a lucky first pick gets a positive advantage.
+    At the first stage every member is present and this equals GRPO (RLOO with ``leave_one_out``).
+
+    rewards: [G, K] episode rewards; reach: [G, K] the furthest stage each episode reached (``inf`` or the
+    stage count when it succeeded); call_group, call_member, call_stage: [N] int per planner call -> [N].
+    """
+    _check(rewards)
+    if reach.shape != rewards.shape:
+        raise ValueError(f"reach {tuple(reach.shape)} and rewards {tuple(rewards.shape)} differ in shape")
+    out = torch.zeros(call_stage.shape[0], dtype=rewards.dtype)
+    for n, (g, k, s) in enumerate(zip(call_group.tolist(), call_member.tolist(), call_stage.tolist())):
+        present = reach[g] >= s
+        if leave_one_out:
+            present = present.clone()
+            present[k] = False
+            if not bool(present.any()):
+                continue
+        peers = rewards[g][present]
+        a = rewards[g, k] - peers.mean()
+        if scale_std:
+            a = a / (rewards[g][reach[g] >= s].std(unbiased=False) + eps)
+        out[n] = a
+    return out
+
+
 def ppo_bandit_advantages(rewards: Tensor, values: Tensor) -> Tensor:
     """Contextual-bandit PPO: ``A = r - V(state).detach()`` (no bootstrapping). rewards, values: [N] -> [N]."""
     if rewards.shape != values.shape:
@@ -54,4 +87,4 @@ def _check(rewards: Tensor) -> None:
         raise ValueError(f"rewards must be [groups, K], got shape {tuple(rewards.shape)}")
 
 
-__all__ = ["grpo_advantages", "ppo_bandit_advantages", "rloo_advantages", "zero_variance"]
+__all__ = ["grpo_advantages", "ppo_bandit_advantages", "rloo_advantages", "stage_advantages", "zero_variance"]

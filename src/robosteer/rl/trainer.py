@@ -37,12 +37,20 @@ from robosteer.eval.diagnostics import coordinate_spread
 from robosteer.memory.window import MemoryMode
 from robosteer.planners.base import load_planner
 from robosteer.planners.contract import parse_output
-from robosteer.rl.advantages import grpo_advantages, ppo_bandit_advantages, rloo_advantages, zero_variance
+from robosteer.rl.advantages import (
+    grpo_advantages,
+    ppo_bandit_advantages,
+    rloo_advantages,
+    stage_advantages,
+    zero_variance,
+)
 from robosteer.rl.losses import clipped_pg_loss, kl_k3, token_entropy, value_loss
 from robosteer.rollout.driver import RolloutConfig, RolloutStats, rollout
 from robosteer.sft.trainer import _Logger, open_run, resolve_device, save_checkpoint, truncate_metrics
 
 ALGOS = ("grpo", "rloo", "ppo")
+CREDITS = ("episode", "stage")
+FREEZE = ("none", "encoder", "memory")
 REWARDS = ("progress", "binary")
 
 
@@ -68,7 +76,9 @@ class RLConfig:
     eps_high: float = 0.28
     beta_kl: float = -1.0  # KL weight to the reference; < 0: algorithm default (PPO 0.1, GRPO / RLOO 0)
     scale_std: bool = False  # GRPO: divide advantages by the group std
+    credit: str = "episode"  # episode (one advantage per episode) | stage (stage-level baseline, GRPO / RLOO)
     value_lr: float = 1e-3  # PPO value head
+    freeze: str = "none"  # none | encoder | memory (train the decoder only); see TinyPlanner.freeze
     minibatch: int = 64  # sequences per forward/backward chunk (gradients accumulate)
     eval_every: int = 10  # steps between greedy evaluations on val seeds (0: never)
     eval_episodes: int = 64
@@ -88,6 +98,12 @@ class RLConfig:
             raise RobosteerError(f"unknown algorithm {self.algo!r}{did_you_mean(self.algo, list(ALGOS))}")
         if self.reward not in REWARDS:
             raise RobosteerError(f"unknown reward {self.reward!r}{did_you_mean(self.reward, list(REWARDS))}")
+        if self.freeze not in FREEZE:
+            raise RobosteerError(f"unknown --freeze {self.freeze!r}{did_you_mean(self.freeze, list(FREEZE))}")
+        if self.credit not in CREDITS:
+            raise RobosteerError(f"unknown credit {self.credit!r}{did_you_mean(self.credit, list(CREDITS))}")
+        if self.credit == "stage" and self.algo == "ppo":
+            raise RobosteerError("--credit stage is for grpo and rloo (PPO's value head is already per call)")
         get_task(self.task).check_difficulty(self.difficulty)
         if MemoryMode.parse(self.memory) is MemoryMode.none:
             raise RobosteerError("--memory none has no buffer to train; use standard, reset or no-fifo")
@@ -191,13 +207,13 @@ def rl_step(planner: Any, ref: Any | None, value: ValueHead | None, opt: torch.o
         return {"optimizer_stepped": 0, "loss": 0.0, "grad_norm": 0.0, "kl": 0.0, "entropy": 0.0,
                 "clip_frac": 0.0, "value_loss": 0.0}
     rewards = torch.tensor([g.rewards for g in groups])  # [G, K]
-    seq_req, seq_comp, seq_ep, seq_bad = [], [], [], []
+    seq_req, seq_comp, seq_ep, seq_bad, seq_stage = [], [], [], [], []
     for gi, g in enumerate(groups):
         for k, (rec, valid) in enumerate(zip(g.records, g.valid)):
             for (req, c), ok in zip(rec, valid):
                 if c.token_ids:
                     seq_req.append(req), seq_comp.append(c), seq_ep.append(gi * len(g.records) + k)
-                    seq_bad.append(not ok)
+                    seq_bad.append(not ok), seq_stage.append(int(req.aux.get("stage", 0)))
     if not seq_req:
         return {"optimizer_stepped": 0, "loss": 0.0, "grad_norm": 0.0, "kl": 0.0, "entropy": 0.0,
                 "clip_frac": 0.0, "value_loss": 0.0}
@@ -206,8 +222,16 @@ def rl_step(planner: Any, ref: Any | None, value: ValueHead | None, opt: torch.o
     bad = torch.tensor(seq_bad)
     if cfg.algo in ("grpo", "rloo"):
         a = grpo_advantages(rewards, cfg.scale_std) if cfg.algo == "grpo" else rloo_advantages(rewards)
-        adv = _invalid_gets_the_worst(a.flatten()[seq_ep], a.min(dim=1).values[[e // a.shape[1] for e in seq_ep]],
-                                      bad)
+        k_size = a.shape[1]
+        if cfg.credit == "stage":
+            reach = torch.tensor([[float("inf") if r.success else max((c.stage for c in r.calls), default=0)
+                                   for r in g.results] for g in groups])
+            per_call = stage_advantages(rewards, reach, torch.tensor([e // k_size for e in seq_ep]),
+                                        torch.tensor([e % k_size for e in seq_ep]), torch.tensor(seq_stage),
+                                        leave_one_out=cfg.algo == "rloo", scale_std=cfg.scale_std)
+        else:
+            per_call = a.flatten()[seq_ep]
+        adv = _invalid_gets_the_worst(per_call, a.min(dim=1).values[[e // k_size for e in seq_ep]], bad)
     n_eps = rewards.numel()
     norm = float(n_eps * planner.cfg.max_new_tokens)  # Dr.GRPO: a constant, not each sequence's length
     kl_w = cfg.kl_weight
@@ -313,6 +337,10 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
         planner = load_planner(init)
     if not hasattr(planner, "token_stats"):
         raise RobosteerError(f"planner from {init} has no trainable policy (token_stats); RL needs a model backend")
+    if cfg.freeze != "none":
+        if not hasattr(planner, "freeze"):
+            raise RobosteerError(f"planner from {init} cannot freeze parts (--freeze {cfg.freeze})")
+        planner.freeze(cfg.freeze)
     planner.to(device)
     ref = load_planner(init).to(device).reference() if cfg.kl_weight > 0 else None
     opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)

@@ -10,7 +10,7 @@ from robosteer.envs.memtable.env import MemTableVecEnv
 from robosteer.memory.keyframes import KeyframeBuffer
 from robosteer.memory.window import MemoryMode, MemoryState
 from robosteer.planners.base import Planner, PlannerRequest
-from robosteer.rollout.episode import DEFAULT_ORACLE_STAGES, EpisodeResult, SubgoalCommand, run_episode
+from robosteer.rollout.episode import EpisodeResult, SubgoalCommand, run_episode
 
 
 @dataclass
@@ -20,9 +20,17 @@ class RolloutConfig:
     frame_subsample: int = 5  # env steps per subsampled frame
     merge_distance: int = 8  # keyframe clustering gap, subsampled frames
     capacity: int = 8  # keyframes kept
-    oracle_stages: frozenset[str] = field(default_factory=lambda: DEFAULT_ORACLE_STAGES)
+    oracle_stages: frozenset[str] | None = None  # stage verbs the oracle drives; None: the task's default
     sample: bool = False  # greedy decode for evaluation
     temperature: float = 1.0
+
+
+def oracle_stages_for(task: str, cfg: RolloutConfig) -> frozenset[str]:
+    """The stage verbs the oracle drives in ``task``: the config's, else the task's default (the stages that
+    need no memory; the planner drives the ones that do)."""
+    from robosteer.envs.memtable.tasks import get_task
+
+    return cfg.oracle_stages if cfg.oracle_stages is not None else get_task(task).oracle_stages
 
 
 @dataclass
@@ -76,7 +84,7 @@ def rollout(
     gens = []
     for i in range(len(seeds)):
         mem = MemoryState(cfg.memory, cfg.recent_frames, KeyframeBuffer(cfg.merge_distance, cfg.capacity))
-        gens.append(run_episode(env, i, mem, planner.grounded, cfg.oracle_stages, keep_frames,
+        gens.append(run_episode(env, i, mem, planner.grounded, oracle_stages_for(task, cfg), keep_frames,
                                 retry_invalid=cfg.sample))
     results: list[EpisodeResult | None] = [None] * len(seeds)
     pending: dict[int, Any] = {}

@@ -97,7 +97,7 @@ def run_episode(
                 keyframes=[frames[k] for k in kf],
                 seed=env.world.specs[i].seed,
                 decision=decision,
-                aux=_aux(env, i, oracle, window_frames),
+                aux={**_aux(env, i, oracle, window_frames), "stage": int(info["stage"])},
             )
             completion: Completion = yield req
             decision += 1
@@ -154,6 +154,9 @@ def _aux(env: Any, i: int, oracle: Subgoal, window: list[Any]) -> dict[str, Any]
         "stage_object": oracle.obj,
         "lookalikes": looks,  # pixel (y, x)
         "lookalikes_qwen": [to_qwen_xy(min(max(y, 0), 256), min(max(x, 0), 256)) for y, x in looks],  # (x, y)
+        # other subgoals the current frame cannot tell from the right one: (verb, object, qwen x, qwen y)
+        "alternatives_qwen": [(v, o, *to_qwen_xy(min(max(y, 0), 256), min(max(x, 0), 256)))
+                              for v, o, y, x in env.world.alternatives(i)],
     }
 
 

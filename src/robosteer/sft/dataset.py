@@ -155,7 +155,7 @@ def _write_split(d: Path, rows: list[SFTRow], frames: list[np.ndarray], size: in
 
 def build_dataset(out: str | Path, tasks: tuple[str, ...] = PERMANENCE, episodes_per_task: int = 2000,
                   val_episodes_per_task: int = 32, difficulty: str | None = None, image_size: int = 64,
-                  oracle_stages: frozenset[str] = frozenset({"press", "place"}), first_seed: int | None = None,
+                  oracle_stages: frozenset[str] | None = None, first_seed: int | None = None,
                   progress: Callable[[int], None] | None = None, swap_free: float = 0.5) -> dict[str, Any]:
     """Run the oracle on train (and val) seeds of ``tasks`` and write the dataset folder.
 
@@ -190,7 +190,7 @@ def build_dataset(out: str | Path, tasks: tuple[str, ...] = PERMANENCE, episodes
     manifest = {
         "format": "robosteer-sft", "version": DATASET_VERSION, "robosteer": __version__,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "tasks": list(tasks),
-        "difficulty": difficulty, "image_size": image_size, "swap_free": swap_free, "oracle_stages": sorted(oracle_stages),
+        "difficulty": difficulty, "image_size": image_size, "swap_free": swap_free, "oracle_stages": None if oracle_stages is None else sorted(oracle_stages),
         "coordinates": "qwen <x, y> 0..1000 (to_qwen_xy at build time)", "seeds": seeds_info,
         "counts": counts, "sha256": parts, "build_s": round(time.perf_counter() - t0, 2),
     }

@@ -109,6 +109,8 @@ class MemTableVecEnv:
             key = self.world.key_frame()
             for o, i in enumerate(due):
                 frames[i].append(Frame(int(t[i] // self.frame_subsample), int(t[i]), imgs[o], bool(key[i]), False))
+            if frames is self.frames:
+                self.world.key_pending[due] = False  # a completed key stage marks the next kept frame only
 
     def _step_world(self, actions: np.ndarray, mask: np.ndarray) -> np.ndarray:
         stepped = self.world.step(actions, mask)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from robosteer.envs.memtable.spec import BUTTON, COLORS, CONTAINER, CUBE
+from robosteer.envs.memtable.spec import BIN, BUTTON, COLORS, CONTAINER, CUBE, PAD
 from robosteer.envs.memtable.world import World
 
 SIZE = 256
@@ -17,6 +17,11 @@ _SHADOW = np.array((170, 150, 118), np.uint8)
 _BUTTON = np.array((200, 40, 40), np.uint8)
 _BUTTON_DONE = np.array((120, 70, 70), np.uint8)
 _GRIPPER = np.array((45, 45, 55), np.uint8)
+_PAD = np.array((235, 228, 210), np.uint8)
+_PAD_EDGE = np.array((150, 140, 120), np.uint8)
+_BIN = np.array((70, 90, 110), np.uint8)
+_BIN_EDGE = np.array((40, 55, 70), np.uint8)
+_GLOW = np.array((255, 245, 120), np.uint8)
 _RGB = {name: np.array(c, np.uint8) for name, c in COLORS.items()}
 
 
@@ -72,6 +77,12 @@ def _sprite(key: tuple) -> np.ndarray:
             sp = _square(key[1], _CONTAINER_EDGE, _CONTAINER, 2)
         elif key[0] == "shadow":
             sp = _square(key[1], _SHADOW, _SHADOW, 0)
+        elif key[0] == "pad":
+            sp = _square(key[1], _PAD_EDGE, _PAD, 2)
+        elif key[0] == "bin":
+            sp = _square(key[1], _BIN_EDGE, _BIN, 3, dot=4)
+        elif key[0] == "glow":
+            sp = _square(key[1], _GLOW, _GLOW, 0)
         else:
             rgb = _RGB[key[2]]
             sp = _square(key[1], rgb // 2 + 40, rgb, 1)
@@ -79,14 +90,21 @@ def _sprite(key: tuple) -> np.ndarray:
     return sp
 
 
-def _disc(img: np.ndarray, cy: int, cx: int, color: np.ndarray) -> None:
-    y0, x0 = cy - _R, cx - _R
+_discs: dict[int, np.ndarray] = {_R: _DISC}
+
+
+def _disc(img: np.ndarray, cy: int, cx: int, color: np.ndarray, r: int = _R) -> None:
+    mask = _discs.get(r)
+    if mask is None:
+        yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
+        mask = _discs[r] = (yy**2 + xx**2) <= r**2
+    y0, x0 = cy - r, cx - r
     sy0, sx0 = max(0, -y0), max(0, -x0)
-    sy1, sx1 = min(2 * _R + 1, SIZE - y0), min(2 * _R + 1, SIZE - x0)
+    sy1, sx1 = min(2 * r + 1, SIZE - y0), min(2 * r + 1, SIZE - x0)
     if sy1 <= sy0 or sx1 <= sx0:
         return
     view = img[y0 + sy0 : y0 + sy1, x0 + sx0 : x0 + sx1]
-    view[_DISC[sy0:sy1, sx0:sx1]] = color
+    view[mask[sy0:sy1, sx0:sx1]] = color
 
 
 def render(world: World, idx: "list[int] | np.ndarray | None" = None) -> np.ndarray:
@@ -106,20 +124,31 @@ def render(world: World, idx: "list[int] | np.ndarray | None" = None) -> np.ndar
     held_all = world.held[idx].tolist()
     gpos = np.rint(world.gpos[idx]).astype(np.int64).tolist()
     gclosed = world.gclosed[idx].tolist()
+    lit = world.lit[idx].tolist()
     for o, i in enumerate(idx.tolist()):
         img = out[o]
         kind, p, half, held, cov = kinds[o], pos[o], halves[o], held_all[o], covered[o]
         colors = world.color[i]
         conts = [j for j, k in enumerate(kind) if k == CONTAINER]
         for j, k in enumerate(kind):
+            if k in (PAD, BIN):
+                if lit[o][j]:
+                    _paste(img, p[j][0] - half[j] - 3, p[j][1] - half[j] - 3, _sprite(("glow", half[j] + 3)))
+                _paste(img, p[j][0] - half[j], p[j][1] - half[j], _sprite(("pad" if k == PAD else "bin", half[j])))
+        for j, k in enumerate(kind):
             if k == BUTTON:
-                _disc(img, p[j][0], p[j][1], _BUTTON_DONE if pressed[o][j] else _BUTTON)
+                r = max(_R, half[j])
+                if lit[o][j]:
+                    _paste(img, p[j][0] - r - 3, p[j][1] - r - 3, _sprite(("glow", r + 3)))
+                _disc(img, p[j][0], p[j][1], _BUTTON_DONE if pressed[o][j] else _BUTTON, r)
         if held >= 0 and kind[held] == CONTAINER:  # shadow of a lifted container on its slot
             h = half[held]
             _paste(img, home[o][held][0] - h, home[o][held][1] - h, _sprite(("shadow", h)))
         for j, k in enumerate(kind):
             if k == CUBE and not cov[j]:
                 h = half[j]
+                if lit[o][j]:
+                    _paste(img, p[j][0] - h - 3, p[j][1] - h - 3, _sprite(("glow", h + 3)))
                 _paste(img, p[j][0] - h, p[j][1] - h, _sprite(("cube", h, colors[j])))
         for j in conts:
             h, r, (y, x) = half[j], raised[o][j], p[j]

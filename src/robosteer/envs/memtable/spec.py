@@ -10,9 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 # Object kinds. New tasks add kinds at the end; the renderer and the grasp/press rules key on these.
-EMPTY, CUBE, CONTAINER, BUTTON = 0, 1, 2, 3
-KIND_NAMES = {CUBE: "cube", CONTAINER: "container", BUTTON: "button"}
+EMPTY, CUBE, CONTAINER, BUTTON, PAD, BIN = 0, 1, 2, 3, 4, 5
+KIND_NAMES = {CUBE: "cube", CONTAINER: "container", BUTTON: "button", PAD: "pad", BIN: "bin"}
 GRASPABLE = (CUBE, CONTAINER)
+ZONES = (BUTTON, PAD, BIN)  # where a held cube can be put down (``place`` with one of these as the target)
 
 # Stage verbs the world can check, and the actor can execute.
 VERBS = ("press", "pick", "place")
@@ -44,12 +45,19 @@ class Stage:
     verb: str  # one of VERBS
     target: int  # object slot
     text: str  # plain-language subgoal, e.g. "lift the container hiding the red cube"
+    # other (verb, slot) subgoals that look just as right from the current frame alone (e.g. "press the button"
+    # against "pick the cube once more" while counting); the memoryless planner guesses among them
+    alternatives: tuple[tuple[str, int], ...] = ()
+    any_of: tuple[int, ...] = ()  # pick: any of these slots completes the stage (``target`` is the oracle's)
+    key: bool = False  # the frame in which this stage completes carries a fact a later decision needs
 
 
 @dataclass(frozen=True)
 class Event:
-    """A scripted world event. ``kind``: 'close' (raised containers lower), 'swap' (two containers trade
-    places along arcs, their hidden cubes with them), 'wait' (nothing happens for ``steps`` steps)."""
+    """A scripted world event. ``kind``: 'close' (raised containers lower), 'swap' (two objects trade
+    places along arcs, hidden cubes with their containers), 'wait' (nothing happens for ``steps`` steps),
+    'highlight' (object ``a`` glows), 'visit' (object ``a`` travels to object ``b`` and back: a demonstration
+    in a conditioning video; nothing changes)."""
 
     kind: str
     steps: int
@@ -70,6 +78,8 @@ class EpisodeSpec:
     # events run when the stage with this index completes; key -1 runs at reset (a video prologue)
     events: dict[int, tuple[Event, ...]] = field(default_factory=dict)
     video: bool = False  # frames produced by the reset events are a conditioning video
+    strict: bool = False  # pressing a button or filling a zone that is not the current target fails
+    press_slip: bool = False  # an off-centre press can slide off (the grasp slip model, applied to presses)
 
 
 def without_swaps(spec: EpisodeSpec) -> EpisodeSpec:

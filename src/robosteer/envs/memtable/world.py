@@ -17,6 +17,7 @@ import math
 import numpy as np
 
 from robosteer.envs.memtable.spec import (
+    BIN,
     BUTTON,
     CONTAINER,
     CUBE,
@@ -24,6 +25,7 @@ from robosteer.envs.memtable.spec import (
     GRASPABLE,
     KIND_NAMES,
     VERBS,
+    ZONES,
     EpisodeSpec,
     Event,
 )
@@ -36,7 +38,7 @@ RAISE_PX = 14.0  # how high an open container hovers above its cube
 PLACE_TOL = 8.0  # px: a container released farther than this from its slot is misplaced (fail)
 SLIP_BASE = 0.009  # slip probability of a perfectly centred grasp
 SLIP_GAIN = 0.6  # extra slip probability at (offset / half-size) = 1, quadratic in the offset
-EVENT_KINDS = {"close": 1, "swap": 2, "wait": 3}
+EVENT_KINDS = {"close": 1, "swap": 2, "wait": 3, "highlight": 4, "visit": 5}
 
 _ARC_STEPS = 64
 # Smooth 0->1 progress and a 0->1->0 bump, tabulated once so no per-step transcendental call is needed.
@@ -69,6 +71,12 @@ class World:
         self.covers = np.full((n, m), -1, np.int64)
         self.raise_ = np.zeros((n, m))  # container hover height, px (0: closed on the table)
         self.pressed = np.zeros((n, m), np.int64)  # button: steps since pressed (0: never)
+        self.lit = np.zeros((n, m), bool)  # glowing now (a 'highlight' event)
+        self.inside = np.zeros((n, m), bool)  # cube put into a bin: out of sight and out of reach
+        self.key_pending = np.zeros(n, bool)  # a key stage completed since the last recorded frame
+        self.any_of: list[list[tuple[int, ...]]] = [[st.any_of for st in s.stages] for s in specs]
+        self.strict = np.array([s.strict for s in specs], bool)
+        self.press_slip = np.array([s.press_slip for s in specs], bool)
         self.gpos = np.zeros((n, 2))
         self.gclosed = np.zeros(n, bool)
         self.held = np.full(n, -1, np.int64)
@@ -124,7 +132,7 @@ class World:
         kind, covers = self.kind[rows], self.covers[rows]
         closed = (kind == CONTAINER) & (self.raise_[rows] == 0)
         closed &= np.arange(self.m)[None, :] != self.held[rows][:, None]
-        hidden = np.zeros(kind.shape, bool)
+        hidden = self.inside[rows].copy()
         r, c = np.nonzero(closed & (covers >= 0))
         hidden[r, covers[r, c]] = True
         return hidden
@@ -132,7 +140,8 @@ class World:
     def key_frame(self) -> np.ndarray:
         """[N] bool: the frame shows a fact a later decision needs (a reveal, or a swap in motion)."""
         reveal = ((self.kind == CONTAINER) & (self.raise_ > 0) & (self.covers >= 0)).any(axis=1)
-        return reveal | (self.anim == EVENT_KINDS["swap"])
+        shown = (self.anim == EVENT_KINDS["swap"]) | (self.anim == EVENT_KINDS["visit"]) | self.lit.any(axis=1)
+        return reveal | shown | self.key_pending
 
     # ------------------------------------------------------------------ events
     def _start_next_event(self, i: int) -> None:
@@ -143,13 +152,15 @@ class World:
         self.anim[i] = EVENT_KINDS[ev.kind]
         self.anim_t[i] = 0
         self.anim_len[i] = max(1, ev.steps)
-        if ev.kind == "swap":
+        if ev.kind in ("swap", "visit"):
             a, b = ev.a, ev.b
             self.swap_ab[i] = (a, b)
             self.swap_p0[i, 0] = self.home[i, a]
-            self.swap_p0[i, 1] = self.home[i, b]
-            d = self.home[i, b] - self.home[i, a]
+            self.swap_p0[i, 1] = self.home[i, b] if ev.kind == "swap" else self.pos[i, b]
+            d = self.swap_p0[i, 1] - self.swap_p0[i, 0]
             self.swap_perp[i] = (-0.35 * d[1], 0.35 * d[0])  # arc bulge: 35% of the distance, sideways
+        elif ev.kind == "highlight":
+            self.lit[i, ev.a] = True
 
     def _finish_event(self, i: int) -> None:
         kind = int(self.anim[i])
@@ -163,6 +174,11 @@ class World:
             for c in (a, b):  # hidden cubes travel with their container
                 if self.covers[i, c] >= 0:
                     self.pos[i, self.covers[i, c]] = self.pos[i, c]
+        elif kind == EVENT_KINDS["highlight"]:
+            self.lit[i] = False
+        elif kind == EVENT_KINDS["visit"]:
+            a = self.swap_ab[i, 0]
+            self.pos[i, a] = self.home[i, a]
         self._start_next_event(i)
 
     def _animate(self, act: np.ndarray) -> None:
@@ -184,6 +200,12 @@ class World:
             p0, p1 = self.swap_p0[j, 0], self.swap_p0[j, 1]
             self.pos[j, self.swap_ab[j, 0]] = p0 + (p1 - p0) * e + self.swap_perp[j] * bump
             self.pos[j, self.swap_ab[j, 1]] = p1 + (p0 - p1) * e - self.swap_perp[j] * bump
+        vi = self.anim[idx] == EVENT_KINDS["visit"]
+        if vi.any():  # out along the arc and back: the bump profile is 0 -> 1 -> 0
+            j = idx[vi]
+            bump = _BUMP[frac_i[vi]][:, None]
+            p0, p1 = self.swap_p0[j, 0], self.swap_p0[j, 1]
+            self.pos[j, self.swap_ab[j, 0]] = p0 + (p1 - p0) * bump
         for i in idx[self.anim_t[idx] >= self.anim_len[idx]]:
             self._finish_event(int(i))
 
@@ -238,6 +260,8 @@ class World:
         if self.stage[i] >= self.n_stages[i]:
             self._end(i, SUCCESS, "success")
             return
+        if self.specs[i].stages[k].key:
+            self.key_pending[i] = True
         self.queue[i].extend(self.specs[i].events.get(k, ()))
         if self.anim[i] == 0:
             self._start_next_event(i)
@@ -257,23 +281,34 @@ class World:
     def _close(self, i: int) -> None:
         verb, target = self._current(i)
         button = self.object_under(i, (BUTTON,))
-        if button >= 0:
+        if button >= 0 and verb != "press" and self.object_under(i, GRASPABLE) >= 0:
+            button = -1  # a cube lying on a button: closing grasps the cube
+        if button >= 0 and self.held[i] < 0:
             self.pressed[i, button] = 1
             if verb == "press" and button == target:
+                if self.press_slip[i] and self._slips(i, button):
+                    self._end(i, FAIL, "slipped")
+                    return
                 self._advance(i)
+            elif self.strict[i]:
+                self._end(i, FAIL, "wrong button" if verb == "press" else "pressed too early")
             return
         obj = self.object_under(i, GRASPABLE)
         if obj < 0:
             return  # closed on nothing: the subgoal simply did not happen
+        if verb == "pick" and obj in self.any_of[i][int(self.stage[i])]:
+            target = obj
         if not (verb == "pick" and obj == target):
+            if verb == "press" and self.strict[i]:
+                self._end(i, FAIL, "wrong action")
+                self.held[i] = obj
+                return
             self._end(i, FAIL, 'wrong container' if self.kind[i, obj] == CONTAINER else 'wrong cube')
             self.held[i] = obj
             self.raise_[i, obj] = 0.0
             return
-        offset = float(np.hypot(*(self.pos[i, obj] - self.gpos[i])))
-        p_slip = SLIP_BASE + SLIP_GAIN * (offset / self.half[i, obj]) ** 2
         rng = self.env_rng[i]
-        if rng.random() < p_slip:
+        if self._slips(i, obj):
             ang = rng.random() * 2.0 * math.pi
             r = 14.0 + 8.0 * rng.random()
             self.pos[i, obj] += (r * math.sin(ang), r * math.cos(ang))
@@ -285,12 +320,21 @@ class World:
         self.raise_[i, obj] = 0.0
         self._advance(i)
 
+    def _slips(self, i: int, obj: int) -> bool:
+        """Draw whether a grasp (or press) of ``obj`` slips: more likely the farther off-centre it is."""
+        offset = float(np.hypot(*(self.pos[i, obj] - self.gpos[i])))
+        p_slip = SLIP_BASE + SLIP_GAIN * (offset / self.half[i, obj]) ** 2
+        return bool(self.env_rng[i].random() < p_slip)
+
     def _release(self, i: int) -> None:
         obj = int(self.held[i])
         if obj < 0:
             return
         self.held[i] = -1
         verb, target = self._current(i)
+        if self.kind[i, obj] == CUBE:
+            self._release_cube(i, obj, verb, target)
+            return
         if self.kind[i, obj] == CONTAINER:
             slot = self.home[i, obj]
             if float(np.abs(self.pos[i, obj] - slot).max()) <= PLACE_TOL:
@@ -302,14 +346,67 @@ class World:
                 return
             self._end(i, FAIL, "misplaced")
 
+    def _release_cube(self, i: int, obj: int, verb: str, target: int) -> None:
+        """A cube let go: onto the target zone (snapped to its centre; into a bin, out of sight) advances a
+        ``place`` stage; onto another zone of a strict task, or anywhere else, fails."""
+        zone = self._zone_under(i)
+        if zone >= 0 and verb == "place" and zone == target:
+            self.pos[i, obj] = self.pos[i, zone]
+            self.home[i, obj] = self.pos[i, zone]
+            if self.kind[i, zone] == BIN:
+                self.inside[i, obj] = True
+            self._advance(i)
+            return
+        self._end(i, FAIL, "wrong place" if zone >= 0 else "misplaced")
+
+    def _zone_under(self, i: int) -> int:
+        d = np.abs(self.pos[i] - self.gpos[i])
+        inside = (d <= self.half[i][:, None]).all(axis=1) & np.isin(self.kind[i], ZONES)
+        if not inside.any():
+            return -1
+        dist = ((self.pos[i] - self.gpos[i]) ** 2).sum(axis=1)
+        return int(np.where(inside, dist, np.inf).argmin())
+
     # ------------------------------------------------------------------ oracle and perception
     def oracle_target(self, i: int) -> tuple[str, str, float, float] | None:
         """(verb, object name, y, x) of the current stage in pixel space, or None when finished."""
         verb, target = self._current(i)
         if target < 0:
             return None
+        target = self._oracle_slot(i, verb, target)
         y, x = self.home[i, target] if verb == "place" else self.pos[i, target]
-        return verb, KIND_NAMES[int(self.kind[i, target])], float(y), float(x)
+        return verb, self._subgoal_object(i, verb, target), float(y), float(x)
+
+    def _subgoal_object(self, i: int, verb: str, target: int) -> str:
+        """The object a subgoal names: the target's kind, except that putting a cube down on a zone (pad, bin,
+        button) names the cube: ``place cube at <pad>``."""
+        kind = int(self.kind[i, target])
+        return "cube" if verb == "place" and kind in ZONES else KIND_NAMES[kind]
+
+    def _oracle_slot(self, i: int, verb: str, target: int) -> int:
+        """The stage's target, or for an any-of pick the first of its slots still on the table."""
+        opts = self.any_of[i][int(self.stage[i])]
+        if verb != "pick" or not opts:
+            return target
+        free = [j for j in opts if not self.inside[i, j] and j != self.held[i]]
+        return free[0] if free else target
+
+    def alternatives(self, i: int) -> list[tuple[str, str, float, float]]:
+        """(verb, object, y, x) of the other subgoals the current frame cannot tell from the right one."""
+        k = int(self.stage[i])
+        if k >= self.n_stages[i]:
+            return []
+        out = []
+        for verb, j in self.specs[i].stages[k].alternatives:
+            if verb == "pick" and (self.inside[i, j] or j == self.held[i]):  # that one is gone: another like it
+                free = [q for q in range(self.m) if self.kind[i, q] == self.kind[i, j] and not self.inside[i, q]
+                        and q != self.held[i]]
+                if not free:
+                    continue
+                j = free[0]
+            y, x = self.home[i, j] if (verb == "place" and self.kind[i, j] == CONTAINER) else self.pos[i, j]
+            out.append((verb, self._subgoal_object(i, verb, j), float(y), float(x)))
+        return out
 
     def appearance(self, i: int, j: int, covered: np.ndarray | None = None) -> str:
         """What the current frame shows of slot ``j`` (equal strings look alike); '' if not visible."""
@@ -325,14 +422,17 @@ class World:
                 return f"container:open:{self.color[i][c] if c >= 0 else 'empty'}"
             return "container"
         if k == CUBE:
-            return f"cube:{self.color[i][j]}"
-        return "button:pressed" if self.pressed[i, j] else "button"
+            return f"cube:{self.color[i][j]}" + (":lit" if self.lit[i, j] else "")
+        if k == BUTTON:
+            return "button:pressed" if self.pressed[i, j] else "button"
+        return KIND_NAMES[k] + (":lit" if self.lit[i, j] else "")
 
     def lookalikes(self, i: int) -> list[tuple[float, float]]:
         """Pixel (y, x) of every visible object that looks like the current stage's target, target included."""
         verb, target = self._current(i)
         if target < 0:
             return []
+        target = self._oracle_slot(i, verb, target)
         cov = self.covered(np.array([i]))[0]
         want = self.appearance(i, target, cov)
         if verb == "place":

@@ -1,4 +1,4 @@
-from robosteer.envs.memtable.tasks import permanence  # noqa: F401  (registers the tasks)
+from robosteer.envs.memtable.tasks import counting, imitation, permanence, referential  # noqa: F401  (registers)
 from robosteer.envs.memtable.tasks.base import (
     DIFFICULTIES,
     SPLITS,
@@ -8,11 +8,12 @@ from robosteer.envs.memtable.tasks.base import (
     get_task,
     parse_seed_range,
     register_task,
+    resolve_tasks,
     split_of,
     split_seeds,
 )
 
 __all__ = [
     "DIFFICULTIES", "SPLITS", "SUITES", "TASKS", "MemTableTask", "get_task", "parse_seed_range",
-    "register_task", "split_of", "split_seeds",
+    "register_task", "resolve_tasks", "split_of", "split_seeds",
 ]

@@ -45,6 +45,8 @@ class MemTableTask:
     suite: str = ""
     difficulties: tuple[str, ...] = DIFFICULTIES
     default_difficulty: str = "medium"
+    # stage verbs the oracle drives by default (they need no memory); the planner drives the rest
+    oracle_stages: frozenset[str] = frozenset({"press", "place"})
 
     def check_difficulty(self, difficulty: str | None) -> str:
         d = difficulty or self.default_difficulty
@@ -57,6 +59,19 @@ class MemTableTask:
 
     def spec(self, seed: int, difficulty: str | None = None) -> EpisodeSpec:
         return self.make_spec(int(seed), self.check_difficulty(difficulty))
+
+
+def resolve_tasks(name: str) -> list[str]:
+    """``suite:all`` / ``suite:<suite>`` -> that suite's task names (suite order, then registration order);
+    a task name -> ``[name]``. Unknown names get one clear error."""
+    if not name.startswith("suite:"):
+        get_task(name)
+        return [name]
+    suite = name[len("suite:"):]
+    if suite != "all" and suite not in SUITES:
+        raise RobosteerError(f"unknown suite {suite!r}{did_you_mean(suite, ['all', *SUITES])}")
+    names = list(TASKS.names()) if hasattr(TASKS, "names") else list(TASKS)
+    return [n for s in SUITES for n in names if get_task(n).suite == s and suite in ("all", s)]
 
 
 def split_of(seed: int) -> str:

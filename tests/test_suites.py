@@ -1,0 +1,133 @@
+"""The Counting, Referential and Imitation tasks: oracle and memoryless rates, and that memory is needed by
+design (the current frame's objects do not determine the right subgoal)."""
+
+from dataclasses import replace
+
+import pytest
+
+from robosteer.envs.memtable import MemTableVecEnv
+from robosteer.envs.memtable.spec import Event, Stage
+from robosteer.envs.memtable.tasks import SUITES, get_task, resolve_tasks, split_seeds
+from robosteer.errors import RobosteerError
+from robosteer.planners import make_planner
+from robosteer.rollout.driver import RolloutConfig, rollout
+
+COUNTING = ["PickXtimes", "SwingXtimes", "BinFill"]
+CUED = ["PickHighlight", "VideoRepick", "VideoPlaceButton", "VideoPlaceOrder", "PatternLock"]
+NEW = COUNTING + CUED
+
+
+def _walk(task: str, seed: int, transform=None, difficulty=None):
+    """The oracle's episode, one decision at a time: (objects the frame shows, oracle subgoal) per decision."""
+    env = MemTableVecEnv(task, difficulty, spec_transform=transform)
+    env.reset([seed])
+    out = []
+    while not env.done(0) and len(out) < 40:
+        sg = env.oracle_subgoal(0)
+        shown = tuple(sorted((a, round(y), round(x)) for a, y, x in env.world.visible_objects(0)))
+        out.append((shown, (sg.verb, round(sg.a), round(sg.b))))
+        env.step({0: sg})
+    return out, env.info(0)["status"]
+
+
+@pytest.mark.parametrize("task", NEW)
+def test_oracle_succeeds_and_memoryless_does_not(task):
+    seeds = split_seeds("test", 48)
+    oracle = rollout(task, seeds, make_planner("oracle"), RolloutConfig())
+    blind = rollout(task, seeds, make_planner("memoryless"), RolloutConfig())
+    o = sum(r.success for r in oracle) / len(seeds)
+    m = sum(r.success for r in blind) / len(seeds)
+    assert o >= 0.7, (task, o)
+    assert m <= o - 0.25, (task, o, m)
+    assert all(r.valid for r in oracle)
+
+
+@pytest.mark.parametrize("task", COUNTING)
+def test_counting_frames_repeat_with_different_answers(task):
+    """Within one episode two decisions show the same objects (cube back on its pad / cubes out of sight)
+    but need different subgoals: 'once more' vs 'press the button' is not in the frame."""
+    for seed in split_seeds("test", 30):
+        steps, _ = _walk(task, seed)
+        seen: dict = {}
+        for shown, answer in steps:
+            if shown in seen and seen[shown][0] != answer[0]:
+                return
+            seen.setdefault(shown, answer)
+    pytest.fail(f"{task}: no two decisions with the same frame objects and different answers")
+
+
+def _relabel(spec, j: int, k: int):
+    """The same layout with the roles of look-alike objects ``j`` and ``k`` exchanged in the cue (events)
+    and in the stages: the scene is identical, the right answer is the other object."""
+    sw = {j: k, k: j}
+
+    def m(x):
+        return sw.get(x, x)
+
+    events = {t: tuple(Event(e.kind, e.steps, m(e.a), m(e.b)) for e in evs) for t, evs in spec.events.items()}
+    stages = tuple(Stage(s.verb, m(s.target), s.text, tuple((v, m(q)) for v, q in s.alternatives),
+                         tuple(m(q) for q in s.any_of), s.key) for s in spec.stages)
+    return replace(spec, events=events, stages=stages)
+
+
+@pytest.mark.parametrize("task", CUED)
+def test_cued_tasks_same_frame_different_answer(task):
+    """Two episodes with the same layout, cued differently: at the decision the cue is over and the frame
+    shows the same objects, but the right subgoal differs."""
+    t = get_task(task)
+    for seed in split_seeds("test", 20):
+        spec = t.spec(seed)
+        first = next(s for s in spec.stages if s.verb in {"pick", "press", "place"} - t.oracle_stages)
+        tgt = first.target
+        twins = [q for q, o in enumerate(spec.objects) if q != tgt and o.kind == spec.objects[tgt].kind
+                 and o.color == spec.objects[tgt].color and o.half == spec.objects[tgt].half]
+        if not twins:
+            continue
+        other = _relabel(spec, tgt, twins[0])
+        a, _ = _walk(task, seed)
+        b, _ = _walk(task, seed, transform=lambda sp, other=other: other)
+        for (fa, ansa), (fb, ansb) in zip(a, b):
+            if ansa != ansb:
+                assert fa == fb, (task, seed, fa, fb)
+                return
+    pytest.fail(f"{task}: found no pair of episodes to compare")
+
+
+def test_resolve_suites():
+    assert resolve_tasks("ButtonUnmask") == ["ButtonUnmask"]
+    every = resolve_tasks("suite:all")
+    assert len(every) == len(set(every)) and set(NEW) <= set(every)
+    assert [get_task(n).suite for n in every] == sorted((get_task(n).suite for n in every), key=SUITES.index)
+    assert resolve_tasks("suite:counting") == COUNTING
+    with pytest.raises(RobosteerError, match="unknown suite 'countng'.*counting"):
+        resolve_tasks("suite:countng")
+    with pytest.raises(RobosteerError, match="unknown task"):
+        resolve_tasks("PickXtime")
+
+
+def test_strict_tasks_fail_on_early_press_and_wrong_button():
+    # pressing the button before the repetitions are done ends the episode
+    env = MemTableVecEnv("PickXtimes")
+    env.reset([5])
+    w = env.world
+    button = next(j for j, o in enumerate(w.specs[0].objects) if o.kind == 3)
+    from robosteer.coords import Subgoal
+
+    env.step({0: Subgoal("press", "button", *w.pos[0, button], "pixel")})
+    assert env.info(0)["status"] == "fail" and w.reason[0] == "pressed too early"
+    env = MemTableVecEnv("PatternLock")
+    env.reset([5])
+    w = env.world
+    wrong = next(j for j in range(9) if j != w.specs[0].stages[0].target)
+    env.step({0: Subgoal("press", "button", *w.pos[0, wrong], "pixel")})
+    assert w.reason[0] == "wrong button"
+
+
+def test_every_task_renders():
+    from robosteer.envs.memtable.render import render
+
+    for task in resolve_tasks("suite:all"):
+        env = MemTableVecEnv(task)
+        env.reset([1, 2])
+        img = render(env.world)
+        assert img.shape == (2, 256, 256, 3) and img.std() > 5
