@@ -6,15 +6,15 @@ from dataclasses import replace
 import pytest
 
 from robosteer.envs.memtable import MemTableVecEnv
-from robosteer.envs.memtable.spec import Event, Stage
 from robosteer.envs.memtable.tasks import SUITES, get_task, resolve_tasks, split_seeds
 from robosteer.errors import RobosteerError
 from robosteer.planners import make_planner
 from robosteer.rollout.driver import RolloutConfig, rollout
 
 COUNTING = ["PickXtimes", "SwingXtimes", "BinFill"]
-CUED = ["PickHighlight", "VideoRepick", "VideoPlaceButton", "VideoPlaceOrder", "PatternLock"]
-NEW = COUNTING + CUED
+CUED = ["PickHighlight", "VideoRepick", "VideoPlaceButton", "VideoPlaceOrder", "MoveCube", "InsertPeg",
+        "PatternLock", "RouteStick"]
+NEW = COUNTING + ["StopCube"] + CUED
 
 
 def _walk(task: str, seed: int, transform=None, difficulty=None):
@@ -56,17 +56,44 @@ def test_counting_frames_repeat_with_different_answers(task):
     pytest.fail(f"{task}: no two decisions with the same frame objects and different answers")
 
 
+def test_stopcube_same_frame_different_answer():
+    """The cube on the mark: on its N-th arrival the answer is 'press', on the earlier ones 'wait'."""
+    for seed in split_seeds("test", 10):
+        env = MemTableVecEnv("StopCube")
+        env.reset([seed])
+        answers = set()
+        while not env.done(0):
+            sg = env.oracle_subgoal(0)
+            if env.world.on_mark[0]:
+                answers.add(sg.verb)
+            env.step({0: sg})
+        if answers == {"move", "press"}:
+            return
+    pytest.fail("StopCube: the cube on the mark always had the same answer")
+
+
 def _relabel(spec, j: int, k: int):
-    """The same layout with the roles of look-alike objects ``j`` and ``k`` exchanged in the cue (events)
-    and in the stages: the scene is identical, the right answer is the other object."""
+    """The same layout with the roles of look-alike objects ``j`` and ``k`` exchanged in the cue (events,
+    route points near either object) and in the stages: the scene is identical, the answer is the other
+    object."""
     sw = {j: k, k: j}
+    pj = (spec.objects[j].y, spec.objects[j].x)
+    pk = (spec.objects[k].y, spec.objects[k].x)
 
     def m(x):
         return sw.get(x, x)
 
-    events = {t: tuple(Event(e.kind, e.steps, m(e.a), m(e.b)) for e in evs) for t, evs in spec.events.items()}
-    stages = tuple(Stage(s.verb, m(s.target), s.text, tuple((v, m(q)) for v, q in s.alternatives),
-                         tuple(m(q) for q in s.any_of), s.key) for s in spec.stages)
+    def mp(p):
+        for a, b in ((pj, pk), (pk, pj)):
+            if abs(p[0] - a[0]) <= 40 and abs(p[1] - a[1]) <= 40:
+                return (p[0] - a[0] + b[0], p[1] - a[1] + b[1])
+        return p
+
+    events = {t: tuple(replace(e, a=m(e.a), b=m(e.b), path=tuple(mp(p) for p in e.path)) for e in evs)
+              for t, evs in spec.events.items()}
+    stages = tuple(replace(s, target=m(s.target), alternatives=tuple((v, m(q)) for v, q in s.alternatives),
+                           any_of=tuple(m(q) for q in s.any_of), avoid=tuple(m(q) for q in s.avoid))
+                   for s in spec.stages)
     return replace(spec, events=events, stages=stages)
 
 
@@ -77,10 +104,12 @@ def test_cued_tasks_same_frame_different_answer(task):
     t = get_task(task)
     for seed in split_seeds("test", 20):
         spec = t.spec(seed)
-        first = next(s for s in spec.stages if s.verb in {"pick", "press", "place"} - t.oracle_stages)
+        first = next(s for s in spec.stages if s.verb not in t.oracle_stages)
         tgt = first.target
         twins = [q for q, o in enumerate(spec.objects) if q != tgt and o.kind == spec.objects[tgt].kind
                  and o.color == spec.objects[tgt].color and o.half == spec.objects[tgt].half]
+        alts = {q for _, q in first.alternatives}
+        twins.sort(key=lambda q: q not in alts)  # prefer a look-alike the task itself offers as the wrong one
         if not twins:
             continue
         other = _relabel(spec, tgt, twins[0])
@@ -98,7 +127,8 @@ def test_resolve_suites():
     every = resolve_tasks("suite:all")
     assert len(every) == len(set(every)) and set(NEW) <= set(every)
     assert [get_task(n).suite for n in every] == sorted((get_task(n).suite for n in every), key=SUITES.index)
-    assert resolve_tasks("suite:counting") == COUNTING
+    assert resolve_tasks("suite:counting") == COUNTING + ["StopCube"]
+    assert len(every) == 16
     with pytest.raises(RobosteerError, match="unknown suite 'countng'.*counting"):
         resolve_tasks("suite:countng")
     with pytest.raises(RobosteerError, match="unknown task"):

@@ -1,7 +1,8 @@
 """The frozen low-level actor of the embedded stack: executes grounded subgoals at the control level.
 
-``pick/place/press <object> at <y, x>`` becomes a motion program (approach at bounded speed, then close, hold
-or open). Execution noise mirrors a real grounded VLA: the target is jittered by a Gaussian of
+``pick/place/press/move/push <object> at <y, x>`` becomes a motion program (approach at bounded speed, then
+close, hold or open; ``move`` approaches carrying what is held and waits a moment; ``push`` closes low where
+it is, which grips a cube beside it for sliding, approaches, and opens). Execution noise mirrors a real grounded VLA: the target is jittered by a Gaussian of
 ``jitter_px`` per subgoal (drawn from the episode's own generator), and the world makes an off-centre grasp
 slip now and then (:data:`robosteer.envs.memtable.world.SLIP_GAIN`). Together they put the oracle planner at
 ~90-95% on the Permanence tasks, as GroundSG + oracle is in seed 000.
@@ -16,9 +17,9 @@ import numpy as np
 
 from robosteer.coords import Subgoal
 from robosteer.envs.memtable.spec import VERBS
-from robosteer.envs.memtable.world import GRIPPER_SPEED, World, episode_rng
+from robosteer.envs.memtable.world import GRIPPER_SPEED, LOW_GRIP, World, episode_rng
 
-IDLE, APPROACH, CLOSE, HOLD, OPEN = 0, 1, 2, 3, 4
+IDLE, APPROACH, CLOSE, HOLD, OPEN, PRECLOSE = 0, 1, 2, 3, 4, 5
 HOLD_STEPS = 3
 ACTOR_VERBS = VERBS
 
@@ -62,7 +63,7 @@ class GroundedActor:
         dy, dx = rng.normal(0.0, sigma, size=2)
         self.target[i] = (min(max(y + dy, 0.0), 255.0), min(max(x + dx, 0.0), 255.0))
         self.verb[i] = ACTOR_VERBS.index(verb)
-        self.phase[i] = APPROACH
+        self.phase[i] = PRECLOSE if verb == "push" else APPROACH
         self.timer[i] = 0
         return True
 
@@ -74,20 +75,29 @@ class GroundedActor:
         n = world.n
         actions = np.zeros((n, 3))
         place = self.verb == ACTOR_VERBS.index("place")
+        move = self.verb == ACTOR_VERBS.index("move")
+        push = self.verb == ACTOR_VERBS.index("push")
+        carrying = (world.held >= 0) | (world.pushing >= 0)
+        keep = np.where(world.pushing >= 0, LOW_GRIP, 1.0)  # a pushing gripper stays low
+        pre = self.phase == PRECLOSE  # push: close low here first, then approach
+        self.phase = np.where(pre, APPROACH, self.phase)
         delta = self.target - world.gpos
-        app = self.phase == APPROACH
-        # approach with the gripper open (closed when carrying something to place); a pick or press may only
-        # close once the gripper is open, so a closing edge exists
-        grip = np.where(app, np.where(place, 1.0, -1.0), np.where(world.gclosed, 1.0, -1.0))
-        arrived = app & (np.abs(delta).max(axis=1) < 0.5) & (place | ~world.gclosed)
+        app = (self.phase == APPROACH) & ~pre
+        # approach with the gripper open (closed when carrying something to place or move, low when pushing);
+        # a pick or press may only close once the gripper is open, so a closing edge exists
+        grip = np.where(app, np.where(place | push | (move & carrying), np.where(push, LOW_GRIP, keep), -1.0),
+                        np.where(world.gclosed, keep, -1.0))
+        grip = np.where(pre, LOW_GRIP, grip)
+        arrived = app & (np.abs(delta).max(axis=1) < 0.5) & (place | push | move | ~world.gclosed)
         moving = app & ~arrived
         actions[:, :2] = np.where(moving[:, None], np.clip(delta / GRIPPER_SPEED, -1.0, 1.0), 0.0)
-        # after arriving: place opens, pick and press close
-        self.phase = np.where(arrived, np.where(place, OPEN, CLOSE), self.phase)
+        # after arriving: place and push open, pick and press close, move waits
+        self.phase = np.where(arrived, np.where(place | push, OPEN, np.where(move, HOLD, CLOSE)), self.phase)
         close = self.phase == CLOSE
         grip = np.where(close, 1.0, grip)
         hold = self.phase == HOLD
-        grip = np.where(hold, np.where(self.verb == ACTOR_VERBS.index("press"), -1.0, 1.0), grip)
+        hold_grip = np.where(move, np.where(carrying, keep, -1.0), 1.0)
+        grip = np.where(hold, np.where(self.verb == ACTOR_VERBS.index("press"), -1.0, hold_grip), grip)
         opening = self.phase == OPEN
         grip = np.where(opening, -1.0, grip)
         actions[:, 2] = grip

@@ -134,8 +134,11 @@ def evaluate(
 
 
 def _verbs(task: str, difficulty: str) -> set[str]:
+    """Stage verbs of the task (over a few seeds: a task's stages can depend on the seed) plus the subgoal verbs
+    an expert uses on the way (``move`` before a push or a timed press)."""
     t = get_task(task)
-    return {s.verb for s in t.spec(0, difficulty).stages}
+    verbs = {s.verb for seed in range(8) for s in t.spec(seed, difficulty).stages}
+    return verbs | ({"move"} if verbs & {"push"} else set())
 
 
 def suite_summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:

@@ -79,7 +79,8 @@ def run_episode(
         memory.observe(f.index)
     calls: list[CallRecord] = []
     invalid: Counter = Counter()
-    budget = max_decisions or 3 * env.info(i)["n_stages"] + 2
+    info0 = env.info(i)
+    budget = max_decisions or info0["max_decisions"] or 3 * info0["n_stages"] + 2
     decision = 0
     while not env.done(i) and len(calls) < budget:
         info = env.info(i)

@@ -155,7 +155,7 @@ class MemTableVecEnv:
         spec = self.world.specs[i]
         k = int(self.world.stage[i])
         return {**_stage_info(self.world, i), "reason": self.world.reason[i], "stage": k,
-                "n_stages": len(spec.stages), "stage_verb": spec.stages[k].verb if k < len(spec.stages) else "",
+                "n_stages": len(spec.stages), "max_decisions": spec.max_decisions, "stage_verb": spec.stages[k].verb if k < len(spec.stages) else "",
                 "steps": int(self.world.t[i])}
 
     def oracle_subgoal(self, i: int) -> Subgoal | None:

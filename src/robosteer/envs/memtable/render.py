@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from robosteer.envs.memtable.spec import BIN, BUTTON, COLORS, CONTAINER, CUBE, PAD
+from robosteer.envs.memtable.spec import BIN, BUTTON, COLORS, CONTAINER, CUBE, PAD, WALL
 from robosteer.envs.memtable.world import World
 
 SIZE = 256
@@ -22,6 +22,9 @@ _PAD_EDGE = np.array((150, 140, 120), np.uint8)
 _BIN = np.array((70, 90, 110), np.uint8)
 _BIN_EDGE = np.array((40, 55, 70), np.uint8)
 _GLOW = np.array((255, 245, 120), np.uint8)
+_WALL = np.array((95, 95, 100), np.uint8)
+_WALL_EDGE = np.array((60, 60, 66), np.uint8)
+CUBE_LIFT_PX = 8  # a lifted cube is drawn this far up, its shadow on the table
 _RGB = {name: np.array(c, np.uint8) for name, c in COLORS.items()}
 
 
@@ -83,6 +86,8 @@ def _sprite(key: tuple) -> np.ndarray:
             sp = _square(key[1], _BIN_EDGE, _BIN, 3, dot=4)
         elif key[0] == "glow":
             sp = _square(key[1], _GLOW, _GLOW, 0)
+        elif key[0] == "wall":
+            sp = _square(key[1], _WALL_EDGE, _WALL, 2)
         else:
             rgb = _RGB[key[2]]
             sp = _square(key[1], rgb // 2 + 40, rgb, 1)
@@ -125,12 +130,15 @@ def render(world: World, idx: "list[int] | np.ndarray | None" = None) -> np.ndar
     gpos = np.rint(world.gpos[idx]).astype(np.int64).tolist()
     gclosed = world.gclosed[idx].tolist()
     lit = world.lit[idx].tolist()
+    lifted = world.lifted[idx].tolist()
     for o, i in enumerate(idx.tolist()):
         img = out[o]
         kind, p, half, held, cov = kinds[o], pos[o], halves[o], held_all[o], covered[o]
         colors = world.color[i]
         conts = [j for j, k in enumerate(kind) if k == CONTAINER]
         for j, k in enumerate(kind):
+            if k == WALL:
+                _paste(img, p[j][0] - half[j], p[j][1] - half[j], _sprite(("wall", half[j])))
             if k in (PAD, BIN):
                 if lit[o][j]:
                     _paste(img, p[j][0] - half[j] - 3, p[j][1] - half[j] - 3, _sprite(("glow", half[j] + 3)))
@@ -147,9 +155,12 @@ def render(world: World, idx: "list[int] | np.ndarray | None" = None) -> np.ndar
         for j, k in enumerate(kind):
             if k == CUBE and not cov[j]:
                 h = half[j]
+                up = CUBE_LIFT_PX if (lifted[o][j] or held == j) else 0
+                if up:
+                    _paste(img, p[j][0] - h, p[j][1] - h, _sprite(("shadow", h)))
                 if lit[o][j]:
-                    _paste(img, p[j][0] - h - 3, p[j][1] - h - 3, _sprite(("glow", h + 3)))
-                _paste(img, p[j][0] - h, p[j][1] - h, _sprite(("cube", h, colors[j])))
+                    _paste(img, p[j][0] - up - h - 3, p[j][1] - h - 3, _sprite(("glow", h + 3)))
+                _paste(img, p[j][0] - up - h, p[j][1] - h, _sprite(("cube", h, colors[j])))
         for j in conts:
             h, r, (y, x) = half[j], raised[o][j], p[j]
             if j == held:

@@ -10,13 +10,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 # Object kinds. New tasks add kinds at the end; the renderer and the grasp/press rules key on these.
-EMPTY, CUBE, CONTAINER, BUTTON, PAD, BIN = 0, 1, 2, 3, 4, 5
-KIND_NAMES = {CUBE: "cube", CONTAINER: "container", BUTTON: "button", PAD: "pad", BIN: "bin"}
+EMPTY, CUBE, CONTAINER, BUTTON, PAD, BIN, WALL = 0, 1, 2, 3, 4, 5, 6
+KIND_NAMES = {CUBE: "cube", CONTAINER: "container", BUTTON: "button", PAD: "pad", BIN: "bin", WALL: "wall"}
 GRASPABLE = (CUBE, CONTAINER)
 ZONES = (BUTTON, PAD, BIN)  # where a held cube can be put down (``place`` with one of these as the target)
 
-# Stage verbs the world can check, and the actor can execute.
-VERBS = ("press", "pick", "place")
+# Stage verbs the world can check, and the actor can execute. ``move``: go to a point (carrying what is
+# held) and stay a moment, touching nothing; ``push``: close low beside a cube and slide it along the table.
+VERBS = ("press", "pick", "place", "move", "push")
 
 COLORS: dict[str, tuple[int, int, int]] = {
     "red": (220, 40, 40),
@@ -48,8 +49,11 @@ class Stage:
     # other (verb, slot) subgoals that look just as right from the current frame alone (e.g. "press the button"
     # against "pick the cube once more" while counting); the memoryless planner guesses among them
     alternatives: tuple[tuple[str, int], ...] = ()
-    any_of: tuple[int, ...] = ()  # pick: any of these slots completes the stage (``target`` is the oracle's)
+    any_of: tuple[int, ...] = ()  # pick: any of these slots completes the stage (push: the cube to push)
     key: bool = False  # the frame in which this stage completes carries a fact a later decision needs
+    avoid: tuple[int, ...] = ()  # move: carrying the held object into one of these zones fails ('wrong route')
+    side: int = 0  # place: the held object must arrive from the left (-1) or the right (+1) of the target
+    visits: int = 0  # press: counts only while the slider is on its mark for the visits-th time
 
 
 @dataclass(frozen=True)
@@ -57,12 +61,15 @@ class Event:
     """A scripted world event. ``kind``: 'close' (raised containers lower), 'swap' (two objects trade
     places along arcs, hidden cubes with their containers), 'wait' (nothing happens for ``steps`` steps),
     'highlight' (object ``a`` glows), 'visit' (object ``a`` travels to object ``b`` and back: a demonstration
-    in a conditioning video; nothing changes)."""
+    in a conditioning video; nothing changes), 'route' (object ``a`` follows ``path`` and comes back the same
+    way, slid or carried)."""
 
     kind: str
     steps: int
     a: int = -1
     b: int = -1
+    path: tuple[tuple[float, float], ...] = ()  # 'route': points object ``a`` passes through (out and back)
+    lifted: bool = False  # 'route': the object is carried (drawn lifted) rather than slid along the table
 
 
 @dataclass(frozen=True)
@@ -80,6 +87,10 @@ class EpisodeSpec:
     video: bool = False  # frames produced by the reset events are a conditioning video
     strict: bool = False  # pressing a button or filling a zone that is not the current target fails
     press_slip: bool = False  # an off-centre press can slide off (the grasp slip model, applied to presses)
+    # a slider: (object slot, mark slot, period in steps); the object runs from its position to the mark and
+    # back, forever, and every arrival on the mark is counted (StopCube)
+    slider: tuple[int, int, int] | None = None
+    max_decisions: int = 0  # planner/oracle calls allowed (0: 3 per stage + 2)
 
 
 def without_swaps(spec: EpisodeSpec) -> EpisodeSpec:

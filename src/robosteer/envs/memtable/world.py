@@ -25,6 +25,7 @@ from robosteer.envs.memtable.spec import (
     GRASPABLE,
     KIND_NAMES,
     VERBS,
+    WALL,
     ZONES,
     EpisodeSpec,
     Event,
@@ -38,7 +39,9 @@ RAISE_PX = 14.0  # how high an open container hovers above its cube
 PLACE_TOL = 8.0  # px: a container released farther than this from its slot is misplaced (fail)
 SLIP_BASE = 0.009  # slip probability of a perfectly centred grasp
 SLIP_GAIN = 0.6  # extra slip probability at (offset / half-size) = 1, quadratic in the offset
-EVENT_KINDS = {"close": 1, "swap": 2, "wait": 3, "highlight": 4, "visit": 5}
+EVENT_KINDS = {"close": 1, "swap": 2, "wait": 3, "highlight": 4, "visit": 5, "route": 6}
+LOW_GRIP = 0.5  # a grip command in (0, LOW_GRIP] closes low: the gripper pushes instead of grasping
+NEAR_PX = 26.0  # place with a side: the held object 'arrives' when it enters this box around the target
 
 _ARC_STEPS = 64
 # Smooth 0->1 progress and a 0->1->0 bump, tabulated once so no per-step transcendental call is needed.
@@ -76,6 +79,15 @@ class World:
         self.key_pending = np.zeros(n, bool)  # a key stage completed since the last recorded frame
         self.any_of: list[list[tuple[int, ...]]] = [[st.any_of for st in s.stages] for s in specs]
         self.strict = np.array([s.strict for s in specs], bool)
+        self.pushing = np.full(n, -1, np.int64)  # cube slid along by a low-closed gripper (-1: none)
+        self.lifted = np.zeros((n, m), bool)  # drawn lifted: a held cube, or one carried in a video
+        self.entry_side = np.zeros(n, np.int64)  # side (-1 left, +1 right) of the held object's last arrival
+        self.near = np.zeros(n, bool)
+        self.route: list[np.ndarray | None] = [None] * n
+        self.visits = np.zeros(n, np.int64)  # slider arrivals on its mark
+        self.on_mark = np.zeros(n, bool)
+        self.slider = [s.slider for s in specs]
+        self.slider_p = np.zeros((n, 2, 2))  # start, mark
         self.press_slip = np.array([s.press_slip for s in specs], bool)
         self.gpos = np.zeros((n, 2))
         self.gclosed = np.zeros(n, bool)
@@ -110,6 +122,9 @@ class World:
                 self.stage_verb[i, k] = VERBS.index(st.verb)
                 self.stage_target[i, k] = st.target
             self.gpos[i] = spec.gripper
+            if spec.slider is not None:
+                obj, mark, _period = spec.slider
+                self.slider_p[i] = (self.pos[i, obj], self.pos[i, mark])
             self.queue[i].extend(spec.events.get(-1, ()))
             self._start_next_event(i)
 
@@ -161,6 +176,10 @@ class World:
             self.swap_perp[i] = (-0.35 * d[1], 0.35 * d[0])  # arc bulge: 35% of the distance, sideways
         elif ev.kind == "highlight":
             self.lit[i, ev.a] = True
+        elif ev.kind == "route":
+            self.swap_ab[i] = (ev.a, -1)
+            self.route[i] = np.array([tuple(self.home[i, ev.a])] + [tuple(p) for p in ev.path], float)
+            self.lifted[i, ev.a] = ev.lifted
 
     def _finish_event(self, i: int) -> None:
         kind = int(self.anim[i])
@@ -176,9 +195,11 @@ class World:
                     self.pos[i, self.covers[i, c]] = self.pos[i, c]
         elif kind == EVENT_KINDS["highlight"]:
             self.lit[i] = False
-        elif kind == EVENT_KINDS["visit"]:
+        elif kind in (EVENT_KINDS["visit"], EVENT_KINDS["route"]):
             a = self.swap_ab[i, 0]
             self.pos[i, a] = self.home[i, a]
+            self.lifted[i, a] = False
+            self.route[i] = None
         self._start_next_event(i)
 
     def _animate(self, act: np.ndarray) -> None:
@@ -206,6 +227,12 @@ class World:
             bump = _BUMP[frac_i[vi]][:, None]
             p0, p1 = self.swap_p0[j, 0], self.swap_p0[j, 1]
             self.pos[j, self.swap_ab[j, 0]] = p0 + (p1 - p0) * bump
+        for j in idx[self.anim[idx] == EVENT_KINDS["route"]]:  # along the polyline and back, equal time per leg
+            pts = self.route[j]
+            frac = min(1.0, float(self.anim_t[j]) / float(self.anim_len[j]))
+            u = (2.0 * frac if frac <= 0.5 else 2.0 * (1.0 - frac)) * (len(pts) - 1)
+            k = min(int(u), len(pts) - 2)
+            self.pos[j, self.swap_ab[j, 0]] = pts[k] + (pts[k + 1] - pts[k]) * (u - k)
         for i in idx[self.anim_t[idx] >= self.anim_len[idx]]:
             self._finish_event(int(i))
 
@@ -225,16 +252,23 @@ class World:
         delta = np.clip(a[:, :2], -1.0, 1.0) * GRIPPER_SPEED
         self.gpos = np.where(mv[:, None], np.clip(self.gpos + delta, 0.0, 255.0), self.gpos)
         want = a[:, 2] > 0
+        low = want & (a[:, 2] <= LOW_GRIP)
         close_evt = mv & want & ~self.gclosed
         open_evt = mv & ~want & self.gclosed
         self.gclosed = np.where(mv, want, self.gclosed)
         holding = np.nonzero(mv & (self.held >= 0))[0]
         if holding.size:
             self.pos[holding, self.held[holding]] = self.gpos[holding]
+        pushing = np.nonzero(mv & (self.pushing >= 0))[0]
+        if pushing.size:
+            self.pos[pushing, self.pushing[pushing]] = self.gpos[pushing]
+        for i in np.nonzero(mv & ((self.held >= 0) | (self.pushing >= 0)))[0]:
+            self._carry(int(i))
         for i in np.nonzero(open_evt)[0]:
             self._release(int(i))
         for i in np.nonzero(close_evt)[0]:
-            self._close(int(i))
+            self._close(int(i), bool(low[i]))
+        self._slide(act)
         self.pressed[act] += self.pressed[act] > 0
         self._animate(act)
         self.t[act] += 1
@@ -242,6 +276,52 @@ class World:
         for i in np.nonzero(late)[0]:
             self._end(int(i), TIMEOUT, "timeout")
         return act
+
+    def _stage(self, i: int):
+        k = int(self.stage[i])
+        return self.specs[i].stages[k] if k < self.n_stages[i] else None
+
+    def _carry(self, i: int) -> None:
+        """Checks while an object is carried or pushed: walls, the route's zones, the side of arrival."""
+        obj = int(self.held[i] if self.held[i] >= 0 else self.pushing[i])
+        d = np.abs(self.pos[i] - self.pos[i, obj])
+        touch = (d <= (self.half[i] + self.half[i, obj])[:, None]).all(axis=1)
+        if self.strict[i] and (touch & (self.kind[i] == WALL)).any():
+            self._end(i, FAIL, "hit wall")
+            return
+        st = self._stage(i)
+        if st is None:
+            return
+        if st.verb == "move":
+            zone_in = (d <= self.half[i][:, None]).all(axis=1)
+            if zone_in[st.target]:
+                self._advance(i)
+            elif any(zone_in[z] for z in st.avoid):
+                self._end(i, FAIL, "wrong route")
+        elif st.verb == "place" and st.side:
+            dy, dx = self.pos[i, obj] - self.pos[i, st.target]
+            near = abs(dy) <= NEAR_PX and abs(dx) <= NEAR_PX
+            if near and not self.near[i]:
+                self.entry_side[i] = -1 if dx < 0 else 1
+            self.near[i] = near
+
+    def _slide(self, act: np.ndarray) -> None:
+        """Move each slider along its track (a triangle wave in time) and count its arrivals on the mark."""
+        for i in np.nonzero(act)[0]:
+            sl = self.slider[i]
+            if sl is None or self.done[i]:
+                continue
+            obj, mark, period = sl
+            half = period / 2.0
+            ph = float(self.t[i] % period)
+            u = ph / half if ph <= half else (period - ph) / half
+            p0, p1 = self.slider_p[i]
+            self.pos[i, obj] = p0 + (p1 - p0) * u
+            on = bool((np.abs(self.pos[i, obj] - self.pos[i, mark]) <= self.half[i, mark]).all())
+            if on and not self.on_mark[i]:
+                self.visits[i] += 1
+                self.key_pending[i] = True
+            self.on_mark[i] = on
 
     def _end(self, i: int, status: int, reason: str) -> None:
         if self.status[i] == ONGOING:
@@ -278,8 +358,11 @@ class World:
         dist = ((self.pos[i] - self.gpos[i]) ** 2).sum(axis=1)
         return int(np.where(inside, dist, np.inf).argmin())
 
-    def _close(self, i: int) -> None:
+    def _close(self, i: int, low: bool = False) -> None:
         verb, target = self._current(i)
+        if low:
+            self._close_low(i, verb)
+            return
         button = self.object_under(i, (BUTTON,))
         if button >= 0 and verb != "press" and self.object_under(i, GRASPABLE) >= 0:
             button = -1  # a cube lying on a button: closing grasps the cube
@@ -288,6 +371,10 @@ class World:
             if verb == "press" and button == target:
                 if self.press_slip[i] and self._slips(i, button):
                     self._end(i, FAIL, "slipped")
+                    return
+                need = self._stage(i).visits
+                if need and not (self.on_mark[i] and self.visits[i] == need):
+                    self._end(i, FAIL, "pressed at the wrong time")
                     return
                 self._advance(i)
             elif self.strict[i]:
@@ -299,8 +386,8 @@ class World:
         if verb == "pick" and obj in self.any_of[i][int(self.stage[i])]:
             target = obj
         if not (verb == "pick" and obj == target):
-            if verb == "press" and self.strict[i]:
-                self._end(i, FAIL, "wrong action")
+            if verb in ("press", "push") and self.strict[i]:
+                self._end(i, FAIL, "wrong action" if verb == "press" else "wrong method")
                 self.held[i] = obj
                 return
             self._end(i, FAIL, 'wrong container' if self.kind[i, obj] == CONTAINER else 'wrong cube')
@@ -320,6 +407,21 @@ class World:
         self.raise_[i, obj] = 0.0
         self._advance(i)
 
+    def _close_low(self, i: int, verb: str) -> None:
+        """A low close: next to a cube it starts pushing it (a push stage's cube), else it does nothing; in a
+        strict task pushing when the stage wants something else fails ('wrong method')."""
+        obj = self.object_under(i, (CUBE,))
+        if obj < 0:
+            return
+        st = self._stage(i)
+        if verb == "push" and st is not None and obj in st.any_of:
+            if self._slips(i, obj):
+                self._end(i, FAIL, "slipped")
+                return
+            self.pushing[i] = obj
+        elif self.strict[i]:
+            self._end(i, FAIL, "wrong method")
+
     def _slips(self, i: int, obj: int) -> bool:
         """Draw whether a grasp (or press) of ``obj`` slips: more likely the farther off-centre it is."""
         offset = float(np.hypot(*(self.pos[i, obj] - self.gpos[i])))
@@ -327,6 +429,16 @@ class World:
         return bool(self.env_rng[i].random() < p_slip)
 
     def _release(self, i: int) -> None:
+        if self.pushing[i] >= 0:
+            obj, self.pushing[i] = int(self.pushing[i]), -1
+            verb, target = self._current(i)
+            zone = self._zone_under(i)
+            if verb == "push" and zone == target:
+                self.pos[i, obj] = self.home[i, obj] = self.pos[i, zone]
+                self._advance(i)
+            else:
+                self._end(i, FAIL, "wrong place" if zone >= 0 else "misplaced")
+            return
         obj = int(self.held[i])
         if obj < 0:
             return
@@ -350,6 +462,10 @@ class World:
         """A cube let go: onto the target zone (snapped to its centre; into a bin, out of sight) advances a
         ``place`` stage; onto another zone of a strict task, or anywhere else, fails."""
         zone = self._zone_under(i)
+        st = self._stage(i)
+        if zone >= 0 and verb == "place" and zone == target and st.side and self.entry_side[i] != st.side:
+            self._end(i, FAIL, "wrong side")
+            return
         if zone >= 0 and verb == "place" and zone == target:
             self.pos[i, obj] = self.pos[i, zone]
             self.home[i, obj] = self.pos[i, zone]
@@ -374,14 +490,46 @@ class World:
         if target < 0:
             return None
         target = self._oracle_slot(i, verb, target)
+        prep = self._preparation(i)
+        if prep is not None:
+            return prep
         y, x = self.home[i, target] if verb == "place" else self.pos[i, target]
         return verb, self._subgoal_object(i, verb, target), float(y), float(x)
+
+    def _preparation(self, i: int) -> tuple[str, str, float, float] | None:
+        """The ``move`` an expert makes before the stage's own subgoal, or None: wait over the button until the
+        slider's right arrival (timed press); go over the cube before pushing it; go to the required side of
+        the target before putting the held object in."""
+        st = self._stage(i)
+        if st is None:
+            return None
+        if st.verb == "press" and st.visits:
+            if self.on_mark[i] and self.visits[i] == st.visits:
+                return None
+            y, x = self.pos[i, st.target]
+            return "move", "button", float(y), float(x)
+        if st.verb == "push" and self.pushing[i] < 0 and st.any_of:
+            cube = st.any_of[0]
+            if self.object_under(i, (CUBE,)) != cube:
+                y, x = self.pos[i, cube]
+                return "move", "cube", float(y), float(x)
+        if st.verb == "place" and st.side:
+            y, x = self.side_point(i)
+            if not (self.near[i] and self.entry_side[i] == st.side) and float(np.hypot(*(self.gpos[i] - (y, x)))) > 8.0:
+                return "move", "cube", y, x
+        return None
+
+    def side_point(self, i: int) -> tuple[float, float]:
+        """Where a side-constrained place starts its last approach: beside the target on the required side."""
+        st = self._stage(i)
+        y, x = self.pos[i, st.target]
+        return float(y), float(min(max(x + st.side * (NEAR_PX + 10.0), 0.0), 255.0))
 
     def _subgoal_object(self, i: int, verb: str, target: int) -> str:
         """The object a subgoal names: the target's kind, except that putting a cube down on a zone (pad, bin,
         button) names the cube: ``place cube at <pad>``."""
         kind = int(self.kind[i, target])
-        return "cube" if verb == "place" and kind in ZONES else KIND_NAMES[kind]
+        return "cube" if verb in ("place", "move", "push") and kind in ZONES else KIND_NAMES[kind]
 
     def _oracle_slot(self, i: int, verb: str, target: int) -> int:
         """The stage's target, or for an any-of pick the first of its slots still on the table."""
@@ -397,7 +545,12 @@ class World:
         if k >= self.n_stages[i]:
             return []
         out = []
-        for verb, j in self.specs[i].stages[k].alternatives:
+        st = self.specs[i].stages[k]
+        if st.verb == "press" and st.visits:  # waiting or pressing now: the frame cannot say which arrival this is
+            y, x = self.pos[i, st.target]
+            waiting = self._preparation(i) is not None
+            out.append(("press" if waiting else "move", "button", float(y), float(x)))
+        for verb, j in st.alternatives:
             if verb == "pick" and (self.inside[i, j] or j == self.held[i]):  # that one is gone: another like it
                 free = [q for q in range(self.m) if self.kind[i, q] == self.kind[i, j] and not self.inside[i, q]
                         and q != self.held[i]]

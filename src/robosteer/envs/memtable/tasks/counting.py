@@ -141,3 +141,39 @@ class BinFill(MemTableTask):
         return EpisodeSpec(self.name, seed, difficulty,
                            f"Put exactly {n} {word} into the bin, then press the button.",
                            tuple(objects), tuple(stages), _gripper(rng), 110 * len(stages) + 80, strict=True)
+
+
+@register_task("StopCube", "counting")
+class StopCube(MemTableTask):
+    """Task: a cube slides back and forth between its start and a mark; press the button while the cube is on
+    the mark for the N-th time (N is said once, in the instruction). Until then the robot waits over the
+    button (``move button at <y, x>``); each wait lasts a few steps, so the planner decides again and again.
+
+    Randomizations: N (1-2 / 2-3 / 3-4 for easy/medium/hard), the track's start and mark, the sliding period
+    (56-64 steps), the cube's color, the button's position, the gripper's start.
+
+    Success: the button pressed during the N-th stay on the mark; any other moment fails ('pressed at the
+    wrong time'), and an off-centre press can slip (the grasp slip model). The frame shows where the cube is,
+    never how many times it has already reached the mark.
+    """
+
+    oracle_stages = frozenset()
+    ARRIVALS = {"easy": (1, 2), "medium": (2, 3), "hard": (3, 4)}
+    MARK_HALF = 24.0
+
+    def make_spec(self, seed: int, difficulty: str) -> EpisodeSpec:
+        rng = episode_rng(seed, "layout")
+        n = int(rng.choice(self.ARRIVALS[difficulty]))
+        y = 100.0 + float(rng.integers(0, 60))
+        x0, x1 = (40.0, 200.0) if rng.random() < 0.5 else (200.0, 40.0)
+        period = int(rng.integers(56, 65)) // 2 * 2
+        color = COLOR_NAMES[int(rng.integers(len(COLOR_NAMES)))]
+        objects = [ObjectSpec(PAD, y, x1, self.MARK_HALF), ObjectSpec(CUBE, y, x0, BLOCK_HALF, color=color),
+                   ObjectSpec(BUTTON, float(rng.integers(214, 232)), float(rng.integers(60, 197)), 14.0)]
+        stages = [Stage("press", 2, "press the button when the cube reaches the mark", visits=n)]
+        steps = period * (n + 1) + 60
+        return EpisodeSpec(self.name, seed, difficulty,
+                           f"Press the button when the {color} cube reaches the mark for the "
+                           f"{['first', 'second', 'third', 'fourth'][n - 1]} time.",
+                           tuple(objects), tuple(stages), _gripper(rng), steps, strict=True, press_slip=True,
+                           slider=(1, 0, period), max_decisions=steps // 3)
