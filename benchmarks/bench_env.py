@@ -5,6 +5,7 @@ world stepping, and lazy 256x256 rendering of every frame a planner consumes, on
 
 * ``vectorized``: 64 episodes stepped together (the target: >= 20,000 env-steps/s on one core);
 * ``single``: one episode at a time, same code (the baseline the ratio is taken against);
+* ``per_task`` / ``suite``: every task with 64 episodes, and all of them pooled (target >= 15,000 env-steps/s);
 * ``maniskill``: ManiSkill3 PickCube-v1 on the CPU with a 128x128 camera, when the ``sims`` extra is installed.
 
 Usage: python benchmarks/bench_env.py [--json benchmarks/results/env.json] [--seconds 5] [--episodes 64]
@@ -28,6 +29,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 TARGET = 20_000.0
+SUITE_TARGET = 15_000.0  # every task of the 16, 64 episodes each, pooled
 
 
 def pin_one_core() -> int | None:
@@ -110,6 +112,10 @@ def main() -> int:
     vec = measure_memtable(main_task, args.episodes, args.seconds)
     single = measure_memtable(main_task, 1, args.seconds)
     per_task = {t: measure_memtable(t, args.episodes, max(1.0, args.seconds / 2)) for t in TASKS}
+    suite = {"tasks": len(per_task), "env_steps": sum(r["env_steps"] for r in per_task.values()),
+             "wall_s": sum(r["wall_s"] for r in per_task.values())}
+    suite["env_steps_per_s"] = suite["env_steps"] / suite["wall_s"]
+    suite["slowest_task"] = min(per_task, key=lambda t: per_task[t]["env_steps_per_s"])
     ms = {"skipped": "--no-maniskill"} if args.no_maniskill else measure_maniskill(args.seconds)
     out = {
         "benchmark": "memtable_env",
@@ -118,6 +124,9 @@ def main() -> int:
         "vectorized": vec,
         "single": single,
         "per_task": per_task,
+        "suite": suite,
+        "suite_target_env_steps_per_s": SUITE_TARGET,
+        "suite_meets_target": suite["env_steps_per_s"] >= SUITE_TARGET,
         "maniskill": ms,
         "ratios": {
             "vectorized_over_single": vec["env_steps_per_s"] / single["env_steps_per_s"],
@@ -135,6 +144,8 @@ def main() -> int:
           f"{single['env_steps_per_s']:,.0f} with 1 (x{out['ratios']['vectorized_over_single']:.1f})")
     for t, r in per_task.items():
         print(f"  {t:18s} {r['env_steps_per_s']:>10,.0f} env-steps/s")
+    print(f"all {suite['tasks']} tasks pooled: {suite['env_steps_per_s']:,.0f} env-steps/s (target "
+          f"{SUITE_TARGET:,.0f}: {'met' if out['suite_meets_target'] else 'MISSED'}; slowest {suite['slowest_task']})")
     if "env_steps_per_s" in ms:
         print(f"ManiSkill3 PickCube-v1 CPU 128x128: {ms['env_steps_per_s']:,.1f} env-steps/s "
               f"(MemTable x{out['ratios']['vectorized_over_maniskill']:,.0f})")

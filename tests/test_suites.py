@@ -161,3 +161,33 @@ def test_every_task_renders():
         env.reset([1, 2])
         img = render(env.world)
         assert img.shape == (2, 256, 256, 3) and img.std() > 5
+
+
+def test_suite_sft_rows_and_suite_rl(tmp_path):
+    """SFT rows for every task of the suite parse under the output contract and name only verbs and objects
+    the grammar allows; GRPO on a suite draws a task per group and logs its steps."""
+    import json
+
+    from robosteer.planners.contract import parse_output
+    from robosteer.planners.grammar import OBJECTS, VERBS
+    from robosteer.planners.tiny import TinyConfig, TinyPlanner
+    from robosteer.rl.trainer import RLConfig, train_rl
+    from robosteer.sft.dataset import build_dataset, load_dataset
+
+    tasks = resolve_tasks("suite:all")
+    build_dataset(tmp_path / "data", tuple(tasks), episodes_per_task=2, val_episodes_per_task=1)
+    ds = load_dataset(tmp_path / "data")
+    assert set(ds.manifest["counts"]["train"]["per_task"]) == set(tasks)
+    assert all(ds.manifest["counts"]["train"]["per_task"][t] > 0 for t in tasks)
+    for r in ds.train.rows:
+        p = parse_output(r.target, max(1, max(json.loads(r.target)["keyframe_positions"], default=1)))
+        assert p.valid, r.target
+        assert p.subgoal.verb in VERBS and " " + p.subgoal.obj in OBJECTS, r.target
+    init = tmp_path / "init"
+    TinyPlanner(TinyConfig(d_model=32, n_layers=1, n_heads=2, constrained=True, max_new_tokens=40)).save(init)
+    cfg = RLConfig(init=f"ckpt:{init}", task="suite:counting,PatternLock", steps=1, group_size=2,
+                   groups_per_step=3, max_groups_drawn=6, eval_every=1, eval_episodes=5, device="cpu")
+    out = train_rl(cfg, tmp_path / "rl")
+    assert out["step"] == 1 and "eval/success" in out
+    with pytest.raises(RobosteerError, match="unknown suite"):
+        RLConfig(init="x", task="suite:cnt").check()

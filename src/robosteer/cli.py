@@ -236,21 +236,9 @@ def sft_build(
 
 
 def _task_list(text: str) -> list[str]:
-    from robosteer.envs.memtable.tasks import SUITES, TASKS, get_task
-    from robosteer.registry import did_you_mean
+    from robosteer.envs.memtable.tasks import resolve_tasks
 
-    if text.startswith("suite:"):
-        suite = text[len("suite:"):]
-        if suite != "all" and suite not in SUITES:
-            raise RobosteerError(f"unknown suite {suite!r}{did_you_mean(suite, list(SUITES) + ['all'])}")
-        names = [t for t in TASKS if suite == "all" or get_task(t).suite == suite]
-        if not names:
-            raise RobosteerError(f"suite {suite!r} has no tasks yet")
-        return names
-    names = [t.strip() for t in text.split(",") if t.strip()]
-    for t in names:
-        get_task(t)
-    return names
+    return resolve_tasks(text)
 
 
 @sft_app.command("train")

@@ -12,7 +12,7 @@ import torch
 
 from robosteer.planners.tokenizer import EOS, SKELETON, Tokenizer
 
-VERBS = ("pick", "place", "press")
+VERBS = ("pick", "place", "press", "move", "push")
 OBJECTS = (" container", " button", " cube")
 MAX_DIGITS = 3  # coordinate digits
 POSITION_DIGITS = "12345678"

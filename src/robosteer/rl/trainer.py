@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from robosteer.envs.memtable.tasks import SPLITS, get_task, split_seeds
+from robosteer.envs.memtable.tasks import SPLITS, get_task, resolve_tasks, split_seeds
 from robosteer.errors import RobosteerError
 from robosteer.eval.diagnostics import coordinate_spread
 from robosteer.memory.window import MemoryMode
@@ -58,7 +58,7 @@ REWARDS = ("progress", "binary")
 class RLConfig:
     algo: str = "grpo"
     init: str = ""  # warm-start checkpoint folder (runs/SFT/last); also the KL reference
-    task: str = "ButtonUnmaskSwap"
+    task: str = "ButtonUnmaskSwap"  # a task, or a suite (suite:all, suite:permanence, A,B): a task per group
     difficulty: str | None = None
     memory: str = "standard"  # standard | reset | no_fifo (buffer ablations trained the same way)
     steps: int = 30
@@ -104,7 +104,8 @@ class RLConfig:
             raise RobosteerError(f"unknown credit {self.credit!r}{did_you_mean(self.credit, list(CREDITS))}")
         if self.credit == "stage" and self.algo == "ppo":
             raise RobosteerError("--credit stage is for grpo and rloo (PPO's value head is already per call)")
-        get_task(self.task).check_difficulty(self.difficulty)
+        for t in resolve_tasks(self.task):
+            get_task(t).check_difficulty(self.difficulty)
         if MemoryMode.parse(self.memory) is MemoryMode.none:
             raise RobosteerError("--memory none has no buffer to train; use standard, reset or no-fifo")
         if self.group_size < (2 if self.algo != "ppo" else 1):
@@ -153,15 +154,24 @@ def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group]
     stats = RolloutStats()
     t0 = time.perf_counter()
     dropping = cfg.dynamic_sampling and cfg.algo in ("grpo", "rloo")
+    tasks = resolve_tasks(cfg.task)
     while len(kept) < cfg.groups_per_step and len(drawn) < cfg.max_groups_drawn:
         n_new = cfg.groups_per_step - len(kept) if not drawn else min(
             cfg.groups_per_step - len(kept), cfg.max_groups_drawn - len(drawn))
         seeds = [_train_seed(rng) for _ in range(n_new)]
         sample_seeds = [int(x) for x in rng.integers(2**62, size=n_new * cfg.group_size)]
-        record: list = []
-        res = rollout(cfg.task, [s for s in seeds for _ in range(cfg.group_size)], planner, rcfg, cfg.difficulty,
-                      stats=stats, record=record, sample_seeds=sample_seeds)
+        # a suite: one task per group (drawn after the seeds, so a one-task run's stream is unchanged)
+        group_tasks = [tasks[int(j)] for j in rng.integers(len(tasks), size=n_new)] if len(tasks) > 1 else tasks * n_new
         k = cfg.group_size
+        res, record = [None] * (n_new * k), [None] * (n_new * k)
+        for task in dict.fromkeys(group_tasks):  # one lock-step rollout per task of this draw
+            gs = [g for g in range(n_new) if group_tasks[g] == task]
+            eps = [g * k + j for g in gs for j in range(k)]
+            rec: list = []
+            out = rollout(task, [seeds[e // k] for e in eps], planner, rcfg, cfg.difficulty, stats=stats,
+                          record=rec, sample_seeds=[sample_seeds[e] for e in eps])
+            for e, r, rc in zip(eps, out, rec):
+                res[e], record[e] = r, rc
         for g, s in enumerate(seeds):
             rs = res[g * k : (g + 1) * k]
             rewards = [float(r.success) if cfg.reward == "binary" else float(r.progress) for r in rs]
@@ -297,8 +307,10 @@ def evaluate_planner(planner: Any, cfg: RLConfig, episodes: int, split: str = "v
     """Greedy streaming evaluation (the evaluator's protocol) on the first ``episodes`` seeds of ``split``."""
     from robosteer.eval.evaluator import summarize
 
-    res = rollout(cfg.task, split_seeds(split, episodes), planner,
-                  RolloutConfig(memory=MemoryMode.parse(cfg.memory)), cfg.difficulty)
+    tasks = resolve_tasks(cfg.task)
+    per = max(1, episodes // len(tasks))  # a suite: the episodes shared among its tasks
+    res = [r for t in tasks for r in rollout(t, split_seeds(split, per), planner,
+                                             RolloutConfig(memory=MemoryMode.parse(cfg.memory)), cfg.difficulty)]
     s = summarize(res)
     return {"success": s["success_rate_all"], "success_valid": s["success_rate"], "progress": s["mean_progress"],
             "valid_episodes": s["valid_episodes"]}

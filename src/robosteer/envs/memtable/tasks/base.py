@@ -63,7 +63,10 @@ class MemTableTask:
 
 def resolve_tasks(name: str) -> list[str]:
     """``suite:all`` / ``suite:<suite>`` -> that suite's task names (suite order, then registration order);
-    a task name -> ``[name]``. Unknown names get one clear error."""
+    ``A,B`` -> those tasks; a task name -> ``[name]``. Unknown names get one clear error."""
+    if "," in name:
+        out = [t for part in name.split(",") if part.strip() for t in resolve_tasks(part.strip())]
+        return list(dict.fromkeys(out))
     if not name.startswith("suite:"):
         get_task(name)
         return [name]
