@@ -5,7 +5,7 @@ import json
 from robosteer.demo import DemoPreset, eval_seed_sets, run_demo
 
 MICRO = DemoPreset("micro", sft_episodes=6, sft_preset="quick", sft_steps=12, rl_steps=1, group_size=2, groups=1,
-                   eval_sets=2, eval_episodes=2, videos=1)
+                   eval_sets=2, eval_episodes=2, videos=1, suite_episodes=2)
 
 
 def test_eval_seed_sets_are_disjoint_test_seeds():
@@ -28,6 +28,8 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
         assert (out / f).stat().st_size > 0, f
     md = (out / "report.md").read_text()
     assert "Buffer ablation" in md and "grpo-no-fifo" in md and "robosteer demo --preset micro" in md
+    assert "Every task" in md and md.count("task-") >= 16  # the per-task section: table and one video each
+    assert len(study["suite"]) == 16 and all(r["oracle"]["episodes"] == 2 for r in study["suite"])
     metrics = [json.loads(x) for x in (out / "grpo" / "metrics.jsonl").read_text().splitlines()]
     assert metrics[-1]["step"] == 1 and "rewards" in metrics[-1]
     # a rerun finds every stage done and recomputes nothing but the report

@@ -2,7 +2,8 @@
 
 Stages, each resumable (a rerun skips what is finished and continues what was cut off):
 
-1. baselines: oracle, memoryless and ``none`` planners on the study task;
+1. baselines: oracle, memoryless and ``none`` planners on the study task, and oracle and memoryless on every
+   MemTable task (the report's per-task section);
 2. an oracle SFT dataset (Permanence suite, with the swap-free curriculum) and the SFT warm start;
 3. streaming GRPO from the warm start with the standard buffer, and the buffer ablations (reset, no-FIFO)
    trained the same way;
@@ -42,12 +43,13 @@ class DemoPreset:
     task: str = "ButtonUnmaskSwap"
     ablations: tuple[str, ...] = ("reset", "no_fifo")
     videos: int = 2  # episodes rendered per planner in the HTML report
+    suite_episodes: int = 50  # oracle and memoryless on every MemTable task (the report's per-task section)
 
 
 PRESETS: dict[str, DemoPreset] = {
     # CI and first contact: the whole pipeline in about three minutes on two cores; numbers are not meaningful
     "quick": DemoPreset("quick", sft_episodes=24, sft_preset="quick", sft_steps=120, rl_steps=2, group_size=4,
-                        groups=1, eval_sets=5, eval_episodes=4, videos=1),
+                        groups=1, eval_sets=5, eval_episodes=4, videos=1, suite_episodes=4),
     # the study: at most 20 minutes on this 2-core machine
     "default": DemoPreset("default", sft_episodes=1000, sft_preset="default", sft_steps=1250, rl_steps=20,
                           group_size=8, groups=4, eval_sets=5, eval_episodes=100, rl_lr=1e-4, rl_epochs=1),
@@ -179,6 +181,28 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
     for b in BASELINES:
         conditions.append(stages.run(f"baseline {b}", lambda b=b: evaluate_condition(Condition(b, b))))
 
+    def suite_baselines() -> list[dict[str, Any]]:
+        from robosteer.envs.memtable.tasks import resolve_tasks, split_seeds
+
+        rows = []
+        for t in resolve_tasks("suite:all"):
+            row: dict[str, Any] = {"task": t, "suite": get_task(t).suite}
+            for name in ("oracle", "memoryless"):
+                path = out / "evals" / f"suite-{t}-{name}.json"
+                if path.exists():
+                    res = json.loads(path.read_text())
+                else:
+                    res = evaluate(EvalSpec(t, name, split_seeds("test", p.suite_episodes), "test"),
+                                   make_planner(name), RolloutConfig())
+                    res.pop("per_episode", None)
+                    write_json(path, res)
+                row[name] = {"success": res["success_rate_all"], "ci95": res["success_ci95_all"],
+                             "episodes": res["episodes"], "planner_stages": res["planner_stages"]}
+            rows.append(row)
+        return rows
+
+    suite_rows = stages.run("suite baselines", suite_baselines)
+
     data = out / "sft-data"
     if not (data / "manifest.json").exists():
         if data.exists():  # a build cut off mid-way: datasets are immutable, start it again
@@ -209,7 +233,7 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
 
     rows = [c.aggregate() for c in conditions]
     study = {"preset": asdict(p), "task": p.task, "eval_seed_sets": [[s[0], s[-1]] for s in sets],
-             "conditions": rows, "rl_runs": {k: str(v) for k, v in rl_runs.items()},
+             "conditions": rows, "rl_runs": {k: str(v) for k, v in rl_runs.items()}, "suite": suite_rows,
              "stage_seconds": stages.times, "wall_s": time.perf_counter() - t_all,
              "command": f"robosteer demo --preset {p.name} --out {out}"}
     stages.run("report", lambda: write_report(out, study, rl_runs, p))

@@ -160,6 +160,35 @@ def write_videos(out: Path, study: dict[str, Any], preset: Any) -> list[tuple[st
     return vids
 
 
+def suite_table_md(rows: list[dict[str, Any]]) -> str:
+    """Oracle and memoryless success on every task (held-out test seeds), with the gap memory has to close."""
+    lines = ["| suite | task | oracle | memoryless | gap | planner drives |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        o, m = r["oracle"], r["memoryless"]
+        lines.append(f"| {r['suite']} | {r['task']} | {o['success']:.3f} [{o['ci95'][0]:.3f}, {o['ci95'][1]:.3f}] | "
+                     f"{m['success']:.3f} [{m['ci95'][0]:.3f}, {m['ci95'][1]:.3f}] | "
+                     f"{o['success'] - m['success']:+.3f} | {', '.join(o['planner_stages'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_task_videos(out: Path, rows: list[dict[str, Any]], seed: int) -> list[tuple[str, Path]]:
+    """One oracle episode per task (the report's per-task section)."""
+    from robosteer.eval.video import write_gif
+    from robosteer.planners import make_planner
+    from robosteer.rollout.driver import RolloutConfig, rollout
+
+    vids = []
+    for row in rows:
+        r = rollout(row["task"], [seed], make_planner("oracle"), RolloutConfig(), keep_frames=True,
+                    record_every=4)[0]
+        p = out / "videos" / f"task-{row['task']}.gif"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        write_gif(r, p, fps=15, hold_end=10)
+        vids.append((f"{row['task']} ({row['suite']}), oracle, seed {seed}: {'success' if r.success else r.reason}",
+                     p))
+    return vids
+
+
 def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset: Any) -> None:
     rows = study["conditions"]
     plots = [p for p in (plot_training(runs, out / "training.png"),
@@ -180,8 +209,16 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
           "## Stage timings", "", "| stage | seconds |", "|---|---|"]
     md += [f"| {k} | {v:.0f} |" for k, v in study["stage_seconds"].items()]
     md += ["", "## Episodes", ""] + [f"- {label}: ![{label}]({p.relative_to(out)})" for label, p in vids] + [""]
+    task_vids: list[tuple[str, Path]] = []
+    if study.get("suite"):
+        n = study["suite"][0]["oracle"]["episodes"]
+        md += ["## Every task: oracle and memoryless", "",
+               f"{n} held-out test episodes per task and planner; the memoryless planner sees only the current "
+               f"frame, so the gap is what a memory has to close.", "", suite_table_md(study["suite"])]
+        task_vids = write_task_videos(out, study["suite"], study["eval_seed_sets"][0][0])
+        md += [f"- {label}: ![{label}]({p.relative_to(out)})" for label, p in task_vids] + [""]
     (out / "report.md").write_text("\n".join(md))
-    _write_html(out, md, plots, vids)
+    _write_html(out, md, plots, vids, task_vids)
 
 
 def _inline(path: Path, mime: str) -> str:
@@ -196,7 +233,8 @@ def _md_table_html(lines: list[str]) -> str:
     return f"<table><thead><tr>{h}</tr></thead><tbody>{b}</tbody></table>"
 
 
-def _write_html(out: Path, md: list[str], plots: list[Path], vids: list[tuple[str, Path]]) -> None:
+def _write_html(out: Path, md: list[str], plots: list[Path], vids: list[tuple[str, Path]],
+                task_vids: list[tuple[str, Path]] | None = None) -> None:
     parts, table = [], []
     for ln in "\n".join(md).splitlines():
         if ln.startswith("|"):
@@ -219,8 +257,11 @@ def _write_html(out: Path, md: list[str], plots: list[Path], vids: list[tuple[st
         parts.append(_md_table_html(table))
     imgs = "".join(f'<figure><img src="{_inline(p, "image/png")}"><figcaption>{p.name}</figcaption></figure>'
                    for p in plots)
-    gifs = "".join(f'<figure><img src="{_inline(p, "image/gif")}"><figcaption>{html.escape(label)}</figcaption>'
-                   f"</figure>" for label, p in vids)
+    def figures(items: list[tuple[str, Path]]) -> str:
+        return "".join(f'<figure><img src="{_inline(p, "image/gif")}"><figcaption>{html.escape(label)}'
+                       f"</figcaption></figure>" for label, p in items)
+
+    gifs = figures(vids) + (f"<h2>Every task (oracle episodes)</h2>{figures(task_vids)}" if task_vids else "")
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>robosteer demo</title><style>
 body{{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;color:#222}}
 table{{border-collapse:collapse;margin:1em 0;font-size:14px}}td,th{{border:1px solid #ccc;padding:4px 8px}}
