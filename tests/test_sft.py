@@ -153,3 +153,15 @@ def test_device_names_are_checked():
     if not torch.cuda.is_available():
         with pytest.raises(RobosteerError, match="no CUDA"):
             resolve_device("cuda")
+
+
+def test_balanced_batches_draw_every_task_equally_and_deterministically():
+    from collections import Counter
+
+    from robosteer.sft.trainer import balanced_indices
+
+    tasks = np.array(["StopCube"] * 90 + ["ButtonUnmask"] * 10)
+    idx = np.concatenate([balanced_indices(tasks, 10, 0, s) for s in range(10)])  # one epoch
+    assert Counter(tasks[idx].tolist()) == {"StopCube": 50, "ButtonUnmask": 50}
+    assert np.array_equal(balanced_indices(tasks, 10, 0, 3), balanced_indices(tasks, 10, 0, 3))
+    assert not np.array_equal(balanced_indices(tasks, 10, 0, 3), balanced_indices(tasks, 10, 1, 3))

@@ -47,6 +47,7 @@ class SFTConfig:
     eval_rows: int = 192  # validation rows decoded per pass
     save_every: int = 500  # steps between checkpoints (and at the end)
     max_rows: int = 0  # use only the first N training rows (0: all), for the rows-vs-success curve
+    balance_tasks: bool = False  # each epoch draws every task's rows equally often (a suite with uneven rows)
     seed: int = 0  # batch order
     threads: int = 0  # torch threads (0: torch's default)
     device: str = "auto"  # "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
@@ -106,6 +107,20 @@ def batch_indices(n_rows: int, batch: int, seed: int, step: int) -> np.ndarray:
     per_epoch = max(1, n_rows // batch)
     epoch, k = divmod(step, per_epoch)
     perm = np.random.default_rng([seed, epoch]).permutation(n_rows)
+    return perm[k * batch : (k + 1) * batch]
+
+
+def balanced_indices(tasks: np.ndarray, batch: int, seed: int, step: int) -> np.ndarray:
+    """Like :func:`batch_indices`, but each epoch holds the same number of rows of every task (drawn with
+    replacement where a task has fewer), so a task with many decisions per episode does not dominate."""
+    n_rows = len(tasks)
+    per_epoch = max(1, n_rows // batch)
+    epoch, k = divmod(step, per_epoch)
+    rng = np.random.default_rng([seed, epoch, 1])
+    names = sorted(set(tasks.tolist()))
+    m = n_rows // len(names)
+    parts = [rng.choice(np.flatnonzero(tasks == t), size=m, replace=bool((tasks == t).sum() < m)) for t in names]
+    perm = rng.permutation(np.concatenate(parts))
     return perm[k * batch : (k + 1) * batch]
 
 
@@ -247,6 +262,7 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
         train = SFTSplit(sorted(ds.train.rows, key=lambda r: r.seed)[: cfg.max_rows], ds.train.frames)
     if len(train) < cfg.batch_size:
         raise RobosteerError(f"{len(train)} training rows is fewer than one batch of {cfg.batch_size}")
+    task_of_row = np.array([r.task for r in train.rows])
     start = 0
     if resume:
         _check_resume(run, cfg)
@@ -272,7 +288,8 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
         for step in range(start, cfg.steps):
             for g in opt.param_groups:
                 g["lr"] = _lr(cfg, step)
-            idx = batch_indices(len(train), cfg.batch_size, cfg.seed, step)
+            idx = (balanced_indices(task_of_row, cfg.batch_size, cfg.seed, step) if cfg.balance_tasks
+                   else batch_indices(len(train), cfg.batch_size, cfg.seed, step))
             loss, m = sft_loss(planner, train, idx)
             opt.zero_grad(set_to_none=True)
             loss.backward()

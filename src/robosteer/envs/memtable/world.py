@@ -532,12 +532,16 @@ class World:
         return "cube" if verb in ("place", "move", "push") and kind in ZONES else KIND_NAMES[kind]
 
     def _oracle_slot(self, i: int, verb: str, target: int) -> int:
-        """The stage's target, or for an any-of pick the first of its slots still on the table."""
+        """The stage's target, or for an any-of pick the one of its slots still on the table nearest the gripper
+        (a choice the frame grounds, so SFT labels are learnable; ties go to the lower slot)."""
         opts = self.any_of[i][int(self.stage[i])]
         if verb != "pick" or not opts:
             return target
         free = [j for j in opts if not self.inside[i, j] and j != self.held[i]]
-        return free[0] if free else target
+        if not free:
+            return target
+        d = [float(((self.pos[i, j] - self.gpos[i]) ** 2).sum()) for j in free]
+        return free[int(np.argmin(d))]
 
     def alternatives(self, i: int) -> list[tuple[str, str, float, float]]:
         """(verb, object, y, x) of the other subgoals the current frame cannot tell from the right one."""
