@@ -165,3 +165,19 @@ def test_balanced_batches_draw_every_task_equally_and_deterministically():
     assert Counter(tasks[idx].tolist()) == {"StopCube": 50, "ButtonUnmask": 50}
     assert np.array_equal(balanced_indices(tasks, 10, 0, 3), balanced_indices(tasks, 10, 0, 3))
     assert not np.array_equal(balanced_indices(tasks, 10, 0, 3), balanced_indices(tasks, 10, 1, 3))
+
+
+def test_sft_init_continues_from_a_checkpoint(data, tmp_path):
+    """--init starts from the checkpoint's weights and model config (a curriculum: Permanence, then a suite)."""
+    cfg = preset("quick", data=str(data), steps=30, eval_every=30, save_every=30, tiny={"temporal_attention": False})
+    train_sft(cfg, tmp_path / "a")
+    first = _metrics(tmp_path / "a")
+    cont = preset("quick", data=str(data), steps=2, eval_every=2, save_every=2, init=f"ckpt:{tmp_path / 'a' / 'last'}",
+                  tiny={"d_model": 16})  # ignored: the checkpoint's config wins
+    train_sft(cont, tmp_path / "b")
+    saved = json.loads((tmp_path / "b" / "config.json").read_text())
+    assert saved["tiny"]["d_model"] == 64 and saved["tiny"]["temporal_attention"] is False
+    again = _metrics(tmp_path / "b")
+    assert again[0]["train/loss"] < np.mean([x["train/loss"] for x in first[:3]])  # it did not start from scratch
+    with pytest.raises(RobosteerError, match="checkpoint not found"):
+        train_sft(preset("quick", data=str(data), steps=2, init="ckpt:/nonexistent"), tmp_path / "c")

@@ -252,6 +252,7 @@ def sft_train(
     max_rows: Optional[int] = typer.Option(None, "--max-rows", min=0, help="Use only the first N rows."),
     balance_tasks: bool = typer.Option(False, "--balance-tasks",
                                        help="Draw every task's rows equally often (suites with uneven rows)."),
+    init: Optional[str] = typer.Option(None, "--init", help="Start from this checkpoint (ckpt:runs/sft/last)."),
     save_every: Optional[int] = typer.Option(None, "--save-every", min=1),
     eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1),
     seed: Optional[int] = typer.Option(None, "--seed"),
@@ -272,7 +273,7 @@ def sft_train(
             cfg.device = device
     else:
         cfg = preset(preset_, data=str(data), steps=steps, batch_size=batch_size, lr=lr, max_rows=max_rows,
-                     balance_tasks=balance_tasks or None,
+                     balance_tasks=balance_tasks or None, init=init,
                      save_every=save_every, eval_every=eval_every, seed=seed, device=device,
                      tiny=_tiny_overrides(tiny or []))
     if lr is not None and lr <= 0:

@@ -48,6 +48,7 @@ class SFTConfig:
     save_every: int = 500  # steps between checkpoints (and at the end)
     max_rows: int = 0  # use only the first N training rows (0: all), for the rows-vs-success curve
     balance_tasks: bool = False  # each epoch draws every task's rows equally often (a suite with uneven rows)
+    init: str = ""  # start from this checkpoint's weights (its model config wins over ``tiny``), e.g. a curriculum
     seed: int = 0  # batch order
     threads: int = 0  # torch threads (0: torch's default)
     device: str = "auto"  # "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
@@ -276,7 +277,14 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
         truncate_metrics(run, start)
     else:
         run.mkdir(parents=True, exist_ok=True)
-        planner = TinyPlanner(cfg.tiny).to(device)
+        if cfg.init:
+            path = Path(cfg.init[len("ckpt:"):] if cfg.init.startswith("ckpt:") else cfg.init)
+            if not (path / "config.json").exists():
+                raise RobosteerError(f"--init {cfg.init}: checkpoint not found (no config.json in {path})")
+            planner = TinyPlanner.load(path).to(device)
+            cfg.tiny = planner.cfg
+        else:
+            planner = TinyPlanner(cfg.tiny).to(device)
         opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     (run / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
     logger = _Logger(run)
