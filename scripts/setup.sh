@@ -17,5 +17,9 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     .venv/bin/python -m pip install --quiet --disable-pip-version-check "torch==${ROBOSTEER_TORCH:-2.13.0}"
   fi
   .venv/bin/python -m pip install --quiet --disable-pip-version-check -e "$target"
+  case "$target" in
+    *test*)  # the real openpi client, for the protocol tests; --no-deps sidesteps its numpy<2 pin
+      .venv/bin/python -m pip install --quiet --disable-pip-version-check --no-deps "openpi-client==0.1.2" ;;
+  esac
   touch "$stamp"
 fi

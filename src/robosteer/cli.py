@@ -83,6 +83,8 @@ def eval_cmd(
                                       help="Stage verbs the oracle drives: 'task' (each task's default: the "
                                            "stages that need no memory), a list like press,place, or 'none'."),
     batch_size: int = typer.Option(64, "--batch-size", help="Episodes stepped in lock-step."),
+    actor: str = typer.Option("grounded", "--actor",
+                              help="grounded (in process) or an actor server, e.g. ws://127.0.0.1:8000."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the full result here."),
 ) -> None:
     """Evaluate a planner on held-out seeds; prints a table and writes JSON."""
@@ -101,7 +103,10 @@ def eval_cmd(
     else:
         seed_list, split_name = split_seeds(split, episodes), split
     pl = make_planner(planner)
-    cfg = RolloutConfig(memory=MemoryMode.parse(memory), oracle_stages=_oracle_stages(oracle_stages))
+    if actor != "grounded" and not actor.startswith(("ws://", "wss://")):
+        raise RobosteerError(f"--actor must be 'grounded' or a ws:// URL, got {actor!r}")
+    cfg = RolloutConfig(memory=MemoryMode.parse(memory), oracle_stages=_oracle_stages(oracle_stages),
+                        actor="" if actor == "grounded" else actor)
     out = _out_path(json_path)
     rows = []
     with Progress(TextColumn(f"eval {task} / {planner}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -432,6 +437,25 @@ def _benchmarks_dir() -> Path:
     if not (d / "bench_env.py").exists():
         raise RobosteerError("benchmarks/ not found: run `robosteer bench` from a source checkout (pip install -e .)")
     return d
+
+
+@app.command("serve-actor")
+def serve_actor(
+    actor: str = typer.Option("grounded", "--actor", help="Registered actor to serve (grounded)."),
+    host: str = typer.Option("127.0.0.1", "--host", help="Bind address (127.0.0.1: this machine only)."),
+    port: int = typer.Option(8000, "--port", min=0, max=65535),
+    api_key: Optional[str] = typer.Option(None, "--api-key", help="Require 'Authorization: Api-Key KEY'."),
+    max_message_mb: float = typer.Option(16.0, "--max-message-mb", min=0.001),
+) -> None:
+    """Serve an actor over the openpi policy-server protocol (websocket + msgpack arrays, never pickle)."""
+    from robosteer.actors.server import ActorServer
+
+    srv = ActorServer(actor, host, port, api_key, int(max_message_mb * (1 << 20)))
+    console.print(f"serving actor {actor!r} on ws://{host}:{port} (Ctrl-C stops)")
+    try:
+        srv.serve_forever()
+    except KeyboardInterrupt:
+        pass
 
 
 @bench_app.command("env")

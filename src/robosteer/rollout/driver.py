@@ -21,6 +21,7 @@ class RolloutConfig:
     merge_distance: int = 8  # keyframe clustering gap, subsampled frames
     capacity: int = 8  # keyframes kept
     oracle_stages: frozenset[str] | None = None  # stage verbs the oracle drives; None: the task's default
+    actor: str = ""  # "" (the in-process grounded actor) or an actor server's URL, e.g. ws://127.0.0.1:8000
     sample: bool = False  # greedy decode for evaluation
     temperature: float = 1.0
 
@@ -78,8 +79,13 @@ def rollout(
         record[:] = [[] for _ in seeds]
     cfg = cfg or RolloutConfig()
     stats = stats if stats is not None else RolloutStats()
+    actor = None
+    if cfg.actor:
+        from robosteer.actors.openpi import RemoteActor
+
+        actor = RemoteActor(cfg.actor)
     env = MemTableVecEnv(task, difficulty, frame_subsample=cfg.frame_subsample, record_every=record_every,
-                         spec_transform=spec_transform)
+                         spec_transform=spec_transform, actor=actor)
     env.reset(seeds)
     gens = []
     for i in range(len(seeds)):
@@ -125,4 +131,6 @@ def rollout(
             advance(i, frames)
     stats.env_steps += env.env_steps
     stats.frames_rendered += env.frames_rendered
+    if actor is not None:
+        actor.close()
     return [r for r in results if r is not None]
