@@ -38,7 +38,8 @@ def test_same_seed_same_spec():
     assert t.spec(123) != t.spec(124)
 
 
-@pytest.mark.parametrize("task", ["ButtonUnmaskSwap", "VideoUnmaskSwap"])
+@pytest.mark.parametrize("task", ["ButtonUnmaskSwap", "VideoUnmaskSwap", "BinFill", "StopCube", "MoveCube",
+                                  "RouteStick", "InsertPeg", "PatternLock"])
 def test_alone_equals_inside_a_batch_of_64(task):
     seed = 20260650
     alone = rollout(task, [seed], make_planner("oracle"), keep_frames=True)[0]
