@@ -282,3 +282,10 @@ def test_gradient_cosines_are_bounded_and_reproducible(warm):
     assert len(out["pairwise_cosine"]) == 1 and -1.0 <= out["pairwise_cosine"][0] <= 1.0
     again = gradient_cosines(load_planner(str(warm)), cfg, n=1, first_step=5)
     assert again["grad_norms"][0] == pytest.approx(out["grad_norms"][0], rel=1e-5)  # same step seed, same batch
+
+
+def test_freeze_choices_match_the_tiny_planner():
+    from robosteer.planners.tiny import TinyPlanner
+    from robosteer.rl.trainer import FREEZE
+
+    assert FREEZE == TinyPlanner.FREEZE_PARTS

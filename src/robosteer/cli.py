@@ -5,7 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Any, Callable, Optional
 
 import typer
 from rich.console import Console
@@ -227,7 +227,9 @@ def sft_build(
     """Run the oracle on train seeds and write a versioned SFT dataset (rows.jsonl + frames.npz + manifest)."""
     from robosteer.sft.dataset import build_dataset
 
-    names = _task_list(tasks_)
+    from robosteer.envs.memtable.tasks import resolve_tasks
+
+    names = resolve_tasks(tasks_)
     if image_size not in (32, 64, 128, 256):
         raise RobosteerError(f"--image-size must divide 256 into a power of two (32, 64, 128, 256), got {image_size}")
     with Progress(TextColumn("oracle episodes"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -240,10 +242,21 @@ def sft_build(
                   f"{c['val']['rows']} val rows, {man['build_s']:.1f}s")
 
 
-def _task_list(text: str) -> list[str]:
-    from robosteer.envs.memtable.tasks import resolve_tasks
+def _train_with_progress(label: str, total: int, info: Callable[[dict], str], run: Callable[[Any], dict],
+                         log_every_step: bool = False) -> dict:
+    """Run ``run(progress)`` under a progress bar whose text is ``info(metrics)``; off a terminal, each step's
+    line (``log_every_step``) or the steps with validation metrics (``eval/...``) are printed instead."""
+    with Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TextColumn("{task.fields[info]}"), console=console, disable=not console.is_terminal) as bar:
+        job = bar.add_task("steps", total=total, info="")
 
-    return resolve_tasks(text)
+        def on_step(step: int, m: dict) -> None:
+            text = info(m)
+            if not console.is_terminal and (log_every_step or any(k.startswith("eval/") for k in m)):
+                console.print(f"step {step}: {text}")
+            bar.update(job, completed=step, info=text)
+
+        return run(on_step)
 
 
 @sft_app.command("train")
@@ -283,19 +296,13 @@ def sft_train(
                      tiny=_tiny_overrides(tiny or []))
     if lr is not None and lr <= 0:
         raise RobosteerError(f"--lr must be > 0, got {lr}")
-    with Progress(TextColumn("sft"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TextColumn("{task.fields[info]}"), console=console, disable=not console.is_terminal) as bar:
-        job = bar.add_task("steps", total=cfg.steps, info="")
+    def info(m: dict) -> str:
+        text = f"loss {m['train/loss']:.3f} acc {m['train/token_acc']:.3f}"
+        if "eval/coord_err_px" in m:
+            text += f" | val coord err {m['eval/coord_err_px']:.1f}px jaccard {m['eval/keyframe_jaccard']:.2f}"
+        return text
 
-        def on_step(step: int, m: dict) -> None:
-            info = f"loss {m['train/loss']:.3f} acc {m['train/token_acc']:.3f}"
-            if "eval/coord_err_px" in m:
-                info += f" | val coord err {m['eval/coord_err_px']:.1f}px jaccard {m['eval/keyframe_jaccard']:.2f}"
-                if not console.is_terminal:
-                    console.print(f"step {step}: {info}")
-            bar.update(job, completed=step, info=info)
-
-        res = train_sft(cfg, out, resume=resume, progress=on_step)
+    res = _train_with_progress("sft", cfg.steps, info, lambda p: train_sft(cfg, out, resume=resume, progress=p))
     console.print(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; checkpoint {out / 'last'}")
 
 
@@ -371,20 +378,15 @@ def train(
                        beta_kl=beta_kl, temperature=temperature, credit=credit, freeze=freeze,
                        eval_every=eval_every,
                        eval_episodes=eval_episodes, save_every=save_every, seed=seed, device=device)
-    with Progress(TextColumn(f"{cfg.algo}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TextColumn("{task.fields[info]}"), console=console, disable=not console.is_terminal) as bar:
-        job = bar.add_task("steps", total=cfg.steps, info="")
+    def info(m: dict) -> str:
+        text = (f"reward {m['reward_mean']:.3f}±{m['reward_std']:.3f} success {m['success']:.2f} "
+                f"kept {m['groups_kept']}/{m['groups_drawn']} stepped {m['cum_optimizer_steps']}")
+        if "eval/success" in m:
+            text += f" | val success {m['eval/success']:.3f}"
+        return text
 
-        def on_step(step: int, m: dict) -> None:
-            info = (f"reward {m['reward_mean']:.3f}±{m['reward_std']:.3f} success {m['success']:.2f} "
-                    f"kept {m['groups_kept']}/{m['groups_drawn']} stepped {m['cum_optimizer_steps']}")
-            if "eval/success" in m:
-                info += f" | val success {m['eval/success']:.3f}"
-            if not console.is_terminal:
-                console.print(f"step {step}: {info}")
-            bar.update(job, completed=step, info=info)
-
-        res = train_rl(cfg, out, resume=resume, progress=on_step)
+    res = _train_with_progress(cfg.algo, cfg.steps, info, lambda p: train_rl(cfg, out, resume=resume, progress=p),
+                               log_every_step=True)
     console.print(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; checkpoint {out / 'last'}")
 
 
@@ -454,6 +456,8 @@ def serve_actor(
     console.print(f"serving actor {actor!r} on ws://{host}:{port} (Ctrl-C stops)")
     try:
         srv.serve_forever()
+    except OSError as e:  # the port is taken, or the address is not this machine's
+        raise RobosteerError(f"cannot serve on {host}:{port}: {e.strerror or e}") from None
     except KeyboardInterrupt:
         pass
 

@@ -175,24 +175,26 @@ class ActorServer:
             except ConnectionClosed:
                 return
 
-    def start(self) -> "ActorServer":
-        """Serve in a background thread; ``self.port`` is the bound port (pass 0 for any free one)."""
+    def _bind(self) -> None:
         from websockets.sync.server import serve
 
         # the transport limit sits above the protocol's, so an oversized request gets an error frame
         self._server = serve(self._serve_connection, self.host, self.port, compression=None,
                              max_size=self.max_message_bytes * 2 + 1024, process_request=self._process_request)
         self.port = self._server.socket.getsockname()[1]
+
+    def start(self) -> "ActorServer":
+        """Serve in a background thread; ``self.port`` is the bound port (pass 0 for any free one)."""
+        self._bind()
         threading.Thread(target=self._server.serve_forever, daemon=True).start()
         return self
 
     def serve_forever(self) -> None:
-        from websockets.sync.server import serve
-
-        with serve(self._serve_connection, self.host, self.port, compression=None,
-                   max_size=self.max_message_bytes * 2 + 1024, process_request=self._process_request) as srv:
-            self._server = srv
-            srv.serve_forever()
+        self._bind()
+        try:
+            self._server.serve_forever()
+        finally:
+            self.stop()
 
     def stop(self) -> None:
         if self._server is not None:

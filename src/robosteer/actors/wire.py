@@ -35,15 +35,15 @@ def _default(obj: Any) -> Any:
 
 
 def _hook(obj: dict) -> Any:
-    if b"__ndarray__" in obj or "__ndarray__" in obj:
-        get = (lambda k: obj[k.encode()]) if b"__ndarray__" in obj else (lambda k: obj[k])
-        dtype = np.dtype(get("dtype"))
+    # openpi's packer writes the tags as bytes keys; accept str keys too (other msgpack writers)
+    o = {k.decode() if isinstance(k, bytes) else k: v for k, v in obj.items()}
+    if "__ndarray__" in o:
+        dtype = np.dtype(o["dtype"])
         if dtype.kind in ("V", "O", "c"):
             raise ValueError(f"unsupported dtype {dtype}")
-        return np.frombuffer(get("data"), dtype=dtype).reshape(get("shape")).copy()
-    if b"__npgeneric__" in obj or "__npgeneric__" in obj:
-        get = (lambda k: obj[k.encode()]) if b"__npgeneric__" in obj else (lambda k: obj[k])
-        return np.dtype(get("dtype")).type(get("data"))
+        return np.frombuffer(o["data"], dtype=dtype).reshape(o["shape"]).copy()
+    if "__npgeneric__" in o:
+        return np.dtype(o["dtype"]).type(o["data"])
     return obj
 
 

@@ -104,6 +104,7 @@ def evaluate(
             on_done=(lambda r: progress(1)) if progress else None,
         )
     wall = time.perf_counter() - t0
+    oracle_stages = oracle_stages_for(spec.task, cfg)
     out = {
         "task": spec.task,
         "suite": task.suite,
@@ -113,8 +114,8 @@ def evaluate(
         "seed_splits": dict(Counter(split_of(s) for s in spec.seeds)),
         "difficulty": difficulty,
         "memory": cfg.memory.value,
-        "oracle_stages": sorted(oracle_stages_for(spec.task, cfg)),
-        "planner_stages": sorted({c for c in _verbs(spec.task, difficulty)} - set(oracle_stages_for(spec.task, cfg))),
+        "oracle_stages": sorted(oracle_stages),
+        "planner_stages": sorted(_verbs(spec.task, difficulty) - oracle_stages),
         **summarize(results),
         "env_steps": stats.env_steps,
         "planner_calls": stats.planner_calls,

@@ -68,14 +68,15 @@ def _import_backend(name: str) -> None:
 
 
 def load_planner(path: str) -> Planner:
-    """A trained planner from a checkpoint folder (``config.json`` names its backend)."""
+    """A trained planner from a checkpoint folder, ``ckpt:`` prefix optional (``config.json`` names its
+    backend)."""
     import json
     import os
     from pathlib import Path
 
     from robosteer.errors import RobosteerError
 
-    d = Path(path)
+    d = Path(path[len("ckpt:"):] if path.startswith("ckpt:") else path)
     cfg = d / "config.json"
     if not cfg.is_file():
         raise RobosteerError(f"checkpoint not found: {d} (expected a folder with config.json, e.g. runs/NAME/last)")
@@ -98,7 +99,7 @@ def load_planner(path: str) -> Planner:
 def make_planner(name: str, **kwargs: Any) -> Planner:
     """``oracle``, ``memoryless``, ``none``, a fresh backend (``tiny``) or ``ckpt:PATH``."""
     if name.startswith("ckpt:"):
-        return load_planner(name[len("ckpt:"):])
+        return load_planner(name)
     _import_backend(name)
     if name not in PLANNERS:
         from robosteer.errors import RobosteerError

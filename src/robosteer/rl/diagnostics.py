@@ -43,10 +43,9 @@ def main() -> None:
     ap.add_argument("--group-size", type=int, default=8)
     ap.add_argument("--n", type=int, default=4)
     a = ap.parse_args()
-    path = a.planner[len("ckpt:"):] if a.planner.startswith("ckpt:") else a.planner
     cfg = RLConfig(init=a.planner, task=a.task, group_size=a.group_size, groups_per_step=a.groups,
                    max_groups_drawn=3 * a.groups)
-    out = gradient_cosines(load_planner(path), cfg, a.n)
+    out = gradient_cosines(load_planner(a.planner), cfg, a.n)
     print("pairwise gradient cosines:", " ".join(f"{c:+.3f}" for c in out["pairwise_cosine"]),
           f"(mean {out['mean_cosine']:+.3f}); gradient norms:", " ".join(f"{g:.3f}" for g in out["grad_norms"]))
 

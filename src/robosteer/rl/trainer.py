@@ -50,7 +50,7 @@ from robosteer.sft.trainer import _Logger, open_run, resolve_device, save_checkp
 
 ALGOS = ("grpo", "rloo", "ppo")
 CREDITS = ("episode", "stage")
-FREEZE = ("none", "encoder", "memory")
+FREEZE = ("none", "encoder", "memory")  # TinyPlanner.FREEZE_PARTS (checked here before any folder is made)
 REWARDS = ("progress", "binary")
 
 
@@ -142,7 +142,11 @@ class _Group:
     results: list[Any]
     records: list[list[tuple[Any, Any]]]
     rewards: list[float]
-    valid: list[list[bool]]  # per episode, per planner call: the output parsed
+    parsed: list[list[Any]]  # per episode, per planner call: the parsed output (ParsedOutput)
+
+    @property
+    def valid(self) -> list[list[bool]]:
+        return [[p.valid for p in ps] for ps in self.parsed]
 
 
 def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group], dict[str, Any]]:
@@ -176,17 +180,17 @@ def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group]
             rs = res[g * k : (g + 1) * k]
             rewards = [float(r.success) if cfg.reward == "binary" else float(r.progress) for r in rs]
             recs = record[g * k : (g + 1) * k]
-            valid = [[parse_output(c.text, len(req.window)).valid for req, c in rec] for rec in recs]
-            grp = _Group(s, rs, recs, rewards, valid)
+            parsed = [[parse_output(c.text, len(req.window)) for req, c in rec] for rec in recs]
+            grp = _Group(s, rs, recs, rewards, parsed)
             drawn.append(grp)
             if not dropping or not bool(zero_variance(torch.tensor([rewards]))[0]):
                 kept.append(grp)
     rollout_s = time.perf_counter() - t0
     all_r = [r for g in drawn for r in g.rewards]
     calls = [(req, c) for g in drawn for rec in g.records for req, c in rec]
-    valid = [v for g in drawn for vs in g.valid for v in vs]
-    parsed = [parse_output(c.text, len(req.window)) for (req, c), v in zip(calls, valid) if v]
-    coords = [(p.subgoal.a, p.subgoal.b) for p in parsed]
+    outs = [p for g in drawn for ps in g.parsed for p in ps]
+    valid = [p.valid for p in outs]
+    coords = [(p.subgoal.a, p.subgoal.b) for p in outs if p.valid]
     spread = coordinate_spread(coords)
     info = {
         "reward_mean": float(np.mean(all_r)), "reward_std": float(np.std(all_r)),
@@ -326,10 +330,6 @@ def _check_resume(run: Path, cfg: RLConfig) -> None:
         raise RobosteerError(f"cannot resume {run}: config differs from the saved run in {', '.join(diff)}")
 
 
-def _init_path(init: str) -> str:
-    return init[len("ckpt:"):] if init.startswith("ckpt:") else init
-
-
 def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
              progress: Callable[[int, dict], None] | None = None, stop_after: int | None = None) -> dict[str, Any]:
     """Train (or resume) a planner with GRPO / RLOO / PPO. ``stop_after``: return after this many steps of
@@ -340,7 +340,7 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
     run = Path(out)
     device = resolve_device(cfg.device)
     open_run(run, resume, cfg.threads)
-    init = _init_path(cfg.init)
+    init = cfg.init
     if resume:
         _check_resume(run, cfg)
         ckpt = (run / "last").resolve()

@@ -88,9 +88,10 @@ def rollout(
                          spec_transform=spec_transform, actor=actor)
     env.reset(seeds)
     gens = []
+    oracle_stages = oracle_stages_for(task, cfg)
     for i in range(len(seeds)):
         mem = MemoryState(cfg.memory, cfg.recent_frames, KeyframeBuffer(cfg.merge_distance, cfg.capacity))
-        gens.append(run_episode(env, i, mem, planner.grounded, oracle_stages_for(task, cfg), keep_frames,
+        gens.append(run_episode(env, i, mem, planner.grounded, oracle_stages, keep_frames,
                                 retry_invalid=cfg.sample))
     results: list[EpisodeResult | None] = [None] * len(seeds)
     pending: dict[int, Any] = {}

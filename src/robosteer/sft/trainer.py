@@ -276,15 +276,17 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
         start = int(state["step"])
         truncate_metrics(run, start)
     else:
-        run.mkdir(parents=True, exist_ok=True)
         if cfg.init:
-            path = Path(cfg.init[len("ckpt:"):] if cfg.init.startswith("ckpt:") else cfg.init)
-            if not (path / "config.json").exists():
-                raise RobosteerError(f"--init {cfg.init}: checkpoint not found (no config.json in {path})")
-            planner = TinyPlanner.load(path).to(device)
+            from robosteer.planners.base import load_planner
+
+            planner = load_planner(cfg.init)
+            if not isinstance(planner, TinyPlanner):
+                raise RobosteerError(f"--init {cfg.init}: SFT trains the tiny backend, not {type(planner).__name__}")
+            planner.to(device)
             cfg.tiny = planner.cfg
         else:
             planner = TinyPlanner(cfg.tiny).to(device)
+        run.mkdir(parents=True, exist_ok=True)
         opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     (run / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
     logger = _Logger(run)

@@ -77,7 +77,6 @@ class World:
         self.lit = np.zeros((n, m), bool)  # glowing now (a 'highlight' event)
         self.inside = np.zeros((n, m), bool)  # cube put into a bin: out of sight and out of reach
         self.key_pending = np.zeros(n, bool)  # a key stage completed since the last recorded frame
-        self.any_of: list[list[tuple[int, ...]]] = [[st.any_of for st in s.stages] for s in specs]
         self.strict = np.array([s.strict for s in specs], bool)
         self.pushing = np.full(n, -1, np.int64)  # cube slid along by a low-closed gripper (-1: none)
         self.lifted = np.zeros((n, m), bool)  # drawn lifted: a held cube, or one carried in a video
@@ -87,6 +86,7 @@ class World:
         self.visits = np.zeros(n, np.int64)  # slider arrivals on its mark
         self.on_mark = np.zeros(n, bool)
         self.slider = [s.slider for s in specs]
+        self.has_slider = np.array([s.slider is not None for s in specs], bool)
         self.slider_p = np.zeros((n, 2, 2))  # start, mark
         self.press_slip = np.array([s.press_slip for s in specs], bool)
         self.gpos = np.zeros((n, 2))
@@ -307,11 +307,8 @@ class World:
 
     def _slide(self, act: np.ndarray) -> None:
         """Move each slider along its track (a triangle wave in time) and count its arrivals on the mark."""
-        for i in np.nonzero(act)[0]:
-            sl = self.slider[i]
-            if sl is None or self.done[i]:
-                continue
-            obj, mark, period = sl
+        for i in np.nonzero(act & self.has_slider & ~self.done)[0]:  # no Python loop in tasks without one
+            obj, mark, period = self.slider[i]
             half = period / 2.0
             ph = float(self.t[i] % period)
             u = ph / half if ph <= half else (period - ph) / half
@@ -383,7 +380,7 @@ class World:
         obj = self.object_under(i, GRASPABLE)
         if obj < 0:
             return  # closed on nothing: the subgoal simply did not happen
-        if verb == "pick" and obj in self.any_of[i][int(self.stage[i])]:
+        if verb == "pick" and obj in self._stage(i).any_of:
             target = obj
         if not (verb == "pick" and obj == target):
             if verb in ("press", "push") and self.strict[i]:
@@ -432,7 +429,7 @@ class World:
         if self.pushing[i] >= 0:
             obj, self.pushing[i] = int(self.pushing[i]), -1
             verb, target = self._current(i)
-            zone = self._zone_under(i)
+            zone = self.object_under(i, ZONES)
             if verb == "push" and zone == target:
                 self.pos[i, obj] = self.home[i, obj] = self.pos[i, zone]
                 self._advance(i)
@@ -461,7 +458,7 @@ class World:
     def _release_cube(self, i: int, obj: int, verb: str, target: int) -> None:
         """A cube let go: onto the target zone (snapped to its centre; into a bin, out of sight) advances a
         ``place`` stage; onto another zone of a strict task, or anywhere else, fails."""
-        zone = self._zone_under(i)
+        zone = self.object_under(i, ZONES)
         st = self._stage(i)
         if zone >= 0 and verb == "place" and zone == target and st.side and self.entry_side[i] != st.side:
             self._end(i, FAIL, "wrong side")
@@ -474,14 +471,6 @@ class World:
             self._advance(i)
             return
         self._end(i, FAIL, "wrong place" if zone >= 0 else "misplaced")
-
-    def _zone_under(self, i: int) -> int:
-        d = np.abs(self.pos[i] - self.gpos[i])
-        inside = (d <= self.half[i][:, None]).all(axis=1) & np.isin(self.kind[i], ZONES)
-        if not inside.any():
-            return -1
-        dist = ((self.pos[i] - self.gpos[i]) ** 2).sum(axis=1)
-        return int(np.where(inside, dist, np.inf).argmin())
 
     # ------------------------------------------------------------------ oracle and perception
     def oracle_target(self, i: int) -> tuple[str, str, float, float] | None:
@@ -534,7 +523,8 @@ class World:
     def _oracle_slot(self, i: int, verb: str, target: int) -> int:
         """The stage's target, or for an any-of pick the one of its slots still on the table nearest the gripper
         (a choice the frame grounds, so SFT labels are learnable; ties go to the lower slot)."""
-        opts = self.any_of[i][int(self.stage[i])]
+        st = self._stage(i)
+        opts = st.any_of if st is not None else ()
         if verb != "pick" or not opts:
             return target
         free = [j for j in opts if not self.inside[i, j] and j != self.held[i]]
