@@ -73,7 +73,10 @@ def eval_cmd(
     task: str = typer.Option(..., "--task", help="Task name (see `robosteer tasks`), or suite:all | "
                                                   "suite:counting | suite:permanence | suite:referential | "
                                                   "suite:imitation."),
-    planner: str = typer.Option("oracle", "--planner", help="oracle | memoryless | none"),
+    planner: str = typer.Option("oracle", "--planner", help="oracle | memoryless | none | ckpt:PATH | hf"),
+    model: Optional[str] = typer.Option(None, "--model", help="With --planner hf: a local Qwen2.5-VL / Qwen3-VL folder."),
+    hf: Optional[list[str]] = typer.Option(None, "--hf", help="With --planner hf: a setting KEY=VALUE (HFConfig: "
+                                                                 "lora_rank, image_size, ...), repeatable."),
     episodes: int = typer.Option(200, "--episodes", help="Episodes (first N seeds of the split)."),
     split: str = typer.Option("test", "--split", help="train | val | test (held out)."),
     seeds: Optional[str] = typer.Option(None, "--seeds", help="Explicit inclusive range A-B; overrides --split."),
@@ -102,7 +105,7 @@ def eval_cmd(
         seed_list, split_name = parse_seed_range(seeds), "custom"
     else:
         seed_list, split_name = split_seeds(split, episodes), split
-    pl = make_planner(planner)
+    pl = _make_planner(planner, model, hf)
     if actor != "grounded" and not actor.startswith(("ws://", "wss://")):
         raise RobosteerError(f"--actor must be 'grounded' or a ws:// URL, got {actor!r}")
     cfg = RolloutConfig(memory=MemoryMode.parse(memory), oracle_stages=_oracle_stages(oracle_stages),
@@ -160,6 +163,9 @@ def render(
     task: str = typer.Option(..., "--task"),
     seed: int = typer.Option(..., "--seed", min=0),
     planner: str = typer.Option("oracle", "--planner"),
+    model: Optional[str] = typer.Option(None, "--model", help="With --planner hf: a local Qwen2.5-VL / Qwen3-VL folder."),
+    hf: Optional[list[str]] = typer.Option(None, "--hf", help="With --planner hf: a setting KEY=VALUE (HFConfig: "
+                                                                 "lora_rank, image_size, ...), repeatable."),
     out: Path = typer.Option(Path("episode.gif"), "--out", help="GIF path."),
     difficulty: Optional[str] = typer.Option(None, "--difficulty"),
     memory: str = typer.Option("standard", "--memory"),
@@ -177,7 +183,7 @@ def render(
     diff = t.check_difficulty(difficulty)
     path = _out_path(out, ".gif", "--out")
     cfg = RolloutConfig(memory=MemoryMode.parse(memory), oracle_stages=_oracle_stages(oracle_stages))
-    res = rollout(task, [seed], make_planner(planner), cfg, diff, keep_frames=True, record_every=1)[0]
+    res = rollout(task, [seed], _make_planner(planner, model, hf), cfg, diff, keep_frames=True, record_every=1)[0]
     write_gif(res, path, fps=fps)
     console.print(f"{task} seed {seed}: {res.status} ({res.reason}), progress {res.progress:.2f}, "
                   f"{res.steps} steps -> {path}")
@@ -276,9 +282,14 @@ def sft_train(
     seed: Optional[int] = typer.Option(None, "--seed"),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
     tiny: Optional[list[str]] = typer.Option(None, "--tiny", help="Model setting KEY=VALUE (TinyConfig), repeatable."),
+    planner: str = typer.Option("tiny", "--planner", help="tiny | hf (a Qwen-VL checkpoint + LoRA, with --model)."),
+    model: Optional[str] = typer.Option(None, "--model", help="With --planner hf: a local Qwen2.5-VL / Qwen3-VL folder."),
+    hf: Optional[list[str]] = typer.Option(None, "--hf", help="With --planner hf: a setting KEY=VALUE (HFConfig: "
+                                                                 "lora_rank, image_size, ...), repeatable."),
     device: Optional[str] = typer.Option(None, "--device", help="auto (cuda when available) | cpu | cuda[:N]."),
 ) -> None:
-    """Train the tiny planner on oracle rows; checkpoints, metrics.jsonl, TensorBoard; --resume continues."""
+    """Train a planner (tiny, or hf + LoRA) on oracle rows; checkpoints, metrics.jsonl, TensorBoard; --resume
+    continues."""
     import json
 
     from robosteer.sft.trainer import SFTConfig, preset, train_sft
@@ -293,7 +304,8 @@ def sft_train(
         cfg = preset(preset_, data=str(data), steps=steps, batch_size=batch_size, lr=lr, max_rows=max_rows,
                      balance_tasks=balance_tasks or None, init=init,
                      save_every=save_every, eval_every=eval_every, seed=seed, device=device,
-                     tiny=_tiny_overrides(tiny or []))
+                     tiny=_tiny_overrides(tiny or []), planner=planner,
+                     hf=_hf_settings(planner, model, hf) if planner == "hf" else None)
     if lr is not None and lr <= 0:
         raise RobosteerError(f"--lr must be > 0, got {lr}")
     def info(m: dict) -> str:
@@ -334,11 +346,60 @@ def _tiny_overrides(items: list[str]) -> dict:
     return out
 
 
+def _hf_settings(planner: str, model: Optional[str], items: Optional[list[str]]) -> dict:
+    """HFConfig fields from ``--model`` and ``--hf KEY=VALUE`` (types from the dataclass; lists comma-separated)."""
+    from dataclasses import MISSING, fields
+
+    from robosteer.planners.hf import HFConfig
+    from robosteer.registry import did_you_mean
+
+    if planner != "hf":
+        if model or items:
+            raise RobosteerError("--model and --hf go with --planner hf")
+        return {}
+    if not model:
+        raise RobosteerError("--planner hf needs --model PATH (a local Qwen2.5-VL / Qwen3-VL folder; "
+                             "`robosteer hf tiny-model --out DIR` writes a small random one)")
+    defaults = {f.name: (f.default if f.default is not MISSING else f.default_factory()) for f in fields(HFConfig)}
+    out: dict = {"model": model}
+    for item in items or []:
+        key, sep, val = item.partition("=")
+        if not sep:
+            raise RobosteerError(f"--hf {item!r}: expected KEY=VALUE")
+        if key not in defaults or key == "model":
+            raise RobosteerError(f"unknown hf setting {key!r}{did_you_mean(key, [k for k in defaults if k != 'model'])}")
+        kind = type(defaults[key])
+        try:
+            if kind is bool:
+                if val.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                out[key] = val.lower() in ("true", "1")
+            elif kind is list:
+                out[key] = [v for v in val.split(",") if v]
+            else:
+                out[key] = kind(val)
+        except ValueError:
+            raise RobosteerError(f"--hf {key}={val!r}: expected a {kind.__name__}") from None
+    HFConfig.from_dict(out)  # range checks, one line
+    return out
+
+
+def _make_planner(name: str, model: Optional[str], items: Optional[list[str]]) -> Any:
+    from robosteer.planners import make_planner
+
+    settings = _hf_settings(name, model, items)
+    return make_planner(name, **settings) if name == "hf" else make_planner(name)
+
+
 @app.command()
 def train(
     out: Path = typer.Option(..., "--out", help="Run folder, e.g. runs/grpo."),
     algo: str = typer.Option("grpo", "--algo", help="grpo | rloo | ppo"),
     init: str = typer.Option("", "--init", help="Warm start, e.g. ckpt:runs/sft/last (also the KL reference)."),
+    planner: str = typer.Option("", "--planner", help="Without --init: hf (start from --model with a fresh LoRA)."),
+    model: Optional[str] = typer.Option(None, "--model", help="With --planner hf: a local Qwen2.5-VL / Qwen3-VL folder."),
+    hf: Optional[list[str]] = typer.Option(None, "--hf", help="With --planner hf: a setting KEY=VALUE (HFConfig: "
+                                                                 "lora_rank, image_size, ...), repeatable."),
     task: str = typer.Option("ButtonUnmaskSwap", "--task"),
     difficulty: Optional[str] = typer.Option(None, "--difficulty"),
     steps: int = typer.Option(30, "--steps", min=1, help="Optimizer steps (total, counting resumed ones)."),
@@ -377,7 +438,12 @@ def train(
                        max_groups_drawn=max_groups_drawn or 3 * groups, reward=reward, lr=lr, epochs=epochs,
                        beta_kl=beta_kl, temperature=temperature, credit=credit, freeze=freeze,
                        eval_every=eval_every,
-                       eval_episodes=eval_episodes, save_every=save_every, seed=seed, device=device)
+                       eval_episodes=eval_episodes, save_every=save_every, seed=seed, device=device,
+                       hf=_hf_settings(planner, model, hf) if planner else {})
+        if planner and planner != "hf":
+            raise RobosteerError(f"--planner {planner!r}: train takes --init ckpt:PATH, or --planner hf --model PATH")
+        if planner and init:
+            raise RobosteerError("give --init (a checkpoint) or --planner hf --model PATH, not both")
     def info(m: dict) -> str:
         text = (f"reward {m['reward_mean']:.3f}±{m['reward_std']:.3f} success {m['success']:.2f} "
                 f"kept {m['groups_kept']}/{m['groups_drawn']} stepped {m['cum_optimizer_steps']}")
@@ -392,7 +458,10 @@ def train(
 
 @app.command()
 def probe(
-    planner: str = typer.Option(..., "--planner", help="ckpt:runs/NAME/last (or oracle/memoryless)."),
+    planner: str = typer.Option(..., "--planner", help="ckpt:runs/NAME/last, hf (with --model), oracle, memoryless."),
+    model: Optional[str] = typer.Option(None, "--model", help="With --planner hf: a local Qwen2.5-VL / Qwen3-VL folder."),
+    hf: Optional[list[str]] = typer.Option(None, "--hf", help="With --planner hf: a setting KEY=VALUE (HFConfig: "
+                                                                 "lora_rank, image_size, ...), repeatable."),
     task: str = typer.Option("ButtonUnmaskSwap", "--task"),
     episodes: int = typer.Option(12, "--episodes"),
     shift: float = typer.Option(32.0, "--shift", help="Pixels each emitted coordinate is moved by."),
@@ -415,7 +484,7 @@ def probe(
         raise RobosteerError(f"--shift must be >= 0, got {shift}")
     seed_list = parse_seed_range(seeds) if seeds else split_seeds(split, episodes)
     out = _out_path(json_path)
-    pl = make_planner(planner)
+    pl = _make_planner(planner, model, hf)
     res = run_probe(task, pl, seed_list, shift, "custom" if seeds else split, diff,
                     RolloutConfig(memory=MemoryMode.parse(memory)), planner_name="planner")
     table = Table(title=f"probe {task} seeds {res['seeds']}")
@@ -439,6 +508,30 @@ def _benchmarks_dir() -> Path:
     if not (d / "bench_env.py").exists():
         raise RobosteerError("benchmarks/ not found: run `robosteer bench` from a source checkout (pip install -e .)")
     return d
+
+
+hf_app = typer.Typer(no_args_is_help=True, help="The hf (Qwen-VL + LoRA) planner backend.")
+app.add_typer(hf_app, name="hf")
+
+
+@hf_app.command("tiny-model")
+def hf_tiny_model(
+    out: Path = typer.Option(..., "--out", help="Folder to write (loads with --planner hf --model OUT)."),
+    arch: str = typer.Option("qwen2.5-vl", "--arch", help="qwen2.5-vl | qwen3-vl"),
+    seed: int = typer.Option(0, "--seed"),
+    hidden: int = typer.Option(64, "--hidden", min=16, help="Text width (multiple of 16)."),
+    layers: int = typer.Option(2, "--layers", min=1),
+) -> None:
+    """Write a random-weight Qwen-VL checkpoint with a locally trained tokenizer (tests, first contact)."""
+    from robosteer.planners.hf_tiny import build_tiny_model
+
+    if hidden % 16:
+        raise RobosteerError(f"--hidden must be a multiple of 16, got {hidden}")
+    if (out / "config.json").exists():
+        raise RobosteerError(f"{out} already holds a checkpoint; choose a new --out")
+    path = build_tiny_model(out, arch, seed, hidden, layers)
+    console.print(f"{arch} (random weights) written to {path}; try: robosteer eval --planner hf --model {path} "
+                  f"--hf image_size=64 --task ButtonUnmask --episodes 4")
 
 
 @app.command("serve-actor")

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -58,6 +58,7 @@ REWARDS = ("progress", "binary")
 class RLConfig:
     algo: str = "grpo"
     init: str = ""  # warm-start checkpoint folder (runs/SFT/last); also the KL reference
+    hf: dict[str, Any] = field(default_factory=dict)  # no init: start the hf planner (HFConfig fields, model=PATH)
     task: str = "ButtonUnmaskSwap"  # a task, or a suite (suite:all, suite:permanence, A,B): a task per group
     difficulty: str | None = None
     memory: str = "standard"  # standard | reset | no_fifo (buffer ablations trained the same way)
@@ -335,8 +336,9 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
     """Train (or resume) a planner with GRPO / RLOO / PPO. ``stop_after``: return after this many steps of
     this call (tests of resume)."""
     cfg.check()
-    if not cfg.init:
-        raise RobosteerError("--init is required (a warm-start checkpoint, e.g. ckpt:runs/sft/last)")
+    if not cfg.init and not cfg.hf.get("model"):
+        raise RobosteerError("--init is required (a warm-start checkpoint, e.g. ckpt:runs/sft/last), or "
+                             "--planner hf --model PATH to start from a base checkpoint")
     run = Path(out)
     device = resolve_device(cfg.device)
     open_run(run, resume, cfg.threads)
@@ -345,8 +347,12 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
         _check_resume(run, cfg)
         ckpt = (run / "last").resolve()
         planner = load_planner(str(ckpt))
-    else:
+    elif init:
         planner = load_planner(init)
+    else:
+        from robosteer.planners.hf import HFConfig, HFPlanner
+
+        planner = HFPlanner(HFConfig.from_dict(cfg.hf))
     if not hasattr(planner, "token_stats"):
         raise RobosteerError(f"planner from {init} has no trainable policy (token_stats); RL needs a model backend")
     if cfg.freeze != "none":
@@ -354,7 +360,10 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
             raise RobosteerError(f"planner from {init} cannot freeze parts (--freeze {cfg.freeze})")
         planner.freeze(cfg.freeze)
     planner.to(device)
-    ref = load_planner(init).to(device).reference() if cfg.kl_weight > 0 else None
+    ref = None
+    if cfg.kl_weight > 0:  # backends that share weights with their reference switch adapters instead of copying
+        ref = (planner.reference_for(init) if getattr(planner, "shares_reference", False)
+               else load_planner(init).to(device).reference())
     opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     value = vopt = None
     if cfg.algo == "ppo":

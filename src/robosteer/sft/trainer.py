@@ -52,7 +52,9 @@ class SFTConfig:
     seed: int = 0  # batch order
     threads: int = 0  # torch threads (0: torch's default)
     device: str = "auto"  # "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
+    planner: str = "tiny"  # backend trained from scratch: tiny | hf (a Qwen-VL checkpoint + LoRA)
     tiny: TinyConfig = field(default_factory=TinyConfig)
+    hf: dict[str, Any] = field(default_factory=dict)  # HFConfig fields (model, lora_rank, ...) for planner=hf
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SFTConfig":
@@ -78,9 +80,20 @@ def preset(name: str, **overrides: Any) -> SFTConfig:
         raise RobosteerError(f"unknown preset {name!r}{did_you_mean(name, list(PRESETS))}")
     base = dict(PRESETS[name])
     tiny = dict(base.pop("tiny", {}))
-    base.update({k: v for k, v in overrides.items() if v is not None and k != "tiny"})
+    base.update({k: v for k, v in overrides.items() if v is not None and k not in ("tiny", "hf")})
     tiny.update(overrides.get("tiny") or {})
-    return SFTConfig(**base, tiny=TinyConfig(**tiny))
+    if base.get("planner", "tiny") not in ("tiny", "hf"):
+        raise RobosteerError(f"sft trains the tiny or the hf planner, not {base['planner']!r}")
+    return SFTConfig(**base, tiny=TinyConfig(**tiny), hf=dict(overrides.get("hf") or {}))
+
+
+def new_planner(cfg: SFTConfig) -> Any:
+    """A fresh planner of ``cfg.planner`` (tiny weights, or the hf checkpoint with a new LoRA adapter)."""
+    if cfg.planner == "hf":
+        from robosteer.planners.hf import HFConfig, HFPlanner
+
+        return HFPlanner(HFConfig.from_dict(cfg.hf))
+    return TinyPlanner(cfg.tiny)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -125,7 +138,7 @@ def balanced_indices(tasks: np.ndarray, batch: int, seed: int, step: int) -> np.
     return perm[k * batch : (k + 1) * batch]
 
 
-def sft_loss(planner: TinyPlanner, split: SFTSplit, idx: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
+def sft_loss(planner: Any, split: SFTSplit, idx: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
     rows = [split.rows[i] for i in idx]
     reqs = [split.request(r) for r in rows]
     seqs = [planner.completion_ids(r.target) for r in rows]
@@ -138,7 +151,7 @@ def sft_loss(planner: TinyPlanner, split: SFTSplit, idx: np.ndarray) -> tuple[to
 
 
 @torch.no_grad()
-def evaluate_rows(planner: TinyPlanner, split: SFTSplit, n: int, batch: int = 64) -> dict[str, float]:
+def evaluate_rows(planner: Any, split: SFTSplit, n: int, batch: int = 64) -> dict[str, float]:
     """Greedy decode on the first ``n`` rows: validity, coordinate error (Qwen units), keyframe Jaccard."""
     rows = split.rows[: n or len(split.rows)]
     errs, jac, coords, valid, empty, exact = [], [], [], 0, 0, 0
@@ -250,12 +263,12 @@ def truncate_metrics(run: Path, step: int) -> None:
 
 def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
               progress: Callable[[int, dict], None] | None = None, stop_after: int | None = None) -> dict[str, Any]:
-    """Train (or resume) a tiny planner. ``stop_after``: return after this many steps of this call (tests)."""
+    """Train (or resume) a tiny or hf planner. ``stop_after``: return after this many steps of this call (tests)."""
     run = Path(out)
     device = resolve_device(cfg.device)
     open_run(run, resume, cfg.threads)
     ds = load_dataset(cfg.data)
-    if cfg.tiny.image_size != ds.manifest["image_size"]:
+    if cfg.planner == "tiny" and not cfg.init and cfg.tiny.image_size != ds.manifest["image_size"]:
         raise RobosteerError(f"dataset frames are {ds.manifest['image_size']}px but the planner takes "
                              f"{cfg.tiny.image_size}px")
     train = ds.train
@@ -268,7 +281,9 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
     if resume:
         _check_resume(run, cfg)
         ckpt = (run / "last").resolve()
-        planner = TinyPlanner.load(ckpt).to(device)
+        from robosteer.planners.base import load_planner
+
+        planner = load_planner(str(ckpt)).to(device)
         opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         state = torch.load(ckpt / "train_state.pt", weights_only=True, map_location="cpu")
         opt.load_state_dict(state["optimizer"])
@@ -280,12 +295,15 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
             from robosteer.planners.base import load_planner
 
             planner = load_planner(cfg.init)
-            if not isinstance(planner, TinyPlanner):
-                raise RobosteerError(f"--init {cfg.init}: SFT trains the tiny backend, not {type(planner).__name__}")
+            if not hasattr(planner, "token_stats"):
+                raise RobosteerError(f"--init {cfg.init}: {type(planner).__name__} has no trainable policy")
             planner.to(device)
-            cfg.tiny = planner.cfg
+            if isinstance(planner, TinyPlanner):
+                cfg.planner, cfg.tiny = "tiny", planner.cfg
+            else:
+                cfg.planner, cfg.hf = "hf", asdict(planner.cfg)
         else:
-            planner = TinyPlanner(cfg.tiny).to(device)
+            planner = new_planner(cfg).to(device)
         run.mkdir(parents=True, exist_ok=True)
         opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     (run / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")

@@ -1,0 +1,504 @@
+"""The ``hf`` planner backend: a Qwen2.5-VL / Qwen3-VL checkpoint through transformers, LoRA through peft.
+
+``HFPlanner(HFConfig(model="/path/to/Qwen3-VL-4B-Instruct"))`` (or ``--planner hf --model PATH`` on the CLI)
+implements the same interface as the tiny backend, so SFT, ``train``, ``eval`` and ``probe`` run unchanged:
+
+* prompts follow the MemER layout (:mod:`robosteer.planners.prompt`), rendered by the checkpoint's own chat
+  template; each frame becomes ``<|vision_start|><|image_pad|>*n<|vision_end|>`` with ``n`` the merged patch
+  count, and pixels are patchified here in NumPy with the checkpoint's ``preprocessor_config.json`` (patch and
+  merge size, mean/std, pixel bounds): the same arrays as transformers' image processor, without torchvision
+  (a test compares them). Patches are cached on each frame object, so a frame shown in many calls is
+  processed once;
+* ``generate`` is batched, left-padded and returns token ids with per-token log-probabilities; sampling draws
+  from per-request generators when seeds are given (a group's episodes are reproducible alone or batched);
+* ``logprobs`` / ``token_stats`` recompute them with gradient (only the completion positions get logits);
+* LoRA (rank 16 by default, as in the seed) on the language model's attention projections; the vision tower
+  stays frozen unless ``freeze_vision=False``; every base weight is frozen;
+* the KL reference is the same weights with the adapter switched: the init adapter loaded a second time under
+  the name ``reference`` (a few MB), or the adapter disabled when training starts from the base model. No
+  second copy of the base weights is made;
+* checkpoints hold the adapter only (``adapter/``) plus ``config.json`` naming the base model folder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from robosteer.errors import RobosteerError
+from robosteer.planners.base import Completion, Planner, PlannerRequest, register_planner
+from robosteer.planners.prompt import KEYFRAME_HEADER, SYSTEM, WINDOW_HEADER
+
+MAX_WINDOW = 8
+MAX_KEYFRAMES = 8
+IMAGE_PAD = "<|image_pad|>"
+CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+
+
+@dataclass
+class HFConfig:
+    model: str = ""  # a local checkpoint folder (or a hub id where the network allows)
+    image_size: int = 256  # frames are resized to at most this many pixels a side (then the processor's rounding)
+    lora_rank: int = 16
+    lora_alpha: int = 32
+    lora_dropout: float = 0.0  # 0 keeps the policy deterministic (resume == uninterrupted, batched == alone)
+    target_modules: list[str] = field(default_factory=lambda: ["q_proj", "k_proj", "v_proj", "o_proj"])
+    freeze_vision: bool = True  # LoRA on the language model only; False adds it to the vision attention too
+    max_new_tokens: int = 48
+    dtype: str = "auto"  # base weights: auto (bfloat16 on CUDA, float32 on CPU) | float32 | bfloat16
+    attn_implementation: str = "sdpa"
+    seed: int = 0  # LoRA initialization and the unseeded sampler
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "HFConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            from robosteer.registry import did_you_mean
+
+            k = sorted(unknown)[0]
+            raise RobosteerError(f"unknown hf setting {k!r}{did_you_mean(k, sorted(names))}")
+        cfg = cls(**d)
+        cfg.target_modules = list(cfg.target_modules)
+        if cfg.lora_rank < 1 or cfg.image_size < 28 or cfg.max_new_tokens < 1:
+            raise RobosteerError("hf settings: lora_rank >= 1, image_size >= 28 and max_new_tokens >= 1 needed")
+        if cfg.dtype not in ("auto", "float32", "bfloat16", "float16"):
+            raise RobosteerError(f"hf dtype {cfg.dtype!r}: use auto, float32, bfloat16 or float16")
+        return cfg
+
+
+# --------------------------------------------------------------------------------------------- images
+def smart_resize(height: int, width: int, factor: int, min_pixels: int, max_pixels: int) -> tuple[int, int]:
+    """Qwen2-VL's resize rule: both sides multiples of ``factor``, area within [min_pixels, max_pixels],
+    aspect ratio kept as closely as possible."""
+    h_bar = round(height / factor) * factor
+    w_bar = round(width / factor) * factor
+    if h_bar * w_bar > max_pixels:
+        beta = math.sqrt((height * width) / max_pixels)
+        h_bar = max(factor, math.floor(height / beta / factor) * factor)
+        w_bar = max(factor, math.floor(width / beta / factor) * factor)
+    elif h_bar * w_bar < min_pixels:
+        beta = math.sqrt(min_pixels / (height * width))
+        h_bar = math.ceil(height * beta / factor) * factor
+        w_bar = math.ceil(width * beta / factor) * factor
+    return h_bar, w_bar
+
+
+class FrameProcessor:
+    """uint8 [H, W, 3] -> (flat patches [gh*gw, 3*tp*p*p] float32, grid (1, gh, gw)), as Qwen's image
+    processor lays them out (merge-window order, the frame repeated over the temporal patch)."""
+
+    def __init__(self, pp: dict[str, Any], max_side: int):
+        self.patch = int(pp.get("patch_size", 14))
+        self.merge = int(pp.get("merge_size", 2))
+        self.tp = int(pp.get("temporal_patch_size", 2))
+        self.mean = np.asarray(pp.get("image_mean", CLIP_MEAN), np.float32)
+        self.std = np.asarray(pp.get("image_std", CLIP_STD), np.float32)
+        self.scale = float(pp.get("rescale_factor", 1 / 255))
+        size = pp.get("size") or {}
+        lo = pp.get("min_pixels", size.get("shortest_edge", 56 * 56))
+        hi = pp.get("max_pixels", size.get("longest_edge", 28 * 28 * 1280))
+        cap = max_side * max_side
+        self.min_pixels, self.max_pixels = min(int(lo), cap), min(int(hi), cap)
+        self.key = (self.patch, self.merge, self.tp, self.min_pixels, self.max_pixels)
+
+    def tokens(self, h: int, w: int) -> int:
+        """Merged visual tokens a frame of h x w pixels becomes."""
+        rh, rw = smart_resize(h, w, self.patch * self.merge, self.min_pixels, self.max_pixels)
+        return (rh // self.patch) * (rw // self.patch) // (self.merge * self.merge)
+
+    def __call__(self, image: np.ndarray) -> tuple[np.ndarray, tuple[int, int, int]]:
+        img = np.asarray(image)
+        h, w = img.shape[:2]
+        rh, rw = smart_resize(h, w, self.patch * self.merge, self.min_pixels, self.max_pixels)
+        if (rh, rw) != (h, w):
+            from PIL import Image
+
+            img = np.asarray(Image.fromarray(img).resize((rw, rh), resample=Image.BICUBIC))
+        x = (img.astype(np.float32) * self.scale - self.mean) / self.std  # [H, W, 3]
+        x = x.transpose(2, 0, 1)
+        p, m = self.patch, self.merge
+        gh, gw = rh // p, rw // p
+        x = x.reshape(3, gh // m, m, p, gw // m, m, p).transpose(1, 4, 2, 5, 0, 3, 6)
+        x = np.broadcast_to(x[:, :, :, :, :, None], (*x.shape[:5], self.tp, p, p))
+        return np.ascontiguousarray(x.reshape(gh * gw, 3 * self.tp * p * p)), (1, gh, gw)
+
+    def cached(self, frame: Any) -> tuple[np.ndarray, tuple[int, int, int]]:
+        """Patches of a frame object, computed once per frame and processor settings."""
+        store = getattr(frame, "_hf_patches", None)
+        if store is not None and store[0] == self.key:
+            return store[1]
+        out = self(frame.image if hasattr(frame, "image") else frame)
+        if hasattr(frame, "image"):
+            try:
+                frame._hf_patches = (self.key, out)
+            except AttributeError:
+                pass
+        return out
+
+
+def _resolve_model_path(model: str) -> str:
+    if not model:
+        raise RobosteerError("the hf planner needs a model: --model PATH (a local Qwen2.5-VL / Qwen3-VL folder; "
+                             "`robosteer hf tiny-model --out DIR` writes a small random one)")
+    p = Path(model).expanduser()
+    if p.is_dir():
+        if not (p / "config.json").is_file():
+            raise RobosteerError(f"--model {model}: no config.json in that folder (not a transformers checkpoint)")
+        return str(p.resolve())
+    if p.exists() or model.startswith((".", "/", "~")) or model.count("/") != 1:
+        raise RobosteerError(f"--model {model}: no such checkpoint folder")
+    return model  # a hub id: only works where the network allows
+
+
+BANNED = -1e9  # logit added to tokens the policy may not emit (finite: entropy stays defined)
+
+
+def _ban(logits: Tensor, banned: Tensor) -> Tensor:
+    """``logits`` [..., V] with the vision placeholder tokens pushed to ``BANNED`` (never emitted: a
+    placeholder inside a completion would be read as an image slot when the completion is scored)."""
+    return logits.index_fill(-1, banned.to(logits.device), BANNED) if banned.numel() else logits
+
+
+class _Pick:
+    """A logits processor for ``generate`` that chooses each next token itself (greedy, or sampled from a
+    per-row generator) and records its log-probability under ``log_softmax(logits / temperature)``; it masks
+    every other token so the greedy step of ``generate`` takes the choice."""
+
+    def __init__(self, sample: bool, temperature: float, gens: list[torch.Generator] | None,
+                 shared: torch.Generator, banned: Tensor):
+        self.sample, self.t, self.gens, self.shared, self.banned = sample, temperature, gens, shared, banned
+        self.ids: list[Tensor] = []
+        self.lps: list[Tensor] = []
+
+    def __call__(self, input_ids: Tensor, scores: Tensor) -> Tensor:
+        scores = _ban(scores.float(), self.banned)
+        logp = F.log_softmax(scores / (self.t if self.sample else 1.0), dim=-1).cpu()
+        if not self.sample:
+            nxt = logp.argmax(-1)
+        elif self.gens is not None:
+            nxt = torch.stack([torch.multinomial(logp[i].exp(), 1, generator=g)[0] for i, g in enumerate(self.gens)])
+        else:
+            nxt = torch.multinomial(logp.exp(), 1, generator=self.shared)[:, 0]
+        self.ids.append(nxt)
+        self.lps.append(logp.gather(1, nxt[:, None])[:, 0])
+        out = torch.full_like(scores, float("-inf"))
+        out.scatter_(1, nxt[:, None].to(scores.device), 0.0)
+        return out
+
+
+@register_planner("hf")
+class HFPlanner(Planner):
+    """The ``hf`` backend. ``HFPlanner(model=PATH)`` starts a fresh LoRA; ``HFPlanner.load(dir)`` restores."""
+
+    shares_reference = True  # the RL trainer asks reference_for(init) instead of loading a second model
+
+    def __init__(self, cfg: HFConfig | None = None, adapter: str | Path | None = None, **overrides: Any):
+        self.cfg = cfg or HFConfig.from_dict(overrides)
+        from transformers import AutoModelForImageTextToText, AutoTokenizer, GenerationConfig
+        from transformers.utils import logging as hf_logging
+
+        hf_logging.disable_progress_bar()
+        hf_logging.set_verbosity_error()
+        path = _resolve_model_path(self.cfg.model)
+        try:
+            self.tokenizer = AutoTokenizer.from_pretrained(path)
+            dtype = {"auto": torch.float32, "float32": torch.float32, "bfloat16": torch.bfloat16,
+                     "float16": torch.float16}[self.cfg.dtype]
+            base = AutoModelForImageTextToText.from_pretrained(path, dtype=dtype,
+                                                               attn_implementation=self.cfg.attn_implementation)
+        except (OSError, ValueError, KeyError) as e:
+            raise RobosteerError(f"cannot load --model {self.cfg.model}: {str(e).splitlines()[0][:200]}") from None
+        pp_file = Path(path) / "preprocessor_config.json"
+        self.frames = FrameProcessor(json.loads(pp_file.read_text()) if pp_file.is_file() else {}, self.cfg.image_size)
+        vocab = self.tokenizer.get_vocab()
+        self.image_token_id = int(base.config.image_token_id)
+        self.pad_id = int(self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None
+                          else vocab.get("<|endoftext|>", 0))
+        self.eos_ids = sorted({vocab[t] for t in ("<|im_end|>", "<|endoftext|>") if t in vocab}
+                              | ({int(self.tokenizer.eos_token_id)} if self.tokenizer.eos_token_id is not None else set()))
+        self.end_id = vocab.get("<|im_end|>", self.eos_ids[0])  # appended to SFT targets (the chat turn end)
+        self.banned = torch.tensor(sorted({vocab[t] for t in ("<|image_pad|>", "<|video_pad|>", "<|vision_start|>",
+                                                               "<|vision_end|>") if t in vocab}), dtype=torch.long)
+        # our own decoding settings only: a checkpoint's generation_config.json (sampling, repetition penalty)
+        # must not change what the policy emits or the log-probabilities we record
+        base.generation_config = GenerationConfig(do_sample=False, eos_token_id=self.eos_ids, pad_token_id=self.pad_id,
+                                                  max_new_tokens=self.cfg.max_new_tokens)
+        for p in base.parameters():
+            p.requires_grad_(False)
+        from peft import LoraConfig, PeftModel, get_peft_model
+
+        if adapter is not None:
+            self.model = PeftModel.from_pretrained(base, str(adapter), is_trainable=True)
+        else:
+            torch.manual_seed(self.cfg.seed)
+            lcfg = LoraConfig(r=self.cfg.lora_rank, lora_alpha=self.cfg.lora_alpha, lora_dropout=self.cfg.lora_dropout,
+                              target_modules=self._target_regex(), bias="none")
+            self.model = get_peft_model(base, lcfg)
+        self.model.eval()
+        self._gen = torch.Generator().manual_seed(self.cfg.seed + 1)
+        self.device = torch.device("cpu")
+        self._text_cache: dict[tuple, list[int]] = {}
+
+    def _target_regex(self) -> str:
+        names = "|".join(sorted(set(self.cfg.target_modules)))
+        rx = rf".*language_model\..*\.({names})"
+        if not self.cfg.freeze_vision:
+            rx += r"|.*visual\.blocks\..*\.attn\.(qkv|proj)"
+        return rx
+
+    def to(self, device: str | torch.device) -> "HFPlanner":
+        """Move to ``device``; with ``dtype=auto`` base weights become bfloat16 on CUDA (LoRA stays float32)."""
+        self.device = torch.device(device)
+        if self.cfg.dtype == "auto" and self.device.type == "cuda":
+            for name, p in self.model.named_parameters():
+                if "lora_" not in name:
+                    p.data = p.data.to(torch.bfloat16)
+        self.model.to(self.device)
+        return self
+
+    # ------------------------------------------------------------------ inputs
+    def _messages(self, r: PlannerRequest, nk: int, nw: int) -> list[dict]:
+        content: list[dict] = [{"type": "text", "text": f"Task: {r.instruction}\n{KEYFRAME_HEADER}\n"}]
+        for k in range(nk):
+            content += [{"type": "text", "text": f"Keyframe {k + 1}: "}, {"type": "image"}, {"type": "text", "text": "\n"}]
+        if not nk:
+            content.append({"type": "text", "text": "(none)\n"})
+        content.append({"type": "text", "text": f"{WINDOW_HEADER}\n"})
+        for k in range(nw):
+            content += [{"type": "text", "text": f"Frame {k + 1}: "}, {"type": "image"}]
+            if k + 1 < nw:
+                content.append({"type": "text", "text": "\n"})
+        return [{"role": "system", "content": SYSTEM}, {"role": "user", "content": content}]
+
+    def _encode(self, r: PlannerRequest) -> tuple[list[int], list[np.ndarray], list[tuple[int, int, int]]]:
+        """Prompt token ids (image pads expanded), patches and grids of one request."""
+        kf, win = list(r.keyframes[-MAX_KEYFRAMES:]), list(r.window[-MAX_WINDOW:])
+        vis = [self.frames.cached(f) for f in kf + win]
+        grids = [g for _, g in vis]
+        key = (r.instruction, len(kf), len(win), tuple(grids))
+        ids = self._text_cache.get(key)
+        if ids is None:
+            text = self.tokenizer.apply_chat_template(self._messages(r, len(kf), len(win)), tokenize=False,
+                                                      add_generation_prompt=True)
+            pieces = text.split(IMAGE_PAD)
+            if len(pieces) != len(grids) + 1:
+                raise RobosteerError(f"the chat template of {self.cfg.model} rendered {len(pieces) - 1} image "
+                                     f"placeholders for {len(grids)} frames")
+            m2 = self.frames.merge ** 2
+            text = pieces[0] + "".join(IMAGE_PAD * (g[1] * g[2] // m2) + s for g, s in zip(grids, pieces[1:]))
+            ids = list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+            if len(self._text_cache) > 4096:
+                self._text_cache.clear()
+            self._text_cache[key] = ids
+        return ids, [p for p, _ in vis], grids
+
+    def _batch(self, requests: list[PlannerRequest], completions: list[list[int]] | None = None
+               ) -> tuple[dict[str, Tensor], int]:
+        """Model inputs for a batch: prompts left-padded; with ``completions``, each prompt followed by its
+        completion minus the last token, right-padded (teacher forcing). Returns (inputs, prompt width)."""
+        enc = [self._encode(r) for r in requests]
+        p = max(len(e[0]) for e in enc)
+        t = 0 if completions is None else max(1, max(len(c) for c in completions)) - 1
+        b = len(requests)
+        ids = torch.full((b, p + t), self.pad_id, dtype=torch.long)
+        mask = torch.zeros((b, p + t), dtype=torch.long)
+        for i, (e, _, _) in enumerate(enc):
+            ids[i, p - len(e) : p] = torch.tensor(e, dtype=torch.long)
+            mask[i, p - len(e) : p] = 1
+            if completions is not None:
+                c = completions[i][:-1]
+                if c:
+                    ids[i, p : p + len(c)] = torch.tensor(c, dtype=torch.long)
+                    mask[i, p : p + len(c)] = 1
+        pix = np.concatenate([x for e in enc for x in e[1]])
+        grid = torch.tensor([g for e in enc for g in e[2]], dtype=torch.long)
+        dt = next(q for n, q in self.model.named_parameters() if "lora_" not in n).dtype
+        dev = self.device
+        inputs = {"input_ids": ids.to(dev), "attention_mask": mask.to(dev),
+                  "mm_token_type_ids": (ids == self.image_token_id).long().to(dev),
+                  "pixel_values": torch.from_numpy(pix).to(dev, dt), "image_grid_thw": grid.to(dev)}
+        return inputs, p
+
+    # ------------------------------------------------------------------ interface
+    @torch.no_grad()
+    def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0,
+                 seeds: list[int] | None = None) -> list[Completion]:
+        if not requests:
+            return []
+        if sample and temperature <= 0:
+            raise ValueError(f"temperature must be > 0 when sampling, got {temperature}")
+        from transformers import LogitsProcessorList
+
+        gens = [torch.Generator().manual_seed(int(s)) for s in seeds] if (sample and seeds is not None) else None
+        pick = _Pick(sample, temperature, gens, self._gen, self.banned)
+        inputs, _ = self._batch(requests)
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            self.model.generate(**inputs, logits_processor=LogitsProcessorList([pick]),
+                                max_new_tokens=self.cfg.max_new_tokens)
+        finally:
+            self.model.train(was_training)
+        ids = torch.stack(pick.ids, 1).tolist() if pick.ids else [[] for _ in requests]
+        lps = torch.stack(pick.lps, 1).tolist() if pick.lps else [[] for _ in requests]
+        out = []
+        eos = set(self.eos_ids)
+        for t, lp in zip(ids, lps):
+            n = next((k + 1 for k, tok in enumerate(t) if tok in eos), len(t))
+            out.append(Completion(self.tokenizer.decode(t[:n], skip_special_tokens=True), t[:n], lp[:n]))
+        return out
+
+    def completion_ids(self, text: str) -> list[int]:
+        """Token ids of a target text (teacher forcing), the chat turn's end token appended."""
+        return list(self.tokenizer(text, add_special_tokens=False)["input_ids"]) + [self.end_id]
+
+    def _teacher_forced(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> tuple[Tensor, Tensor]:
+        if len(requests) != len(seqs):
+            raise ValueError(f"{len(requests)} requests but {len(seqs)} completions")
+        t = max(1, max(len(s) for s in seqs))
+        inputs, p = self._batch(requests, [list(s) if s else [self.end_id] for s in seqs])
+        out = self.model(**inputs, logits_to_keep=t, use_cache=False)
+        logits = _ban(out.logits.float(), self.banned)  # [B, t, V]: predictions at positions p-1 .. p+t-2
+        cmask = torch.zeros((len(seqs), t), dtype=torch.float32)
+        for i, s in enumerate(seqs):
+            cmask[i, : len(s)] = 1.0
+        return logits, cmask.to(logits.device)
+
+    @staticmethod
+    def _pad_targets(seqs: list[list[int]], t: int) -> Tensor:
+        tgt = torch.full((len(seqs), t), -1, dtype=torch.long)
+        for i, s in enumerate(seqs):
+            tgt[i, : len(s)] = torch.tensor(s, dtype=torch.long)
+        return tgt
+
+    def logprobs(self, requests: list[PlannerRequest], completions: list[Completion] | list[list[int]],
+                 temperature: float = 1.0) -> Tensor:
+        """Per-token log-probabilities of each completion, with gradient: [B, T] (0 past each length)."""
+        seqs = [c.token_ids if isinstance(c, Completion) else list(c) for c in completions]
+        logits, tmask = self._teacher_forced(requests, seqs)
+        logp = F.log_softmax(logits / temperature, dim=-1)
+        tgt = self._pad_targets(seqs, logits.shape[1]).to(logits.device)
+        return logp.gather(-1, tgt.clamp(min=0)[..., None])[..., 0] * tmask
+
+    def token_stats(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> dict[str, Tensor]:
+        """Teacher-forced logits [B, T, V], targets [B, T] (-1 padded) and mask, for SFT and the RL losses."""
+        logits, tmask = self._teacher_forced(requests, seqs)
+        return {"logits": logits, "targets": self._pad_targets(seqs, logits.shape[1]).to(logits.device), "mask": tmask}
+
+    def features(self, requests: list[PlannerRequest]) -> Tensor:
+        """[B, hidden]: the last layer's hidden state at the last prompt token (what a value head reads)."""
+        inputs, _ = self._batch(requests)
+        out = self.model(**inputs, output_hidden_states=True, logits_to_keep=1, use_cache=False)
+        return out.hidden_states[-1][:, -1].float()
+
+    @property
+    def feature_dim(self) -> int:
+        cfg = self.model.base_model.model.config
+        return int(getattr(cfg, "text_config", cfg).hidden_size)
+
+    def trainable_parameters(self) -> list[torch.nn.Parameter]:
+        return [p for p in self.model.parameters() if p.requires_grad]
+
+    FREEZE_PARTS = ("none", "encoder")
+
+    def freeze(self, part: str) -> "HFPlanner":
+        """``encoder``: no LoRA update in the vision tower (already so with ``freeze_vision``); ``none``:
+        nothing. Base weights are always frozen."""
+        if part not in self.FREEZE_PARTS:
+            raise RobosteerError(f"--freeze {part!r} is not available for the hf planner (none | encoder)")
+        if part == "encoder":
+            for n, q in self.model.named_parameters():
+                if ".visual." in n:
+                    q.requires_grad_(False)
+        return self
+
+    def parameter_counts(self) -> dict[str, int]:
+        train = sum(p.numel() for p in self.model.parameters() if p.requires_grad)
+        total = sum(p.numel() for p in self.model.parameters())
+        return {"trainable": train, "frozen": total - train, "total": total}
+
+    # ------------------------------------------------------------------ reference policy
+    @contextlib.contextmanager
+    def adapter(self, name: str | None) -> Iterator[None]:
+        """Run under adapter ``name`` (None: the base model, adapter disabled); trainable flags restored."""
+        if name is None:
+            with self.model.disable_adapter():
+                yield
+            return
+        flags = {n: q.requires_grad for n, q in self.model.named_parameters()}
+        self.model.set_adapter(name)
+        try:
+            yield
+        finally:
+            self.model.set_adapter("default")
+            for n, q in self.model.named_parameters():
+                q.requires_grad_(flags[n])
+
+    def reference_for(self, source: str | None) -> "_Reference":
+        """The KL reference: ``source``'s adapter as a frozen second adapter, or the base model (adapter off)
+        when ``source`` has none (training from the base). Shares every base weight with this planner."""
+        d = Path(source[len("ckpt:"):] if source and source.startswith("ckpt:") else (source or ""))
+        if source and (d / "adapter").is_dir():
+            if "reference" not in self.model.peft_config:
+                self.model.load_adapter(str(d / "adapter"), adapter_name="reference", is_trainable=False)
+                self.model.set_adapter("default")
+            return _Reference(self, "reference")
+        return _Reference(self, None)
+
+    def reference(self) -> "_Reference":
+        """The base model (adapter disabled) as a reference."""
+        return _Reference(self, None)
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self, directory: str | Path) -> Path:
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        self.model.save_pretrained(str(d / "adapter"), selected_adapters=["default"])
+        tmp = d / "config.json.tmp"
+        tmp.write_text(json.dumps({"backend": "hf", "hf": asdict(self.cfg)}, indent=2))
+        tmp.replace(d / "config.json")
+        return d
+
+    @classmethod
+    def load(cls, directory: str | Path) -> "HFPlanner":
+        d = Path(directory)
+        meta = json.loads((d / "config.json").read_text())
+        if meta.get("backend") != "hf":
+            raise ValueError(f"{d} holds a {meta.get('backend')!r} planner, not 'hf'")
+        cfg = HFConfig.from_dict(meta["hf"])
+        override = os.environ.get("ROBOSTEER_HF_MODEL")  # the base model moved (another machine)
+        if override:
+            cfg.model = override
+        if not (d / "adapter").is_dir():
+            raise ValueError(f"{d}: no adapter/ folder")
+        return cls(cfg, adapter=d / "adapter")
+
+
+class _Reference:
+    """The KL reference of an :class:`HFPlanner`: its own weights under another adapter (or none)."""
+
+    def __init__(self, planner: HFPlanner, adapter: str | None):
+        self.planner, self.adapter_name = planner, adapter
+
+    def to(self, device: Any) -> "_Reference":
+        return self
+
+    @torch.no_grad()
+    def logprobs(self, requests: list[PlannerRequest], completions: list, temperature: float = 1.0) -> Tensor:
+        with self.planner.adapter(self.adapter_name):
+            return self.planner.logprobs(requests, completions, temperature)
+
+
+__all__ = ["HFConfig", "HFPlanner", "FrameProcessor", "smart_resize"]

@@ -1,0 +1,207 @@
+"""The hf backend on tiny random-weight Qwen2.5-VL / Qwen3-VL checkpoints built here and loaded back through
+``from_pretrained`` (no download)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("transformers")
+pytest.importorskip("peft")
+
+from robosteer.envs.memtable.env import Frame  # noqa: E402
+from robosteer.errors import RobosteerError  # noqa: E402
+from robosteer.planners.base import PlannerRequest, load_planner, make_planner  # noqa: E402
+from robosteer.planners.contract import INVALID_KINDS  # noqa: E402
+from robosteer.planners.hf import FrameProcessor, HFConfig, HFPlanner  # noqa: E402
+from robosteer.planners.hf_tiny import build_tiny_model, preprocessor_config  # noqa: E402
+
+ARCHS = ("qwen2.5-vl", "qwen3-vl")
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    root = tmp_path_factory.mktemp("hf")
+    return {a: build_tiny_model(root / a, a) for a in ARCHS}
+
+
+def _planner(path, **kw) -> HFPlanner:
+    kw.setdefault("image_size", 64)
+    kw.setdefault("max_new_tokens", 16)
+    return HFPlanner(HFConfig(model=str(path), **kw))
+
+
+def _perturb(pl: HFPlanner, seed: int = 0, std: float = 0.05) -> None:
+    """Give the fresh adapter (B = 0) an effect, as training would."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for n, p in pl.model.named_parameters():
+            if "lora_B" in n and ".default" in n:
+                p.copy_(torch.randn(p.shape, generator=g) * std)
+
+
+def _requests(n: int = 3, seed: int = 0) -> list[PlannerRequest]:
+    rng = np.random.default_rng(seed)
+
+    def frame(i):
+        return Frame(i, 5 * i, rng.integers(0, 256, (256, 256, 3), dtype=np.uint8), False, False)
+
+    shapes = [(0, 2), (2, 3), (1, 1), (3, 8)]
+    return [PlannerRequest("ButtonUnmask", "pick up the red cube" + " now" * i, [frame(k) for k in range(nk)],
+                           [frame(k) for k in range(nw)], seed, i) for i, (nk, nw) in enumerate(shapes[:n])]
+
+
+def test_frame_processor_matches_transformers_image_processor():
+    mod = pytest.importorskip("transformers.models.qwen2_vl.image_processing_pil_qwen2_vl")
+    img = np.random.default_rng(0).integers(0, 256, (256, 256, 3), dtype=np.uint8)
+    for arch in ARCHS:
+        pp = preprocessor_config(arch)
+        for side in (64, 256):
+            mine, grid = FrameProcessor(pp, side)(img)
+            cap = side * side
+            size = pp.get("size") or {"shortest_edge": pp["min_pixels"], "longest_edge": pp["max_pixels"]}
+            ref = mod.Qwen2VLImageProcessorPil(
+                patch_size=pp["patch_size"], merge_size=pp["merge_size"], image_mean=pp["image_mean"],
+                image_std=pp["image_std"], size={"shortest_edge": min(size["shortest_edge"], cap),
+                                                 "longest_edge": min(size["longest_edge"], cap)})
+            out = ref(images=[img], return_tensors="np")
+            assert tuple(out["image_grid_thw"][0]) == grid
+            np.testing.assert_allclose(mine, out["pixel_values"], atol=1e-5)
+    # 256 px frames on Qwen3-VL: 16x16 patches -> 64 tokens a frame (16 frames ~ 1,000 visual tokens)
+    assert FrameProcessor(preprocessor_config("qwen3-vl"), 256).tokens(256, 256) == 64
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_batched_generate_equals_alone_and_logprobs_match_recomputation(models, arch):
+    pl = _planner(models[arch])
+    _perturb(pl)
+    reqs = _requests(4)
+    for sample in (False, True):
+        seeds = [11, 12, 13, 14]
+        batched = pl.generate(reqs, sample=sample, seeds=seeds)
+        alone = [pl.generate([r], sample=sample, seeds=[s])[0] for r, s in zip(reqs, seeds)]
+        assert [c.token_ids for c in batched] == [c.token_ids for c in alone]
+        assert all(len(c.token_ids) == len(c.logprobs) > 0 for c in batched)
+        lp = pl.logprobs(reqs, batched).detach()
+        for i, c in enumerate(batched):
+            np.testing.assert_allclose(lp[i, : len(c.token_ids)].numpy(), c.logprobs, atol=1e-4)
+            assert float(lp[i, len(c.token_ids):].abs().sum()) == 0.0
+    assert pl.image_token_id not in {t for c in batched for t in c.token_ids}  # placeholders never emitted
+
+
+def test_rollout_generate_parse_actor_on_memtable(models):
+    from robosteer.rollout.driver import RolloutConfig, rollout
+
+    pl = make_planner("hf", model=str(models["qwen3-vl"]), image_size=64, max_new_tokens=24)
+    record: list = []
+    res = rollout("ButtonUnmaskSwap", [20260601, 20260602], pl, RolloutConfig(sample=True, temperature=1.0),
+                  record=record, sample_seeds=[1, 2])
+    assert len(res) == 2 and all(r.status for r in res)
+    calls = [c for r in res for c in r.calls if c.driver == "planner"]
+    assert calls and all(c.valid or c.kind in INVALID_KINDS for c in calls)
+    assert sum(len(rc) for rc in record) == len(calls)
+    # the oracle's press reaches the env through the actor; the planner's outputs are parsed and counted
+    assert all(r.steps > 0 for r in res)
+    assert sum(r.invalid_kinds.total() for r in res) == sum(not c.valid for c in calls)
+
+
+def test_lora_only_trainable_and_counts(models):
+    pl = _planner(models["qwen2.5-vl"])
+    names = [n for n, p in pl.model.named_parameters() if p.requires_grad]
+    assert names and all("lora_" in n and "language_model" in n for n in names)
+    c = pl.parameter_counts()
+    # rank 16 on q, k, v, o of 2 layers (width 64, 2 KV heads of 16): A 16x64 + B (64|32|32|64)x16
+    assert c["trainable"] == 2 * (4 * 16 * 64 + 16 * (64 + 32 + 32 + 64))
+    assert c["frozen"] > 0 and c["total"] == c["trainable"] + c["frozen"]
+    vis = _planner(models["qwen2.5-vl"], freeze_vision=False)
+    assert any(".visual." in n for n, p in vis.model.named_parameters() if p.requires_grad)
+
+
+def test_save_load_adapter_reproduces_outputs(models, tmp_path):
+    pl = _planner(models["qwen3-vl"], lora_rank=4)
+    _perturb(pl, seed=3)
+    reqs = _requests(3, seed=1)
+    before = pl.generate(reqs)
+    pl.save(tmp_path / "ckpt")
+    files = {p.name for p in (tmp_path / "ckpt" / "adapter").iterdir()}
+    assert "adapter_model.safetensors" in files and not any("model.safetensors" == f for f in files)
+    size = (tmp_path / "ckpt" / "adapter" / "adapter_model.safetensors").stat().st_size
+    assert size < 200_000  # the adapter only, not the base weights
+    back = load_planner(f"ckpt:{tmp_path / 'ckpt'}")
+    assert isinstance(back, HFPlanner) and back.cfg.lora_rank == 4
+    after = back.generate(reqs)
+    assert [c.token_ids for c in after] == [c.token_ids for c in before]
+    np.testing.assert_allclose(sum((c.logprobs for c in after), []), sum((c.logprobs for c in before), []), atol=1e-5)
+
+
+def test_reference_is_the_init_adapter_without_a_second_model(models, tmp_path):
+    pl = _planner(models["qwen2.5-vl"])
+    _perturb(pl, seed=5)
+    pl.save(tmp_path / "init")
+    reqs = _requests(2, seed=2)
+    comps = pl.generate(reqs, sample=True, seeds=[1, 2])
+    init_lp = pl.logprobs(reqs, comps).detach()
+    trained = load_planner(str(tmp_path / "init"))
+    ref = trained.reference_for(f"ckpt:{tmp_path / 'init'}")
+    _perturb(trained, seed=9, std=0.2)  # training moves the policy
+    assert not torch.allclose(trained.logprobs(reqs, comps).detach(), init_lp, atol=1e-3)
+    np.testing.assert_allclose(ref.logprobs(reqs, comps).numpy(), init_lp.numpy(), atol=1e-5)
+    # switching adapters left the trainable set as it was: the default adapter only
+    assert all(".default" in n for n, p in trained.model.named_parameters() if p.requires_grad)
+    base = HFPlanner(HFConfig(model=str(models["qwen2.5-vl"]), image_size=64, max_new_tokens=16))
+    np.testing.assert_allclose(trained.reference_for(None).logprobs(reqs, comps).detach().numpy(),
+                               base.logprobs(reqs, comps).detach().numpy(), atol=1e-5)
+
+
+def test_sft_lowers_the_loss(models, tmp_path):
+    from robosteer.sft.dataset import build_dataset
+    from robosteer.sft.trainer import preset, train_sft
+
+    build_dataset(tmp_path / "data", ("ButtonUnmask",), episodes_per_task=6, val_episodes_per_task=2)
+    cfg = preset("quick", data=str(tmp_path / "data"), steps=30, batch_size=4, lr=3e-2, warmup=1, eval_every=30,
+                 save_every=30, eval_rows=4, device="cpu", planner="hf",
+                 hf={"model": str(models["qwen2.5-vl"]), "image_size": 64, "max_new_tokens": 8})
+    res = train_sft(cfg, tmp_path / "run")
+    losses = [json.loads(ln)["train/loss"] for ln in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert len(losses) == 30 and np.mean(losses[-3:]) < 0.8 * np.mean(losses[:3])
+    assert res["step"] == 30 and "eval/valid_rate" in res
+    back = load_planner(str(tmp_path / "run" / "last"))
+    assert isinstance(back, HFPlanner)
+
+
+def test_grpo_step_changes_only_lora_parameters(models):
+    from robosteer.rl.trainer import RLConfig, collect_groups, rl_step
+
+    pl = _planner(models["qwen3-vl"], max_new_tokens=12)
+    cfg = RLConfig(task="ButtonUnmask", group_size=2, groups_per_step=1, max_groups_drawn=1, dynamic_sampling=False,
+                   lr=1e-2, beta_kl=0.1)
+    groups, info = collect_groups(pl, cfg, 0)
+    assert info["planner_calls"] > 0
+    groups[0].rewards = [0.0, 1.0]  # a group with reward variance, whatever the random model did
+    before = {n: p.detach().clone() for n, p in pl.model.named_parameters()}
+    opt = torch.optim.AdamW(pl.trainable_parameters(), lr=cfg.lr, weight_decay=0.0)
+    pl.model.train()
+    upd = rl_step(pl, pl.reference_for(None), None, opt, None, groups, cfg)
+    assert upd["optimizer_stepped"] == 1 and upd["grad_norm"] > 0
+    changed = [n for n, p in pl.model.named_parameters() if not torch.equal(p.detach(), before[n])]
+    lora = [n for n, p in pl.model.named_parameters() if p.requires_grad]
+    assert changed and set(changed) <= set(lora) and all("lora_" in n for n in changed)
+    assert len(lora) == 2 * 4 * 2  # A and B of q, k, v, o in 2 layers
+    assert upd["kl"] >= 0.0
+
+
+def test_train_cli_from_a_base_model_and_errors(models, tmp_path):
+    from robosteer.rl.trainer import RLConfig, train_rl
+
+    cfg = RLConfig(task="ButtonUnmask", steps=1, group_size=2, groups_per_step=1, max_groups_drawn=1,
+                   eval_every=0, save_every=1, device="cpu", beta_kl=0.05,
+                   hf={"model": str(models["qwen2.5-vl"]), "image_size": 64, "max_new_tokens": 8})
+    res = train_rl(cfg, tmp_path / "rl")
+    assert res["step"] == 1 and (tmp_path / "rl" / "last" / "adapter").is_dir()
+    with pytest.raises(RobosteerError, match="no such checkpoint"):
+        HFPlanner(HFConfig(model=str(tmp_path / "missing")))
+    with pytest.raises(RobosteerError, match="lora_rank"):
+        HFConfig.from_dict({"model": "x", "lora_rnk": 4})
+    with pytest.raises(RobosteerError, match="not available"):
+        _planner(models["qwen2.5-vl"]).freeze("memory")
