@@ -184,15 +184,20 @@ class _Pick:
 
     def __call__(self, input_ids: Tensor, scores: Tensor) -> Tensor:
         scores = _ban(scores.float(), self.banned)
-        logp = F.log_softmax(scores / (self.t if self.sample else 1.0), dim=-1).cpu()
-        if not self.sample:
+        logp = F.log_softmax(scores / (self.t if self.sample else 1.0), dim=-1)
+        if not self.sample:  # greedy: only B ids and B log-probabilities leave the device
             nxt = logp.argmax(-1)
-        elif self.gens is not None:
-            nxt = torch.stack([torch.multinomial(logp[i].exp(), 1, generator=g)[0] for i, g in enumerate(self.gens)])
-        else:
-            nxt = torch.multinomial(logp.exp(), 1, generator=self.shared)[:, 0]
+            lp = logp.gather(1, nxt[:, None])[:, 0]
+            nxt, lp = nxt.cpu(), lp.cpu()
+        else:  # sampling draws on CPU generators (the same tokens on any device, up to the logits)
+            logp = logp.cpu()
+            if self.gens is not None:
+                nxt = torch.stack([torch.multinomial(logp[i].exp(), 1, generator=g)[0] for i, g in enumerate(self.gens)])
+            else:
+                nxt = torch.multinomial(logp.exp(), 1, generator=self.shared)[:, 0]
+            lp = logp.gather(1, nxt[:, None])[:, 0]
         self.ids.append(nxt)
-        self.lps.append(logp.gather(1, nxt[:, None])[:, 0])
+        self.lps.append(lp)
         out = torch.full_like(scores, float("-inf"))
         out.scatter_(1, nxt[:, None].to(scores.device), 0.0)
         return out
@@ -206,22 +211,40 @@ class HFPlanner(Planner):
 
     def __init__(self, cfg: HFConfig | None = None, adapter: str | Path | None = None, **overrides: Any):
         self.cfg = cfg or HFConfig.from_dict(overrides)
-        from transformers import AutoModelForImageTextToText, AutoTokenizer, GenerationConfig
+        from transformers import AutoModelForImageTextToText, AutoTokenizer
         from transformers.utils import logging as hf_logging
 
         hf_logging.disable_progress_bar()
         hf_logging.set_verbosity_error()
         path = _resolve_model_path(self.cfg.model)
         try:
-            self.tokenizer = AutoTokenizer.from_pretrained(path)
-            dtype = {"auto": torch.float32, "float32": torch.float32, "bfloat16": torch.bfloat16,
-                     "float16": torch.float16}[self.cfg.dtype]
-            base = AutoModelForImageTextToText.from_pretrained(path, dtype=dtype,
+            tokenizer = AutoTokenizer.from_pretrained(path)
+            base = AutoModelForImageTextToText.from_pretrained(path, dtype=self._dtype(),
                                                                attn_implementation=self.cfg.attn_implementation)
         except (OSError, ValueError, KeyError) as e:
             raise RobosteerError(f"cannot load --model {self.cfg.model}: {str(e).splitlines()[0][:200]}") from None
         pp_file = Path(path) / "preprocessor_config.json"
-        self.frames = FrameProcessor(json.loads(pp_file.read_text()) if pp_file.is_file() else {}, self.cfg.image_size)
+        self._setup(base, tokenizer, json.loads(pp_file.read_text()) if pp_file.is_file() else {}, adapter)
+
+    @classmethod
+    def from_parts(cls, base: Any, tokenizer: Any, preprocessor: dict[str, Any], cfg: HFConfig | None = None,
+                   adapter: str | Path | None = None) -> "HFPlanner":
+        """A planner around a model already in memory (benchmarks build a random 4B model on the GPU)."""
+        self = cls.__new__(cls)
+        self.cfg = cfg or HFConfig(model="(in memory)")
+        self._setup(base, tokenizer, preprocessor, adapter)
+        self.device = next(base.parameters()).device
+        return self
+
+    def _dtype(self) -> torch.dtype:
+        return {"auto": torch.float32, "float32": torch.float32, "bfloat16": torch.bfloat16,
+                "float16": torch.float16}[self.cfg.dtype]
+
+    def _setup(self, base: Any, tokenizer: Any, preprocessor: dict[str, Any], adapter: str | Path | None) -> None:
+        from transformers import GenerationConfig
+
+        self.tokenizer = tokenizer
+        self.frames = FrameProcessor(preprocessor, self.cfg.image_size)
         vocab = self.tokenizer.get_vocab()
         self.image_token_id = int(base.config.image_token_id)
         self.pad_id = int(self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None

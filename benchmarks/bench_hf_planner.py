@@ -1,0 +1,266 @@
+"""GPU throughput of the hf planner on MemER-sized decisions, with plain HF ``generate`` measured in the same run.
+
+Model: the Qwen3-VL-4B architecture (36 layers, width 2560, GQA 32/8, vocab 151,936; 24-layer vision tower of
+width 1024, 16 px patches) with random bf16 weights built on the GPU, LoRA rank 16 on q/k/v/o (the planner as
+trained). Work: one planner decision = 8 keyframes + 8 recent frames at 256x256 (64 visual tokens each) plus
+the MemER text, about 1,200 prompt tokens, and exactly ``--new-tokens`` (40) output tokens (``min_new_tokens``
+keeps an untrained model from stopping early, so every path does the same work).
+
+Measured, each path on the same requests:
+
+* ``plain_hf``: ``model.generate`` greedy (the baseline): latency at batch 1, decisions/s at 8 / 32 / 64;
+* ``robosteer``: ``HFPlanner.generate`` greedy (per-token log-probabilities recorded), outputs checked
+  token for token against ``plain_hf``;
+* ``static_compiled``: ``generate`` with a static KV cache (transformers compiles the decode step), checked
+  against ``plain_hf`` the same way;
+* ``prefill``: one forward over the prompts (vision tower + language model), TFLOP/s from an analytic FLOP
+  count and % of the card's dense bf16 peak;
+* ``grpo_step``: K=8 x B=4 sampled decisions, then log-probabilities with gradient, the clipped policy loss and
+  the LoRA backward (minibatches of ``--minibatch``), AdamW step: time split and peak memory.
+
+Usage (device machine): python benchmarks/bench_hf_planner.py --json $OUT/hf_planner.json
+CPU smoke test: python benchmarks/bench_hf_planner.py --arch tiny --batches 1,2 --new-tokens 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+PEAK_BF16 = {"H100": 989e12, "H200": 989e12}  # dense bf16 tensor-core peak (SXM)
+
+
+def qwen3_vl_4b_config(special_ids: dict[str, int]):
+    from transformers import Qwen3VLConfig
+
+    text = dict(vocab_size=151936, hidden_size=2560, intermediate_size=9728, num_hidden_layers=36,
+                num_attention_heads=32, num_key_value_heads=8, head_dim=128, max_position_embeddings=262144,
+                rms_norm_eps=1e-6, tie_word_embeddings=True, bos_token_id=None,
+                eos_token_id=special_ids["<|im_end|>"], pad_token_id=special_ids["<|endoftext|>"],
+                rope_parameters={"rope_type": "default", "mrope_section": [24, 20, 20], "mrope_interleaved": True,
+                                 "rope_theta": 5e6})
+    vision = dict(depth=24, hidden_size=1024, intermediate_size=4096, num_heads=16, out_hidden_size=2560,
+                  patch_size=16, spatial_merge_size=2, temporal_patch_size=2, num_position_embeddings=2304,
+                  deepstack_visual_indexes=[5, 11, 17], hidden_act="gelu_pytorch_tanh")
+    return Qwen3VLConfig(text_config=text, vision_config=vision, tie_word_embeddings=True, bos_token_id=None,
+                         image_token_id=special_ids["<|image_pad|>"], video_token_id=special_ids["<|video_pad|>"],
+                         vision_start_token_id=special_ids["<|vision_start|>"],
+                         vision_end_token_id=special_ids["<|vision_end|>"])
+
+
+def build_planner(arch: str, device: str, image_size: int, new_tokens: int):
+    from transformers import Qwen3VLForConditionalGeneration
+
+    from robosteer.planners.hf import HFConfig, HFPlanner
+    from robosteer.planners.hf_tiny import SPECIALS, build_tokenizer, preprocessor_config, tiny_config
+
+    tok = build_tokenizer()
+    ids = {s: tok.convert_tokens_to_ids(s) for s in SPECIALS}
+    cfg = qwen3_vl_4b_config(ids) if arch == "qwen3-vl-4b" else tiny_config("qwen3-vl", len(tok), ids)
+    dtype = torch.bfloat16 if device.startswith("cuda") else torch.float32
+    torch.manual_seed(0)
+    t0 = time.perf_counter()
+    with torch.device(device):
+        model = Qwen3VLForConditionalGeneration._from_config(cfg, dtype=dtype, attn_implementation="sdpa")
+    model.eval()
+    build_s = time.perf_counter() - t0
+    hcfg = HFConfig(model=f"(random {arch})", image_size=image_size, max_new_tokens=new_tokens,
+                    dtype="bfloat16" if dtype == torch.bfloat16 else "float32")
+    planner = HFPlanner.from_parts(model, tok, preprocessor_config("qwen3-vl"), hcfg)
+    planner.model.to(device)  # the fresh LoRA weights too
+    planner.device = torch.device(device)
+    return planner, build_s
+
+
+def memer_requests(n: int, seed: int = 0):
+    """``n`` distinct decisions, each 8 keyframes + 8 recent frames of real MemTable renders."""
+    from robosteer.planners import make_planner
+    from robosteer.planners.base import PlannerRequest
+    from robosteer.rollout.driver import rollout
+
+    res = rollout("ButtonUnmaskSwap", [20260601 + seed], make_planner("oracle"), keep_frames=True, record_every=1)[0]
+    frames = list(res.video)
+    rng = np.random.default_rng(seed)
+    out = []
+    for j in range(n):
+        pick = sorted(rng.choice(len(frames), size=16, replace=False).tolist())
+        kf, win = [frames[k] for k in pick[:8]], [frames[k] for k in pick[8:]]
+        out.append(PlannerRequest("ButtonUnmaskSwap", f"pick up the red cube, then the blue cube (episode {j})",
+                                  kf, win, 20260601, 0))
+    return out
+
+
+def sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def timed(fn, device: str, reps: int = 1) -> tuple[float, object]:
+    out = fn()  # warm-up (allocations, compilation)
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        out = fn()
+    sync(device)
+    return (time.perf_counter() - t0) / reps, out
+
+
+def plain_generate(planner, reqs, new_tokens: int, **kw):
+    inputs, p = planner._batch(reqs)
+    with torch.no_grad():
+        seq = planner.model.generate(**inputs, max_new_tokens=new_tokens, min_new_tokens=new_tokens,
+                                     do_sample=False, **kw)
+    return seq[:, p:].tolist()
+
+
+def robosteer_generate(planner, reqs):
+    return [c.token_ids for c in planner.generate(reqs)]
+
+
+def flops_per_decision(cfg, prompt_tokens: float, visual_patches: float) -> float:
+    """Forward FLOPs of one prompt: 2 x params x tokens for the language model and the vision tower, plus
+    attention scores (causal: half the square)."""
+    t = cfg.text_config
+    v = cfg.vision_config
+    d, L, f = t.hidden_size, t.num_hidden_layers, t.intermediate_size
+    kv = t.num_key_value_heads * t.head_dim
+    q = t.num_attention_heads * t.head_dim
+    lm = L * (d * q * 2 + d * kv * 2 + 3 * d * f)  # q, o, k, v, gate/up/down
+    attn = L * 2 * 2 * q * prompt_tokens * prompt_tokens / 2  # QK^T and PV, causal
+    vis = v.depth * (4 * v.hidden_size ** 2 + 2 * v.hidden_size * v.intermediate_size)
+    vis_attn = v.depth * 2 * 2 * v.hidden_size * 256 * visual_patches  # attention within each frame (256 patches)
+    return 2 * lm * prompt_tokens + attn + 2 * vis * visual_patches + vis_attn
+
+
+def grpo_step(planner, reqs, minibatch: int, device: str) -> dict:
+    from robosteer.rl.losses import clipped_pg_loss
+
+    opt = torch.optim.AdamW(planner.trainable_parameters(), lr=1e-5)
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+    sync(device)
+    t0 = time.perf_counter()
+    comps = planner.generate(reqs, sample=True, seeds=list(range(len(reqs))))
+    sync(device)
+    t1 = time.perf_counter()
+    rewards = torch.rand(len(reqs) // 8, 8)
+    adv = (rewards - rewards.mean(1, keepdim=True)).flatten()
+    norm = float(len(reqs) * planner.cfg.max_new_tokens)
+    planner.model.train()
+    opt.zero_grad(set_to_none=True)
+    for lo in range(0, len(reqs), minibatch):
+        sl = slice(lo, lo + minibatch)
+        st = planner.token_stats(reqs[sl], [c.token_ids for c in comps[sl]])
+        logp = torch.log_softmax(st["logits"], -1).gather(-1, st["targets"].clamp(min=0)[..., None])[..., 0] * st["mask"]
+        old = torch.zeros_like(logp)
+        for i, c in enumerate(comps[sl]):
+            old[i, : len(c.logprobs)] = torch.tensor(c.logprobs, device=logp.device)
+        loss, _ = clipped_pg_loss(logp, old, adv[sl].to(logp.device), st["mask"], 0.2, 0.28, norm)
+        loss.backward()
+        del st, logp, loss
+    gn = torch.nn.utils.clip_grad_norm_(planner.trainable_parameters(), 1.0)
+    opt.step()
+    planner.model.eval()
+    sync(device)
+    t2 = time.perf_counter()
+    peak = torch.cuda.max_memory_allocated() / 2**30 if device.startswith("cuda") else float("nan")
+    return {"sequences": len(reqs), "generate_s": t1 - t0, "learn_s": t2 - t1, "step_s": t2 - t0,
+            "peak_mem_gib": peak, "grad_norm": float(gn), "minibatch": minibatch}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--arch", default="qwen3-vl-4b", choices=["qwen3-vl-4b", "tiny"])
+    ap.add_argument("--batches", default="1,8,32,64")
+    ap.add_argument("--new-tokens", type=int, default=40)
+    ap.add_argument("--image-size", type=int, default=256)
+    ap.add_argument("--minibatch", type=int, default=8)
+    ap.add_argument("--skip", default="", help="comma list of paths to skip: static_compiled,grpo_step,robosteer")
+    ap.add_argument("--json", type=Path, default=Path("benchmarks/results/hf_planner.json"))
+    a = ap.parse_args()
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    skip = set(filter(None, a.skip.split(",")))
+    planner, build_s = build_planner(a.arch, device, a.image_size, a.new_tokens)
+    cfg = planner.model.base_model.model.config
+    batches = [int(b) for b in a.batches.split(",")]
+    reqs_all = memer_requests(max(max(batches), 32))
+    inputs, p = planner._batch(reqs_all[:1])
+    prompt_tokens = int(inputs["attention_mask"].sum())
+    vis_tokens = int((inputs["input_ids"] == planner.image_token_id).sum())
+    card = torch.cuda.get_device_name() if device == "cuda" else platform.processor() or "cpu"
+    out: dict = {"card": card, "arch": a.arch, "device": device, "build_s": build_s, "prompt_tokens": prompt_tokens,
+                 "visual_tokens": vis_tokens, "new_tokens": a.new_tokens,
+                 "params": planner.parameter_counts(), "torch": torch.__version__}
+    import transformers
+
+    out["transformers"] = transformers.__version__
+    print(json.dumps({k: out[k] for k in ("card", "prompt_tokens", "visual_tokens", "params")}), flush=True)
+    res: dict = {"plain_hf": {}, "robosteer": {}, "static_compiled": {}}
+    out["results"] = res
+    a.json.parent.mkdir(parents=True, exist_ok=True)
+
+    def save() -> None:  # after every measurement: a run cut off by a time limit keeps what it measured
+        a.json.write_text(json.dumps(out, indent=2) + "\n")
+
+    for b in batches:
+        reqs = reqs_all[:b]
+        reps = 3 if b == 1 else 1
+        t, base_out = timed(lambda: plain_generate(planner, reqs, a.new_tokens), device, reps)
+        res["plain_hf"][b] = {"s_per_batch": t, "decisions_per_s": b / t}
+        print(f"plain_hf   b={b:3d} {t:7.3f}s/batch {b / t:7.2f} decisions/s", flush=True)
+        if "robosteer" not in skip:
+            planner.cfg.max_new_tokens = a.new_tokens
+            t2, mine = timed(lambda: robosteer_generate(planner, reqs), device, reps)
+            same = sum(m == o[: len(m)] for m, o in zip(mine, base_out))
+            res["robosteer"][b] = {"s_per_batch": t2, "decisions_per_s": b / t2, "same_tokens_as_plain": f"{same}/{b}"}
+            print(f"robosteer  b={b:3d} {t2:7.3f}s/batch {b / t2:7.2f} decisions/s same {same}/{b}", flush=True)
+        if "static_compiled" not in skip and b in (8, 64):
+            try:
+                t3, st_out = timed(lambda: plain_generate(planner, reqs, a.new_tokens, cache_implementation="static"),
+                                   device, 1)
+                same = sum(m == o for m, o in zip(st_out, base_out))
+                res["static_compiled"][b] = {"s_per_batch": t3, "decisions_per_s": b / t3,
+                                             "same_tokens_as_plain": f"{same}/{b}"}
+                print(f"static     b={b:3d} {t3:7.3f}s/batch {b / t3:7.2f} decisions/s same {same}/{b}", flush=True)
+            except Exception as e:  # report, do not hide
+                res["static_compiled"][b] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
+                print("static failed:", res["static_compiled"][b]["error"], flush=True)
+        save()
+    # prefill
+    b = min(8, len(reqs_all))
+    inp, _ = planner._batch(reqs_all[:b])
+
+    def prefill():
+        with torch.no_grad():
+            return planner.model(**inp, logits_to_keep=1, use_cache=False).logits
+
+    t, _ = timed(prefill, device, 3)
+    patches = float(inp["pixel_values"].shape[0]) / b
+    fl = flops_per_decision(cfg, prompt_tokens, patches) * b
+    peak = next((v for k, v in PEAK_BF16.items() if k in card), None)
+    res["prefill"] = {"batch": b, "s": t, "tflops": fl / t / 1e12, "flops_per_decision": fl / b,
+                      "pct_of_bf16_peak": 100 * fl / t / peak if peak else None,
+                      "compute_bound_decisions_per_s": peak / (fl / b) if peak else None}
+    print("prefill", json.dumps(res["prefill"]), flush=True)
+    save()
+    if "grpo_step" not in skip:
+        try:
+            res["grpo_step"] = grpo_step(planner, reqs_all[:32], a.minibatch, device)
+        except torch.cuda.OutOfMemoryError as e:
+            res["grpo_step"] = {"error": f"OOM: {str(e)[:200]}"}
+        print("grpo_step", json.dumps(res["grpo_step"]), flush=True)
+    save()
+    print(f"wrote {a.json}")
+
+
+if __name__ == "__main__":
+    main()
