@@ -90,6 +90,43 @@ def test_batched_generate_equals_alone_and_logprobs_match_recomputation(models, 
     assert pl.image_token_id not in {t for c in batched for t in c.token_ids}  # placeholders never emitted
 
 
+@pytest.mark.parametrize("arch", ARCHS)
+def test_vision_cache_gives_the_embeddings_a_fresh_pass_computes(models, arch):
+    cached = _planner(models[arch])
+    plain = _planner(models[arch], vision_cache=0)
+    assert cached.vision_cache is not None and plain.vision_cache is None
+    _perturb(cached), _perturb(plain)
+    reqs = _requests(4, seed=4)
+    a = cached.generate(reqs, sample=True, seeds=[1, 2, 3, 4])
+    misses = cached.vision_cache.misses
+    assert misses == sum(len(r.keyframes) + len(r.window) for r in reqs) and cached.vision_cache.hits == 0
+    b = plain.generate(reqs, sample=True, seeds=[1, 2, 3, 4])
+    assert [c.token_ids for c in a] == [c.token_ids for c in b]
+    # the second pass over the same frames runs no image through the tower
+    lp_cached = cached.logprobs(reqs, a).detach()
+    assert cached.vision_cache.misses == misses and cached.vision_cache.hits == misses
+    np.testing.assert_allclose(lp_cached.numpy(), plain.logprobs(reqs, a).detach().numpy(), atol=1e-5)
+    # a later decision shares all but its newest frame with the last one: one image encoded
+    nxt = PlannerRequest(reqs[3].task, reqs[3].instruction, reqs[3].keyframes,
+                         reqs[3].window[1:] + [Frame(99, 99, np.zeros((256, 256, 3), np.uint8), False, False)], 0, 1)
+    cached.generate([nxt])
+    assert cached.vision_cache.misses == misses + 1
+    # no cache where the tower itself trains
+    assert _planner(models[arch], freeze_vision=False).vision_cache is None
+
+
+def test_greedy_decodes_identical_decisions_once(models):
+    pl = _planner(models["qwen2.5-vl"])
+    _perturb(pl)
+    reqs = _requests(2, seed=6)
+    batch = [reqs[0], reqs[1], reqs[0], reqs[0]]
+    out = pl.generate(batch)
+    assert pl.vision_cache.misses == sum(len(r.keyframes) + len(r.window) for r in reqs)  # each frame once
+    alone = [pl.generate([r])[0] for r in reqs]
+    assert [c.token_ids for c in out] == [alone[0].token_ids, alone[1].token_ids] + [alone[0].token_ids] * 2
+    assert out[0] is not out[2] and out[0].token_ids is not out[2].token_ids
+
+
 def test_rollout_generate_parse_actor_on_memtable(models):
     from robosteer.rollout.driver import RolloutConfig, rollout
 

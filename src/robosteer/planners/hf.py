@@ -23,9 +23,11 @@ implements the same interface as the tiny backend, so SFT, ``train``, ``eval`` a
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import os
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Iterator
@@ -58,6 +60,7 @@ class HFConfig:
     max_new_tokens: int = 48
     dtype: str = "auto"  # base weights: auto (bfloat16 on CUDA, float32 on CPU) | float32 | bfloat16
     attn_implementation: str = "sdpa"
+    vision_cache: int = 2048  # frames whose visual embeddings are kept (a frozen tower sees each frame once); 0: off
     seed: int = 0  # LoRA initialization and the unseeded sampler
 
     @classmethod
@@ -134,18 +137,101 @@ class FrameProcessor:
         x = np.broadcast_to(x[:, :, :, :, :, None], (*x.shape[:5], self.tp, p, p))
         return np.ascontiguousarray(x.reshape(gh * gw, 3 * self.tp * p * p)), (1, gh, gw)
 
-    def cached(self, frame: Any) -> tuple[np.ndarray, tuple[int, int, int]]:
-        """Patches of a frame object, computed once per frame and processor settings."""
+    def cached(self, frame: Any) -> tuple[np.ndarray, tuple[int, int, int], int | None]:
+        """Patches of a frame object, computed once per frame and processor settings, and the frame's key for
+        the visual-embedding cache (None for a bare array, which is never cached)."""
         store = getattr(frame, "_hf_patches", None)
         if store is not None and store[0] == self.key:
             return store[1]
-        out = self(frame.image if hasattr(frame, "image") else frame)
+        patches, grid = self(frame.image if hasattr(frame, "image") else frame)
+        out = (patches, grid, None)
         if hasattr(frame, "image"):
+            out = (patches, grid, next(_FRAME_KEYS))
             try:
                 frame._hf_patches = (self.key, out)
             except AttributeError:
-                pass
+                out = (patches, grid, None)
         return out
+
+
+_FRAME_KEYS = itertools.count()
+
+
+class VisionCache:
+    """Visual embeddings by frame for a frozen vision tower.
+
+    Installed over the inner model's ``get_image_features``: before each forward the planner names the frames
+    of the batch (``expect(keys)``, one per image, None for an uncacheable one); the tower then runs only on
+    frames not seen before, and the per-image embeddings (and Qwen3-VL's deepstack features) are assembled
+    in the batch's order. Each image is encoded on its own by the tower (attention never crosses images), so
+    a cached embedding is the one a fresh pass would compute (a test compares them). Least recently used
+    frames are dropped beyond ``capacity``.
+    """
+
+    def __init__(self, inner: Any, capacity: int):
+        self.inner, self.capacity = inner, capacity
+        self.original = inner.get_image_features
+        self.store: "OrderedDict[int, tuple[Tensor, list[Tensor] | None]]" = OrderedDict()
+        self.keys: list[int | None] | None = None
+        self.out_type: Any = None
+        self.ds_per_image = False
+        self.hits = self.misses = 0
+        inner.get_image_features = self
+
+    def expect(self, keys: list[int | None]) -> None:
+        self.keys = keys
+
+    def __call__(self, pixel_values: Tensor, image_grid_thw: Tensor, **kwargs: Any) -> Any:
+        keys, self.keys = self.keys, None
+        merge2 = self.inner.visual.spatial_merge_size ** 2
+        if keys is None or len(keys) != len(image_grid_thw) or self._tower_trains():
+            return self.original(pixel_values, image_grid_thw, **kwargs)
+        n_patch = image_grid_thw.prod(-1).tolist()
+        starts = np.concatenate([[0], np.cumsum(n_patch)]).tolist()
+        todo = [i for i, k in enumerate(keys) if k is None or k not in self.store]
+        fresh: dict[int, tuple[Tensor, list[Tensor] | None]] = {}
+        if todo:
+            pix = torch.cat([pixel_values[starts[i] : starts[i + 1]] for i in todo])
+            with torch.no_grad():
+                out = self.original(pix, image_grid_thw[todo], **kwargs)
+            self.out_type = type(out)
+            embeds = list(out.pooler_output)
+            ds = getattr(out, "deepstack_features", None)
+            sizes = [int(n_patch[i]) // merge2 for i in todo]
+            # deepstack features: one [tokens, d] tensor per layer (transformers 5.17), or already split per
+            # image (later 5.x); the output keeps the format the model's own code returns
+            self.ds_per_image = ds is not None and isinstance(ds[0], (tuple, list))
+            ds_split = ([layer if self.ds_per_image else torch.split(layer, sizes) for layer in ds]
+                        if ds is not None else None)
+            for j, i in enumerate(todo):
+                fresh[i] = (embeds[j].detach(), [d[j].detach() for d in ds_split] if ds_split is not None else None)
+        self.misses += len(todo)
+        self.hits += len(keys) - len(todo)
+        parts = []
+        for i, k in enumerate(keys):
+            if i in fresh:
+                parts.append(fresh[i])
+                if k is not None and self.capacity > 0:
+                    self.store[k] = fresh[i]
+            else:
+                self.store.move_to_end(k)
+                parts.append(self.store[k])
+        while len(self.store) > self.capacity:
+            self.store.popitem(last=False)
+        deep = None
+        if parts[0][1] is not None:
+            per_layer = [[p[1][layer] for p in parts] for layer in range(len(parts[0][1]))]
+            deep = [tuple(x) if self.ds_per_image else torch.cat(x) for x in per_layer]
+        fields_ = {"pooler_output": tuple(p[0] for p in parts)}
+        if deep is not None:
+            fields_["deepstack_features"] = deep
+        return self.out_type(**fields_)
+
+    def _tower_trains(self) -> bool:
+        return any(q.requires_grad for q in self.inner.visual.parameters())
+
+    def clear(self) -> None:
+        self.store.clear()
 
 
 def _resolve_model_path(model: str) -> str:
@@ -273,6 +359,9 @@ class HFPlanner(Planner):
         self._gen = torch.Generator().manual_seed(self.cfg.seed + 1)
         self.device = torch.device("cpu")
         self._text_cache: dict[tuple, list[int]] = {}
+        inner = self.model.base_model.model.model
+        self.vision_cache = (VisionCache(inner, self.cfg.vision_cache) if self.cfg.vision_cache > 0
+                             and self.cfg.freeze_vision and hasattr(inner, "get_image_features") else None)
 
     def _target_regex(self) -> str:
         names = "|".join(sorted(set(self.cfg.target_modules)))
@@ -305,11 +394,11 @@ class HFPlanner(Planner):
                 content.append({"type": "text", "text": "\n"})
         return [{"role": "system", "content": SYSTEM}, {"role": "user", "content": content}]
 
-    def _encode(self, r: PlannerRequest) -> tuple[list[int], list[np.ndarray], list[tuple[int, int, int]]]:
-        """Prompt token ids (image pads expanded), patches and grids of one request."""
+    def _encode(self, r: PlannerRequest) -> tuple[list[int], list[np.ndarray], list[tuple[int, int, int]], list]:
+        """Prompt token ids (image pads expanded), patches, grids and frame keys of one request."""
         kf, win = list(r.keyframes[-MAX_KEYFRAMES:]), list(r.window[-MAX_WINDOW:])
         vis = [self.frames.cached(f) for f in kf + win]
-        grids = [g for _, g in vis]
+        grids = [g for _, g, _ in vis]
         key = (r.instruction, len(kf), len(win), tuple(grids))
         ids = self._text_cache.get(key)
         if ids is None:
@@ -325,7 +414,7 @@ class HFPlanner(Planner):
             if len(self._text_cache) > 4096:
                 self._text_cache.clear()
             self._text_cache[key] = ids
-        return ids, [p for p, _ in vis], grids
+        return ids, [p for p, _, _ in vis], grids, [k for _, _, k in vis]
 
     def _batch(self, requests: list[PlannerRequest], completions: list[list[int]] | None = None
                ) -> tuple[dict[str, Tensor], int]:
@@ -337,7 +426,7 @@ class HFPlanner(Planner):
         b = len(requests)
         ids = torch.full((b, p + t), self.pad_id, dtype=torch.long)
         mask = torch.zeros((b, p + t), dtype=torch.long)
-        for i, (e, _, _) in enumerate(enc):
+        for i, (e, _, _, _) in enumerate(enc):
             ids[i, p - len(e) : p] = torch.tensor(e, dtype=torch.long)
             mask[i, p - len(e) : p] = 1
             if completions is not None:
@@ -349,6 +438,8 @@ class HFPlanner(Planner):
         grid = torch.tensor([g for e in enc for g in e[2]], dtype=torch.long)
         dt = next(q for n, q in self.model.named_parameters() if "lora_" not in n).dtype
         dev = self.device
+        if self.vision_cache is not None:
+            self.vision_cache.expect([k for e in enc for k in e[3]])
         inputs = {"input_ids": ids.to(dev), "attention_mask": mask.to(dev),
                   "mm_token_type_ids": (ids == self.image_token_id).long().to(dev),
                   "pixel_values": torch.from_numpy(pix).to(dev, dt), "image_grid_thw": grid.to(dev)}
@@ -362,6 +453,27 @@ class HFPlanner(Planner):
             return []
         if sample and temperature <= 0:
             raise ValueError(f"temperature must be > 0 when sampling, got {temperature}")
+        if not sample:  # greedy: identical decisions (a group's first call) are decoded once
+            keys = [self._request_key(r) for r in requests]
+            first: dict = {}
+            for i, k in enumerate(keys):
+                if k is not None:
+                    first.setdefault(k, i)
+            uniq = sorted(set(first.values()) | {i for i, k in enumerate(keys) if k is None})
+            if len(uniq) < len(requests):
+                done = dict(zip(uniq, self._generate([requests[i] for i in uniq], False, temperature, None)))
+                picked = [done[i if keys[i] is None else first[keys[i]]] for i in range(len(requests))]
+                return [Completion(c.text, list(c.token_ids), list(c.logprobs)) for c in picked]
+        return self._generate(requests, sample, temperature, seeds)
+
+    def _request_key(self, r: PlannerRequest) -> tuple | None:
+        """What a decision's prompt is made of (instruction and frame keys), or None if a frame has no key."""
+        frames = list(r.keyframes[-MAX_KEYFRAMES:]) + list(r.window[-MAX_WINDOW:])
+        keys = [self.frames.cached(f)[2] for f in frames]
+        return None if any(k is None for k in keys) else (r.instruction, len(r.keyframes[-MAX_KEYFRAMES:]), tuple(keys))
+
+    def _generate(self, requests: list[PlannerRequest], sample: bool, temperature: float,
+                  seeds: list[int] | None) -> list[Completion]:
         from transformers import LogitsProcessorList
 
         gens = [torch.Generator().manual_seed(int(s)) for s in seeds] if (sample and seeds is not None) else None
