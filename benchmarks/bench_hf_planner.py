@@ -99,6 +99,22 @@ def memer_requests(n: int, seed: int = 0):
     return out
 
 
+def with_new_frame(r, k: int):
+    """``r`` with its newest window frame replaced by a frame never shown before (a slightly changed copy)."""
+    from dataclasses import replace
+
+    from robosteer.planners.base import PlannerRequest
+
+    last = r.window[-1]
+    img = last.image.copy()
+    img[k % 256, :, :] ^= 1  # a different frame object and content
+    new = replace(last, image=img)
+    for attr in ("_hf_patches", "_small"):
+        if hasattr(new, attr):
+            delattr(new, attr)
+    return PlannerRequest(r.task, r.instruction, r.keyframes, r.window[:-1] + [new], r.seed, r.decision + 1)
+
+
 def sync(device: str) -> None:
     if device.startswith("cuda"):
         torch.cuda.synchronize()
@@ -116,6 +132,8 @@ def timed(fn, device: str, reps: int = 1) -> tuple[float, object]:
 
 def plain_generate(planner, reqs, new_tokens: int, **kw):
     inputs, p = planner._batch(reqs)
+    if planner.vision_cache is not None:
+        planner.vision_cache.expect(None)  # plain: every image through the tower
     with torch.no_grad():
         seq = planner.model.generate(**inputs, max_new_tokens=new_tokens, min_new_tokens=new_tokens,
                                      do_sample=False, **kw)
@@ -216,13 +234,38 @@ def main() -> None:
         reps = 3 if b == 1 else 1
         t, base_out = timed(lambda: plain_generate(planner, reqs, a.new_tokens), device, reps)
         res["plain_hf"][b] = {"s_per_batch": t, "decisions_per_s": b / t}
-        print(f"plain_hf   b={b:3d} {t:7.3f}s/batch {b / t:7.2f} decisions/s", flush=True)
+        print(f"plain_hf          b={b:3d} {t:7.3f}s/batch {b / t:7.2f} decisions/s", flush=True)
         if "robosteer" not in skip:
             planner.cfg.max_new_tokens = a.new_tokens
-            t2, mine = timed(lambda: robosteer_generate(planner, reqs), device, reps)
+
+            def cold():
+                if planner.vision_cache is not None:
+                    planner.vision_cache.clear()
+                return robosteer_generate(planner, reqs)
+
+            t2, mine = timed(cold, device, reps)
             same = sum(m == o[: len(m)] for m, o in zip(mine, base_out))
             res["robosteer"][b] = {"s_per_batch": t2, "decisions_per_s": b / t2, "same_tokens_as_plain": f"{same}/{b}"}
-            print(f"robosteer  b={b:3d} {t2:7.3f}s/batch {b / t2:7.2f} decisions/s same {same}/{b}", flush=True)
+            print(f"robosteer (cold)  b={b:3d} {t2:7.3f}s/batch {b / t2:7.2f} decisions/s same {same}/{b}", flush=True)
+            # as in a rollout: each decision brings one new frame, its other 15 were seen by earlier calls
+            fresh = [with_new_frame(r, k) for k, r in enumerate(reqs)]
+            if planner.vision_cache is not None:
+                planner.vision_cache.clear()
+                with torch.no_grad():
+                    for lo in range(0, len(reqs), 8):
+                        inp, _ = planner._batch(reqs[lo : lo + 8])
+                        planner.model(**inp, logits_to_keep=1, use_cache=False)
+                h0, m0 = planner.vision_cache.hits, planner.vision_cache.misses
+                sync(device)
+                t0 = time.perf_counter()
+                robosteer_generate(planner, fresh)
+                sync(device)
+                t_w = time.perf_counter() - t0
+                hits, misses = planner.vision_cache.hits - h0, planner.vision_cache.misses - m0
+                res["robosteer"][b].update({"rollout_s_per_batch": t_w, "rollout_decisions_per_s": b / t_w,
+                                            "rollout_frames_encoded": f"{misses}/{hits + misses}"})
+                print(f"robosteer (rollout) b={b:3d} {t_w:7.3f}s/batch {b / t_w:7.2f} decisions/s "
+                      f"frames encoded {misses}/{hits + misses}", flush=True)
         if "static_compiled" not in skip and b in (8, 64):
             try:
                 t3, st_out = timed(lambda: plain_generate(planner, reqs, a.new_tokens, cache_implementation="static"),
@@ -230,7 +273,8 @@ def main() -> None:
                 same = sum(m == o for m, o in zip(st_out, base_out))
                 res["static_compiled"][b] = {"s_per_batch": t3, "decisions_per_s": b / t3,
                                              "same_tokens_as_plain": f"{same}/{b}"}
-                print(f"static     b={b:3d} {t3:7.3f}s/batch {b / t3:7.2f} decisions/s same {same}/{b}", flush=True)
+                print(f"static            b={b:3d} {t3:7.3f}s/batch {b / t3:7.2f} decisions/s same {same}/{b}",
+                      flush=True)
             except Exception as e:  # report, do not hide
                 res["static_compiled"][b] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
                 print("static failed:", res["static_compiled"][b]["error"], flush=True)
@@ -240,6 +284,8 @@ def main() -> None:
     inp, _ = planner._batch(reqs_all[:b])
 
     def prefill():
+        if planner.vision_cache is not None:
+            planner.vision_cache.expect(None)  # the FLOP count includes the tower: run it
         with torch.no_grad():
             return planner.model(**inp, logits_to_keep=1, use_cache=False).logits
 
