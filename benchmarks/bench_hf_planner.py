@@ -11,6 +11,8 @@ Measured, each path on the same requests:
 * ``plain_hf``: ``model.generate`` greedy (the baseline): latency at batch 1, decisions/s at 8 / 32 / 64;
 * ``robosteer``: ``HFPlanner.generate`` greedy (per-token log-probabilities recorded), outputs checked
   token for token against ``plain_hf``;
+* ``group_first_call``: a GRPO step's first decisions (groups of 8 identical prompts), sampled by the
+  planner with the shared prefill, beside plain ``generate`` on the same batch;
 * ``static_compiled``: ``generate`` with a static KV cache (transformers compiles the decode step), checked
   against ``plain_hf`` the same way;
 * ``prefill``: one forward over the prompts (vision tower + language model), TFLOP/s from an analytic FLOP
@@ -266,6 +268,22 @@ def main() -> None:
                                             "rollout_frames_encoded": f"{misses}/{hits + misses}"})
                 print(f"robosteer (rollout) b={b:3d} {t_w:7.3f}s/batch {b / t_w:7.2f} decisions/s "
                       f"frames encoded {misses}/{hits + misses}", flush=True)
+        if "robosteer" not in skip and b >= 8:
+            # a GRPO step's first calls: b/8 groups of 8 episodes on one seed share their first prompt
+            group = [reqs[g] for g in range(b // 8) for _ in range(8)]
+
+            def grouped():
+                if planner.vision_cache is not None:
+                    planner.vision_cache.clear()
+                return [c.token_ids for c in planner.generate(group, sample=True, seeds=list(range(len(group))))]
+
+            t4, _ = timed(grouped, device, 1)
+            t5, _ = timed(lambda: plain_generate(planner, group, a.new_tokens), device, 1)
+            res.setdefault("group_first_call", {})[b] = {
+                "robosteer_sampled_s": t4, "robosteer_decisions_per_s": b / t4,
+                "plain_hf_greedy_s": t5, "plain_hf_decisions_per_s": b / t5}
+            print(f"group first call  b={b:3d} robosteer (sampled, shared prefill) {b / t4:7.2f}/s | plain HF "
+                  f"{b / t5:7.2f}/s", flush=True)
         if "static_compiled" not in skip and b in (8, 64):
             try:
                 t3, st_out = timed(lambda: plain_generate(planner, reqs, a.new_tokens, cache_implementation="static"),

@@ -242,3 +242,23 @@ def test_train_cli_from_a_base_model_and_errors(models, tmp_path):
         HFConfig.from_dict({"model": "x", "lora_rnk": 4})
     with pytest.raises(RobosteerError, match="not available"):
         _planner(models["qwen2.5-vl"]).freeze("memory")
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_shared_prefix_sampling_equals_separate_prefills(models, arch):
+    shared = _planner(models[arch])
+    plain = _planner(models[arch], share_prefix=False)
+    _perturb(shared), _perturb(plain)
+    reqs = _requests(3, seed=8)
+    group = [reqs[0]] * 4 + [reqs[1]] + [reqs[2]] * 3  # two groups and a loner, as GRPO's first calls
+    seeds = list(range(100, 108))
+    a = shared.generate(group, sample=True, seeds=seeds)
+    b = plain.generate(group, sample=True, seeds=seeds)
+    assert [c.token_ids for c in a] == [c.token_ids for c in b]
+    assert len({tuple(c.token_ids) for c in a[:4]}) > 1  # the group members still sample differently
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x.logprobs, y.logprobs, atol=1e-4)
+    # and the recomputation used by the losses agrees with what was sampled
+    lp = shared.logprobs(group, a).detach()
+    for i, c in enumerate(a):
+        np.testing.assert_allclose(lp[i, : len(c.token_ids)].numpy(), c.logprobs, atol=1e-4)

@@ -61,6 +61,7 @@ class HFConfig:
     dtype: str = "auto"  # base weights: auto (bfloat16 on CUDA, float32 on CPU) | float32 | bfloat16
     attn_implementation: str = "sdpa"
     vision_cache: int = 2048  # frames whose visual embeddings are kept (a frozen tower sees each frame once); 0: off
+    share_prefix: bool = True  # identical prompts in a batch (a GRPO group's first call) are prefilled once
     seed: int = 0  # LoRA initialization and the unseeded sampler
 
     @classmethod
@@ -466,6 +467,38 @@ class HFPlanner(Planner):
                 return [Completion(c.text, list(c.token_ids), list(c.logprobs)) for c in picked]
         return self._generate(requests, sample, temperature, seeds)
 
+    def _shared_prefix(self, requests: list[PlannerRequest]) -> dict[str, Any] | None:
+        """``generate`` inputs for a batch with repeated prompts: each distinct prompt but its last token is
+        prefilled once, the KV cache (and M-RoPE offsets) copied to every request that shares it, and
+        ``generate`` continues from there. None when every prompt is distinct."""
+        keys = [self._request_key(r) for r in requests]
+        slot: dict[Any, int] = {}
+        index = [slot.setdefault(k if k is not None else ("alone", i), len(slot)) for i, k in enumerate(keys)]
+        if len(slot) == len(requests):
+            return None
+        firsts = sorted({v: i for i, v in reversed(list(enumerate(index)))}.items())
+        inputs, _ = self._batch([requests[i] for _, i in firsts])
+        with torch.no_grad():
+            out = self.model(input_ids=inputs["input_ids"][:, :-1], attention_mask=inputs["attention_mask"][:, :-1],
+                             mm_token_type_ids=inputs["mm_token_type_ids"][:, :-1],
+                             pixel_values=inputs["pixel_values"], image_grid_thw=inputs["image_grid_thw"],
+                             use_cache=True, logits_to_keep=1)
+        cache = getattr(out, "past_key_values", None) or getattr(out, "cache", None)
+        sel = torch.tensor(index, device=self.device)
+        cache.reorder_cache(sel)
+        inner = self.model.base_model.model.model
+        inner.rope_deltas = inner.rope_deltas.index_select(0, sel.to(inner.rope_deltas.device))
+        ids, mask = inputs["input_ids"][sel], inputs["attention_mask"][sel]
+        return {"input_ids": ids, "attention_mask": mask, self._cache_kwarg: cache}
+
+    @property
+    def _cache_kwarg(self) -> str:
+        """The name ``forward`` gives the KV cache: ``past_key_values`` (5.17) or ``cache`` (later 5.x)."""
+        import inspect
+
+        params = inspect.signature(self.model.base_model.model.forward).parameters
+        return "cache" if "cache" in params else "past_key_values"
+
     def _request_key(self, r: PlannerRequest) -> tuple | None:
         """What a decision's prompt is made of (instruction and frame keys), or None if a frame has no key."""
         frames = list(r.keyframes[-MAX_KEYFRAMES:]) + list(r.window[-MAX_WINDOW:])
@@ -478,10 +511,14 @@ class HFPlanner(Planner):
 
         gens = [torch.Generator().manual_seed(int(s)) for s in seeds] if (sample and seeds is not None) else None
         pick = _Pick(sample, temperature, gens, self._gen, self.banned)
-        inputs, _ = self._batch(requests)
         was_training = self.model.training
         self.model.eval()
         try:
+            shared = self._shared_prefix(requests) if self.cfg.share_prefix and sample else None
+            if shared is None:
+                inputs, _ = self._batch(requests)
+            else:
+                inputs = shared
             self.model.generate(**inputs, logits_processor=LogitsProcessorList([pick]),
                                 max_new_tokens=self.cfg.max_new_tokens)
         finally:
