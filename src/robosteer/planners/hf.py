@@ -483,7 +483,7 @@ class HFPlanner(Planner):
                              mm_token_type_ids=inputs["mm_token_type_ids"][:, :-1],
                              pixel_values=inputs["pixel_values"], image_grid_thw=inputs["image_grid_thw"],
                              use_cache=True, logits_to_keep=1)
-        cache = getattr(out, "past_key_values", None) or getattr(out, "cache", None)
+        cache = getattr(out, "cache", None) or getattr(out, "past_key_values", None)
         sel = torch.tensor(index, device=self.device)
         cache.reorder_cache(sel)
         inner = self.model.base_model.model.model
