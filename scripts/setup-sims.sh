@@ -1,22 +1,57 @@
 #!/usr/bin/env bash
-# Install the real-simulator extra: Mesa's Vulkan lavapipe from bookworm-backports (SAPIEN/ManiSkill3 need
-# Mesa >= 23 for a CPU Vulkan device; Debian 12's 22.3 reports none) and `pip install -e ".[sims]"`.
-# Needs root for apt. Idempotent.
+# Install real simulators into .venv (run scripts/setup.sh first). Debian packages as needed (root, apt):
+#   metaworld  MetaWorld 3.1 + MuJoCo; EGL + Mesa for headless rendering (MUJOCO_GL=egl)
+#   maniskill  ManiSkill3 + SAPIEN; Mesa's Vulkan driver from bookworm-backports (the stock 22.3 llvmpipe is
+#              refused by SAPIEN)
+# Usage: bash scripts/setup-sims.sh [metaworld] [maniskill]   (default: both). Idempotent.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if command -v apt-get >/dev/null 2>&1; then
-  if ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
-    cat > /etc/apt/sources.list.d/robosteer-backports.sources <<'SRC'
+[ -x .venv/bin/python ] || bash scripts/setup.sh
+PIP=(.venv/bin/python -m pip install --quiet --disable-pip-version-check)
+apt_updated=0
+apt_install() {  # apt_install [-t RELEASE] PKG...: only what dpkg does not already have
+  local release=()
+  if [ "$1" = "-t" ]; then release=(-t "$2"); shift 2; fi
+  local missing=()
+  for p in "$@"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+  [ ${#missing[@]} -eq 0 ] && return 0
+  if ! command -v apt-get >/dev/null; then
+    echo "error: need Debian packages ${missing[*]} (no apt-get here); install them by hand" >&2; exit 2
+  fi
+  [ $apt_updated -eq 1 ] || { apt-get update -qq; apt_updated=1; }
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${release[@]}" "${missing[@]}" >/dev/null
+}
+sims=("$@")
+[ ${#sims[@]} -gt 0 ] || sims=(metaworld maniskill)
+for sim in "${sims[@]}"; do
+  stamp=".venv/.sims-$sim"
+  [ -f "$stamp" ] && [ "$stamp" -nt pyproject.toml ] && continue
+  case "$sim" in
+    metaworld)
+      apt_install libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri
+      "${PIP[@]}" "metaworld==3.1.1" "mujoco==3.3.0" packaging ;;
+    maniskill)
+      if grep -q bookworm /etc/os-release 2>/dev/null &&
+         ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
+        cat > /etc/apt/sources.list.d/robosteer-backports.sources <<'SRC'
 Types: deb
 URIs: http://deb.debian.org/debian
 Suites: bookworm-backports
 Components: main
 Signed-By: /usr/share/keyrings/debian-archive-keyring.gpg
 SRC
-  fi
-  apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq -t bookworm-backports mesa-vulkan-drivers libvulkan1 >/dev/null
-  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libgl1 >/dev/null
-fi
-bash scripts/setup.sh .  # installs the CPU torch first, so mani-skill does not pull a CUDA build
-bash scripts/setup.sh ".[sims]"
+        apt_updated=0
+      fi
+      if grep -q bookworm /etc/os-release 2>/dev/null; then
+        v=$(dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null || true)
+        case "$v" in *bpo12*) ;; *) [ $apt_updated -eq 1 ] || { apt-get update -qq; apt_updated=1; }
+          DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends -t bookworm-backports \
+            mesa-vulkan-drivers libvulkan1 >/dev/null ;; esac
+      else
+        apt_install mesa-vulkan-drivers libvulkan1
+      fi
+      "${PIP[@]}" "mani-skill==3.0.1" ;;
+    *) echo "error: unknown simulator '$sim' (metaworld, maniskill)" >&2; exit 2 ;;
+  esac
+  touch "$stamp"
+done

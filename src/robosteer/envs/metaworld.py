@@ -1,0 +1,223 @@
+"""MetaWorld v3 at the control level, as seed 001 evaluates it (its video planner conditions on a camera frame
+and a goal frame; success within the step budget).
+
+``MetaWorldEnv(task, camera, image_size)`` wraps ``gymnasium.make("Meta-World/MT1", ...)``:
+
+* an episode is its seed: ``reset(seed=s)`` sets MT1's goal variation ``s mod 50`` (MT1 would draw a random one
+  at every reset, making an episode depend on what ran before) and seeds the env with ``s``, so seed ``s`` is
+  the same episode whatever ran before it (a test checks), and one env serves every seed;
+* observations ``{"image": uint8 [S, S, 3] upright, "state": float32 [39]}``; MetaWorld's offscreen frames
+  come out upside down on Linux (Farama-Foundation/Metaworld#516), so they are flipped vertically;
+* fast rendering: shadow map size 0 before the first render, shadows and reflections off in the scene
+  (about 5x faster at 128 px on a CPU, measured in ENVIRONMENT-NOTES.md);
+* ``expert()``: MetaWorld's scripted policy for the task; ``goal_frame(seed)``: the expert's last frame of that
+  seed's episode (what a goal-conditioned planner is shown);
+* ``evaluate_grid``: tasks x cameras x seeds, success within ``max_steps`` (500, MetaWorld's own budget),
+  per-task Wilson intervals.
+
+Requires the ``sims`` extra (``pip install -e ".[sims]"``; ``MUJOCO_GL=egl`` for headless rendering, which
+this module sets when unset).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from robosteer.errors import RobosteerError
+
+CAMERAS = ("corner", "corner2", "corner3")
+MAX_STEPS = 500  # MetaWorld's max_path_length
+
+
+def _import() -> tuple[Any, Any]:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import gymnasium as gym
+        import metaworld  # noqa: F401  (registers Meta-World/*)
+        from metaworld.policies import ENV_POLICY_MAP
+    except ImportError as e:
+        raise RobosteerError(f"MetaWorld is not installed ({e.name}); run `bash scripts/setup_sims.sh` or "
+                             "`pip install -e '.[sims]'`") from None
+    return gym, ENV_POLICY_MAP
+
+
+def tasks() -> list[str]:
+    """Every MetaWorld v3 task with a scripted expert."""
+    return sorted(_import()[1])
+
+
+def check_task(task: str) -> str:
+    names = tasks()
+    if task not in names:
+        from robosteer.registry import did_you_mean
+
+        raise RobosteerError(f"unknown MetaWorld task {task!r}{did_you_mean(task, names)}")
+    return task
+
+
+class MetaWorldEnv:
+    """One MetaWorld task seen from one camera (see the module docstring)."""
+
+    def __init__(self, task: str = "button-press-v3", camera: str = "corner", image_size: int = 128,
+                 render: bool = True, max_steps: int = MAX_STEPS):
+        self.gym, self._policies = _import()
+        self.task = check_task(task)
+        if camera not in CAMERAS:
+            from robosteer.registry import did_you_mean
+
+            raise RobosteerError(f"unknown MetaWorld camera {camera!r}{did_you_mean(camera, list(CAMERAS))}")
+        if image_size < 16 or max_steps < 1:
+            raise RobosteerError("image_size must be >= 16 and max_steps >= 1")
+        self.camera, self.image_size, self.render, self.max_steps = camera, image_size, render, max_steps
+        self.env: Any = None
+        self.steps = 0
+        self._scene_fast = False
+
+    def _make(self, seed: int) -> Any:
+        kw: dict[str, Any] = dict(env_name=self.task, seed=seed, disable_env_checker=True)
+        if self.render:
+            kw.update(render_mode="rgb_array", width=self.image_size, height=self.image_size, camera_name=self.camera)
+        env = self.gym.make("Meta-World/MT1", **kw)
+        if self.render:
+            env.unwrapped.model.vis.quality.shadowsize = 0
+        return env
+
+    def _frame(self) -> np.ndarray | None:
+        if not self.render:
+            return None
+        img = self.env.render()
+        if not self._scene_fast:  # the renderer's scene exists after the first render
+            import mujoco
+
+            viewer = self.env.unwrapped.mujoco_renderer._get_viewer("rgb_array")
+            viewer.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            self._scene_fast = True
+            img = self.env.render()
+        return np.ascontiguousarray(img[::-1])  # upright
+
+    def _obs(self, state: np.ndarray) -> dict[str, Any]:
+        obs: dict[str, Any] = {"state": np.asarray(state, np.float32)}
+        frame = self._frame()
+        if frame is not None:
+            obs["image"] = frame
+        return obs
+
+    def reset(self, seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
+        from metaworld.wrappers import RandomTaskSelectWrapper
+
+        if self.env is None:
+            self.env = self._make(0)  # the 50 goal variations of MT1 with seed 0
+            self._scene_fast = False
+        w = self.env
+        while not isinstance(w, RandomTaskSelectWrapper):
+            w = w.env
+        w.toggle_sample_tasks_on_reset(False)
+        w.unwrapped.set_task(w.tasks[int(seed) % len(w.tasks)])
+        state, info = self.env.reset(seed=int(seed))
+        self.steps = 0
+        self.seed = int(seed)
+        return self._obs(state), {"success": False, **info}
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool, dict[str, Any]]:
+        """-> obs, reward, terminated (success), truncated (step budget), info."""
+        if self.env is None:
+            raise RobosteerError("call reset(seed) before step()")
+        a = np.clip(np.asarray(action, np.float32), -1.0, 1.0)
+        state, reward, _term, _trunc, info = self.env.step(a)
+        self.steps += 1
+        success = bool(info.get("success", 0.0))
+        return self._obs(state), float(reward), success, self.steps >= self.max_steps and not success, info
+
+    def expert(self) -> Any:
+        """MetaWorld's scripted policy: ``expert().get_action(state) -> action [4]``."""
+        return self._policies[self.task]()
+
+    def goal_frame(self, seed: int) -> np.ndarray:
+        """The expert's last frame of episode ``seed`` (its success frame when it succeeds)."""
+        ep = run_episode(self, seed, expert_policy(self), keep_frames=False)
+        return ep.last_frame
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+            self.env = None
+
+
+def expert_policy(env: MetaWorldEnv) -> Callable[[dict[str, Any]], np.ndarray]:
+    import warnings
+
+    pol = env.expert()
+
+    def act(obs: dict[str, Any]) -> np.ndarray:
+        with warnings.catch_warnings():  # MetaWorld's experts warn that their gains exceed the action bounds
+            warnings.simplefilter("ignore", UserWarning)
+            return pol.get_action(obs["state"])
+
+    return act
+
+
+@dataclass
+class Episode:
+    task: str
+    camera: str
+    seed: int
+    success: bool
+    steps: int
+    last_frame: Any = None
+    frames: list[np.ndarray] | None = None
+
+
+def run_episode(env: MetaWorldEnv, seed: int, policy: Callable[[dict[str, Any]], np.ndarray],
+                keep_frames: bool = False) -> Episode:
+    obs, _ = env.reset(seed)
+    frames = [obs["image"]] if keep_frames and "image" in obs else None
+    success = False
+    while True:
+        obs, _r, success, truncated, _info = env.step(policy(obs))
+        if frames is not None and "image" in obs:
+            frames.append(obs["image"])
+        if success or truncated:
+            break
+    return Episode(env.task, env.camera, seed, success, env.steps, obs.get("image"), frames)
+
+
+def evaluate_grid(task_names: list[str], cameras: tuple[str, ...] = CAMERAS, seeds: list[int] | None = None,
+                  image_size: int = 128, render: bool = True, max_steps: int = MAX_STEPS,
+                  progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """The expert over tasks x cameras x seeds (seed 001's grid: 3 cameras x 25 seeds); per-task success with
+    Wilson 95% intervals and every episode's outcome."""
+    from robosteer.eval.stats import wilson
+
+    seeds = list(range(25)) if seeds is None else seeds
+    for t in task_names:
+        check_task(t)
+    t0 = time.perf_counter()
+    episodes, per_task = [], {}
+    for t in task_names:
+        ok = 0
+        for cam in cameras:
+            env = MetaWorldEnv(t, cam, image_size, render, max_steps)
+            try:
+                for s in seeds:
+                    ep = run_episode(env, s, expert_policy(env))
+                    episodes.append({"task": t, "camera": cam, "seed": s, "success": ep.success, "steps": ep.steps})
+                    ok += ep.success
+                    if progress:
+                        progress(1)
+            finally:
+                env.close()
+        n = len(cameras) * len(seeds)
+        lo, hi = wilson(ok, n)
+        per_task[t] = {"episodes": n, "successes": ok, "success_rate": ok / n, "success_ci95": [lo, hi]}
+    return {"tasks": per_task, "cameras": list(cameras), "seeds": [seeds[0], seeds[-1]] if seeds else [],
+            "image_size": image_size, "rendered": render, "max_steps": max_steps, "episodes": episodes,
+            "wall_s": time.perf_counter() - t0}
+
+
+__all__ = ["CAMERAS", "MetaWorldEnv", "run_episode", "evaluate_grid", "expert_policy", "tasks"]
