@@ -7,6 +7,8 @@ def register_gym_envs() -> None:
     from robosteer.envs.memtable.tasks import TASKS
 
     for name in TASKS:
+        if "/" in name:  # maniskill/<Task>: ManiSkill's own gym registry serves those
+            continue
         env_id = f"robosteer/{name}-v0"
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point="robosteer.envs.memtable.env:MemTableEnv", kwargs={"task": name})

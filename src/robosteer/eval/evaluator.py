@@ -97,8 +97,9 @@ def evaluate(
     stats = RolloutStats()
     results: list[EpisodeResult] = []
     t0 = time.perf_counter()
-    for lo in range(0, len(spec.seeds), spec.batch_size):
-        chunk = spec.seeds[lo : lo + spec.batch_size]
+    batch = spec.batch_size if task.simulator == "memtable" else min(spec.batch_size, 8)  # a scene per episode
+    for lo in range(0, len(spec.seeds), batch):
+        chunk = spec.seeds[lo : lo + batch]
         results += rollout(
             spec.task, chunk, planner, cfg, difficulty, stats=stats,
             on_done=(lambda r: progress(1)) if progress else None,

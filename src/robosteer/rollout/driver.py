@@ -26,6 +26,17 @@ class RolloutConfig:
     temperature: float = 1.0
 
 
+def make_vec_env(task: str, difficulty: str | None = None, **kw: Any) -> Any:
+    """The subgoal-level env of ``task``: MemTable, or the ManiSkill3 scene for ``maniskill/<Task>``."""
+    from robosteer.envs.memtable.tasks import get_task
+
+    if get_task(task).simulator == "maniskill":
+        from robosteer.envs.maniskill.vec_env import ManiSkillVecEnv
+
+        return ManiSkillVecEnv(task, difficulty, **kw)
+    return MemTableVecEnv(task, difficulty, **kw)
+
+
 def oracle_stages_for(task: str, cfg: RolloutConfig) -> frozenset[str]:
     """The stage verbs the oracle drives in ``task``: the config's, else the task's default (the stages that
     need no memory; the planner drives the ones that do)."""
@@ -84,8 +95,8 @@ def rollout(
         from robosteer.actors.openpi import RemoteActor
 
         actor = RemoteActor(cfg.actor)
-    env = MemTableVecEnv(task, difficulty, frame_subsample=cfg.frame_subsample, record_every=record_every,
-                         spec_transform=spec_transform, actor=actor)
+    env = make_vec_env(task, difficulty, frame_subsample=cfg.frame_subsample, record_every=record_every,
+                       spec_transform=spec_transform, actor=actor)
     env.reset(seeds)
     gens = []
     oracle_stages = oracle_stages_for(task, cfg)

@@ -43,6 +43,7 @@ class MemTableTask:
 
     name: str = ""
     suite: str = ""
+    simulator: str = "memtable"  # "maniskill": the same specs realized in ManiSkill3 (envs/maniskill)
     difficulties: tuple[str, ...] = DIFFICULTIES
     default_difficulty: str = "medium"
     # stage verbs the oracle drives by default (they need no memory); the planner drives the rest
@@ -74,7 +75,8 @@ def resolve_tasks(name: str) -> list[str]:
     if suite != "all" and suite not in SUITES:
         raise RobosteerError(f"unknown suite {suite!r}{did_you_mean(suite, ['all', *SUITES])}")
     names = list(TASKS.names()) if hasattr(TASKS, "names") else list(TASKS)
-    return [n for s in SUITES for n in names if get_task(n).suite == s and suite in ("all", s)]
+    return [n for s in SUITES for n in names
+            if get_task(n).suite == s and suite in ("all", s) and get_task(n).simulator == "memtable"]
 
 
 def split_of(seed: int) -> str:

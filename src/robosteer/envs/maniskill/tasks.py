@@ -1,0 +1,28 @@
+"""ManiSkill3 versions of MemTable tasks: the same seeded episode specs (layout, colours, stages, events,
+instructions, held-out seeds), realized in real physics by :class:`~robosteer.envs.maniskill.vec_env.ManiSkillVecEnv`.
+
+Registered as ``maniskill/<Task>``; they are not members of the MemTable suites (``suite:all`` stays the 16
+embedded tasks). Importing this module does not import ManiSkill.
+"""
+
+from __future__ import annotations
+
+from robosteer.envs.memtable.tasks.base import TASKS
+from robosteer.envs.memtable.tasks.permanence import ButtonUnmask, ButtonUnmaskSwap
+
+PREFIX = "maniskill/"
+SUPPORTED = {"ButtonUnmask": ButtonUnmask, "ButtonUnmaskSwap": ButtonUnmaskSwap}
+
+
+def _register() -> None:
+    for name, base in SUPPORTED.items():
+        full = PREFIX + name
+        if full in TASKS:
+            continue
+        cls = type(f"ManiSkill{name}", (base,), {"simulator": "maniskill", "difficulties": ("medium",),
+                                                 "__doc__": f"{name} on ManiSkill3 (medium difficulty)."})
+        cls.name, cls.suite = full, base.suite
+        TASKS.register(full)(cls)
+
+
+_register()
