@@ -6,7 +6,9 @@ world stepping, and lazy 256x256 rendering of every frame a planner consumes, on
 * ``vectorized``: 64 episodes stepped together (the target: >= 20,000 env-steps/s on one core);
 * ``single``: one episode at a time, same code (the baseline the ratio is taken against);
 * ``per_task`` / ``suite``: every task with 64 episodes, and all of them pooled (target >= 15,000 env-steps/s);
-* ``maniskill``: ManiSkill3 PickCube-v1 on the CPU with a 128x128 camera, when the ``sims`` extra is installed.
+* ``maniskill``: ManiSkill3 PickCube-v1 on the CPU with a 128x128 camera, when the ``sims`` extra is installed;
+* ``simulators``: MetaWorld button-press-v3 with and without frames, and robosteer's ManiSkill3 Permanence scene
+  with the 256x256 camera every 5th step and without, beside MemTable in the same run.
 
 Usage: python benchmarks/bench_env.py [--json benchmarks/results/env.json] [--seconds 5] [--episodes 64]
 """
@@ -92,6 +94,55 @@ def measure_maniskill(seconds: float) -> dict:
         return {"skipped": f"ManiSkill3 failed: {type(e).__name__}: {str(e)[:160]}"}
 
 
+def measure_metaworld(seconds: float, render: bool) -> dict:
+    """MetaWorld button-press-v3, random actions, with a 128x128 upright frame every step or none."""
+    try:
+        from robosteer.envs.metaworld import MetaWorldEnv
+
+        env = MetaWorldEnv("button-press-v3", "corner", 128, render=render)
+        rng = np.random.default_rng(0)
+        env.reset(0)
+        steps, seed = 0, 0
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 4))
+            steps += 1
+            if term or trunc:
+                seed += 1
+                env.reset(seed)
+        wall = time.perf_counter() - t0
+        env.close()
+        return {"env": "button-press-v3", "frames": "128x128 every step" if render else "none",
+                "env_steps": steps, "wall_s": wall, "env_steps_per_s": steps / wall}
+    except Exception as e:
+        return {"skipped": f"MetaWorld failed: {type(e).__name__}: {str(e)[:160]}"}
+
+
+def measure_maniskill_permanence(seconds: float, every: int) -> dict:
+    """robosteer's ManiSkill3 Permanence scene (maniskill/ButtonUnmaskSwap), the arm holding still, with the
+    256x256 front camera (RGB + positions + segmentation) captured every ``every`` steps (0: never)."""
+    try:
+        from robosteer.envs.maniskill.vec_env import ManiSkillVecEnv
+
+        env = ManiSkillVecEnv("maniskill/ButtonUnmaskSwap")
+        env.reset([20260601])
+        ep = env.eps[0]
+        steps = 0
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            env._hold_raised(ep)
+            ep.env.step(env.torch.tensor(np.concatenate([ep.target - ep.base, ep.rotvec, [1.0]])[None],
+                                         dtype=env.torch.float32))
+            steps += 1
+            if every and steps % every == 0:
+                env._camera(ep)
+        wall = time.perf_counter() - t0
+        return {"env": "maniskill/ButtonUnmaskSwap", "frames": f"256x256 every {every} steps" if every else "none",
+                "env_steps": steps, "wall_s": wall, "env_steps_per_s": steps / wall}
+    except Exception as e:
+        return {"skipped": f"ManiSkill3 failed: {type(e).__name__}: {str(e)[:160]}"}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", default="benchmarks/results/env.json")
@@ -111,12 +162,20 @@ def main() -> int:
     main_task = "ButtonUnmaskSwap"
     vec = measure_memtable(main_task, args.episodes, args.seconds)
     single = measure_memtable(main_task, 1, args.seconds)
-    per_task = {t: measure_memtable(t, args.episodes, max(1.0, args.seconds / 2)) for t in TASKS}
+    from robosteer.envs.memtable.tasks import get_task
+
+    per_task = {t: measure_memtable(t, args.episodes, max(1.0, args.seconds / 2)) for t in TASKS
+                if get_task(t).simulator == "memtable"}
     suite = {"tasks": len(per_task), "env_steps": sum(r["env_steps"] for r in per_task.values()),
              "wall_s": sum(r["wall_s"] for r in per_task.values())}
     suite["env_steps_per_s"] = suite["env_steps"] / suite["wall_s"]
     suite["slowest_task"] = min(per_task, key=lambda t: per_task[t]["env_steps_per_s"])
     ms = {"skipped": "--no-maniskill"} if args.no_maniskill else measure_maniskill(args.seconds)
+    sims = {"metaworld_frames": measure_metaworld(args.seconds, True),
+            "metaworld_state": measure_metaworld(args.seconds, False)}
+    if not args.no_maniskill:
+        sims["maniskill_permanence_frames_every_5"] = measure_maniskill_permanence(args.seconds, 5)
+        sims["maniskill_permanence_state"] = measure_maniskill_permanence(args.seconds, 0)
     out = {
         "benchmark": "memtable_env",
         "machine": {"python": platform.python_version(), "platform": platform.platform(),
@@ -128,6 +187,7 @@ def main() -> int:
         "suite_target_env_steps_per_s": SUITE_TARGET,
         "suite_meets_target": suite["env_steps_per_s"] >= SUITE_TARGET,
         "maniskill": ms,
+        "simulators": sims,
         "ratios": {
             "vectorized_over_single": vec["env_steps_per_s"] / single["env_steps_per_s"],
             "vectorized_over_maniskill": (vec["env_steps_per_s"] / ms["env_steps_per_s"]
@@ -151,6 +211,10 @@ def main() -> int:
               f"(MemTable x{out['ratios']['vectorized_over_maniskill']:,.0f})")
     else:
         print(f"ManiSkill3: {ms['skipped']}")
+    for name, r in sims.items():
+        print(f"{name:38s} " + (f"{r['env_steps_per_s']:>10,.1f} env-steps/s (MemTable x"
+                                f"{vec['env_steps_per_s'] / r['env_steps_per_s']:,.0f})" if "env_steps_per_s" in r
+                                else r["skipped"]))
     print(f"wrote {p}")
     return 0
 

@@ -205,7 +205,7 @@ class ManiSkillVecEnv:
     def _scene(self, k: int) -> Any:
         while len(_POOL) <= k:
             env = self.gym.make(ENV_ID, obs_mode="state", control_mode="pd_ee_pose", sim_backend="physx_cpu",
-                                render_backend="cpu", num_envs=1)
+                                render_backend="cpu", num_envs=1, disable_env_checker=True)
             _POOL.append(env)
         return _POOL[k]
 
