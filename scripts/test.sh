@@ -4,5 +4,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh ".[test]"
-bash scripts/setup-sims.sh metaworld maniskill
+bash scripts/setup-sims.sh metaworld maniskill libero
 exec .venv/bin/python -m pytest "$@"
