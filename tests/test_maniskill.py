@@ -27,6 +27,15 @@ def test_oracle_episode_succeeds_through_the_rollout_driver():
     assert [c.subgoal.split()[0] for c in res.calls] == ["press", "pick", "place", "pick"]
 
 
+def test_video_variant_plays_its_prologue_then_succeeds():
+    env = ManiSkillVecEnv("maniskill/VideoUnmask")
+    frames = env.reset([20260601])[0]
+    assert len(frames) > 3 and all(f.video for f in frames) and frames[0].key and not frames[-1].key
+    assert env.info(0)["stage_verb"] == "pick"  # no button: the video showed the reveal
+    env.step({0: env.oracle_subgoal(0)})
+    assert env.info(0)["success"], env.info(0)
+
+
 def test_grounding_geometry_and_reveal_frames():
     env = ManiSkillVecEnv("maniskill/ButtonUnmask")
     frames = env.reset([20260602])[0]

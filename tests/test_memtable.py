@@ -8,7 +8,7 @@ import robosteer  # noqa: F401  (registers the gym ids)
 from robosteer.envs.memtable import MemTableVecEnv
 from robosteer.envs.memtable.render import render
 from robosteer.envs.memtable.spec import CONTAINER
-from robosteer.envs.memtable.tasks import SPLITS, TASKS, get_task, parse_seed_range, split_seeds
+from robosteer.envs.memtable.tasks import SPLITS, TASKS, get_task, parse_seed_range, resolve_tasks, split_seeds
 from robosteer.errors import RobosteerError
 from robosteer.planners import make_planner
 from robosteer.rollout import rollout
@@ -17,7 +17,8 @@ PERMANENCE = ["ButtonUnmask", "VideoUnmask", "ButtonUnmaskSwap", "VideoUnmaskSwa
 
 
 def test_registry_has_the_four_permanence_tasks():
-    assert [t for t in TASKS if get_task(t).suite == "permanence"] == PERMANENCE
+    assert [t for t in TASKS if get_task(t).suite == "permanence" and get_task(t).simulator == "memtable"] == PERMANENCE
+    assert resolve_tasks("suite:permanence") == list(PERMANENCE)
     with pytest.raises(RobosteerError, match="did you mean 'ButtonUnmaskSwap'"):
         get_task("ButtonUnmaskSwp")
 

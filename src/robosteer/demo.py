@@ -133,7 +133,7 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
     """Run (or resume) the study into ``out``; returns what ``study.json`` holds."""
     import torch
 
-    from robosteer.envs.memtable.tasks import TASKS
+    from robosteer.envs.memtable.tasks import resolve_tasks
     from robosteer.eval.evaluator import EvalSpec, evaluate, write_json
     from robosteer.memory.window import MemoryMode
     from robosteer.planners import make_planner
@@ -182,7 +182,7 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
         conditions.append(stages.run(f"baseline {b}", lambda b=b: evaluate_condition(Condition(b, b))))
 
     def suite_baselines() -> list[dict[str, Any]]:
-        from robosteer.envs.memtable.tasks import resolve_tasks, split_seeds
+        from robosteer.envs.memtable.tasks import split_seeds
 
         rows = []
         for t in resolve_tasks("suite:all"):
@@ -209,7 +209,7 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
             import shutil
 
             shutil.rmtree(data)
-        perm = tuple(t for t in TASKS if get_task(t).suite == "permanence")
+        perm = tuple(resolve_tasks("suite:permanence"))  # the embedded four (not their ManiSkill versions)
         stages.run("sft dataset", lambda: build_dataset(data, perm, p.sft_episodes, 16, swap_free=p.swap_free))
     sft_run = out / "sft"
     sft_cfg = sft_preset(p.sft_preset, data=str(data), steps=p.sft_steps, threads=threads)

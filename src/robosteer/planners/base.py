@@ -67,6 +67,29 @@ def _import_backend(name: str) -> None:
         importlib.import_module(LAZY_BACKENDS[name])
 
 
+def write_planner_config(directory: Any, meta: dict[str, Any]) -> None:
+    """``directory/config.json`` (it names the backend ``load_planner`` builds), written atomically."""
+    import json
+    from pathlib import Path
+
+    d = Path(directory)
+    tmp = d / "config.json.tmp"
+    tmp.write_text(json.dumps(meta, indent=2))
+    tmp.replace(d / "config.json")
+
+
+def read_planner_config(directory: Any, backend: str) -> dict[str, Any]:
+    """The checkpoint's config.json; ValueError when it holds another backend."""
+    import json
+    from pathlib import Path
+
+    d = Path(directory)
+    meta = json.loads((d / "config.json").read_text())
+    if meta.get("backend") != backend:
+        raise ValueError(f"{d} holds a {meta.get('backend')!r} planner, not {backend!r}")
+    return meta
+
+
 def load_planner(path: str) -> Planner:
     """A trained planner from a checkpoint folder, ``ckpt:`` prefix optional (``config.json`` names its
     backend)."""

@@ -38,8 +38,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from robosteer.errors import RobosteerError
-from robosteer.planners.base import Completion, Planner, PlannerRequest, register_planner
+from robosteer.planners.base import (Completion, Planner, PlannerRequest, read_planner_config, register_planner,
+                                     write_planner_config)
 from robosteer.planners.prompt import KEYFRAME_HEADER, SYSTEM, WINDOW_HEADER
+from robosteer.planners.scoring import TeacherForced
 
 MAX_WINDOW = 8
 MAX_KEYFRAMES = 8
@@ -291,7 +293,7 @@ class _Pick:
 
 
 @register_planner("hf")
-class HFPlanner(Planner):
+class HFPlanner(TeacherForced, Planner):
     """The ``hf`` backend. ``HFPlanner(model=PATH)`` starts a fresh LoRA; ``HFPlanner.load(dir)`` restores."""
 
     shares_reference = True  # the RL trainer asks reference_for(init) instead of loading a second model
@@ -548,27 +550,6 @@ class HFPlanner(Planner):
             cmask[i, : len(s)] = 1.0
         return logits, cmask.to(logits.device)
 
-    @staticmethod
-    def _pad_targets(seqs: list[list[int]], t: int) -> Tensor:
-        tgt = torch.full((len(seqs), t), -1, dtype=torch.long)
-        for i, s in enumerate(seqs):
-            tgt[i, : len(s)] = torch.tensor(s, dtype=torch.long)
-        return tgt
-
-    def logprobs(self, requests: list[PlannerRequest], completions: list[Completion] | list[list[int]],
-                 temperature: float = 1.0) -> Tensor:
-        """Per-token log-probabilities of each completion, with gradient: [B, T] (0 past each length)."""
-        seqs = [c.token_ids if isinstance(c, Completion) else list(c) for c in completions]
-        logits, tmask = self._teacher_forced(requests, seqs)
-        logp = F.log_softmax(logits / temperature, dim=-1)
-        tgt = self._pad_targets(seqs, logits.shape[1]).to(logits.device)
-        return logp.gather(-1, tgt.clamp(min=0)[..., None])[..., 0] * tmask
-
-    def token_stats(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> dict[str, Tensor]:
-        """Teacher-forced logits [B, T, V], targets [B, T] (-1 padded) and mask, for SFT and the RL losses."""
-        logits, tmask = self._teacher_forced(requests, seqs)
-        return {"logits": logits, "targets": self._pad_targets(seqs, logits.shape[1]).to(logits.device), "mask": tmask}
-
     def features(self, requests: list[PlannerRequest]) -> Tensor:
         """[B, hidden]: the last layer's hidden state at the last prompt token (what a value head reads)."""
         inputs, _ = self._batch(requests)
@@ -638,18 +619,13 @@ class HFPlanner(Planner):
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         self.model.save_pretrained(str(d / "adapter"), selected_adapters=["default"])
-        tmp = d / "config.json.tmp"
-        tmp.write_text(json.dumps({"backend": "hf", "hf": asdict(self.cfg)}, indent=2))
-        tmp.replace(d / "config.json")
+        write_planner_config(d, {"backend": "hf", "hf": asdict(self.cfg)})
         return d
 
     @classmethod
     def load(cls, directory: str | Path) -> "HFPlanner":
         d = Path(directory)
-        meta = json.loads((d / "config.json").read_text())
-        if meta.get("backend") != "hf":
-            raise ValueError(f"{d} holds a {meta.get('backend')!r} planner, not 'hf'")
-        cfg = HFConfig.from_dict(meta["hf"])
+        cfg = HFConfig.from_dict(read_planner_config(d, "hf")["hf"])
         override = os.environ.get("ROBOSTEER_HF_MODEL")  # the base model moved (another machine)
         if override:
             cfg.model = override

@@ -17,7 +17,6 @@ frozen ``reference`` copy.
 from __future__ import annotations
 
 import copy
-import json
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -29,9 +28,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from robosteer.errors import RobosteerError
-from robosteer.planners.base import Completion, Planner, PlannerRequest, register_planner
+from robosteer.planners.base import (Completion, Planner, PlannerRequest, read_planner_config, register_planner,
+                                     write_planner_config)
 from robosteer.planners.grammar import OutputGrammar
 from robosteer.planners.prompt import downsample
+from robosteer.planners.scoring import TeacherForced
 from robosteer.planners.tokenizer import EOS, PAD, Tokenizer
 
 MAX_WINDOW = 8
@@ -281,7 +282,7 @@ def _pixels(frames: list[Any], size: int) -> np.ndarray:
 
 
 @register_planner("tiny")
-class TinyPlanner(Planner):
+class TinyPlanner(TeacherForced, Planner):
     """The ``tiny`` backend. ``TinyPlanner(cfg)`` builds fresh weights; ``TinyPlanner.load(dir)`` restores."""
 
     def __init__(self, cfg: TinyConfig | None = None, **overrides: Any):
@@ -426,31 +427,6 @@ class TinyPlanner(Planner):
         """Token ids of a target text (teacher forcing), ``EOS`` appended."""
         return self.tokenizer.encode(text) + [EOS]
 
-    def logprobs(self, requests: list[PlannerRequest], completions: list[Completion] | list[list[int]],
-                 temperature: float = 1.0) -> Tensor:
-        """Per-token log-probabilities of each completion, with gradient: [B, T] (0 past each length).
-
-        ``completions`` are :class:`Completion` objects (their ``token_ids``) or raw id lists.
-        """
-        seqs = [c.token_ids if isinstance(c, Completion) else list(c) for c in completions]
-        logits, tmask = self._teacher_forced(requests, seqs)
-        logp = F.log_softmax(logits / temperature, dim=-1)
-        tgt = self._pad_targets(seqs, logits.shape[1]).to(logits.device)
-        lp = logp.gather(-1, tgt.clamp(min=0)[..., None])[..., 0]
-        return lp * tmask
-
-    def token_stats(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> dict[str, Tensor]:
-        """Teacher-forced logits [B, T, V], targets [B, T] (-1 padded) and mask, for SFT losses and metrics."""
-        logits, tmask = self._teacher_forced(requests, seqs)
-        return {"logits": logits, "targets": self._pad_targets(seqs, logits.shape[1]).to(logits.device), "mask": tmask}
-
-    @staticmethod
-    def _pad_targets(seqs: list[list[int]], t: int) -> Tensor:
-        tgt = torch.full((len(seqs), t), -1, dtype=torch.long)
-        for i, s in enumerate(seqs):
-            tgt[i, : len(s)] = torch.tensor(s, dtype=torch.long)
-        return tgt
-
     def _teacher_forced(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> tuple[Tensor, Tensor]:
         if len(requests) != len(seqs):
             raise ValueError(f"{len(requests)} requests but {len(seqs)} completions")
@@ -530,10 +506,7 @@ class TinyPlanner(Planner):
         tmp = d / "model.safetensors.tmp"
         save_file({k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}, str(tmp))
         tmp.replace(d / "model.safetensors")
-        cfg_tmp = d / "config.json.tmp"
-        cfg_tmp.write_text(json.dumps({"backend": "tiny", "tiny": asdict(self.cfg),
-                                       "vocab": len(self.tokenizer)}, indent=2))
-        cfg_tmp.replace(d / "config.json")
+        write_planner_config(d, {"backend": "tiny", "tiny": asdict(self.cfg), "vocab": len(self.tokenizer)})
         return d
 
     @classmethod
@@ -541,9 +514,7 @@ class TinyPlanner(Planner):
         from safetensors.torch import load_file
 
         d = Path(directory)
-        meta = json.loads((d / "config.json").read_text())
-        if meta.get("backend") != "tiny":
-            raise ValueError(f"{d} holds a {meta.get('backend')!r} planner, not 'tiny'")
+        meta = read_planner_config(d, "tiny")
         saved = dict(meta["tiny"])
         saved.setdefault("text_conditioning", False)  # checkpoints from before the conditioner existed
         saved.setdefault("temporal_attention", False)

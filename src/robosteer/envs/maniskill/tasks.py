@@ -8,10 +8,11 @@ embedded tasks). Importing this module does not import ManiSkill.
 from __future__ import annotations
 
 from robosteer.envs.memtable.tasks.base import TASKS
-from robosteer.envs.memtable.tasks.permanence import ButtonUnmask, ButtonUnmaskSwap
+from robosteer.envs.memtable.tasks.permanence import ButtonUnmask, ButtonUnmaskSwap, VideoUnmask, VideoUnmaskSwap
 
 PREFIX = "maniskill/"
-SUPPORTED = {"ButtonUnmask": ButtonUnmask, "ButtonUnmaskSwap": ButtonUnmaskSwap}
+SUPPORTED = {"ButtonUnmask": ButtonUnmask, "VideoUnmask": VideoUnmask, "ButtonUnmaskSwap": ButtonUnmaskSwap,
+             "VideoUnmaskSwap": VideoUnmaskSwap}
 
 
 def _register() -> None:

@@ -242,7 +242,15 @@ class ManiSkillVecEnv:
             self._place(ep)
             self._move(i, HOME, 1.0, tol=0.02)  # the arm out of the camera's view before the first frame
             self.frames[i].clear()
+            self.video_frames[i].clear()
+            ep.t = 0
             self._render(i, force=True)
+            if -1 in spec.events:  # a conditioning video: the reveal plays, then the containers close
+                for ev in spec.events[-1]:
+                    self._event(i, ev)
+                for fr in self.frames[i] + self.video_frames[i]:
+                    fr.video = True
+                ep.events = [("prologue", -1, -1)]
         return [list(f) for f in self.frames]
 
     def _place(self, ep: _Episode) -> None:
@@ -316,7 +324,7 @@ class ManiSkillVecEnv:
         if not (due_frame or due_video):
             return
         obs = self._camera(ep)
-        key = key or (bool(ep.raised) and not ep.events) or ep.swapping  # the reveal, a swap
+        key = key or bool(ep.raised) or ep.swapping  # the reveal, a swap
         fr = Frame(ep.t // self.frame_subsample, ep.t, obs["rgb"].copy(), key, False)
         if due_frame:
             self.frames[i].append(fr)
@@ -428,13 +436,11 @@ class ManiSkillVecEnv:
                 f = s / SWAP_STEPS
                 lift = 0.06 * math.sin(math.pi * f)
                 for k, p0, p1, sign, cube in ((a, pa, pb, 1, ca), (b, pb, pa, -1, cb)):
-                    mid = (p0 + p1) / 2
                     off = np.array([-(p1 - p0)[1], (p1 - p0)[0]]) * 0.35 * sign * math.sin(math.pi * f)
                     xy = p0 + (p1 - p0) * f + off
                     self._set(ep.slot_actor[k], float(xy[0]), float(xy[1]), lift + 0.001)
                     if cube is not None:
                         self._set(ep.slot_actor[cube], float(xy[0]), float(xy[1]), lift + CUBE_HALF)
-                    del mid
                 self._wait(i, 1.0, 1)
             ep.home[a], ep.home[b] = (float(pb[0]), float(pb[1])), (float(pa[0]), float(pa[1]))
             ep.swapping = False

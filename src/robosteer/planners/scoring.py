@@ -1,0 +1,42 @@
+"""Scoring completions by teacher forcing, shared by the model backends (tiny, hf)."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from robosteer.planners.base import Completion, PlannerRequest
+
+
+def pad_targets(seqs: list[list[int]], t: int) -> Tensor:
+    """[B, t] target ids, -1 past each sequence's end."""
+    tgt = torch.full((len(seqs), t), -1, dtype=torch.long)
+    for i, s in enumerate(seqs):
+        tgt[i, : len(s)] = torch.tensor(s, dtype=torch.long)
+    return tgt
+
+
+class TeacherForced:
+    """``logprobs`` and ``token_stats`` from a backend's ``_teacher_forced(requests, seqs) -> (logits [B, T, V],
+    mask [B, T])``."""
+
+    def _teacher_forced(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> tuple[Tensor, Tensor]:
+        raise NotImplementedError
+
+    def logprobs(self, requests: list[PlannerRequest], completions: list[Completion] | list[list[int]],
+                 temperature: float = 1.0) -> Tensor:
+        """Per-token log-probabilities of each completion, with gradient: [B, T] (0 past each length).
+
+        ``completions`` are :class:`Completion` objects (their ``token_ids``) or raw id lists.
+        """
+        seqs = [c.token_ids if isinstance(c, Completion) else list(c) for c in completions]
+        logits, tmask = self._teacher_forced(requests, seqs)
+        logp = F.log_softmax(logits / temperature, dim=-1)
+        tgt = pad_targets(seqs, logits.shape[1]).to(logits.device)
+        return logp.gather(-1, tgt.clamp(min=0)[..., None])[..., 0] * tmask
+
+    def token_stats(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> dict[str, Tensor]:
+        """Teacher-forced logits [B, T, V], targets [B, T] (-1 padded) and mask, for SFT and the RL losses."""
+        logits, tmask = self._teacher_forced(requests, seqs)
+        return {"logits": logits, "targets": pad_targets(seqs, logits.shape[1]).to(logits.device), "mask": tmask}
