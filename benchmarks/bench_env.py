@@ -7,8 +7,8 @@ world stepping, and lazy 256x256 rendering of every frame a planner consumes, on
 * ``single``: one episode at a time, same code (the baseline the ratio is taken against);
 * ``per_task`` / ``suite``: every task with 64 episodes, and all of them pooled (target >= 15,000 env-steps/s);
 * ``maniskill``: ManiSkill3 PickCube-v1 on the CPU with a 128x128 camera, when the ``sims`` extra is installed;
-* ``simulators``: MetaWorld button-press-v3 with and without frames, and robosteer's ManiSkill3 Permanence scene
-  with the 256x256 camera every 5th step and without, beside MemTable in the same run.
+* ``simulators``: MetaWorld button-press-v3 and LIBERO-Goal with and without frames, and robosteer's ManiSkill3
+  Permanence scene with the 256x256 camera every 5th step and without, beside MemTable in the same run.
 
 Usage: python benchmarks/bench_env.py [--json benchmarks/results/env.json] [--seconds 5] [--episodes 64]
 """
@@ -118,6 +118,26 @@ def measure_metaworld(seconds: float, render: bool) -> dict:
         return {"skipped": f"MetaWorld failed: {type(e).__name__}: {str(e)[:160]}"}
 
 
+def measure_libero(seconds: float, frames: bool) -> dict:
+    """LIBERO-Goal task 0 from init state 0, the arm holding still, with its two 128x128 cameras or none."""
+    try:
+        from robosteer.envs.libero import DUMMY_ACTION, LiberoEnv
+
+        env = LiberoEnv("libero_goal", 0, 128, frames=frames)
+        env.reset(0)
+        steps = 0
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            env.step(DUMMY_ACTION)
+            steps += 1
+        wall = time.perf_counter() - t0
+        env.close()
+        return {"env": "libero_goal task 0", "frames": "2 cameras 128x128" if frames else "none",
+                "env_steps": steps, "wall_s": wall, "env_steps_per_s": steps / wall}
+    except Exception as e:
+        return {"skipped": f"LIBERO failed: {type(e).__name__}: {str(e)[:160]}"}
+
+
 def measure_maniskill_permanence(seconds: float, every: int) -> dict:
     """robosteer's ManiSkill3 Permanence scene (maniskill/ButtonUnmaskSwap), the arm holding still, with the
     256x256 front camera (RGB + positions + segmentation) captured every ``every`` steps (0: never)."""
@@ -172,7 +192,9 @@ def main() -> int:
     suite["slowest_task"] = min(per_task, key=lambda t: per_task[t]["env_steps_per_s"])
     ms = {"skipped": "--no-maniskill"} if args.no_maniskill else measure_maniskill(args.seconds)
     sims = {"metaworld_frames": measure_metaworld(args.seconds, True),
-            "metaworld_state": measure_metaworld(args.seconds, False)}
+            "metaworld_state": measure_metaworld(args.seconds, False),
+            "libero_frames": measure_libero(args.seconds, True),
+            "libero_state": measure_libero(args.seconds, False)}
     if not args.no_maniskill:
         sims["maniskill_permanence_frames_every_5"] = measure_maniskill_permanence(args.seconds, 5)
         sims["maniskill_permanence_state"] = measure_maniskill_permanence(args.seconds, 0)

@@ -58,7 +58,7 @@ def suites() -> list[str]:
 class LiberoEnv:
     """One LIBERO task (see the module docstring)."""
 
-    def __init__(self, suite: str = "libero_goal", task_id: int = 0, image_size: int = 128):
+    def __init__(self, suite: str = "libero_goal", task_id: int = 0, image_size: int = 128, frames: bool = True):
         lib, benchmark, render_env = _import()
         if suite not in MAX_STEPS:
             from robosteer.registry import did_you_mean
@@ -73,7 +73,13 @@ class LiberoEnv:
         self.instruction = self.task.language
         self.max_steps = MAX_STEPS[suite]
         bddl = os.path.join(lib.get_libero_path("bddl_files"), self.task.problem_folder, self.task.bddl_file)
-        self.env = render_env(bddl_file_name=bddl, camera_heights=image_size, camera_widths=image_size)
+        if frames:
+            self.env = render_env(bddl_file_name=bddl, camera_heights=image_size, camera_widths=image_size)
+        else:  # state only (no cameras rendered), for speed measurements and state-based experts
+            from libero.libero.envs.env_wrapper import ControlEnv
+
+            self.env = ControlEnv(bddl_file_name=bddl, has_renderer=False, has_offscreen_renderer=False,
+                                  use_camera_obs=False)
         self.env.seed(0)
         self.steps = 0
 
