@@ -21,7 +21,7 @@ same seed places them: its 256 px table maps onto a 0.5 m x 0.6 m patch in front
   completes when the target container is 4 cm above the table (lifting another fails: ``wrong container``; a
   container that slips out of the grasp: ``dropped``); a place completes when the container rests on the table
   within 3 cm of its home.
-* **Progress** (dense reward): stages done, plus a fraction for the reach/grasp of the current one.
+* **Progress** (the dense reward): the fraction of stages done, as in MemTable.
 
 ManiSkill's CPU backend runs one scene per env, so N episodes are N scenes stepped in turn.
 """
@@ -177,7 +177,6 @@ class _Episode:
     home: dict[int, tuple[float, float]] = field(default_factory=dict)  # container slot -> world xy
     inside: dict[int, int] = field(default_factory=dict)  # container slot -> cube slot under it
     last_obs: dict[str, Any] = field(default_factory=dict)
-    partial: float = 0.0
     scripted: set[int] = field(default_factory=set)  # slots an event is moving (not the robot's doing)
     swapping: bool = False
 
@@ -403,7 +402,6 @@ class ManiSkillVecEnv:
         ep = self.eps[i]
         done = ep.stage
         ep.stage += 1
-        ep.partial = 0.0
         if ep.stage >= len(ep.spec.stages):
             ep.status = "success"
         for ev in ep.spec.events.get(done, ()):
@@ -542,7 +540,7 @@ class ManiSkillVecEnv:
         ep = self.eps[i]
         stages = ep.spec.stages
         k = ep.stage
-        progress = min(1.0, (k + ep.partial) / len(stages)) if stages else 1.0
+        progress = min(1.0, k / len(stages)) if stages else 1.0
         if ep.status == "success":
             progress = 1.0
         tgt = self.oracle_subgoal(i)
