@@ -88,6 +88,7 @@ def eval_cmd(
     batch_size: int = typer.Option(64, "--batch-size", help="Episodes stepped in lock-step."),
     actor: str = typer.Option("grounded", "--actor",
                               help="grounded (in process) or an actor server, e.g. ws://127.0.0.1:8000."),
+    ray_workers: int = typer.Option(0, "--ray-workers", min=0, help="Run the envs in N Ray workers (0: here)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the full result here."),
 ) -> None:
     """Evaluate a planner on held-out seeds; prints a table and writes JSON."""
@@ -109,7 +110,7 @@ def eval_cmd(
     if actor != "grounded" and not actor.startswith(("ws://", "wss://")):
         raise RobosteerError(f"--actor must be 'grounded' or a ws:// URL, got {actor!r}")
     cfg = RolloutConfig(memory=MemoryMode.parse(memory), oracle_stages=_oracle_stages(oracle_stages),
-                        actor="" if actor == "grounded" else actor)
+                        actor="" if actor == "grounded" else actor, workers=ray_workers)
     out = _out_path(json_path)
     rows = []
     with Progress(TextColumn(f"eval {task} / {planner}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -421,6 +422,7 @@ def train(
     save_every: int = typer.Option(10, "--save-every", min=1),
     seed: int = typer.Option(0, "--seed"),
     device: str = typer.Option("auto", "--device", help="auto | cpu | cuda[:N]"),
+    ray_workers: int = typer.Option(0, "--ray-workers", min=0, help="Run the envs in N Ray workers (0: here)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
 ) -> None:
     """Streaming GRPO / RLOO / PPO on simulator reward from an SFT warm start; metrics.jsonl, TensorBoard,
@@ -431,7 +433,7 @@ def train(
 
     if resume and (out / "config.json").exists():
         cfg = RLConfig(**json.loads((out / "config.json").read_text()))
-        cfg.steps, cfg.device = steps, device
+        cfg.steps, cfg.device, cfg.workers = steps, device, ray_workers
     else:
         cfg = RLConfig(algo=algo, init=init, task=task, difficulty=difficulty, memory=memory.replace("-", "_"),
                        steps=steps, group_size=group_size, groups_per_step=groups,
@@ -439,7 +441,7 @@ def train(
                        beta_kl=beta_kl, temperature=temperature, credit=credit, freeze=freeze,
                        eval_every=eval_every,
                        eval_episodes=eval_episodes, save_every=save_every, seed=seed, device=device,
-                       hf=_hf_settings(planner, model, hf) if planner else {})
+                       hf=_hf_settings(planner, model, hf) if planner else {}, workers=ray_workers)
         if planner and planner != "hf":
             raise RobosteerError(f"--planner {planner!r}: train takes --init ckpt:PATH, or --planner hf --model PATH")
         if planner and init:

@@ -87,6 +87,7 @@ class RLConfig:
     seed: int = 0
     device: str = "auto"
     threads: int = 0
+    workers: int = 0  # envs in this many Ray workers (0: in this process); the planner stays here
 
     @property
     def kl_weight(self) -> float:
@@ -153,7 +154,8 @@ class _Group:
 def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group], dict[str, Any]]:
     """Draw groups for optimizer step ``step`` (deterministic in ``(cfg.seed, step)``); DAPO filtering."""
     rng = np.random.default_rng([cfg.seed, step])
-    rcfg = RolloutConfig(memory=MemoryMode.parse(cfg.memory), sample=True, temperature=cfg.temperature)
+    rcfg = RolloutConfig(memory=MemoryMode.parse(cfg.memory), sample=True, temperature=cfg.temperature,
+                         workers=cfg.workers)
     kept: list[_Group] = []
     drawn: list[_Group] = []
     stats = RolloutStats()
@@ -315,7 +317,8 @@ def evaluate_planner(planner: Any, cfg: RLConfig, episodes: int, split: str = "v
     tasks = resolve_tasks(cfg.task)
     per = max(1, episodes // len(tasks))  # a suite: the episodes shared among its tasks
     res = [r for t in tasks for r in rollout(t, split_seeds(split, per), planner,
-                                             RolloutConfig(memory=MemoryMode.parse(cfg.memory)), cfg.difficulty)]
+                                             RolloutConfig(memory=MemoryMode.parse(cfg.memory), workers=cfg.workers),
+                                             cfg.difficulty)]
     s = summarize(res)
     return {"success": s["success_rate_all"], "success_valid": s["success_rate"], "progress": s["mean_progress"],
             "valid_episodes": s["valid_episodes"]}
@@ -324,7 +327,7 @@ def evaluate_planner(planner: Any, cfg: RLConfig, episodes: int, split: str = "v
 def _check_resume(run: Path, cfg: RLConfig) -> None:
     saved = asdict(RLConfig(**json.loads((run / "config.json").read_text())))
     now = asdict(cfg)
-    for k in ("steps", "threads", "device"):
+    for k in ("steps", "threads", "device", "workers"):  # where it runs is not what it computes
         saved.pop(k), now.pop(k)
     diff = [k for k in saved if saved[k] != now[k]]
     if diff:

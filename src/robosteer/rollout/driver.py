@@ -22,6 +22,7 @@ class RolloutConfig:
     capacity: int = 8  # keyframes kept
     oracle_stages: frozenset[str] | None = None  # stage verbs the oracle drives; None: the task's default
     actor: str = ""  # "" (the in-process grounded actor) or an actor server's URL, e.g. ws://127.0.0.1:8000
+    workers: int = 0  # 0: envs in this process; N: in N Ray workers (ROBOSTEER_RAY_ADDRESS names a cluster)
     sample: bool = False  # greedy decode for evaluation
     temperature: float = 1.0
 
@@ -61,6 +62,92 @@ def request_seed(episode_seed: int, decision: int) -> int:
     return int(np.random.default_rng([int(episode_seed) & 0xFFFFFFFF, int(decision)]).integers(2**62))
 
 
+class EpisodeGroup:
+    """Episodes of one task on one env, advanced in lock-step: the part of a rollout that lives wherever the
+    env does (in this process, or in a Ray worker: :mod:`robosteer.rollout.ray_pool`).
+
+    ``requests()`` steps every episode that wants to act until each pending episode waits for the planner (or
+    is done) and returns those requests; ``answer()`` hands back completions. Round for round this is the loop
+    :func:`rollout` always ran: answer every pending request, else step every pending command together.
+    """
+
+    def __init__(self, task: str, seeds: list[int], cfg: RolloutConfig, difficulty: str | None = None,
+                 keep_frames: bool = False, record_every: int | None = None,
+                 spec_transform: Callable[[Any], Any] | None = None, grounded: bool = True):
+        self.cfg = cfg
+        self.actor = None
+        if cfg.actor:
+            from robosteer.actors.openpi import RemoteActor
+
+            self.actor = RemoteActor(cfg.actor)
+        self.env = make_vec_env(task, difficulty, frame_subsample=cfg.frame_subsample, record_every=record_every,
+                                spec_transform=spec_transform, actor=self.actor)
+        self.env.reset(seeds)
+        oracle_stages = oracle_stages_for(task, cfg)
+        self.gens = []
+        for i in range(len(seeds)):
+            mem = MemoryState(cfg.memory, cfg.recent_frames, KeyframeBuffer(cfg.merge_distance, cfg.capacity))
+            self.gens.append(run_episode(self.env, i, mem, grounded, oracle_stages, keep_frames,
+                                         retry_invalid=cfg.sample))
+        self.results: list[EpisodeResult | None] = [None] * len(seeds)
+        self.pending: dict[int, Any] = {}
+        self.finished: list[int] = []  # episodes done since the last call to take_finished()
+        for i in range(len(seeds)):
+            self._advance(i, None)
+
+    def _advance(self, i: int, value: Any) -> None:
+        try:
+            self.pending[i] = self.gens[i].send(value)
+        except StopIteration as stop:
+            self.pending.pop(i, None)
+            self.results[i] = stop.value
+            self.finished.append(i)
+
+    def requests(self) -> dict[int, PlannerRequest]:
+        """Pending planner requests (episode index -> request); empty when every episode is done."""
+        while self.pending:
+            reqs = {i: p for i, p in self.pending.items() if isinstance(p, PlannerRequest)}
+            if reqs:
+                return reqs
+            cmds = {i: p.subgoal for i, p in self.pending.items() if isinstance(p, SubgoalCommand)}
+            new = self.env.step(cmds)
+            for i, frames in new.items():
+                self._advance(i, frames)
+        return {}
+
+    def answer(self, completions: dict[int, Any]) -> None:
+        for i, c in completions.items():
+            self._advance(i, c)
+
+    def take_finished(self) -> list[tuple[int, EpisodeResult]]:
+        out = [(i, self.results[i]) for i in self.finished]
+        self.finished = []
+        return out
+
+    def close(self) -> tuple[int, int]:
+        """(env steps, frames rendered); closes a remote actor's connection."""
+        if self.actor is not None:
+            self.actor.close()
+        return self.env.env_steps, self.env.frames_rendered
+
+
+def answer_round(planner: Planner, reqs: dict[Any, PlannerRequest], cfg: RolloutConfig, stats: RolloutStats,
+                 sample_seeds: dict[Any, int] | None) -> dict[Any, Any]:
+    """One batched ``generate`` over every pending request (of any number of episode groups)."""
+    order = list(reqs)
+    kw = {}
+    if cfg.sample and sample_seeds is not None:
+        kw["seeds"] = [request_seed(sample_seeds[i], reqs[i].decision) for i in order]
+    t_gen = time.perf_counter()
+    outs = planner.generate([reqs[i] for i in order], sample=cfg.sample, temperature=cfg.temperature, **kw)
+    stats.generate_s += time.perf_counter() - t_gen
+    if len(outs) != len(order):
+        raise RuntimeError(f"planner {planner.name} returned {len(outs)} completions for {len(order)} requests")
+    stats.planner_calls += 1
+    stats.planner_requests += len(order)
+    return dict(zip(order, outs))
+
+
 def rollout(
     task: str,
     seeds: list[int],
@@ -83,6 +170,9 @@ def rollout(
     ``sample_seeds`` (one per episode, when sampling): decision ``d`` of episode ``i`` samples from its own
     generator seeded by ``(sample_seeds[i], d)``, so an episode's outputs do not depend on which other episodes
     share its batch (batched equals sequential).
+
+    ``cfg.workers > 0`` runs the envs in that many Ray workers (:mod:`robosteer.rollout.ray_pool`) with the
+    planner batched here: the same episodes, by test.
     """
     if sample_seeds is not None and len(sample_seeds) != len(seeds):
         raise ValueError(f"{len(sample_seeds)} sample seeds for {len(seeds)} episodes")
@@ -90,59 +180,29 @@ def rollout(
         record[:] = [[] for _ in seeds]
     cfg = cfg or RolloutConfig()
     stats = stats if stats is not None else RolloutStats()
-    actor = None
-    if cfg.actor:
-        from robosteer.actors.openpi import RemoteActor
+    if cfg.workers > 0:
+        from robosteer.rollout.ray_pool import ray_rollout
 
-        actor = RemoteActor(cfg.actor)
-    env = make_vec_env(task, difficulty, frame_subsample=cfg.frame_subsample, record_every=record_every,
-                       spec_transform=spec_transform, actor=actor)
-    env.reset(seeds)
-    gens = []
-    oracle_stages = oracle_stages_for(task, cfg)
-    for i in range(len(seeds)):
-        mem = MemoryState(cfg.memory, cfg.recent_frames, KeyframeBuffer(cfg.merge_distance, cfg.capacity))
-        gens.append(run_episode(env, i, mem, planner.grounded, oracle_stages, keep_frames,
-                                retry_invalid=cfg.sample))
-    results: list[EpisodeResult | None] = [None] * len(seeds)
-    pending: dict[int, Any] = {}
-
-    def advance(i: int, value: Any) -> None:
-        try:
-            pending[i] = gens[i].send(value)
-        except StopIteration as stop:
-            pending.pop(i, None)
-            results[i] = stop.value
+        return ray_rollout(task, seeds, planner, cfg, difficulty, keep_frames, record_every, stats, on_done,
+                           spec_transform, record, sample_seeds)
+    group = EpisodeGroup(task, seeds, cfg, difficulty, keep_frames, record_every, spec_transform, planner.grounded)
+    seed_of = None if sample_seeds is None else dict(enumerate(sample_seeds))
+    while True:
+        for _, res in group.take_finished():
             if on_done is not None:
-                on_done(stop.value)
-
-    for i in range(len(seeds)):
-        advance(i, None)
-    while pending:
-        reqs = {i: p for i, p in pending.items() if isinstance(p, PlannerRequest)}
-        if reqs:
-            order = list(reqs)
-            t_gen = time.perf_counter()
-            kw = {}
-            if cfg.sample and sample_seeds is not None:
-                kw["seeds"] = [request_seed(sample_seeds[i], reqs[i].decision) for i in order]
-            outs = planner.generate([reqs[i] for i in order], sample=cfg.sample, temperature=cfg.temperature, **kw)
-            stats.generate_s += time.perf_counter() - t_gen
-            if len(outs) != len(order):
-                raise RuntimeError(f"planner {planner.name} returned {len(outs)} completions for {len(order)} requests")
-            stats.planner_calls += 1
-            stats.planner_requests += len(order)
-            for i, c in zip(order, outs):
-                if record is not None:
-                    record[i].append((reqs[i], c))
-                advance(i, c)
-            continue  # answered episodes now want to act (or ask again)
-        cmds = {i: p.subgoal for i, p in pending.items() if isinstance(p, SubgoalCommand)}
-        new = env.step(cmds)
-        for i, frames in new.items():
-            advance(i, frames)
-    stats.env_steps += env.env_steps
-    stats.frames_rendered += env.frames_rendered
-    if actor is not None:
-        actor.close()
-    return [r for r in results if r is not None]
+                on_done(res)
+        reqs = group.requests()
+        if not reqs:
+            break
+        outs = answer_round(planner, reqs, cfg, stats, seed_of)
+        if record is not None:
+            for i, c in outs.items():
+                record[i].append((reqs[i], c))
+        group.answer(outs)
+    for _, res in group.take_finished():
+        if on_done is not None:
+            on_done(res)
+    steps, frames = group.close()
+    stats.env_steps += steps
+    stats.frames_rendered += frames
+    return [r for r in group.results if r is not None]

@@ -1,0 +1,110 @@
+"""Rollouts with the envs in Ray workers and the planner batched in this process.
+
+``rollout(..., cfg=RolloutConfig(workers=N))`` (or ``--ray-workers N`` on the CLI) splits the episodes over N
+Ray actors, each an :class:`~robosteer.rollout.driver.EpisodeGroup` (env, grounded actor, episode logic). A
+round asks every worker, in parallel, to step its episodes until each waits for the planner; the requests of
+all workers go to one ``generate`` call here; the completions go back. Finished episodes stream back with
+each round (``on_done`` fires as they arrive). The episodes are the ones the local driver runs for the same
+seeds and sampling seeds (a test compares them), so the trainer and the evaluator switch by configuration
+alone.
+
+``ray.init`` connects to ``ROBOSTEER_RAY_ADDRESS`` when set (a cluster), else starts a local Ray with as many
+CPUs as workers; the planner stays in the calling process (the GPU, in real use).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Callable
+
+from robosteer.errors import RobosteerError
+from robosteer.planners.base import Planner, PlannerRequest
+from robosteer.rollout.driver import EpisodeGroup, RolloutConfig, RolloutStats, answer_round
+from robosteer.rollout.episode import EpisodeResult
+
+
+class _Worker:
+    """One Ray actor: an EpisodeGroup, created per rollout call (``start``)."""
+
+    def __init__(self) -> None:
+        self.group: EpisodeGroup | None = None
+
+    def start(self, task: str, seeds: list[int], cfg: RolloutConfig, difficulty: str | None, keep_frames: bool,
+              record_every: int | None, spec_transform: Any, grounded: bool) -> None:
+        self.group = EpisodeGroup(task, seeds, cfg, difficulty, keep_frames, record_every, spec_transform, grounded)
+
+    def step(self, answers: dict[int, Any]) -> tuple[dict[int, PlannerRequest], list[tuple[int, EpisodeResult]]]:
+        """Apply the planner's answers, step to the next requests; also return the episodes finished since."""
+        self.group.answer(answers)
+        reqs = self.group.requests()
+        return reqs, self.group.take_finished()
+
+    def close(self) -> tuple[int, int]:
+        return self.group.close()
+
+
+_ACTORS: list[Any] = []
+
+
+def _ray(workers: int) -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise RobosteerError("--ray-workers needs Ray: pip install -e '.[ray]'") from None
+    if not ray.is_initialized():
+        address = os.environ.get("ROBOSTEER_RAY_ADDRESS")
+        kw: dict[str, Any] = {"address": address} if address else {"num_cpus": max(workers, os.cpu_count() or 1)}
+        ray.init(include_dashboard=False, log_to_driver=False, ignore_reinit_error=True, **kw)
+    cpus = ray.cluster_resources().get("CPU", 0)
+    if workers > cpus:  # an actor that can never be placed would wait forever
+        raise RobosteerError(f"--ray-workers {workers} needs {workers} CPUs; the Ray cluster has {cpus:g}")
+    return ray
+
+
+def workers(n: int) -> list[Any]:
+    """``n`` Ray actors, kept for the process (starting one costs about a second)."""
+    ray = _ray(n)
+    remote = ray.remote(num_cpus=1)(_Worker)
+    while len(_ACTORS) < n:
+        _ACTORS.append(remote.remote())
+    return _ACTORS[:n]
+
+
+def ray_rollout(task: str, seeds: list[int], planner: Planner, cfg: RolloutConfig, difficulty: str | None,
+                keep_frames: bool, record_every: int | None, stats: RolloutStats,
+                on_done: Callable[[EpisodeResult], None] | None, spec_transform: Callable[[Any], Any] | None,
+                record: list | None, sample_seeds: list[int] | None) -> list[EpisodeResult]:
+    n = min(cfg.workers, len(seeds))
+    ray = _ray(n)
+    pool = workers(n)
+    chunks = [list(range(len(seeds)))[w::n] for w in range(n)]  # episode indices of each worker
+    ray.get([a.start.remote(task, [seeds[i] for i in c], cfg, difficulty, keep_frames, record_every,
+                            spec_transform, planner.grounded) for a, c in zip(pool, chunks)])
+    results: list[EpisodeResult | None] = [None] * len(seeds)
+    seed_of = None if sample_seeds is None else dict(enumerate(sample_seeds))
+    answers: list[dict[int, Any]] = [{} for _ in pool]
+    while True:
+        rounds = ray.get([a.step.remote(ans) for a, ans in zip(pool, answers)])
+        reqs: dict[int, PlannerRequest] = {}
+        for c, (worker_reqs, finished) in zip(chunks, rounds):
+            for j, res in finished:
+                results[c[j]] = res
+                if on_done is not None:
+                    on_done(res)
+            for j, r in worker_reqs.items():
+                reqs[c[j]] = r
+        if not reqs:
+            break
+        outs = answer_round(planner, reqs, cfg, stats, seed_of)
+        if record is not None:
+            for i, comp in outs.items():
+                record[i].append((reqs[i], comp))
+        local = [{j: i for j, i in enumerate(c)} for c in chunks]
+        answers = [{j: outs[i] for j, i in loc.items() if i in outs} for loc in local]
+    for steps, frames in ray.get([a.close.remote() for a in pool]):
+        stats.env_steps += steps
+        stats.frames_rendered += frames
+    return [r for r in results if r is not None]
+
+
+__all__ = ["ray_rollout", "workers"]
