@@ -33,25 +33,31 @@ def test_ray_workers_give_the_local_episodes_for_the_same_seeds():
     assert out[0][2] == out[2][2] == seeds  # every episode streamed back once
 
 
-def test_rl_step_the_same_with_ray_workers(tmp_path):
+def test_rl_steps_the_same_with_ray_workers(tmp_path):
+    import json
+
     from robosteer.rl.trainer import RLConfig, train_rl
 
     init = tmp_path / "init"
-    # grammar-constrained: every output is well-formed, so episodes run through their picks
+    # grammar-constrained (every output well-formed); PPO, whose value baseline gives every call an advantage
+    # even when a random planner's group rewards are all equal, so the steps really move the weights
     TinyPlanner(d_model=32, n_layers=1, n_heads=2, max_new_tokens=40, constrained=True).save(init)
     params, metrics = {}, {}
     for workers in (0, 2):
-        cfg = RLConfig(init=f"ckpt:{init}", task="ButtonUnmaskSwap", steps=2, group_size=2, groups_per_step=2,
-                       max_groups_drawn=3, eval_every=0, save_every=1, device="cpu", lr=1e-3, workers=workers)
+        cfg = RLConfig(algo="ppo", init=f"ckpt:{init}", task="ButtonUnmaskSwap", steps=2, group_size=2,
+                       groups_per_step=2, max_groups_drawn=3, eval_every=0, save_every=1, device="cpu", lr=1e-3,
+                       workers=workers)
+        torch.manual_seed(0)  # the value head's initialization
         res = train_rl(cfg, tmp_path / f"rl{workers}")
-        params[workers] = TinyPlanner.load(tmp_path / f"rl{workers}" / "last").model.state_dict()
         assert res["step"] == 2
-        import json
-
+        params[workers] = TinyPlanner.load(tmp_path / f"rl{workers}" / "last").model.state_dict()
         lines = [json.loads(x) for x in (tmp_path / f"rl{workers}" / "metrics.jsonl").read_text().splitlines()]
-        metrics[workers] = [(m["rewards"], m["planner_calls"], m["groups_kept"], m["optimizer_stepped"],
-                             round(m["loss"], 5)) for m in lines]
+        assert all(m["optimizer_stepped"] == 1 and m["grad_norm"] > 0 for m in lines)
+        metrics[workers] = [(m["rewards"], m["planner_calls"], round(m["loss"], 6), round(m["grad_norm"], 6))
+                            for m in lines]
     assert metrics[0] == metrics[2]
+    start = TinyPlanner.load(init).model.state_dict()
+    assert max(float((params[0][k] - start[k]).abs().max()) for k in start) > 1e-4  # the weights moved
     for k, v in params[0].items():
         torch.testing.assert_close(v, params[2][k], atol=1e-6, rtol=1e-5)
 
