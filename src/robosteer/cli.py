@@ -95,7 +95,6 @@ def eval_cmd(
     from robosteer.envs.memtable.tasks import get_task, parse_seed_range, resolve_tasks, split_seeds
     from robosteer.eval.evaluator import EvalSpec, evaluate, suite_summary, write_json
     from robosteer.memory.window import MemoryMode
-    from robosteer.planners import make_planner
     from robosteer.rollout.driver import RolloutConfig
 
     tasks = resolve_tasks(task)
@@ -177,7 +176,6 @@ def render(
     from robosteer.envs.memtable.tasks import get_task
     from robosteer.eval.video import write_gif
     from robosteer.memory.window import MemoryMode
-    from robosteer.planners import make_planner
     from robosteer.rollout.driver import RolloutConfig, rollout
 
     t = get_task(task)
@@ -478,7 +476,6 @@ def probe(
     from robosteer.eval.evaluator import write_json
     from robosteer.eval.probe import probe as run_probe
     from robosteer.memory.window import MemoryMode
-    from robosteer.planners import make_planner
     from robosteer.rollout.driver import RolloutConfig
 
     diff = get_task(task).check_difficulty(difficulty)

@@ -44,6 +44,11 @@ class Planner:
                  seeds: list[int] | None = None) -> list[Completion]:
         raise NotImplementedError
 
+    @staticmethod
+    def check_sampling(sample: bool, temperature: float) -> None:
+        if sample and temperature <= 0:
+            raise ValueError(f"temperature must be > 0 when sampling, got {temperature}")
+
 
 PLANNERS: Registry[type[Planner]] = Registry("planner")
 

@@ -454,8 +454,7 @@ class HFPlanner(TeacherForced, Planner):
                  seeds: list[int] | None = None) -> list[Completion]:
         if not requests:
             return []
-        if sample and temperature <= 0:
-            raise ValueError(f"temperature must be > 0 when sampling, got {temperature}")
+        self.check_sampling(sample, temperature)
         if not sample:  # greedy: identical decisions (a group's first call) are decoded once
             keys = [self._request_key(r) for r in requests]
             first: dict = {}

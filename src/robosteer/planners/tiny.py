@@ -365,8 +365,7 @@ class TinyPlanner(TeacherForced, Planner):
                  seeds: list[int] | None = None) -> list[Completion]:
         if not requests:
             return []
-        if sample and temperature <= 0:
-            raise ValueError(f"temperature must be > 0 when sampling, got {temperature}")
+        self.check_sampling(sample, temperature)
         was_training = self.model.training
         self.model.eval()
         try:

@@ -83,6 +83,7 @@ def ray_rollout(task: str, seeds: list[int], planner: Planner, cfg: RolloutConfi
     results: list[EpisodeResult | None] = [None] * len(seeds)
     seed_of = None if sample_seeds is None else dict(enumerate(sample_seeds))
     answers: list[dict[int, Any]] = [{} for _ in pool]
+    local = [dict(enumerate(c)) for c in chunks]  # worker-local index -> episode index
     while True:
         rounds = ray.get([a.step.remote(ans) for a, ans in zip(pool, answers)])
         reqs: dict[int, PlannerRequest] = {}
@@ -99,7 +100,6 @@ def ray_rollout(task: str, seeds: list[int], planner: Planner, cfg: RolloutConfi
         if record is not None:
             for i, comp in outs.items():
                 record[i].append((reqs[i], comp))
-        local = [{j: i for j, i in enumerate(c)} for c in chunks]
         answers = [{j: outs[i] for j, i in loc.items() if i in outs} for loc in local]
     for steps, frames in ray.get([a.close.remote() for a in pool]):
         stats.env_steps += steps

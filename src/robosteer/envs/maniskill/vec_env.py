@@ -29,7 +29,6 @@ ManiSkill's CPU backend runs one scene per env, so N episodes are N scenes stepp
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -74,10 +73,9 @@ def table_to_world(y: float, x: float) -> tuple[float, float]:
 
 
 def _import():
-    os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         import gymnasium as gym
-        import mani_skill.envs  # noqa: F401
+        import mani_skill.envs  # noqa: F401  (registers ManiSkill's envs)
         import sapien
         import torch
     except ImportError as e:
@@ -179,6 +177,11 @@ class _Episode:
     last_obs: dict[str, Any] = field(default_factory=dict)
     scripted: set[int] = field(default_factory=set)  # slots an event is moving (not the robot's doing)
     swapping: bool = False
+    slot_actor: dict[int, Any] = field(default_factory=dict)  # spec object slot -> scene actor
+    button_xy: tuple[float, float] | None = None
+    base: Any = None  # robot base position (the controller's frame)
+    rotvec: Any = None  # gripper-down orientation, axis-angle
+    target: Any = None  # the last commanded end-effector position
 
 
 class ManiSkillVecEnv:
@@ -258,7 +261,6 @@ class ManiSkillVecEnv:
         cubes = [k for k, o in enumerate(ep.spec.objects) if o.kind == CUBE]
         if len(cont) > MAX_CONTAINERS or len(cubes) > 2:
             raise RobosteerError(f"{ep.spec.task}: the ManiSkill scene holds {MAX_CONTAINERS} containers and 2 cubes")
-        ep.slot_actor: dict[int, Any] = {}
         for j, actor in enumerate(u.containers):
             if j < len(cont):
                 o = ep.spec.objects[cont[j]]
@@ -381,7 +383,7 @@ class ManiSkillVecEnv:
             return
         tcp = self._tcp(ep)
         stages = ep.spec.stages
-        if hasattr(ep, "button_xy") and np.hypot(*(tcp[:2] - ep.button_xy)) < BUTTON_R and tcp[2] < BUTTON_H + 0.012:
+        if ep.button_xy is not None and np.hypot(*(tcp[:2] - ep.button_xy)) < BUTTON_R and tcp[2] < BUTTON_H + 0.012:
             ep.pressed = True
         for k, actor in ep.slot_actor.items():
             if ep.spec.objects[k].kind == CONTAINER and k not in ep.raised and k not in ep.scripted \
