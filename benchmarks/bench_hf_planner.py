@@ -133,7 +133,7 @@ def timed(fn, device: str, reps: int = 1) -> tuple[float, object]:
 
 
 def plain_generate(planner, reqs, new_tokens: int, **kw):
-    inputs, p = planner._batch(reqs)
+    inputs, p = planner._batch(reqs, pack=False)
     if planner.vision_cache is not None:
         planner.vision_cache.expect(None)  # plain: every image through the tower
     with torch.no_grad():
@@ -299,7 +299,7 @@ def main() -> None:
         save()
     # prefill
     b = min(8, len(reqs_all))
-    inp, _ = planner._batch(reqs_all[:b])
+    inp, _ = planner._batch(reqs_all[:b], pack=False)
 
     def prefill():
         if planner.vision_cache is not None:

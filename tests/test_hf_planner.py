@@ -102,6 +102,10 @@ def test_vision_cache_gives_the_embeddings_a_fresh_pass_computes(models, arch):
     assert misses == sum(len(r.keyframes) + len(r.window) for r in reqs) and cached.vision_cache.hits == 0
     b = plain.generate(reqs, sample=True, seeds=[1, 2, 3, 4])
     assert [c.token_ids for c in a] == [c.token_ids for c in b]
+    # frames already encoded never leave the host again: the next batch carries no pixels
+    inp, _ = cached._batch(reqs)
+    assert inp["pixel_values"].shape[0] == 0 and inp["image_grid_thw"].shape[0] == misses
+    assert plain._batch(reqs)[0]["pixel_values"].shape[0] > 0
     # the second pass over the same frames runs no image through the tower
     lp_cached = cached.logprobs(reqs, a).detach()
     assert cached.vision_cache.misses == misses and cached.vision_cache.hits == misses
@@ -113,6 +117,46 @@ def test_vision_cache_gives_the_embeddings_a_fresh_pass_computes(models, arch):
     assert cached.vision_cache.misses == misses + 1
     # no cache where the tower itself trains
     assert _planner(models[arch], freeze_vision=False).vision_cache is None
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_static_cache_decodes_what_the_dynamic_cache_does(models, arch):
+    dyn, stat = _planner(models[arch]), _planner(models[arch], cache="static")
+    _perturb(dyn), _perturb(stat)
+    reqs = _requests(4, seed=2)
+    for sample in (False, True):
+        a = dyn.generate(reqs, sample=sample, seeds=[5, 6, 7, 8])
+        b = stat.generate(reqs, sample=sample, seeds=[5, 6, 7, 8])
+        assert [c.token_ids for c in a] == [c.token_ids for c in b]
+        np.testing.assert_allclose(np.concatenate([c.logprobs for c in a]),
+                                   np.concatenate([c.logprobs for c in b]), atol=1e-4)
+    with pytest.raises(RobosteerError, match="hf cache"):
+        HFConfig.from_dict({"model": "x", "cache": "paged"})
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_forced_prefix_is_prompt_not_policy(models, arch):
+    from robosteer.planners.contract import format_output, parse_output
+
+    pl = _planner(models[arch], forced_prefix=True, max_new_tokens=8)
+    _perturb(pl)
+    target = format_output("pick container at <551, 539>", [3])
+    full = pl.tokenizer(target, add_special_tokens=False)["input_ids"]
+    k = len(pl.prefix_ids)
+    assert k >= 3 and full[:k] == pl.prefix_ids and target.startswith(pl.prefix_text)
+    assert pl.completion_ids(target) == full[k:] + [pl.end_id]  # SFT targets: the part the model decodes
+    reqs = _requests(3, seed=3)
+    out = pl.generate(reqs, sample=True, seeds=[1, 2, 3])
+    assert all(c.text.startswith(pl.prefix_text) for c in out)
+    assert all(pl.prefix_ids != c.token_ids[:k] for c in out)  # the prefix is not in the decoded tokens
+    lp = pl.logprobs(reqs, out).detach()
+    for i, c in enumerate(out):  # recomputation sees the prefix in the prompt too
+        np.testing.assert_allclose(lp[i, : len(c.token_ids)].numpy(), c.logprobs, atol=1e-4)
+    # a trained-looking completion parses through the prefix
+    from robosteer.planners.base import Completion
+
+    rest = pl.tokenizer.decode(full[k:])
+    assert parse_output(pl.prefix_text + rest, 3).valid and Completion(pl.prefix_text + rest, full[k:], [0.0]).text == target
 
 
 def test_greedy_decodes_identical_decisions_once(models):

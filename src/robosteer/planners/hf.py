@@ -64,6 +64,9 @@ class HFConfig:
     attn_implementation: str = "sdpa"
     vision_cache: int = 2048  # frames whose visual embeddings are kept (a frozen tower sees each frame once); 0: off
     share_prefix: bool = True  # identical prompts in a batch (a GRPO group's first call) are prefilled once
+    cache: str = "dynamic"  # KV cache of generate: dynamic | static (transformers compiles the decode step on CUDA)
+    forced_prefix: bool = False  # the output's fixed opening ('{"current_subtask": "') goes in the prompt,
+    # prefilled instead of decoded token by token (changes what an untrained model emits; off by default)
     seed: int = 0  # LoRA initialization and the unseeded sampler
 
     @classmethod
@@ -79,6 +82,8 @@ class HFConfig:
         cfg.target_modules = list(cfg.target_modules)
         if cfg.lora_rank < 1 or cfg.image_size < 28 or cfg.max_new_tokens < 1:
             raise RobosteerError("hf settings: lora_rank >= 1, image_size >= 28 and max_new_tokens >= 1 needed")
+        if cfg.cache not in ("dynamic", "static"):
+            raise RobosteerError(f"hf cache {cfg.cache!r}: use dynamic or static")
         if cfg.dtype not in ("auto", "float32", "bfloat16", "float16"):
             raise RobosteerError(f"hf dtype {cfg.dtype!r}: use auto, float32, bfloat16 or float16")
         return cfg
@@ -118,6 +123,7 @@ class FrameProcessor:
         cap = max_side * max_side
         self.min_pixels, self.max_pixels = min(int(lo), cap), min(int(hi), cap)
         self.key = (self.patch, self.merge, self.tp, self.min_pixels, self.max_pixels)
+        self.dim = 3 * self.tp * self.patch * self.patch  # values per patch
 
     def tokens(self, h: int, w: int) -> int:
         """Merged visual tokens a frame of h x w pixels becomes."""
@@ -176,25 +182,40 @@ class VisionCache:
         self.original = inner.get_image_features
         self.store: "OrderedDict[int, tuple[Tensor, list[Tensor] | None]]" = OrderedDict()
         self.keys: list[int | None] | None = None
+        self.packed = False  # pixel_values hold only the frames missing from the store (in batch order)
         self.out_type: Any = None
         self.ds_per_image = False
         self.hits = self.misses = 0
         inner.get_image_features = self
 
-    def expect(self, keys: list[int | None]) -> None:
-        self.keys = keys
+    def expect(self, keys: list[int | None] | None, packed: bool = False) -> None:
+        """Name the next forward's frames; ``packed``: its pixel_values carry only the patches of the frames
+        :meth:`missing` lists (the rest never leave the host)."""
+        self.keys, self.packed = keys, packed and keys is not None
+
+    def missing(self, keys: list[int | None]) -> list[bool]:
+        """Which of a batch's frames the tower must encode (unkeyed, or not in the store)."""
+        return [k is None or k not in self.store for k in keys]
 
     def __call__(self, pixel_values: Tensor, image_grid_thw: Tensor, **kwargs: Any) -> Any:
         keys, self.keys = self.keys, None
+        packed, self.packed = self.packed, False
         merge2 = self.inner.visual.spatial_merge_size ** 2
         if keys is None or len(keys) != len(image_grid_thw) or self._tower_trains():
+            if packed:
+                raise RuntimeError("vision cache: packed pixel values need the frame keys of this forward")
             return self.original(pixel_values, image_grid_thw, **kwargs)
         n_patch = image_grid_thw.prod(-1).tolist()
         starts = np.concatenate([[0], np.cumsum(n_patch)]).tolist()
         todo = [i for i, k in enumerate(keys) if k is None or k not in self.store]
         fresh: dict[int, tuple[Tensor, list[Tensor] | None]] = {}
         if todo:
-            pix = torch.cat([pixel_values[starts[i] : starts[i + 1]] for i in todo])
+            if packed:
+                pix = pixel_values
+                if pix.shape[0] != sum(n_patch[i] for i in todo):
+                    raise RuntimeError("vision cache: packed pixel values do not match the missing frames")
+            else:
+                pix = torch.cat([pixel_values[starts[i] : starts[i + 1]] for i in todo])
             with torch.no_grad():
                 out = self.original(pix, image_grid_thw[todo], **kwargs)
             self.out_type = type(out)
@@ -263,32 +284,47 @@ def _ban(logits: Tensor, banned: Tensor) -> Tensor:
 class _Pick:
     """A logits processor for ``generate`` that chooses each next token itself (greedy, or sampled from a
     per-row generator) and records its log-probability under ``log_softmax(logits / temperature)``; it masks
-    every other token so the greedy step of ``generate`` takes the choice."""
+    every other token so the greedy step of ``generate`` takes the choice.
 
-    def __init__(self, sample: bool, temperature: float, gens: list[torch.Generator] | None,
+    Choices stay on the logits' device (no copy to the host per step) except where sampling draws on CPU
+    generators: on CPU always, and on CUDA when no seeds are given. Seeded sampling on CUDA uses one CUDA
+    generator per row (Gumbel-max with exponential noise), so a row's tokens depend on its seed only, never on
+    the batch around it; they differ from the CPU draws of the same seed."""
+
+    def __init__(self, sample: bool, temperature: float, seeds: list[int] | None,
                  shared: torch.Generator, banned: Tensor):
-        self.sample, self.t, self.gens, self.shared, self.banned = sample, temperature, gens, shared, banned
+        self.sample, self.t, self.seeds, self.shared, self.banned = sample, temperature, seeds, shared, banned
+        self.gens: list[torch.Generator] | None = None
         self.ids: list[Tensor] = []
         self.lps: list[Tensor] = []
+
+    def _generators(self, device: torch.device) -> list[torch.Generator] | None:
+        if self.gens is None and self.seeds is not None:
+            self.gens = [torch.Generator(device=device).manual_seed(int(s)) for s in self.seeds]
+        return self.gens
 
     def __call__(self, input_ids: Tensor, scores: Tensor) -> Tensor:
         scores = _ban(scores.float(), self.banned)
         logp = F.log_softmax(scores / (self.t if self.sample else 1.0), dim=-1)
-        if not self.sample:  # greedy: only B ids and B log-probabilities leave the device
+        if not self.sample:  # greedy
             nxt = logp.argmax(-1)
-            lp = logp.gather(1, nxt[:, None])[:, 0]
-            nxt, lp = nxt.cpu(), lp.cpu()
-        else:  # sampling draws on CPU generators (the same tokens on any device, up to the logits)
-            logp = logp.cpu()
-            if self.gens is not None:
-                nxt = torch.stack([torch.multinomial(logp[i].exp(), 1, generator=g)[0] for i, g in enumerate(self.gens)])
+        elif logp.is_cuda and self.seeds is not None:  # argmax(log p - log E), E ~ Exp(1): a draw from p
+            gens = self._generators(logp.device)
+            noise = torch.stack([torch.empty(logp.shape[1], device=logp.device).exponential_(generator=g)
+                                 for g in gens])
+            nxt = (logp - noise.log()).argmax(-1)
+        else:  # CPU generators (the same tokens on any device, up to the logits)
+            cpu = logp.cpu()
+            gens = self._generators(torch.device("cpu"))
+            if gens is not None:
+                nxt = torch.stack([torch.multinomial(cpu[i].exp(), 1, generator=g)[0] for i, g in enumerate(gens)])
             else:
-                nxt = torch.multinomial(logp.exp(), 1, generator=self.shared)[:, 0]
-            lp = logp.gather(1, nxt[:, None])[:, 0]
+                nxt = torch.multinomial(cpu.exp(), 1, generator=self.shared)[:, 0]
+            nxt = nxt.to(logp.device)
         self.ids.append(nxt)
-        self.lps.append(lp)
+        self.lps.append(logp.gather(1, nxt[:, None])[:, 0])
         out = torch.full_like(scores, float("-inf"))
-        out.scatter_(1, nxt[:, None].to(scores.device), 0.0)
+        out.scatter_(1, nxt[:, None], 0.0)
         return out
 
 
@@ -362,9 +398,24 @@ class HFPlanner(TeacherForced, Planner):
         self._gen = torch.Generator().manual_seed(self.cfg.seed + 1)
         self.device = torch.device("cpu")
         self._text_cache: dict[tuple, list[int]] = {}
+        self.prefix_ids = self._forced_prefix() if self.cfg.forced_prefix else []
+        self.prefix_text = self.tokenizer.decode(self.prefix_ids) if self.prefix_ids else ""
         inner = self.model.base_model.model.model
         self.vision_cache = (VisionCache(inner, self.cfg.vision_cache) if self.cfg.vision_cache > 0
                              and self.cfg.freeze_vision and hasattr(inner, "get_image_features") else None)
+
+    def _forced_prefix(self) -> list[int]:
+        """The token ids every valid output starts with: the longest common prefix of the tokenized outputs
+        of every verb and object (so the boundary is a token boundary whatever follows)."""
+        from robosteer.planners.contract import format_output
+        from robosteer.planners.grammar import OBJECTS, VERBS
+
+        outs = [self.tokenizer(format_output(f"{v}{o} at <12, 345>", [1]), add_special_tokens=False)["input_ids"]
+                for v in VERBS for o in OBJECTS]
+        n = 0
+        while all(len(o) > n and o[n] == outs[0][n] for o in outs):
+            n += 1
+        return list(outs[0][:n])
 
     def _target_regex(self) -> str:
         names = "|".join(sorted(set(self.cfg.target_modules)))
@@ -417,12 +468,16 @@ class HFPlanner(TeacherForced, Planner):
             if len(self._text_cache) > 4096:
                 self._text_cache.clear()
             self._text_cache[key] = ids
+        if self.prefix_ids:
+            ids = ids + self.prefix_ids
         return ids, [p for p, _, _ in vis], grids, [k for _, _, k in vis]
 
-    def _batch(self, requests: list[PlannerRequest], completions: list[list[int]] | None = None
-               ) -> tuple[dict[str, Tensor], int]:
+    def _batch(self, requests: list[PlannerRequest], completions: list[list[int]] | None = None,
+               pack: bool = True) -> tuple[dict[str, Tensor], int]:
         """Model inputs for a batch: prompts left-padded; with ``completions``, each prompt followed by its
-        completion minus the last token, right-padded (teacher forcing). Returns (inputs, prompt width)."""
+        completion minus the last token, right-padded (teacher forcing). Returns (inputs, prompt width).
+        With the vision cache on (and ``pack``), only the patches of frames it lacks are copied to the device;
+        the next forward must be this batch's."""
         enc = [self._encode(r) for r in requests]
         p = max(len(e[0]) for e in enc)
         t = 0 if completions is None else max(1, max(len(c) for c in completions)) - 1
@@ -437,12 +492,18 @@ class HFPlanner(TeacherForced, Planner):
                 if c:
                     ids[i, p : p + len(c)] = torch.tensor(c, dtype=torch.long)
                     mask[i, p : p + len(c)] = 1
-        pix = np.concatenate([x for e in enc for x in e[1]])
+        keys = [k for e in enc for k in e[3]]
+        patches = [x for e in enc for x in e[1]]
+        pack = pack and self.vision_cache is not None and not self.vision_cache._tower_trains()
+        if pack:
+            need = self.vision_cache.missing(keys)
+            patches = [x for x, n in zip(patches, need) if n]
+        pix = np.concatenate(patches) if patches else np.zeros((0, self.frames.dim), np.float32)
         grid = torch.tensor([g for e in enc for g in e[2]], dtype=torch.long)
         dt = next(q for n, q in self.model.named_parameters() if "lora_" not in n).dtype
         dev = self.device
         if self.vision_cache is not None:
-            self.vision_cache.expect([k for e in enc for k in e[3]])
+            self.vision_cache.expect(keys, packed=pack)
         inputs = {"input_ids": ids.to(dev), "attention_mask": mask.to(dev),
                   "mm_token_type_ids": (ids == self.image_token_id).long().to(dev),
                   "pixel_values": torch.from_numpy(pix).to(dev, dt), "image_grid_thw": grid.to(dev)}
@@ -510,8 +571,7 @@ class HFPlanner(TeacherForced, Planner):
                   seeds: list[int] | None) -> list[Completion]:
         from transformers import LogitsProcessorList
 
-        gens = [torch.Generator().manual_seed(int(s)) for s in seeds] if (sample and seeds is not None) else None
-        pick = _Pick(sample, temperature, gens, self._gen, self.banned)
+        pick = _Pick(sample, temperature, seeds if sample else None, self._gen, self.banned)
         was_training = self.model.training
         self.model.eval()
         try:
@@ -520,22 +580,29 @@ class HFPlanner(TeacherForced, Planner):
                 inputs, _ = self._batch(requests)
             else:
                 inputs = shared
+            extra = {"cache_implementation": "static"} if (self.cfg.cache == "static" and shared is None) else {}
             self.model.generate(**inputs, logits_processor=LogitsProcessorList([pick]),
-                                max_new_tokens=self.cfg.max_new_tokens)
+                                max_new_tokens=self.cfg.max_new_tokens, **extra)
         finally:
             self.model.train(was_training)
-        ids = torch.stack(pick.ids, 1).tolist() if pick.ids else [[] for _ in requests]
-        lps = torch.stack(pick.lps, 1).tolist() if pick.lps else [[] for _ in requests]
+        ids = torch.stack(pick.ids, 1).cpu().tolist() if pick.ids else [[] for _ in requests]
+        lps = torch.stack(pick.lps, 1).cpu().tolist() if pick.lps else [[] for _ in requests]
         out = []
         eos = set(self.eos_ids)
         for t, lp in zip(ids, lps):
             n = next((k + 1 for k, tok in enumerate(t) if tok in eos), len(t))
-            out.append(Completion(self.tokenizer.decode(t[:n], skip_special_tokens=True), t[:n], lp[:n]))
+            text = self.prefix_text + self.tokenizer.decode(t[:n], skip_special_tokens=True)
+            out.append(Completion(text, t[:n], lp[:n]))
         return out
 
     def completion_ids(self, text: str) -> list[int]:
-        """Token ids of a target text (teacher forcing), the chat turn's end token appended."""
-        return list(self.tokenizer(text, add_special_tokens=False)["input_ids"]) + [self.end_id]
+        """Token ids of a target text (teacher forcing), the chat turn's end token appended; with
+        ``forced_prefix`` the prefix (part of the prompt then) is cut off."""
+        ids = list(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+        k = len(self.prefix_ids)
+        if k and ids[:k] == self.prefix_ids:
+            ids = ids[k:]
+        return ids + [self.end_id]
 
     def _teacher_forced(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> tuple[Tensor, Tensor]:
         if len(requests) != len(seqs):
