@@ -204,12 +204,16 @@ def main() -> None:
     ap.add_argument("--new-tokens", type=int, default=40)
     ap.add_argument("--image-size", type=int, default=256)
     ap.add_argument("--minibatch", type=int, default=8)
-    ap.add_argument("--skip", default="", help="comma list of paths to skip: static_compiled,grpo_step,robosteer")
+    ap.add_argument("--skip", default="", help="comma list of paths to skip: static_compiled,grpo_step,robosteer,"
+                    "group,forced_prefix,prefill")
+    ap.add_argument("--cache", default="dynamic", choices=["dynamic", "static"],
+                    help="the robosteer paths' KV cache (static: transformers compiles the decode step)")
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/hf_planner.json"))
     a = ap.parse_args()
     device = "cuda" if torch.cuda.is_available() else "cpu"
     skip = set(filter(None, a.skip.split(",")))
     planner, build_s = build_planner(a.arch, device, a.image_size, a.new_tokens)
+    planner.cfg.cache = a.cache
     cfg = planner.model.base_model.model.config
     batches = [int(b) for b in a.batches.split(",")]
     reqs_all = memer_requests(max(max(batches), 32))
@@ -217,7 +221,7 @@ def main() -> None:
     prompt_tokens = int(inputs["attention_mask"].sum())
     vis_tokens = int((inputs["input_ids"] == planner.image_token_id).sum())
     card = torch.cuda.get_device_name() if device == "cuda" else platform.processor() or "cpu"
-    out: dict = {"card": card, "arch": a.arch, "device": device, "build_s": build_s, "prompt_tokens": prompt_tokens,
+    out: dict = {"card": card, "arch": a.arch, "robosteer_cache": a.cache, "device": device, "build_s": build_s, "prompt_tokens": prompt_tokens,
                  "visual_tokens": vis_tokens, "new_tokens": a.new_tokens,
                  "params": planner.parameter_counts(), "torch": torch.__version__}
     import transformers
@@ -268,7 +272,24 @@ def main() -> None:
                                             "rollout_frames_encoded": f"{misses}/{hits + misses}"})
                 print(f"robosteer (rollout) b={b:3d} {t_w:7.3f}s/batch {b / t_w:7.2f} decisions/s "
                       f"frames encoded {misses}/{hits + misses}", flush=True)
-        if "robosteer" not in skip and b >= 8:
+                if "forced_prefix" not in skip:
+                    # forced-token jumping (changes what an untrained model emits): the output's fixed opening
+                    # is prefilled with the prompt; measured on its own, on the same warm-cache decisions
+                    planner.prefix_ids = planner._forced_prefix()
+                    planner.prefix_text = planner.tokenizer.decode(planner.prefix_ids)
+                    fresh2 = [with_new_frame(r, k + 7) for k, r in enumerate(reqs)]
+                    sync(device)
+                    t0 = time.perf_counter()
+                    robosteer_generate(planner, fresh2)
+                    sync(device)
+                    t_f = time.perf_counter() - t0
+                    planner.prefix_ids, planner.prefix_text = [], ""
+                    res["robosteer"][b].update({"rollout_forced_prefix_s_per_batch": t_f,
+                                                "rollout_forced_prefix_decisions_per_s": b / t_f,
+                                                "forced_prefix_tokens": len(planner._forced_prefix())})
+                    print(f"robosteer (rollout, forced prefix of {len(planner._forced_prefix())} tokens) b={b:3d} "
+                          f"{t_f:7.3f}s/batch {b / t_f:7.2f} decisions/s", flush=True)
+        if "robosteer" not in skip and "group" not in skip and b >= 8:
             # a GRPO step's first calls: b/8 groups of 8 episodes on one seed share their first prompt
             group = [reqs[g] for g in range(b // 8) for _ in range(8)]
 
@@ -297,6 +318,10 @@ def main() -> None:
                 res["static_compiled"][b] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
                 print("static failed:", res["static_compiled"][b]["error"], flush=True)
         save()
+    if "prefill" in skip:
+        save()
+        print(f"wrote {a.json}")
+        return
     # prefill
     b = min(8, len(reqs_all))
     inp, _ = planner._batch(reqs_all[:b], pack=False)
@@ -315,6 +340,20 @@ def main() -> None:
                       "pct_of_bf16_peak": 100 * fl / t / peak if peak else None,
                       "compute_bound_decisions_per_s": peak / (fl / b) if peak else None}
     print("prefill", json.dumps(res["prefill"]), flush=True)
+    if planner.vision_cache is not None:
+        # the language model alone (every frame's embedding cached, as in a rollout): FLOPs without the tower
+        reqs8 = reqs_all[:b]
+
+        def prefill_lm():
+            inp2, _ = planner._batch(reqs8)
+            with torch.no_grad():
+                return planner.model(**inp2, logits_to_keep=1, use_cache=False).logits
+
+        t_lm, _ = timed(prefill_lm, device, 3)
+        fl_lm = flops_per_decision(cfg, prompt_tokens, 0.0) * b
+        res["prefill_language_model"] = {"batch": b, "s": t_lm, "tflops": fl_lm / t_lm / 1e12,
+                                         "pct_of_bf16_peak": 100 * fl_lm / t_lm / peak if peak else None}
+        print("prefill (tower cached)", json.dumps(res["prefill_language_model"]), flush=True)
     save()
     if "grpo_step" not in skip:
         try:
