@@ -232,6 +232,13 @@ def main() -> None:
     out["results"] = res
     a.json.parent.mkdir(parents=True, exist_ok=True)
 
+    def failed(name: str, b: int, e: Exception) -> None:
+        import traceback
+
+        traceback.print_exc()
+        res.setdefault("errors", {})[f"{name}@{b}"] = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
+        save()
+
     def save() -> None:  # after every measurement: a run cut off by a time limit keeps what it measured
         a.json.write_text(json.dumps(out, indent=2) + "\n")
 
@@ -241,70 +248,76 @@ def main() -> None:
         t, base_out = timed(lambda: plain_generate(planner, reqs, a.new_tokens), device, reps)
         res["plain_hf"][b] = {"s_per_batch": t, "decisions_per_s": b / t}
         print(f"plain_hf          b={b:3d} {t:7.3f}s/batch {b / t:7.2f} decisions/s", flush=True)
-        if "robosteer" not in skip:
-            planner.cfg.max_new_tokens = a.new_tokens
+        try:
+            if "robosteer" not in skip:
+                planner.cfg.max_new_tokens = a.new_tokens
 
-            def cold():
+                def cold():
+                    if planner.vision_cache is not None:
+                        planner.vision_cache.clear()
+                    return robosteer_generate(planner, reqs)
+
+                t2, mine = timed(cold, device, reps)
+                same = sum(m == o[: len(m)] for m, o in zip(mine, base_out))
+                res["robosteer"][b] = {"s_per_batch": t2, "decisions_per_s": b / t2, "same_tokens_as_plain": f"{same}/{b}"}
+                print(f"robosteer (cold)  b={b:3d} {t2:7.3f}s/batch {b / t2:7.2f} decisions/s same {same}/{b}", flush=True)
+                # as in a rollout: each decision brings one new frame, its other 15 were seen by earlier calls
+                fresh = [with_new_frame(r, k) for k, r in enumerate(reqs)]
                 if planner.vision_cache is not None:
                     planner.vision_cache.clear()
-                return robosteer_generate(planner, reqs)
-
-            t2, mine = timed(cold, device, reps)
-            same = sum(m == o[: len(m)] for m, o in zip(mine, base_out))
-            res["robosteer"][b] = {"s_per_batch": t2, "decisions_per_s": b / t2, "same_tokens_as_plain": f"{same}/{b}"}
-            print(f"robosteer (cold)  b={b:3d} {t2:7.3f}s/batch {b / t2:7.2f} decisions/s same {same}/{b}", flush=True)
-            # as in a rollout: each decision brings one new frame, its other 15 were seen by earlier calls
-            fresh = [with_new_frame(r, k) for k, r in enumerate(reqs)]
-            if planner.vision_cache is not None:
-                planner.vision_cache.clear()
-                with torch.no_grad():
-                    for lo in range(0, len(reqs), 8):
-                        inp, _ = planner._batch(reqs[lo : lo + 8])
-                        planner.model(**inp, logits_to_keep=1, use_cache=False)
-                h0, m0 = planner.vision_cache.hits, planner.vision_cache.misses
-                sync(device)
-                t0 = time.perf_counter()
-                robosteer_generate(planner, fresh)
-                sync(device)
-                t_w = time.perf_counter() - t0
-                hits, misses = planner.vision_cache.hits - h0, planner.vision_cache.misses - m0
-                res["robosteer"][b].update({"rollout_s_per_batch": t_w, "rollout_decisions_per_s": b / t_w,
-                                            "rollout_frames_encoded": f"{misses}/{hits + misses}"})
-                print(f"robosteer (rollout) b={b:3d} {t_w:7.3f}s/batch {b / t_w:7.2f} decisions/s "
-                      f"frames encoded {misses}/{hits + misses}", flush=True)
-                if "forced_prefix" not in skip:
-                    # forced-token jumping (changes what an untrained model emits): the output's fixed opening
-                    # is prefilled with the prompt; measured on its own, on the same warm-cache decisions
-                    planner.prefix_ids = planner._forced_prefix()
-                    planner.prefix_text = planner.tokenizer.decode(planner.prefix_ids)
-                    fresh2 = [with_new_frame(r, k + 7) for k, r in enumerate(reqs)]
+                    with torch.no_grad():
+                        for lo in range(0, len(reqs), 8):
+                            inp, _ = planner._batch(reqs[lo : lo + 8])
+                            planner.model(**inp, logits_to_keep=1, use_cache=False)
+                    h0, m0 = planner.vision_cache.hits, planner.vision_cache.misses
                     sync(device)
                     t0 = time.perf_counter()
-                    robosteer_generate(planner, fresh2)
+                    robosteer_generate(planner, fresh)
                     sync(device)
-                    t_f = time.perf_counter() - t0
-                    planner.prefix_ids, planner.prefix_text = [], ""
-                    res["robosteer"][b].update({"rollout_forced_prefix_s_per_batch": t_f,
-                                                "rollout_forced_prefix_decisions_per_s": b / t_f,
-                                                "forced_prefix_tokens": len(planner._forced_prefix())})
-                    print(f"robosteer (rollout, forced prefix of {len(planner._forced_prefix())} tokens) b={b:3d} "
-                          f"{t_f:7.3f}s/batch {b / t_f:7.2f} decisions/s", flush=True)
-        if "robosteer" not in skip and "group" not in skip and b >= 8:
-            # a GRPO step's first calls: b/8 groups of 8 episodes on one seed share their first prompt
-            group = [reqs[g] for g in range(b // 8) for _ in range(8)]
+                    t_w = time.perf_counter() - t0
+                    hits, misses = planner.vision_cache.hits - h0, planner.vision_cache.misses - m0
+                    res["robosteer"][b].update({"rollout_s_per_batch": t_w, "rollout_decisions_per_s": b / t_w,
+                                                "rollout_frames_encoded": f"{misses}/{hits + misses}"})
+                    print(f"robosteer (rollout) b={b:3d} {t_w:7.3f}s/batch {b / t_w:7.2f} decisions/s "
+                          f"frames encoded {misses}/{hits + misses}", flush=True)
+                    if "forced_prefix" not in skip:
+                        # forced-token jumping (changes what an untrained model emits): the output's fixed opening
+                        # is prefilled with the prompt; measured on its own, on the same warm-cache decisions
+                        planner.prefix_ids = planner._forced_prefix()
+                        planner.prefix_text = planner.tokenizer.decode(planner.prefix_ids)
+                        fresh2 = [with_new_frame(r, k + 7) for k, r in enumerate(reqs)]
+                        sync(device)
+                        t0 = time.perf_counter()
+                        robosteer_generate(planner, fresh2)
+                        sync(device)
+                        t_f = time.perf_counter() - t0
+                        planner.prefix_ids, planner.prefix_text = [], ""
+                        res["robosteer"][b].update({"rollout_forced_prefix_s_per_batch": t_f,
+                                                    "rollout_forced_prefix_decisions_per_s": b / t_f,
+                                                    "forced_prefix_tokens": len(planner._forced_prefix())})
+                        print(f"robosteer (rollout, forced prefix of {len(planner._forced_prefix())} tokens) b={b:3d} "
+                              f"{t_f:7.3f}s/batch {b / t_f:7.2f} decisions/s", flush=True)
+        except Exception as e:  # report it and go on: one failing path must not lose the others
+            failed("robosteer", b, e)
+        try:
+            if "robosteer" not in skip and "group" not in skip and b >= 8:
+                # a GRPO step's first calls: b/8 groups of 8 episodes on one seed share their first prompt
+                group = [reqs[g] for g in range(b // 8) for _ in range(8)]
 
-            def grouped():
-                if planner.vision_cache is not None:
-                    planner.vision_cache.clear()
-                return [c.token_ids for c in planner.generate(group, sample=True, seeds=list(range(len(group))))]
+                def grouped():
+                    if planner.vision_cache is not None:
+                        planner.vision_cache.clear()
+                    return [c.token_ids for c in planner.generate(group, sample=True, seeds=list(range(len(group))))]
 
-            t4, _ = timed(grouped, device, 1)
-            t5, _ = timed(lambda: plain_generate(planner, group, a.new_tokens), device, 1)
-            res.setdefault("group_first_call", {})[b] = {
-                "robosteer_sampled_s": t4, "robosteer_decisions_per_s": b / t4,
-                "plain_hf_greedy_s": t5, "plain_hf_decisions_per_s": b / t5}
-            print(f"group first call  b={b:3d} robosteer (sampled, shared prefill) {b / t4:7.2f}/s | plain HF "
-                  f"{b / t5:7.2f}/s", flush=True)
+                t4, _ = timed(grouped, device, 1)
+                t5, _ = timed(lambda: plain_generate(planner, group, a.new_tokens), device, 1)
+                res.setdefault("group_first_call", {})[b] = {
+                    "robosteer_sampled_s": t4, "robosteer_decisions_per_s": b / t4,
+                    "plain_hf_greedy_s": t5, "plain_hf_decisions_per_s": b / t5}
+                print(f"group first call  b={b:3d} robosteer (sampled, shared prefill) {b / t4:7.2f}/s | plain HF "
+                      f"{b / t5:7.2f}/s", flush=True)
+        except Exception as e:  # report it and go on: one failing path must not lose the others
+            failed("group_first_call", b, e)
         if "static_compiled" not in skip and b in (8, 64):
             try:
                 t3, st_out = timed(lambda: plain_generate(planner, reqs, a.new_tokens, cache_implementation="static"),
@@ -358,8 +371,11 @@ def main() -> None:
     if "grpo_step" not in skip:
         try:
             res["grpo_step"] = grpo_step(planner, reqs_all[:32], a.minibatch, device)
-        except torch.cuda.OutOfMemoryError as e:
-            res["grpo_step"] = {"error": f"OOM: {str(e)[:200]}"}
+        except Exception as e:  # OOM included: recorded, not hidden
+            import traceback
+
+            traceback.print_exc()
+            res["grpo_step"] = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
         print("grpo_step", json.dumps(res["grpo_step"]), flush=True)
     save()
     print(f"wrote {a.json}")
