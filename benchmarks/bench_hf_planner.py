@@ -59,7 +59,7 @@ def qwen3_vl_4b_config(special_ids: dict[str, int]):
                          vision_end_token_id=special_ids["<|vision_end|>"])
 
 
-def build_planner(arch: str, device: str, image_size: int, new_tokens: int):
+def build_planner(arch: str, device: str, image_size: int, new_tokens: int, ckpt: bool = False):
     from transformers import Qwen3VLForConditionalGeneration
 
     from robosteer.planners.hf import HFConfig, HFPlanner
@@ -76,7 +76,7 @@ def build_planner(arch: str, device: str, image_size: int, new_tokens: int):
     model.eval()
     build_s = time.perf_counter() - t0
     hcfg = HFConfig(model=f"(random {arch})", image_size=image_size, max_new_tokens=new_tokens,
-                    dtype="bfloat16" if dtype == torch.bfloat16 else "float32")
+                    dtype="bfloat16" if dtype == torch.bfloat16 else "float32", grad_checkpointing=ckpt)
     planner = HFPlanner.from_parts(model, tok, preprocessor_config("qwen3-vl"), hcfg)
     planner.model.to(device)  # the fresh LoRA weights too
     planner.device = torch.device(device)
@@ -204,6 +204,8 @@ def main() -> None:
     ap.add_argument("--new-tokens", type=int, default=40)
     ap.add_argument("--image-size", type=int, default=256)
     ap.add_argument("--minibatch", type=int, default=8)
+    ap.add_argument("--prefill-batch", type=int, default=8)
+    ap.add_argument("--grad-checkpointing", action="store_true", help="the GRPO step recomputes layer activations")
     ap.add_argument("--skip", default="", help="comma list of paths to skip: static_compiled,grpo_step,robosteer,"
                     "group,forced_prefix,prefill")
     ap.add_argument("--cache", default="dynamic", choices=["dynamic", "static"],
@@ -212,7 +214,7 @@ def main() -> None:
     a = ap.parse_args()
     device = "cuda" if torch.cuda.is_available() else "cpu"
     skip = set(filter(None, a.skip.split(",")))
-    planner, build_s = build_planner(a.arch, device, a.image_size, a.new_tokens)
+    planner, build_s = build_planner(a.arch, device, a.image_size, a.new_tokens, a.grad_checkpointing)
     planner.cfg.cache = a.cache
     cfg = planner.model.base_model.model.config
     batches = [int(b) for b in a.batches.split(",")]
@@ -331,46 +333,44 @@ def main() -> None:
                 res["static_compiled"][b] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
                 print("static failed:", res["static_compiled"][b]["error"], flush=True)
         save()
-    if "prefill" in skip:
-        save()
-        print(f"wrote {a.json}")
-        return
-    # prefill
-    b = min(8, len(reqs_all))
-    inp, _ = planner._batch(reqs_all[:b], pack=False)
+    if "prefill" not in skip:
+        # prefill
+        b = min(a.prefill_batch, len(reqs_all))
+        inp, _ = planner._batch(reqs_all[:b], pack=False)
 
-    def prefill():
-        if planner.vision_cache is not None:
-            planner.vision_cache.expect(None)  # the FLOP count includes the tower: run it
-        with torch.no_grad():
-            return planner.model(**inp, logits_to_keep=1, use_cache=False).logits
-
-    t, _ = timed(prefill, device, 3)
-    patches = float(inp["pixel_values"].shape[0]) / b
-    fl = flops_per_decision(cfg, prompt_tokens, patches) * b
-    peak = next((v for k, v in PEAK_BF16.items() if k in card), None)
-    res["prefill"] = {"batch": b, "s": t, "tflops": fl / t / 1e12, "flops_per_decision": fl / b,
-                      "pct_of_bf16_peak": 100 * fl / t / peak if peak else None,
-                      "compute_bound_decisions_per_s": peak / (fl / b) if peak else None}
-    print("prefill", json.dumps(res["prefill"]), flush=True)
-    if planner.vision_cache is not None:
-        # the language model alone (every frame's embedding cached, as in a rollout): FLOPs without the tower
-        reqs8 = reqs_all[:b]
-
-        def prefill_lm():
-            inp2, _ = planner._batch(reqs8)
+        def prefill():
+            if planner.vision_cache is not None:
+                planner.vision_cache.expect(None)  # the FLOP count includes the tower: run it
             with torch.no_grad():
-                return planner.model(**inp2, logits_to_keep=1, use_cache=False).logits
+                return planner.model(**inp, logits_to_keep=1, use_cache=False).logits
 
-        t_lm, _ = timed(prefill_lm, device, 3)
-        fl_lm = flops_per_decision(cfg, prompt_tokens, 0.0) * b
-        res["prefill_language_model"] = {"batch": b, "s": t_lm, "tflops": fl_lm / t_lm / 1e12,
-                                         "pct_of_bf16_peak": 100 * fl_lm / t_lm / peak if peak else None}
-        print("prefill (tower cached)", json.dumps(res["prefill_language_model"]), flush=True)
-    save()
+        t, _ = timed(prefill, device, 3)
+        patches = float(inp["pixel_values"].shape[0]) / b
+        fl = flops_per_decision(cfg, prompt_tokens, patches) * b
+        peak = next((v for k, v in PEAK_BF16.items() if k in card), None)
+        res["prefill"] = {"batch": b, "s": t, "tflops": fl / t / 1e12, "flops_per_decision": fl / b,
+                          "pct_of_bf16_peak": 100 * fl / t / peak if peak else None,
+                          "compute_bound_decisions_per_s": peak / (fl / b) if peak else None}
+        print("prefill", json.dumps(res["prefill"]), flush=True)
+        if planner.vision_cache is not None:
+            # the language model alone (every frame's embedding cached, as in a rollout): FLOPs without the tower
+            reqs8 = reqs_all[:b]
+
+            def prefill_lm():
+                inp2, _ = planner._batch(reqs8)
+                with torch.no_grad():
+                    return planner.model(**inp2, logits_to_keep=1, use_cache=False).logits
+
+            t_lm, _ = timed(prefill_lm, device, 3)
+            fl_lm = flops_per_decision(cfg, prompt_tokens, 0.0) * b
+            res["prefill_language_model"] = {"batch": b, "s": t_lm, "tflops": fl_lm / t_lm / 1e12,
+                                             "pct_of_bf16_peak": 100 * fl_lm / t_lm / peak if peak else None}
+            print("prefill (tower cached)", json.dumps(res["prefill_language_model"]), flush=True)
+        save()
     if "grpo_step" not in skip:
         try:
             res["grpo_step"] = grpo_step(planner, reqs_all[:32], a.minibatch, device)
+            res["grpo_step"]["grad_checkpointing"] = a.grad_checkpointing
         except Exception as e:  # OOM included: recorded, not hidden
             import traceback
 

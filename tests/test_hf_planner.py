@@ -159,6 +159,20 @@ def test_forced_prefix_is_prompt_not_policy(models, arch):
     assert parse_output(pl.prefix_text + rest, 3).valid and Completion(pl.prefix_text + rest, full[k:], [0.0]).text == target
 
 
+def test_gradient_checkpointing_gives_the_same_gradients(models):
+    reqs = _requests(3, seed=8)
+    grads = []
+    for ckpt in (False, True):
+        pl = _planner(models["qwen3-vl"], grad_checkpointing=ckpt)
+        _perturb(pl)
+        comps = pl.generate(reqs, sample=True, seeds=[1, 2, 3])
+        pl.model.train()
+        (-pl.logprobs(reqs, comps).sum()).backward()
+        grads.append(torch.cat([q.grad.flatten() for q in pl.trainable_parameters()]))
+    assert float(grads[0].abs().sum()) > 0
+    torch.testing.assert_close(grads[1], grads[0], atol=1e-5, rtol=1e-4)
+
+
 def test_greedy_decodes_identical_decisions_once(models):
     pl = _planner(models["qwen2.5-vl"])
     _perturb(pl)

@@ -65,6 +65,8 @@ class HFConfig:
     vision_cache: int = 2048  # frames whose visual embeddings are kept (a frozen tower sees each frame once); 0: off
     share_prefix: bool = True  # identical prompts in a batch (a GRPO group's first call) are prefilled once
     cache: str = "dynamic"  # KV cache of generate: dynamic | static (transformers compiles the decode step on CUDA)
+    grad_checkpointing: bool = False  # recompute the decoder layers' activations in backward (long prompts, big
+    # minibatches: a 4B model's K=8 x B=4 step at minibatch 8 overflows 80 GB without it)
     forced_prefix: bool = False  # the output's fixed opening ('{"current_subtask": "') goes in the prompt,
     # prefilled instead of decoded token by token (changes what an untrained model emits; off by default)
     seed: int = 0  # LoRA initialization and the unseeded sampler
@@ -385,6 +387,13 @@ class HFPlanner(TeacherForced, Planner):
                                                   max_new_tokens=self.cfg.max_new_tokens)
         for p in base.parameters():
             p.requires_grad_(False)
+        if self.cfg.grad_checkpointing:  # active in train mode only (transformers' rule); non-reentrant: no
+            # input needs requires_grad for the LoRA weights inside a checkpointed layer to get gradients
+            kw = {"use_reentrant": False}
+            if hasattr(base, "activation_checkpointing_enable"):  # the name from 5.2x on
+                base.activation_checkpointing_enable(activation_checkpointing_kwargs=kw)
+            else:
+                base.gradient_checkpointing_enable(gradient_checkpointing_kwargs=kw)
         from peft import LoraConfig, PeftModel, get_peft_model
 
         if adapter is not None:
