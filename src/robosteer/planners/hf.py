@@ -23,6 +23,7 @@ implements the same interface as the tiny backend, so SFT, ``train``, ``eval`` a
 from __future__ import annotations
 
 import contextlib
+import functools
 import itertools
 import json
 import math
@@ -503,7 +504,7 @@ class HFPlanner(TeacherForced, Planner):
                     mask[i, p : p + len(c)] = 1
         keys = [k for e in enc for k in e[3]]
         patches = [x for e in enc for x in e[1]]
-        pack = pack and self.vision_cache is not None and not self.vision_cache._tower_trains()
+        pack = pack and self.vision_cache is not None  # the cache exists only over a frozen tower
         if pack:
             need = self.vision_cache.missing(keys)
             patches = [x for x, n in zip(patches, need) if n]
@@ -562,7 +563,7 @@ class HFPlanner(TeacherForced, Planner):
         ids, mask = inputs["input_ids"][sel], inputs["attention_mask"][sel]
         return {"input_ids": ids, "attention_mask": mask, self._cache_kwarg: cache}
 
-    @property
+    @functools.cached_property
     def _cache_kwarg(self) -> str:
         """The name ``forward`` gives the KV cache: ``past_key_values`` (5.17) or ``cache`` (later 5.x)."""
         import inspect
@@ -636,9 +637,6 @@ class HFPlanner(TeacherForced, Planner):
         cfg = self.model.base_model.model.config
         return int(getattr(cfg, "text_config", cfg).hidden_size)
 
-    def trainable_parameters(self) -> list[torch.nn.Parameter]:
-        return [p for p in self.model.parameters() if p.requires_grad]
-
     FREEZE_PARTS = ("none", "encoder")
 
     def freeze(self, part: str) -> "HFPlanner":
@@ -651,11 +649,6 @@ class HFPlanner(TeacherForced, Planner):
                 if ".visual." in n:
                     q.requires_grad_(False)
         return self
-
-    def parameter_counts(self) -> dict[str, int]:
-        train = sum(p.numel() for p in self.model.parameters() if p.requires_grad)
-        total = sum(p.numel() for p in self.model.parameters())
-        return {"trainable": train, "frozen": total - train, "total": total}
 
     # ------------------------------------------------------------------ reference policy
     @contextlib.contextmanager

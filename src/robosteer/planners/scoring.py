@@ -1,4 +1,4 @@
-"""Scoring completions by teacher forcing, shared by the model backends (tiny, hf)."""
+"""Scoring completions by teacher forcing, and parameter bookkeeping, shared by the model backends (tiny, hf)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,15 @@ def pad_targets(seqs: list[list[int]], t: int) -> Tensor:
 
 class TeacherForced:
     """``logprobs`` and ``token_stats`` from a backend's ``_teacher_forced(requests, seqs) -> (logits [B, T, V],
-    mask [B, T])``."""
+    mask [B, T])``; ``trainable_parameters`` and ``parameter_counts`` over its torch module ``self.model``."""
+
+    def trainable_parameters(self) -> list[torch.nn.Parameter]:
+        return [p for p in self.model.parameters() if p.requires_grad]
+
+    def parameter_counts(self) -> dict[str, int]:
+        train = sum(p.numel() for p in self.model.parameters() if p.requires_grad)
+        total = sum(p.numel() for p in self.model.parameters())
+        return {"trainable": train, "frozen": total - train, "total": total}
 
     def _teacher_forced(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> tuple[Tensor, Tensor]:
         raise NotImplementedError

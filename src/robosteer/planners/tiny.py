@@ -461,9 +461,6 @@ class TinyPlanner(TeacherForced, Planner):
     def feature_dim(self) -> int:
         return self.cfg.d_model
 
-    def trainable_parameters(self) -> list[nn.Parameter]:
-        return [p for p in self.model.parameters() if p.requires_grad]
-
     FREEZE_PARTS = ("none", "encoder", "memory")
 
     def freeze(self, part: str) -> "TinyPlanner":
@@ -483,11 +480,6 @@ class TinyPlanner(TeacherForced, Planner):
                 for q in mod.parameters():
                     q.requires_grad_(False)
         return self
-
-    def parameter_counts(self) -> dict[str, int]:
-        train = sum(p.numel() for p in self.model.parameters() if p.requires_grad)
-        total = sum(p.numel() for p in self.model.parameters())
-        return {"trainable": train, "frozen": total - train, "total": total}
 
     def reference(self) -> "TinyPlanner":
         """A frozen copy (for the KL term of the RL losses)."""
