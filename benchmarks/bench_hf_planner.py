@@ -59,7 +59,8 @@ def qwen3_vl_4b_config(special_ids: dict[str, int]):
                          vision_end_token_id=special_ids["<|vision_end|>"])
 
 
-def build_planner(arch: str, device: str, image_size: int, new_tokens: int, ckpt: bool = False):
+def build_planner(arch: str, device: str, image_size: int, new_tokens: int, ckpt: bool = False,
+                  dtype_name: str = "auto"):
     from transformers import Qwen3VLForConditionalGeneration
 
     from robosteer.planners.hf import HFConfig, HFPlanner
@@ -69,6 +70,8 @@ def build_planner(arch: str, device: str, image_size: int, new_tokens: int, ckpt
     ids = {s: tok.convert_tokens_to_ids(s) for s in SPECIALS}
     cfg = qwen3_vl_4b_config(ids) if arch == "qwen3-vl-4b" else tiny_config("qwen3-vl", len(tok), ids)
     dtype = torch.bfloat16 if device.startswith("cuda") else torch.float32
+    if dtype_name != "auto":
+        dtype = getattr(torch, dtype_name)
     torch.manual_seed(0)
     t0 = time.perf_counter()
     with torch.device(device):
@@ -210,12 +213,18 @@ def main() -> None:
                     "group,forced_prefix,prefill")
     ap.add_argument("--cache", default="dynamic", choices=["dynamic", "static"],
                     help="the robosteer paths' KV cache (static: transformers compiles the decode step)")
+    ap.add_argument("--decode", default="hf", choices=["hf", "graph"],
+                    help="the robosteer paths' decode loop (graph: robosteer's static-cache loop, CUDA-graph captured)")
+    ap.add_argument("--dtype", default="auto", choices=["auto", "bfloat16", "float32"],
+                    help="weights (auto: bf16 on CUDA); float32 makes the same-tokens check sharp on random weights")
+    ap.add_argument("--profile-prefill", action="store_true", help="torch.profiler table of one prefill (top kernels)")
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/hf_planner.json"))
     a = ap.parse_args()
     device = "cuda" if torch.cuda.is_available() else "cpu"
     skip = set(filter(None, a.skip.split(",")))
-    planner, build_s = build_planner(a.arch, device, a.image_size, a.new_tokens, a.grad_checkpointing)
+    planner, build_s = build_planner(a.arch, device, a.image_size, a.new_tokens, a.grad_checkpointing, a.dtype)
     planner.cfg.cache = a.cache
+    planner.cfg.decode = a.decode
     cfg = planner.model.base_model.model.config
     batches = [int(b) for b in a.batches.split(",")]
     reqs_all = memer_requests(max(max(batches), 32))
@@ -223,7 +232,8 @@ def main() -> None:
     prompt_tokens = int(inputs["attention_mask"].sum())
     vis_tokens = int((inputs["input_ids"] == planner.image_token_id).sum())
     card = torch.cuda.get_device_name() if device == "cuda" else platform.processor() or "cpu"
-    out: dict = {"card": card, "arch": a.arch, "robosteer_cache": a.cache, "device": device, "build_s": build_s, "prompt_tokens": prompt_tokens,
+    out: dict = {"card": card, "arch": a.arch, "robosteer_cache": a.cache, "robosteer_decode": a.decode,
+                 "dtype": str(next(planner.model.parameters()).dtype), "device": device, "build_s": build_s, "prompt_tokens": prompt_tokens,
                  "visual_tokens": vis_tokens, "new_tokens": a.new_tokens,
                  "params": planner.parameter_counts(), "torch": torch.__version__}
     import transformers
@@ -345,6 +355,17 @@ def main() -> None:
                 return planner.model(**inp, logits_to_keep=1, use_cache=False).logits
 
         t, _ = timed(prefill, device, 3)
+        if a.profile_prefill:
+            from torch.profiler import ProfilerActivity, profile
+
+            acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
+            with profile(activities=acts) as prof:
+                prefill()
+                sync(device)
+            key = "cuda_time_total" if device == "cuda" else "cpu_time_total"
+            table = prof.key_averages().table(sort_by=key, row_limit=30)
+            print(table, flush=True)
+            a.json.with_suffix(".prefill_profile.txt").write_text(table)
         patches = float(inp["pixel_values"].shape[0]) / b
         fl = flops_per_decision(cfg, prompt_tokens, patches) * b
         peak = next((v for k, v in PEAK_BF16.items() if k in card), None)

@@ -320,3 +320,28 @@ def test_shared_prefix_sampling_equals_separate_prefills(models, arch):
     lp = shared.logprobs(group, a).detach()
     for i, c in enumerate(a):
         np.testing.assert_allclose(lp[i, : len(c.token_ids)].numpy(), c.logprobs, atol=1e-4)
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_graph_decode_loop_decodes_what_generate_does(models, arch):
+    """robosteer's static-cache decode loop (a CUDA graph on CUDA, the same step eagerly here) against
+    transformers' generate: left-padded batches, greedy and seeded sampling, groups sharing a prefill."""
+    hf, loop = _planner(models[arch]), _planner(models[arch], decode="graph")
+    _perturb(hf), _perturb(loop)
+    reqs = _requests(4, seed=3)
+    for batch in (reqs, [reqs[0]] * 3 + [reqs[3]] * 2 + [reqs[1]]):
+        seeds = list(range(40, 40 + len(batch)))
+        for sample in (False, True):
+            a = hf.generate(batch, sample=sample, seeds=seeds)
+            b = loop.generate(batch, sample=sample, seeds=seeds)
+            assert [c.token_ids for c in a] == [c.token_ids for c in b]
+            assert all(len(c.token_ids) > 1 for c in b)
+            np.testing.assert_allclose(np.concatenate([c.logprobs for c in a]),
+                                       np.concatenate([c.logprobs for c in b]), atol=1e-4)
+    # a batch of another shape reuses nothing stale; the adapter switched off changes the outputs as it should
+    one = loop.generate(reqs[2:3])
+    assert one[0].token_ids == hf.generate(reqs[2:3])[0].token_ids
+    with loop.adapter(None), hf.adapter(None):
+        assert [c.token_ids for c in loop.generate(reqs)] == [c.token_ids for c in hf.generate(reqs)]
+    with pytest.raises(RobosteerError, match="hf decode"):
+        HFConfig.from_dict({"model": "x", "decode": "vllm"})

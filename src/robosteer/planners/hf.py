@@ -66,6 +66,8 @@ class HFConfig:
     vision_cache: int = 2048  # frames whose visual embeddings are kept (a frozen tower sees each frame once); 0: off
     share_prefix: bool = True  # identical prompts in a batch (a GRPO group's first call) are prefilled once
     cache: str = "dynamic"  # KV cache of generate: dynamic | static (transformers compiles the decode step on CUDA)
+    decode: str = "hf"  # hf: transformers' generate | graph: robosteer's loop over a static KV cache, one decode
+    # step captured as a CUDA graph on CUDA (eager elsewhere); same tokens (tests), a fraction of the host time
     grad_checkpointing: bool = False  # recompute the decoder layers' activations in backward (long prompts, big
     # minibatches: a 4B model's K=8 x B=4 step at minibatch 8 overflows 80 GB without it)
     forced_prefix: bool = False  # the output's fixed opening ('{"current_subtask": "') goes in the prompt,
@@ -87,6 +89,8 @@ class HFConfig:
             raise RobosteerError("hf settings: lora_rank >= 1, image_size >= 28 and max_new_tokens >= 1 needed")
         if cfg.cache not in ("dynamic", "static"):
             raise RobosteerError(f"hf cache {cfg.cache!r}: use dynamic or static")
+        if cfg.decode not in ("hf", "graph"):
+            raise RobosteerError(f"hf decode {cfg.decode!r}: use hf or graph")
         if cfg.dtype not in ("auto", "float32", "bfloat16", "float16"):
             raise RobosteerError(f"hf dtype {cfg.dtype!r}: use auto, float32, bfloat16 or float16")
         return cfg
@@ -307,6 +311,13 @@ class _Pick:
         return self.gens
 
     def __call__(self, input_ids: Tensor, scores: Tensor) -> Tensor:
+        nxt = self.choose(scores)
+        out = torch.full_like(scores, float("-inf"))
+        out.scatter_(1, nxt[:, None], 0.0)
+        return out
+
+    def choose(self, scores: Tensor) -> Tensor:
+        """[B] the next token of each row from its logits [B, V] (recorded with its log-probability)."""
         scores = _ban(scores.float(), self.banned)
         logp = F.log_softmax(scores / (self.t if self.sample else 1.0), dim=-1)
         if not self.sample:  # greedy
@@ -326,9 +337,7 @@ class _Pick:
             nxt = nxt.to(logp.device)
         self.ids.append(nxt)
         self.lps.append(logp.gather(1, nxt[:, None])[:, 0])
-        out = torch.full_like(scores, float("-inf"))
-        out.scatter_(1, nxt[:, None], 0.0)
-        return out
+        return nxt
 
 
 @register_planner("hf")
@@ -539,15 +548,12 @@ class HFPlanner(TeacherForced, Planner):
                 return [Completion(c.text, list(c.token_ids), list(c.logprobs)) for c in picked]
         return self._generate(requests, sample, temperature, seeds)
 
-    def _shared_prefix(self, requests: list[PlannerRequest]) -> dict[str, Any] | None:
-        """``generate`` inputs for a batch with repeated prompts: each distinct prompt but its last token is
-        prefilled once, the KV cache (and M-RoPE offsets) copied to every request that shares it, and
-        ``generate`` continues from there. None when every prompt is distinct."""
-        keys = [self._request_key(r) for r in requests]
+    def _prefill(self, requests: list[PlannerRequest], share: bool) -> tuple[dict[str, Tensor], Any, list[int]]:
+        """Prefill every distinct prompt but its last token once (all prompts when not ``share``).
+        Returns (the distinct prompts' inputs, their KV cache, which distinct prompt each request reads)."""
+        keys = [self._request_key(r) if share else None for r in requests]
         slot: dict[Any, int] = {}
         index = [slot.setdefault(k if k is not None else ("alone", i), len(slot)) for i, k in enumerate(keys)]
-        if len(slot) == len(requests):
-            return None
         firsts = sorted({v: i for i, v in reversed(list(enumerate(index)))}.items())
         inputs, _ = self._batch([requests[i] for _, i in firsts])
         with torch.no_grad():
@@ -556,12 +562,44 @@ class HFPlanner(TeacherForced, Planner):
                              pixel_values=inputs["pixel_values"], image_grid_thw=inputs["image_grid_thw"],
                              use_cache=True, logits_to_keep=1)
         cache = getattr(out, "cache", None) or getattr(out, "past_key_values", None)
+        return inputs, cache, index
+
+    def _shared_prefix(self, requests: list[PlannerRequest]) -> dict[str, Any] | None:
+        """``generate`` inputs for a batch with repeated prompts: each distinct prompt but its last token is
+        prefilled once, the KV cache (and M-RoPE offsets) copied to every request that shares it, and
+        ``generate`` continues from there. None when every prompt is distinct."""
+        keys = [self._request_key(r) for r in requests]
+        if len({k if k is not None else ("alone", i) for i, k in enumerate(keys)}) == len(requests):
+            return None
+        inputs, cache, index = self._prefill(requests, share=True)
         sel = torch.tensor(index, device=self.device)
         cache.reorder_cache(sel)
         inner = self.model.base_model.model.model
         inner.rope_deltas = inner.rope_deltas.index_select(0, sel.to(inner.rope_deltas.device))
         ids, mask = inputs["input_ids"][sel], inputs["attention_mask"][sel]
         return {"input_ids": ids, "attention_mask": mask, self._cache_kwarg: cache}
+
+    def _decode_loop(self) -> Any:
+        """The CUDA-graph decode loop (built on first use)."""
+        loop = getattr(self, "_loop", None)
+        if loop is None:
+            from robosteer.planners.hf_decode import DecodeLoop
+
+            outer = self.model.base_model.model
+            loop = self._loop = DecodeLoop(self.model, outer.model.language_model, outer.lm_head, use_graph=True)
+        return loop
+
+    def _generate_graph(self, requests: list[PlannerRequest], sample: bool, pick: "_Pick") -> None:
+        from robosteer.planners.hf_decode import last_positions
+
+        inputs, cache, index = self._prefill(requests, share=self.cfg.share_prefix and sample)
+        sel = torch.tensor(index, device=self.device)
+        positions = last_positions(self.model.base_model.model.model, inputs).to(self.device)[sel]
+        loop = self._decode_loop()
+        loop.prepare(inputs["input_ids"][sel], inputs["attention_mask"][sel], cache, sel, positions,
+                     self.cfg.max_new_tokens)
+        del cache
+        loop.decode(pick.choose, self.eos_ids)
 
     @functools.cached_property
     def _cache_kwarg(self) -> str:
@@ -585,14 +623,14 @@ class HFPlanner(TeacherForced, Planner):
         was_training = self.model.training
         self.model.eval()
         try:
-            shared = self._shared_prefix(requests) if self.cfg.share_prefix and sample else None
-            if shared is None:
-                inputs, _ = self._batch(requests)
+            if self.cfg.decode == "graph":
+                self._generate_graph(requests, sample, pick)
             else:
-                inputs = shared
-            extra = {"cache_implementation": "static"} if (self.cfg.cache == "static" and shared is None) else {}
-            self.model.generate(**inputs, logits_processor=LogitsProcessorList([pick]),
-                                max_new_tokens=self.cfg.max_new_tokens, **extra)
+                shared = self._shared_prefix(requests) if self.cfg.share_prefix and sample else None
+                inputs = self._batch(requests)[0] if shared is None else shared
+                extra = {"cache_implementation": "static"} if (self.cfg.cache == "static" and shared is None) else {}
+                self.model.generate(**inputs, logits_processor=LogitsProcessorList([pick]),
+                                    max_new_tokens=self.cfg.max_new_tokens, **extra)
         finally:
             self.model.train(was_training)
         ids = torch.stack(pick.ids, 1).cpu().tolist() if pick.ids else [[] for _ in requests]

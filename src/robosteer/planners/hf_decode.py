@@ -1,0 +1,203 @@
+"""robosteer's own decode loop for the ``hf`` backend (``HFConfig.decode="graph"``).
+
+transformers' ``generate`` spends most of a decode step on the host: about 60-75 ms a token for a 4B Qwen-VL
+model on an H100, against about 5 ms of GPU work (see the README's hf section). This loop removes that cost:
+
+* the prompt but its last token is prefilled by the model's own ``forward`` (vision tower, M-RoPE, DeepStack
+  and the vision cache all as before), and its KV cache is copied into a **static** buffer of fixed shape
+  ``[B, kv_heads, L, head_dim]`` per layer;
+* one decode step (embedding, every decoder layer, final norm, ``lm_head``) calls the model's own modules
+  (the peft LoRA wrappers included) with a cache object that writes into those buffers at a position held in
+  a device tensor, an additive mask of fixed shape ``[B, 1, 1, L]`` and explicit text positions;
+* on CUDA that step is captured once as a CUDA graph and replayed for every token: a replay costs the host a
+  few microseconds whatever the number of layers and LoRA modules. Elsewhere the same step runs eagerly.
+
+Positions follow the Qwen-VL rule: the last prompt token is text, so its three M-RoPE components are equal
+(taken from the model's ``get_rope_index``) and every generated token adds one. Step 0 feeds that last prompt
+token; step t feeds the token chosen at step t-1. Token choice (greedy / seeded sampling / log-probabilities)
+is the same :class:`~robosteer.planners.hf._Pick` the ``generate`` path uses, outside the graph.
+
+The graph reads the parameters by address, so optimizer steps (in place) are seen by later replays; it is
+recaptured when the batch shape or the adapter state changes. Tests compare tokens and log-probabilities with
+transformers' ``generate`` (CPU, float32) on tiny Qwen2.5-VL and Qwen3-VL models.
+"""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any, Callable
+
+import torch
+from torch import Tensor
+
+from robosteer.errors import RobosteerError
+
+
+class StaticKV:
+    """A minimal transformers ``Cache``: each layer's keys and values live in fixed buffers
+    ``[B, kv_heads, L, head_dim]``; ``update`` writes the new step at index ``pos`` (a 1-element device tensor,
+    so a captured graph sees it move) and returns the whole buffers (the mask hides what is not written)."""
+
+    is_compileable = True
+
+    def __init__(self, n_layers: int, shape: tuple[int, int, int, int], dtype: torch.dtype, device: torch.device):
+        self.keys = [torch.zeros(shape, dtype=dtype, device=device) for _ in range(n_layers)]
+        self.values = [torch.zeros(shape, dtype=dtype, device=device) for _ in range(n_layers)]
+        self.pos = torch.zeros(1, dtype=torch.long, device=device)
+
+    def update(self, key_states: Tensor, value_states: Tensor, layer_idx: int, *args: Any, **kwargs: Any):
+        k, v = self.keys[layer_idx], self.values[layer_idx]
+        k.index_copy_(2, self.pos, key_states.to(k.dtype))
+        v.index_copy_(2, self.pos, value_states.to(v.dtype))
+        return k, v
+
+    def get_seq_length(self, layer_idx: int = 0) -> int:  # pragma: no cover - not called inside a layer
+        return int(self.pos.item())
+
+
+def _layer_kv(cache: Any, i: int) -> tuple[Tensor, Tensor]:
+    """Layer ``i``'s keys and values of a transformers ``DynamicCache`` (5.x layout, or the older lists)."""
+    if hasattr(cache, "layers"):
+        return cache.layers[i].keys, cache.layers[i].values
+    return cache.key_cache[i], cache.value_cache[i]
+
+
+class DecodeLoop:
+    """Greedy / sampled decoding of a batch over a static KV cache, CUDA-graph captured on CUDA.
+
+    ``prepare(input_ids, attention_mask, cache, rows, positions, max_new)`` then ``decode(pick, eos)``:
+
+    * ``input_ids`` / ``attention_mask``: the batch's left-padded prompts ``[B, P]``;
+    * ``cache``: the prefill cache of the first ``P - 1`` tokens for ``U <= B`` distinct prompts;
+    * ``rows``: ``[B]`` which of the ``U`` cache rows each request reads (``arange(B)`` without sharing);
+    * ``positions``: ``[B]`` the M-RoPE position of each row's last prompt token;
+    * ``pick``: called with the float logits ``[B, V]`` of each step, returns the chosen ids ``[B]``.
+    """
+
+    def __init__(self, model: Any, language_model: Any, lm_head: Any, use_graph: bool):
+        self.model, self.lm, self.lm_head = model, language_model, lm_head
+        self.layers = list(language_model.layers)
+        cfg = language_model.config
+        if getattr(cfg, "use_sliding_window", False):
+            raise RobosteerError("hf decode=graph: sliding-window attention is not supported; use decode=hf")
+        self.kv_heads = int(getattr(cfg, "num_key_value_heads", cfg.num_attention_heads))
+        self.head_dim = int(getattr(cfg, "head_dim", None) or cfg.hidden_size // cfg.num_attention_heads)
+        params = inspect.signature(self.layers[0].forward).parameters
+        self.cache_kw = "cache" if "cache" in params else "past_key_values"
+        self.use_graph = use_graph
+        self._state: dict[str, Any] | None = None  # buffers (+ graph) of the last shape
+
+    # ------------------------------------------------------------------ one step
+    def _step(self, st: dict[str, Any]) -> Tensor:
+        h = self.lm.embed_tokens(st["tok"][:, None])
+        pe = self.lm.rotary_emb(h, st["pos3"])
+        for layer in self.layers:
+            out = layer(h, attention_mask=st["mask"], position_ids=None, position_embeddings=pe,
+                        **{self.cache_kw: st["kv"]})
+            h = out[0] if isinstance(out, tuple) else out
+        h = self.lm.norm(h)
+        st["logits"] = self.lm_head(h[:, -1]).float()
+        return st["logits"]
+
+    def _buffers(self, b: int, length: int, dtype: torch.dtype, device: torch.device, key: tuple) -> dict[str, Any]:
+        st = self._state
+        if st is not None and st["key"] == key:
+            return st
+        self._state = None  # free the old shape's buffers (and graph) before allocating
+        st = {"key": key, "kv": StaticKV(len(self.layers), (b, self.kv_heads, length, self.head_dim), dtype, device),
+              "tok": torch.zeros(b, dtype=torch.long, device=device),
+              "pos3": torch.zeros((3, b, 1), dtype=torch.long, device=device),
+              "mask": torch.zeros((b, 1, 1, length), dtype=dtype, device=device), "graph": None}
+        self._state = st
+        return st
+
+    def _capture(self, st: dict[str, Any]) -> None:
+        stream = torch.cuda.Stream()
+        stream.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(stream):  # warm-up: recomputes step 0 exactly (idempotent writes)
+            self._step(st)
+        torch.cuda.current_stream().wait_stream(stream)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            self._step(st)
+        st["graph"] = graph
+
+    # ------------------------------------------------------------------ the loop
+    @torch.no_grad()
+    def prepare(self, input_ids: Tensor, attention_mask: Tensor, cache: Any, rows: Tensor, positions: Tensor,
+                max_new: int) -> None:
+        """Copy the prefill ``cache`` (fanned out by ``rows``) into the static buffers and set step 0's inputs.
+        The caller may drop ``cache`` afterwards."""
+        b, p = input_ids.shape
+        device = input_ids.device
+        dtype = _layer_kv(cache, 0)[0].dtype
+        length = -(-(p + max_new) // 64) * 64  # rounded up: one graph serves prompts of similar length
+        adapters = tuple(sorted(getattr(self.model, "active_adapters", None) or []))
+        disabled = any(getattr(m, "disable_adapters", False) for m in self.model.modules() if hasattr(m, "lora_A"))
+        st = self._buffers(b, length, dtype, device, (b, length, dtype, str(device), adapters, disabled))
+        kv: StaticKV = st["kv"]
+        rows = rows.to(device)
+        for i in range(len(self.layers)):
+            k, v = _layer_kv(cache, i)
+            kv.keys[i][:, :, : p - 1].copy_(k.index_select(0, rows))
+            kv.values[i][:, :, : p - 1].copy_(v.index_select(0, rows))
+            kv.keys[i][:, :, p - 1 :].zero_()
+            kv.values[i][:, :, p - 1 :].zero_()
+        neg = torch.finfo(dtype).min
+        mask = torch.full((b, length), neg, dtype=dtype, device=device)
+        mask[:, :p] = torch.where(attention_mask.bool(), 0.0, neg).to(dtype)
+        st["mask"].copy_(mask[:, None, None, :])
+        st["pos3"].copy_(positions.to(device).view(1, b, 1).expand(3, b, 1))
+        st["tok"].copy_(input_ids[:, -1])
+        kv.pos.fill_(p - 1)
+        st["steps_left"] = max_new
+
+    @torch.no_grad()
+    def decode(self, pick: Callable[[Tensor], Tensor], eos: list[int]) -> int:
+        """Run the steps :meth:`prepare` set up; ``pick(logits [B, V] float) -> ids [B]`` chooses each token.
+        Stops when every row has emitted an ``eos`` id (as ``generate`` does); returns the steps run."""
+        st = self._state
+        if st is None or "steps_left" not in st:
+            raise RuntimeError("DecodeLoop.decode before prepare")
+        kv: StaticKV = st["kv"]
+        device = st["tok"].device
+        use_graph = self.use_graph and device.type == "cuda"
+        if use_graph and st["graph"] is None:
+            self._capture(st)
+        eos_t = torch.tensor(eos, dtype=torch.long, device=device)
+        done = torch.zeros(st["tok"].shape[0], dtype=torch.bool, device=device)
+        max_new, steps = st.pop("steps_left"), 0
+        for t in range(max_new):
+            if use_graph:
+                st["graph"].replay()
+                logits = st["logits"]
+            else:
+                logits = self._step(st)
+            nxt = pick(logits)
+            steps += 1
+            done |= torch.isin(nxt, eos_t)
+            if t + 1 == max_new or bool(done.all()):
+                break
+            st["tok"].copy_(nxt)
+            st["pos3"].add_(1)
+            kv.pos.add_(1)
+            st["mask"].index_fill_(3, kv.pos, 0.0)
+        return steps
+
+
+def last_positions(inner: Any, inputs: dict[str, Tensor]) -> Tensor:
+    """[B] the M-RoPE position of each row's last prompt token (text, so its three components are equal),
+    from the model's own ``get_rope_index`` (whose signature differs across transformers versions)."""
+    fn = inner.get_rope_index
+    params = inspect.signature(fn).parameters
+    kw: dict[str, Any] = {"image_grid_thw": inputs.get("image_grid_thw"), "attention_mask": inputs["attention_mask"]}
+    if "mm_token_type_ids" in params:
+        kw["mm_token_type_ids"] = inputs["mm_token_type_ids"]
+    pos, _ = fn(inputs["input_ids"], **kw)
+    last = pos[:, :, -1]  # [3, B]
+    if not bool((last == last[0:1]).all()):
+        raise RobosteerError("hf decode=graph: the prompt does not end in a text token")
+    return last[0]
+
+
+__all__ = ["DecodeLoop", "StaticKV", "last_positions"]
