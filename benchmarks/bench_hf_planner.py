@@ -398,6 +398,9 @@ def main() -> None:
             traceback.print_exc()
             res["grpo_step"] = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
         print("grpo_step", json.dumps(res["grpo_step"]), flush=True)
+    loop = getattr(planner, "_loop", None)
+    if loop is not None:
+        out["decode_loop"] = {"cuda_graph": loop.use_graph and device == "cuda", "graph_error": loop.graph_error}
     save()
     print(f"wrote {a.json}")
 

@@ -85,6 +85,7 @@ class DecodeLoop:
         params = inspect.signature(self.layers[0].forward).parameters
         self.cache_kw = "cache" if "cache" in params else "past_key_values"
         self.use_graph = use_graph
+        self.graph_error: str | None = None
         self._state: dict[str, Any] | None = None  # buffers (+ graph) of the last shape
 
     # ------------------------------------------------------------------ one step
@@ -163,7 +164,15 @@ class DecodeLoop:
         device = st["tok"].device
         use_graph = self.use_graph and device.type == "cuda"
         if use_graph and st["graph"] is None:
-            self._capture(st)
+            try:
+                self._capture(st)
+            except Exception as e:  # a model whose step cannot be captured still decodes, eagerly; said once
+                import warnings
+
+                torch.cuda.synchronize()
+                self.use_graph, use_graph = False, False
+                self.graph_error = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
+                warnings.warn(f"hf decode=graph: CUDA graph capture failed, decoding eagerly ({self.graph_error})")
         eos_t = torch.tensor(eos, dtype=torch.long, device=device)
         done = torch.zeros(st["tok"].shape[0], dtype=torch.bool, device=device)
         max_new, steps = st.pop("steps_left"), 0
