@@ -345,3 +345,24 @@ def test_graph_decode_loop_decodes_what_generate_does(models, arch):
         assert [c.token_ids for c in loop.generate(reqs)] == [c.token_ids for c in hf.generate(reqs)]
     with pytest.raises(RobosteerError, match="hf decode"):
         HFConfig.from_dict({"model": "x", "decode": "vllm"})
+
+
+def test_grouped_query_decode_attention_equals_repeated_kv():
+    """One query position: query heads laid out as their KV group's rows == transformers' repeat_kv + SDPA."""
+    from transformers.modeling_utils import ALL_ATTENTION_FUNCTIONS
+
+    from robosteer.planners.hf_decode import gqa_decode_attention
+
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(3, 8, 1, 16, generator=g), torch.randn(3, 2, 10, 16, generator=g),
+               torch.randn(3, 2, 10, 16, generator=g))
+    mask = torch.zeros(3, 1, 1, 10)
+    mask[0, ..., :4] = torch.finfo(torch.float32).min  # a left-padded row
+    mod = torch.nn.Module()
+    mod.num_key_value_groups, mod.is_causal, mod.training = 4, True, False
+    ref, _ = ALL_ATTENTION_FUNCTIONS["sdpa"](mod, q, k, v, mask, scaling=0.25)
+    with gqa_decode_attention():
+        got, _ = ALL_ATTENTION_FUNCTIONS["sdpa"](mod, q, k, v, mask, scaling=0.25)
+    assert got.shape == ref.shape == (3, 1, 8, 16)
+    torch.testing.assert_close(got, ref)
+    assert ALL_ATTENTION_FUNCTIONS["sdpa"].__name__ != "attention"  # restored

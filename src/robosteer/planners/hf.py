@@ -656,6 +656,9 @@ class HFPlanner(TeacherForced, Planner):
         if len(requests) != len(seqs):
             raise ValueError(f"{len(requests)} requests but {len(seqs)} completions")
         t = max(1, max(len(s) for s in seqs))
+        loop = getattr(self, "_loop", None)
+        if loop is not None and torch.is_grad_enabled():  # learning: the decode buffers' memory is needed
+            loop.release()
         inputs, p = self._batch(requests, [list(s) if s else [self.end_id] for s in seqs])
         out = self.model(**inputs, logits_to_keep=t, use_cache=False)
         logits = _ban(out.logits.float(), self.banned)  # [B, t, V]: predictions at positions p-1 .. p+t-2

@@ -8,7 +8,8 @@ model on an H100, against about 5 ms of GPU work (see the README's hf section). 
   ``[B, kv_heads, L, head_dim]`` per layer;
 * one decode step (embedding, every decoder layer, final norm, ``lm_head``) calls the model's own modules
   (the peft LoRA wrappers included) with a cache object that writes into those buffers at a position held in
-  a device tensor, an additive mask of fixed shape ``[B, 1, 1, L]`` and explicit text positions;
+  a device tensor, an additive mask of fixed shape ``[B, 1, 1, L]`` and explicit text positions; attention
+  reads grouped KV heads without copying them (:func:`gqa_decode_attention`);
 * on CUDA that step is captured once as a CUDA graph and replayed for every token: a replay costs the host a
   few microseconds whatever the number of layers and LoRA modules. Elsewhere the same step runs eagerly.
 
@@ -24,10 +25,12 @@ transformers' ``generate`` (CPU, float32) on tiny Qwen2.5-VL and Qwen3-VL models
 
 from __future__ import annotations
 
+import contextlib
 import inspect
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from robosteer.errors import RobosteerError
@@ -53,6 +56,41 @@ class StaticKV:
 
     def get_seq_length(self, layer_idx: int = 0) -> int:  # pragma: no cover - not called inside a layer
         return int(self.pos.item())
+
+
+@contextlib.contextmanager
+def gqa_decode_attention() -> Iterator[None]:
+    """transformers' ``sdpa`` attention, but a one-token query with grouped KV heads reads the KV cache once.
+
+    With a mask, transformers copies every KV head ``heads / kv_heads`` times (``repeat_kv``) before calling
+    SDPA: per decode step and layer that writes and reads 4x the whole cache for Qwen3-VL-4B (32 / 8 heads),
+    which made a batch-64 step cost 95 ms. For a single query position the query heads of a group can be laid
+    out as that group's query rows instead (``[B, kv_heads, group, d]``): the same scores, mask and output,
+    exactly. Other shapes go to the original function."""
+    from transformers.modeling_utils import ALL_ATTENTION_FUNCTIONS as fns
+
+    local = fns._local_mapping
+    had, before = "sdpa" in local, local.get("sdpa")
+    base = fns["sdpa"]
+
+    def attention(module: Any, query: Tensor, key: Tensor, value: Tensor, attention_mask: Tensor | None,
+                  dropout: float = 0.0, scaling: float | None = None, **kwargs: Any):
+        b, h, q_len, d = query.shape
+        kvh = key.shape[1]
+        if q_len != 1 or h == kvh or h % kvh or dropout:
+            return base(module, query, key, value, attention_mask, dropout=dropout, scaling=scaling, **kwargs)
+        out = F.scaled_dot_product_attention(query.reshape(b, kvh, h // kvh, d), key, value,
+                                             attn_mask=attention_mask, scale=scaling)
+        return out.reshape(b, h, 1, d).transpose(1, 2).contiguous(), None
+
+    fns["sdpa"] = attention
+    try:
+        yield
+    finally:
+        if had:
+            local["sdpa"] = before
+        else:
+            local.pop("sdpa", None)
 
 
 def _layer_kv(cache: Any, i: int) -> tuple[Tensor, Tensor]:
@@ -92,10 +130,11 @@ class DecodeLoop:
     def _step(self, st: dict[str, Any]) -> Tensor:
         h = self.lm.embed_tokens(st["tok"][:, None])
         pe = self.lm.rotary_emb(h, st["pos3"])
-        for layer in self.layers:
-            out = layer(h, attention_mask=st["mask"], position_ids=None, position_embeddings=pe,
-                        **{self.cache_kw: st["kv"]})
-            h = out[0] if isinstance(out, tuple) else out
+        with gqa_decode_attention():
+            for layer in self.layers:
+                out = layer(h, attention_mask=st["mask"], position_ids=None, position_embeddings=pe,
+                            **{self.cache_kw: st["kv"]})
+                h = out[0] if isinstance(out, tuple) else out
         h = self.lm.norm(h)
         st["logits"] = self.lm_head(h[:, -1]).float()
         return st["logits"]
@@ -111,6 +150,10 @@ class DecodeLoop:
               "mask": torch.zeros((b, 1, 1, length), dtype=dtype, device=device), "graph": None}
         self._state = st
         return st
+
+    def release(self) -> None:
+        """Free the static buffers and the graph (training needs the memory; the next call recaptures)."""
+        self._state = None
 
     def _capture(self, st: dict[str, Any]) -> None:
         stream = torch.cuda.Stream()
@@ -209,4 +252,4 @@ def last_positions(inner: Any, inputs: dict[str, Tensor]) -> Tensor:
     return last[0]
 
 
-__all__ = ["DecodeLoop", "StaticKV", "last_positions"]
+__all__ = ["DecodeLoop", "StaticKV", "gqa_decode_attention", "last_positions"]
