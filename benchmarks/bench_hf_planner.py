@@ -213,7 +213,7 @@ def main() -> None:
                     "group,forced_prefix,prefill")
     ap.add_argument("--cache", default="dynamic", choices=["dynamic", "static"],
                     help="the robosteer paths' KV cache (static: transformers compiles the decode step)")
-    ap.add_argument("--decode", default="hf", choices=["hf", "graph"],
+    ap.add_argument("--decode", default="graph", choices=["hf", "graph"],
                     help="the robosteer paths' decode loop (graph: robosteer's static-cache loop, CUDA-graph captured)")
     ap.add_argument("--dtype", default="auto", choices=["auto", "bfloat16", "float32"],
                     help="weights (auto: bf16 on CUDA); float32 makes the same-tokens check sharp on random weights")

@@ -366,3 +366,18 @@ def test_grouped_query_decode_attention_equals_repeated_kv():
     assert got.shape == ref.shape == (3, 1, 8, 16)
     torch.testing.assert_close(got, ref)
     assert ALL_ATTENTION_FUNCTIONS["sdpa"].__name__ != "attention"  # restored
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_batched_vision_attention_equals_the_per_frame_loop(models, arch):
+    loop, batched = _planner(models[arch], vision_attention="hf"), _planner(models[arch])
+    visual = batched.model.base_model.model.model.visual
+    assert sum("_robosteer_orig_forward" in m.__dict__ for m in visual.modules()) > 0
+    assert not any("_robosteer_orig_forward" in m.__dict__ for m in loop.model.base_model.model.model.visual.modules())
+    _perturb(loop), _perturb(batched)
+    reqs = _requests(4, seed=5)
+    a, b = loop.generate(reqs), batched.generate(reqs)
+    assert [c.token_ids for c in a] == [c.token_ids for c in b]
+    torch.testing.assert_close(batched.logprobs(reqs, a), loop.logprobs(reqs, a), atol=1e-5, rtol=1e-5)
+    with pytest.raises(RobosteerError, match="vision_attention"):
+        HFConfig.from_dict({"model": "x", "vision_attention": "flash"})

@@ -289,3 +289,14 @@ def test_freeze_choices_match_the_tiny_planner():
     from robosteer.rl.trainer import FREEZE
 
     assert FREEZE == TinyPlanner.FREEZE_PARTS
+
+
+def test_coarse_digit_mask_marks_the_first_digit_of_each_coordinate():
+    from robosteer.planners.tokenizer import Tokenizer
+    from robosteer.rl.diagnostics import coarse_digit_mask
+
+    tok = Tokenizer()
+    text = '{"current_subtask": "pick container at <412, 87>", "keyframe_positions": [3, 5]}'
+    ids = tok.encode(text)
+    marked = [tok.vocab[i] for i, m in zip(ids, coarse_digit_mask(ids)) if m]
+    assert marked == ["4", "8"]  # the hundreds of y and the tens of x; keyframe digits are not coordinates

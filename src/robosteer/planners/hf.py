@@ -66,12 +66,15 @@ class HFConfig:
     vision_cache: int = 2048  # frames whose visual embeddings are kept (a frozen tower sees each frame once); 0: off
     share_prefix: bool = True  # identical prompts in a batch (a GRPO group's first call) are prefilled once
     cache: str = "dynamic"  # KV cache of generate: dynamic | static (transformers compiles the decode step on CUDA)
-    decode: str = "hf"  # hf: transformers' generate | graph: robosteer's loop over a static KV cache, one decode
-    # step captured as a CUDA graph on CUDA (eager elsewhere); same tokens (tests), a fraction of the host time
+    decode: str = "auto"  # hf: transformers' generate | graph: robosteer's loop over a static KV cache, one
+    # decode step captured as a CUDA graph on CUDA (eager elsewhere); same tokens (tests), a fraction of the host
+    # time | auto: graph on CUDA, hf elsewhere
     grad_checkpointing: bool = False  # recompute the decoder layers' activations in backward (long prompts, big
     # minibatches: a 4B model's K=8 x B=4 step at minibatch 8 overflows 80 GB without it)
     forced_prefix: bool = False  # the output's fixed opening ('{"current_subtask": "') goes in the prompt,
     # prefilled instead of decoded token by token (changes what an untrained model emits; off by default)
+    vision_attention: str = "batched"  # batched: one SDPA call per vision layer for equal-size frames | hf:
+    # transformers' loop of one call per frame (see robosteer.planners.hf_vision)
     seed: int = 0  # LoRA initialization and the unseeded sampler
 
     @classmethod
@@ -89,8 +92,10 @@ class HFConfig:
             raise RobosteerError("hf settings: lora_rank >= 1, image_size >= 28 and max_new_tokens >= 1 needed")
         if cfg.cache not in ("dynamic", "static"):
             raise RobosteerError(f"hf cache {cfg.cache!r}: use dynamic or static")
-        if cfg.decode not in ("hf", "graph"):
-            raise RobosteerError(f"hf decode {cfg.decode!r}: use hf or graph")
+        if cfg.vision_attention not in ("batched", "hf"):
+            raise RobosteerError(f"hf vision_attention {cfg.vision_attention!r}: use batched or hf")
+        if cfg.decode not in ("auto", "hf", "graph"):
+            raise RobosteerError(f"hf decode {cfg.decode!r}: use auto, hf or graph")
         if cfg.dtype not in ("auto", "float32", "bfloat16", "float16"):
             raise RobosteerError(f"hf dtype {cfg.dtype!r}: use auto, float32, bfloat16 or float16")
         return cfg
@@ -420,6 +425,10 @@ class HFPlanner(TeacherForced, Planner):
         self.prefix_ids = self._forced_prefix() if self.cfg.forced_prefix else []
         self.prefix_text = self.tokenizer.decode(self.prefix_ids) if self.prefix_ids else ""
         inner = self.model.base_model.model.model
+        if self.cfg.vision_attention == "batched" and hasattr(inner, "visual"):
+            from robosteer.planners.hf_vision import batch_vision_attention
+
+            batch_vision_attention(inner.visual)
         self.vision_cache = (VisionCache(inner, self.cfg.vision_cache) if self.cfg.vision_cache > 0
                              and self.cfg.freeze_vision and hasattr(inner, "get_image_features") else None)
 
@@ -623,7 +632,7 @@ class HFPlanner(TeacherForced, Planner):
         was_training = self.model.training
         self.model.eval()
         try:
-            if self.cfg.decode == "graph":
+            if self.cfg.decode == "graph" or (self.cfg.decode == "auto" and self.device.type == "cuda"):
                 self._generate_graph(requests, sample, pick)
             else:
                 shared = self._shared_prefix(requests) if self.cfg.share_prefix and sample else None

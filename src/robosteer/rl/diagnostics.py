@@ -3,34 +3,119 @@
 ``gradient_cosines`` draws ``n`` batches exactly as the trainer would (``collect_groups`` for ``n`` step
 seeds), computes each batch's policy gradient without stepping, and returns the pairwise cosines. Near 0:
 the batch is too small for its reward noise, and an Adam step (about ``lr`` per parameter whatever the
-gradient's size) is a random walk.
+gradient's size) is a random walk. ``tokens="coarse"`` restricts the loss to the first digit of each subgoal
+coordinate (which container is picked; tiny planner only): the part of the output the reward depends on.
+
+``sft_gradient_cosines`` gives the same statistic for supervised batches of ``rows`` oracle-labelled rows of
+one task: a yardstick for how many labelled rows an RL batch is worth.
 
 Usage: python -m robosteer.rl.diagnostics --planner ckpt:runs/sft/last [--groups 4] [--group-size 8] [--n 4]
+       [--temperature 0.7] [--freeze memory] [--tokens coarse] [--sft-data runs/sft-data --sft-rows 32,8]
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 from typing import Any
 
+import numpy as np
 import torch
 
+from robosteer.errors import RobosteerError
 from robosteer.rl.trainer import RLConfig, collect_groups, rl_step
 
 
-def gradient_cosines(planner: Any, cfg: RLConfig, n: int = 4, first_step: int = 1000) -> dict[str, Any]:
+def _flat_grad(params: list[torch.nn.Parameter]) -> torch.Tensor:
+    return torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).flatten() for p in params])
+
+
+def _pairwise(grads: list[torch.Tensor]) -> list[float]:
+    return [float(torch.nn.functional.cosine_similarity(grads[i], grads[j], dim=0))
+            for i, j in itertools.combinations(range(len(grads)), 2)]
+
+
+def coarse_digit_mask(seq: list[int]) -> list[float]:
+    """1.0 at the first digit of each ``<y, x>`` number of the subgoal (tiny tokenizer), else 0.0."""
+    from robosteer.planners.tokenizer import Tokenizer
+
+    tok = Tokenizer()
+    digits, lt, comma, gt = set(tok.digit_ids), tok.ids[" <"], tok.ids[", "], tok.ids[">"]
+    kf = tok.ids['", "keyframe_positions": [']
+    out, inside, first, done = [], False, False, False
+    for t in seq:
+        done = done or t == kf
+        if not done and t == lt:
+            inside, first = True, True
+        elif t in (comma, gt):
+            first, inside = True, inside and t != gt
+        elif inside and not done and t in digits:
+            out.append(1.0 if first else 0.0)
+            first = False
+            continue
+        out.append(0.0)
+    return out
+
+
+def gradient_cosines(planner: Any, cfg: RLConfig, n: int = 4, first_step: int = 1000,
+                     tokens: str = "all") -> dict[str, Any]:
+    if tokens not in ("all", "coarse"):
+        raise RobosteerError(f"--tokens {tokens!r}: use all or coarse")
+    if tokens == "coarse" and type(planner).__name__ != "TinyPlanner":
+        raise RobosteerError("--tokens coarse reads the tiny planner's tokenizer; use --tokens all")
+    orig = planner.token_stats
+
+    def restricted(reqs: list, seqs: list[list[int]]) -> dict[str, torch.Tensor]:
+        st = orig(reqs, seqs)
+        m = torch.zeros_like(st["mask"])
+        for i, s in enumerate(seqs):
+            row = coarse_digit_mask(s)[: m.shape[1]]
+            m[i, : len(row)] = torch.tensor(row)
+        st["mask"] = st["mask"] * m
+        return st
+
     grads, rewards = [], []
     params = planner.trainable_parameters()
-    for k in range(n):
-        groups, info = collect_groups(planner, cfg, first_step + k)
-        planner.model.train()
-        rl_step(planner, None, None, torch.optim.SGD(params, lr=0.0), None, groups, cfg)
-        grads.append(torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).flatten() for p in params]))
-        rewards.append(info["reward_mean"])
-    cos = [float(torch.nn.functional.cosine_similarity(grads[i], grads[j], dim=0))
-           for i in range(n) for j in range(i + 1, n)]
+    if tokens == "coarse":
+        planner.token_stats = restricted
+    try:
+        for k in range(n):
+            groups, info = collect_groups(planner, cfg, first_step + k)
+            planner.model.train()
+            for p in params:
+                p.grad = None
+            rl_step(planner, None, None, torch.optim.SGD(params, lr=0.0), None, groups, cfg)
+            grads.append(_flat_grad(params))
+            rewards.append(info["reward_mean"])
+    finally:
+        planner.__dict__.pop("token_stats", None)
+    cos = _pairwise(grads)
     return {"pairwise_cosine": cos, "mean_cosine": sum(cos) / len(cos) if cos else 0.0,
             "grad_norms": [float(g.norm()) for g in grads], "reward_mean": rewards}
+
+
+def sft_gradient_cosines(planner: Any, data: str, task: str, rows: int, n: int = 4, seed: int = 0) -> dict[str, Any]:
+    """Pairwise cosines of the SFT loss gradient over ``n`` disjoint random batches of ``rows`` train rows
+    of ``task`` from the dataset at ``data``."""
+    from robosteer.sft.dataset import load_dataset
+    from robosteer.sft.trainer import sft_loss
+
+    ds = load_dataset(data, verify=False)
+    idx = np.array([i for i, r in enumerate(ds.train.rows) if r.task == task])
+    if len(idx) < rows * n:
+        raise RobosteerError(f"{data}: {len(idx)} {task} rows, {rows * n} needed")
+    pick = np.random.default_rng(seed).permutation(idx)
+    params = planner.trainable_parameters()
+    planner.model.train()
+    grads = []
+    for k in range(n):
+        for p in params:
+            p.grad = None
+        loss, _ = sft_loss(planner, ds.train, pick[k * rows : (k + 1) * rows])
+        loss.backward()
+        grads.append(_flat_grad(params))
+    cos = _pairwise(grads)
+    return {"rows": rows, "pairwise_cosine": cos, "mean_cosine": sum(cos) / len(cos)}
 
 
 def main() -> None:
@@ -42,12 +127,23 @@ def main() -> None:
     ap.add_argument("--groups", type=int, default=4)
     ap.add_argument("--group-size", type=int, default=8)
     ap.add_argument("--n", type=int, default=4)
+    ap.add_argument("--temperature", type=float, default=1.0)
+    ap.add_argument("--freeze", default="none")
+    ap.add_argument("--tokens", default="all", help="all | coarse (first digit of each coordinate)")
+    ap.add_argument("--sft-data", default="", help="also: SFT gradient cosines on this dataset's rows")
+    ap.add_argument("--sft-rows", default="32,8")
     a = ap.parse_args()
     cfg = RLConfig(init=a.planner, task=a.task, group_size=a.group_size, groups_per_step=a.groups,
-                   max_groups_drawn=3 * a.groups)
-    out = gradient_cosines(load_planner(a.planner), cfg, a.n)
-    print("pairwise gradient cosines:", " ".join(f"{c:+.3f}" for c in out["pairwise_cosine"]),
+                   max_groups_drawn=3 * a.groups, temperature=a.temperature)
+    planner = load_planner(a.planner).freeze(a.freeze)
+    out = gradient_cosines(planner, cfg, a.n, tokens=a.tokens)
+    print(f"RL ({a.groups} groups x {a.group_size}, tokens {a.tokens}) pairwise gradient cosines:",
+          " ".join(f"{c:+.3f}" for c in out["pairwise_cosine"]),
           f"(mean {out['mean_cosine']:+.3f}); gradient norms:", " ".join(f"{g:.3f}" for g in out["grad_norms"]))
+    for rows in filter(None, a.sft_rows.split(",")) if a.sft_data else []:
+        s = sft_gradient_cosines(planner, a.sft_data, a.task, int(rows), a.n)
+        print(f"SFT ({rows} rows) pairwise gradient cosines:", " ".join(f"{c:+.3f}" for c in s["pairwise_cosine"]),
+              f"(mean {s['mean_cosine']:+.3f})")
 
 
 if __name__ == "__main__":
