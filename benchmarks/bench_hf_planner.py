@@ -136,10 +136,12 @@ def timed(fn, device: str, reps: int = 1) -> tuple[float, object]:
 
 
 def plain_generate(planner, reqs, new_tokens: int, **kw):
+    from robosteer.planners.hf_vision import original_vision_attention
+
     inputs, p = planner._batch(reqs, pack=False)
     if planner.vision_cache is not None:
         planner.vision_cache.expect(None)  # plain: every image through the tower
-    with torch.no_grad():
+    with torch.no_grad(), original_vision_attention(planner.model.base_model.model.model.visual):
         seq = planner.model.generate(**inputs, max_new_tokens=new_tokens, min_new_tokens=new_tokens,
                                      do_sample=False, **kw)
     return seq[:, p:].tolist()

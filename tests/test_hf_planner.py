@@ -381,3 +381,14 @@ def test_batched_vision_attention_equals_the_per_frame_loop(models, arch):
     torch.testing.assert_close(batched.logprobs(reqs, a), loop.logprobs(reqs, a), atol=1e-5, rtol=1e-5)
     with pytest.raises(RobosteerError, match="vision_attention"):
         HFConfig.from_dict({"model": "x", "vision_attention": "flash"})
+
+
+def test_original_vision_attention_is_restorable(models):
+    from robosteer.planners.hf_vision import original_vision_attention
+
+    pl = _planner(models["qwen3-vl"])
+    visual = pl.model.base_model.model.model.visual
+    mods = [m for m in visual.modules() if "_robosteer_orig_forward" in m.__dict__]
+    with original_vision_attention(visual):
+        assert all(m.forward == m._robosteer_orig_forward for m in mods)
+    assert all(m.forward.__func__.__name__ == "_batched_forward" for m in mods)

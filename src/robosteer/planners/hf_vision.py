@@ -11,9 +11,10 @@ or an unknown signature go to the original forward. A test compares the tower's 
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import types
-from typing import Any
+from typing import Any, Iterator
 
 import torch
 import torch.nn.functional as F
@@ -59,4 +60,17 @@ def batch_vision_attention(tower: Any) -> int:
     return count
 
 
-__all__ = ["batch_vision_attention"]
+@contextlib.contextmanager
+def original_vision_attention(tower: Any) -> Iterator[None]:
+    """Run ``tower`` with transformers' own per-frame loop for a while (benchmarks' plain-HF baseline)."""
+    mods = [m for m in tower.modules() if "_robosteer_orig_forward" in m.__dict__]
+    for m in mods:
+        m.forward = m._robosteer_orig_forward
+    try:
+        yield
+    finally:
+        for m in mods:
+            m.forward = types.MethodType(_batched_forward, m)
+
+
+__all__ = ["batch_vision_attention", "original_vision_attention"]
