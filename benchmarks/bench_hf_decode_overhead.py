@@ -1,8 +1,9 @@
 """Per-token host overhead of decoding with the hf planner: a model as deep as Qwen3-VL-4B (36 layers) but
 only 64 wide, so a decode step's time is almost all Python / kernel-launch work, not arithmetic.
 
-Measured side by side on the same prompt: plain ``generate`` through the LoRA-wrapped model and the same
-with the adapter disabled (peft's wrappers bypassed), both forced to decode every token
+Measured side by side on the same prompt: plain ``generate`` through the LoRA-wrapped model, the same
+with the adapter disabled (peft's wrappers bypassed), and robosteer's decode loop (``decode=graph``; eager
+here, a CUDA graph on CUDA) through the LoRA-wrapped model, all forced to decode every token
 (``min_new_tokens``; the planner's own ``generate`` stops at the end token, so it is not timed here); per-token cost = (time for
 ``--new-tokens`` + 1 tokens - time for 1 token) / ``--new-tokens``. On a GPU this is the floor a decode step
 pays before any arithmetic (what CUDA graphs remove).
@@ -65,9 +66,25 @@ def main() -> None:
         with pl.model.disable_adapter():
             return plain_generate(pl, reqs, n)
 
+    def decode_loop(n):
+        from robosteer.planners.hf import _Pick
+        from robosteer.planners.hf_decode import last_positions
+
+        pick = _Pick(False, 1.0, None, pl._gen, pl.banned)
+        with torch.no_grad():
+            inputs, cache, index = pl._prefill(reqs, share=False)
+            sel = torch.tensor(index, device=pl.device)
+            pos = last_positions(pl.model.base_model.model.model, inputs).to(pl.device)[sel]
+            loop = pl._decode_loop()
+            loop.prepare(inputs["input_ids"][sel], inputs["attention_mask"][sel], cache, sel, pos, n)
+            loop.decode(pick.choose, eos=[])  # no end token: exactly n steps
+        return pick.ids
+
     paths = {"plain_generate_lora": lambda n: plain_generate(pl, reqs, n),
-             "plain_generate_adapter_disabled": disabled}
+             "plain_generate_adapter_disabled": disabled,
+             "robosteer_decode_loop_lora": decode_loop}
     out = {"device": torch.cuda.get_device_name() if device == "cuda" else "cpu", "layers": a.layers,
+           "decode_loop_cuda_graph": device == "cuda",
            "new_tokens": a.new_tokens, "threads": a.threads, "ms_per_token": {}}
     for name, fn in paths.items():
         one = clock(lambda: fn(1))
