@@ -343,6 +343,12 @@ def test_graph_decode_loop_decodes_what_generate_does(models, arch):
     assert one[0].token_ids == hf.generate(reqs[2:3])[0].token_ids
     with loop.adapter(None), hf.adapter(None):
         assert [c.token_ids for c in loop.generate(reqs)] == [c.token_ids for c in hf.generate(reqs)]
+    # a gradient pass frees the decode buffers; the next call rebuilds them and still decodes the same
+    comps = loop.generate(reqs)
+    assert loop._loop._state is not None
+    loop.logprobs(reqs, comps).sum().backward()
+    assert loop._loop._state is None
+    assert [c.token_ids for c in loop.generate(reqs)] == [c.token_ids for c in hf.generate(reqs)]
     with pytest.raises(RobosteerError, match="hf decode"):
         HFConfig.from_dict({"model": "x", "decode": "vllm"})
 
