@@ -72,7 +72,8 @@ def main() -> None:
 
         pick = _Pick(False, 1.0, None, pl._gen, pl.banned)
         with torch.no_grad():
-            inputs, cache, index = pl._prefill(reqs, share=False)
+            index = pl._distinct(reqs, share=False)
+            inputs, cache = pl._prefill(reqs, index)
             sel = torch.tensor(index, device=pl.device)
             pos = last_positions(pl.model.base_model.model.model, inputs).to(pl.device)[sel]
             loop = pl._decode_loop()

@@ -557,12 +557,19 @@ class HFPlanner(TeacherForced, Planner):
                 return [Completion(c.text, list(c.token_ids), list(c.logprobs)) for c in picked]
         return self._generate(requests, sample, temperature, seeds)
 
-    def _prefill(self, requests: list[PlannerRequest], share: bool) -> tuple[dict[str, Tensor], Any, list[int]]:
-        """Prefill every distinct prompt but its last token once (all prompts when not ``share``).
-        Returns (the distinct prompts' inputs, their KV cache, which distinct prompt each request reads)."""
-        keys = [self._request_key(r) if share else None for r in requests]
+    def _distinct(self, requests: list[PlannerRequest], share: bool) -> list[int]:
+        """Which distinct prompt each request is (requests with the same key share one; every request is its
+        own when not ``share`` or when a frame has no key)."""
         slot: dict[Any, int] = {}
-        index = [slot.setdefault(k if k is not None else ("alone", i), len(slot)) for i, k in enumerate(keys)]
+        index = []
+        for i, r in enumerate(requests):
+            key = self._request_key(r) if share else None
+            index.append(slot.setdefault(("alone", i) if key is None else key, len(slot)))
+        return index
+
+    def _prefill(self, requests: list[PlannerRequest], index: list[int]) -> tuple[dict[str, Tensor], Any]:
+        """Prefill every distinct prompt (``index`` from :meth:`_distinct`) but its last token once.
+        Returns (the distinct prompts' inputs, their KV cache)."""
         firsts = sorted({v: i for i, v in reversed(list(enumerate(index)))}.items())
         inputs, _ = self._batch([requests[i] for _, i in firsts])
         with torch.no_grad():
@@ -570,17 +577,16 @@ class HFPlanner(TeacherForced, Planner):
                              mm_token_type_ids=inputs["mm_token_type_ids"][:, :-1],
                              pixel_values=inputs["pixel_values"], image_grid_thw=inputs["image_grid_thw"],
                              use_cache=True, logits_to_keep=1)
-        cache = getattr(out, "cache", None) or getattr(out, "past_key_values", None)
-        return inputs, cache, index
+        return inputs, getattr(out, "cache", None) or getattr(out, "past_key_values", None)
 
     def _shared_prefix(self, requests: list[PlannerRequest]) -> dict[str, Any] | None:
         """``generate`` inputs for a batch with repeated prompts: each distinct prompt but its last token is
         prefilled once, the KV cache (and M-RoPE offsets) copied to every request that shares it, and
         ``generate`` continues from there. None when every prompt is distinct."""
-        keys = [self._request_key(r) for r in requests]
-        if len({k if k is not None else ("alone", i) for i, k in enumerate(keys)}) == len(requests):
+        index = self._distinct(requests, share=True)
+        if len(set(index)) == len(requests):
             return None
-        inputs, cache, index = self._prefill(requests, share=True)
+        inputs, cache = self._prefill(requests, index)
         sel = torch.tensor(index, device=self.device)
         cache.reorder_cache(sel)
         inner = self.model.base_model.model.model
@@ -601,7 +607,8 @@ class HFPlanner(TeacherForced, Planner):
     def _generate_graph(self, requests: list[PlannerRequest], sample: bool, pick: "_Pick") -> None:
         from robosteer.planners.hf_decode import last_positions
 
-        inputs, cache, index = self._prefill(requests, share=self.cfg.share_prefix and sample)
+        index = self._distinct(requests, share=self.cfg.share_prefix and sample)
+        inputs, cache = self._prefill(requests, index)
         sel = torch.tensor(index, device=self.device)
         positions = last_positions(self.model.base_model.model.model, inputs).to(self.device)[sel]
         loop = self._decode_loop()

@@ -122,6 +122,7 @@ class DecodeLoop:
         self.head_dim = int(getattr(cfg, "head_dim", None) or cfg.hidden_size // cfg.num_attention_heads)
         params = inspect.signature(self.layers[0].forward).parameters
         self.cache_kw = "cache" if "cache" in params else "past_key_values"
+        self._lora = [m for m in model.modules() if hasattr(m, "lora_A")]  # their adapter state keys a graph
         self.use_graph = use_graph
         self.graph_error: str | None = None
         self._state: dict[str, Any] | None = None  # buffers (+ graph) of the last shape
@@ -177,7 +178,7 @@ class DecodeLoop:
         dtype = _layer_kv(cache, 0)[0].dtype
         length = -(-(p + max_new) // 64) * 64  # rounded up: one graph serves prompts of similar length
         adapters = tuple(sorted(getattr(self.model, "active_adapters", None) or []))
-        disabled = any(getattr(m, "disable_adapters", False) for m in self.model.modules() if hasattr(m, "lora_A"))
+        disabled = any(getattr(m, "disable_adapters", False) for m in self._lora)
         st = self._buffers(b, length, dtype, device, (b, length, dtype, str(device), adapters, disabled))
         kv: StaticKV = st["kv"]
         rows = rows.to(device)

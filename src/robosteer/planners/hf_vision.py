@@ -27,13 +27,13 @@ def _batched_forward(self: Any, hidden_states: Tensor, cu_seqlens: Tensor,
     if position_embeddings is None or "flash" in str(getattr(self.config, "_attn_implementation", "")):
         return orig(hidden_states, cu_seqlens, position_embeddings=position_embeddings, **kwargs)
     seq = hidden_states.shape[0]
-    last = self.__dict__.get("_robosteer_last")
-    if last is not None and last[0] is cu_seqlens:  # the tower passes one tensor to every layer: check it once
+    last = self._robosteer_last  # shared by the tower's layers, which all get the same cu_seqlens tensor
+    if last and last[0] is cu_seqlens:  # checked once per tower forward (a host sync), not once per layer
         n = last[1]
     else:
         lengths = (cu_seqlens[1:] - cu_seqlens[:-1]).tolist()
         n = lengths[0] if lengths and all(x == lengths[0] for x in lengths) and lengths[0] * len(lengths) == seq else 0
-        self.__dict__["_robosteer_last"] = (cu_seqlens, n)
+        last[:] = [cu_seqlens, n]
     if not n:
         return orig(hidden_states, cu_seqlens, position_embeddings=position_embeddings, **kwargs)
     q, k, v = self.qkv(hidden_states).reshape(seq, 3, self.num_heads, -1).permute(1, 0, 2, 3).unbind(0)
@@ -47,7 +47,7 @@ def _batched_forward(self: Any, hidden_states: Tensor, cu_seqlens: Tensor,
 
 def batch_vision_attention(tower: Any) -> int:
     """Give every vision attention module of ``tower`` the batched forward; returns how many were patched."""
-    count = 0
+    count, last = 0, []
     for mod in tower.modules():
         if type(mod).__name__.endswith("VisionAttention") and hasattr(mod, "qkv") and hasattr(mod, "proj"):
             rope = getattr(sys.modules[type(mod).__module__], "apply_rotary_pos_emb_vision", None)
@@ -55,6 +55,7 @@ def batch_vision_attention(tower: Any) -> int:
                 continue
             mod._robosteer_orig_forward = mod.forward
             mod._robosteer_rope = rope
+            mod._robosteer_last = last
             mod.forward = types.MethodType(_batched_forward, mod)
             count += 1
     return count

@@ -16,6 +16,7 @@ Usage: python -m robosteer.rl.diagnostics --planner ckpt:runs/sft/last [--groups
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 from typing import Any
 
@@ -35,13 +36,18 @@ def _pairwise(grads: list[torch.Tensor]) -> list[float]:
             for i, j in itertools.combinations(range(len(grads)), 2)]
 
 
-def coarse_digit_mask(seq: list[int]) -> list[float]:
-    """1.0 at the first digit of each ``<y, x>`` number of the subgoal (tiny tokenizer), else 0.0."""
+@functools.lru_cache(maxsize=1)
+def _coord_ids() -> tuple[frozenset[int], int, int, int, int]:
     from robosteer.planners.tokenizer import Tokenizer
 
     tok = Tokenizer()
-    digits, lt, comma, gt = set(tok.digit_ids), tok.ids[" <"], tok.ids[", "], tok.ids[">"]
-    kf = tok.ids['", "keyframe_positions": [']
+    return (frozenset(tok.digit_ids), tok.ids[" <"], tok.ids[", "], tok.ids[">"],
+            tok.ids['", "keyframe_positions": ['])
+
+
+def coarse_digit_mask(seq: list[int]) -> list[float]:
+    """1.0 at the first digit of each ``<y, x>`` number of the subgoal (tiny tokenizer), else 0.0."""
+    digits, lt, comma, gt, kf = _coord_ids()
     out, inside, first, done = [], False, False, False
     for t in seq:
         done = done or t == kf
@@ -61,7 +67,9 @@ def gradient_cosines(planner: Any, cfg: RLConfig, n: int = 4, first_step: int = 
                      tokens: str = "all") -> dict[str, Any]:
     if tokens not in ("all", "coarse"):
         raise RobosteerError(f"--tokens {tokens!r}: use all or coarse")
-    if tokens == "coarse" and type(planner).__name__ != "TinyPlanner":
+    from robosteer.planners.tiny import TinyPlanner
+
+    if tokens == "coarse" and not isinstance(planner, TinyPlanner):
         raise RobosteerError("--tokens coarse reads the tiny planner's tokenizer; use --tokens all")
     orig = planner.token_stats
 
@@ -119,6 +127,13 @@ def sft_gradient_cosines(planner: Any, data: str, task: str, rows: int, n: int =
 
 
 def main() -> None:
+    try:
+        _main()
+    except RobosteerError as e:  # one line, no traceback
+        raise SystemExit(f"error: {e}") from None
+
+
+def _main() -> None:
     from robosteer.planners.base import load_planner
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -135,12 +150,19 @@ def main() -> None:
     a = ap.parse_args()
     cfg = RLConfig(init=a.planner, task=a.task, group_size=a.group_size, groups_per_step=a.groups,
                    max_groups_drawn=3 * a.groups, temperature=a.temperature)
+    sizes = [x.strip() for x in a.sft_rows.split(",") if x.strip()] if a.sft_data else []
+    if not all(x.isdigit() and int(x) > 0 for x in sizes):
+        raise RobosteerError(f"--sft-rows {a.sft_rows!r}: a comma list of positive integers, e.g. 32,8")
+    if a.sft_data:  # fail before the RL batches are drawn, not after
+        from robosteer.sft.dataset import load_dataset
+
+        load_dataset(a.sft_data, verify=False)
     planner = load_planner(a.planner).freeze(a.freeze)
     out = gradient_cosines(planner, cfg, a.n, tokens=a.tokens)
     print(f"RL ({a.groups} groups x {a.group_size}, tokens {a.tokens}) pairwise gradient cosines:",
           " ".join(f"{c:+.3f}" for c in out["pairwise_cosine"]),
           f"(mean {out['mean_cosine']:+.3f}); gradient norms:", " ".join(f"{g:.3f}" for g in out["grad_norms"]))
-    for rows in filter(None, a.sft_rows.split(",")) if a.sft_data else []:
+    for rows in sizes:
         s = sft_gradient_cosines(planner, a.sft_data, a.task, int(rows), a.n)
         print(f"SFT ({rows} rows) pairwise gradient cosines:", " ".join(f"{c:+.3f}" for c in s["pairwise_cosine"]),
               f"(mean {s['mean_cosine']:+.3f})")
