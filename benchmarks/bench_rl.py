@@ -2,6 +2,10 @@
 
 * ``grpo_step``: full GRPO optimizer steps (rollouts of B groups of K episodes, DAPO filtering, the clipped
   loss, AdamW) at K=8, B=8 by default on ButtonUnmaskSwap, with the time split into env / generate / learn;
+* ``shared_memory``: the same GRPO steps (same seeds, so the same rewards) with the tiny planner building
+  the frame memory once per distinct request (the default: a group's K first calls are identical) and once
+  per request (``TinyPlanner.share_memory = False``, as before);
+* ``downsample``: the frame pooling (256 -> 64 px) against the plain one-``sum`` version it replaced;
 * ``batched`` vs ``per_episode``: the same sampled rollouts (same seeds, same per-episode sample seeds, so the
   same outputs) run by the lock-step driver (one ``generate`` answers every pending request) and with one
   planner call per episode (each episode rolled out alone). Ratios inside one run are the figure to trust.
@@ -34,6 +38,43 @@ def _planner_path(spec: str | None, tmp: Path) -> str:
     return str(path)
 
 
+def shared_memory_comparison(init: str, groups: int, k: int, steps: int, task: str, tmp: Path) -> dict:
+    from robosteer.planners.tiny import TinyPlanner
+
+    out = {}
+    for mode in ("per_request", "shared"):
+        TinyPlanner.share_memory = mode == "shared"
+        try:
+            out[mode] = grpo_steps(init, groups, k, steps, task, tmp / f"run-{mode}")
+        finally:
+            TinyPlanner.share_memory = True
+    out["speedup_step"] = out["per_request"]["time_step_s"] / out["shared"]["time_step_s"]
+    out["same_rewards"] = out["per_request"]["rewards"] == out["shared"]["rewards"]
+    return out
+
+
+def downsample_comparison(n: int = 500) -> dict:
+    import numpy as np
+
+    from robosteer.planners.prompt import downsample
+
+    def plain(image, size):  # the version it replaced
+        f = image.shape[0] // size
+        total = image.reshape(size, f, size, f, 3).sum(axis=(1, 3), dtype=np.uint32)
+        return ((total + (f * f) // 2) // (f * f)).astype(np.uint8)
+
+    frames = np.random.default_rng(0).integers(0, 256, (n, 256, 256, 3), dtype=np.uint8)
+    out = {}
+    for name, fn in (("plain", plain), ("strided", downsample)):
+        t0 = time.perf_counter()
+        res = [fn(f, 64) for f in frames]
+        out[name] = {"ms_per_frame": (time.perf_counter() - t0) / n * 1e3}
+        out[name + "_result"] = res
+    out["same"] = all((a == b).all() for a, b in zip(out.pop("plain_result"), out.pop("strided_result")))
+    out["speedup"] = out["plain"]["ms_per_frame"] / out["strided"]["ms_per_frame"]
+    return out
+
+
 def grpo_steps(init: str, groups: int, k: int, steps: int, task: str, out: Path) -> dict:
     from robosteer.rl.trainer import RLConfig, train_rl
 
@@ -47,7 +88,8 @@ def grpo_steps(init: str, groups: int, k: int, steps: int, task: str, out: Path)
     keys = ("time_env_s", "time_generate_s", "time_learn_s", "time_step_s")
     return {"groups": groups, "group_size": k, "steps": len(ms), "wall_s": wall,
             **{k_: sum(m[k_] for m in ms) / len(ms) for k_ in keys},
-            "episodes_per_step": groups * k, "planner_calls_per_step": sum(m["planner_calls"] for m in ms) / len(ms)}
+            "episodes_per_step": groups * k, "planner_calls_per_step": sum(m["planner_calls"] for m in ms) / len(ms),
+            "rewards": [m["rewards"] for m in ms]}
 
 
 def driver_comparison(init: str, n: int, task: str) -> dict:
@@ -91,15 +133,23 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as t:
         init = _planner_path(a.planner, Path(t))
-        step = grpo_steps(init, a.groups, a.group_size, a.steps, a.task, Path(t) / "run")
+        shared = shared_memory_comparison(init, a.groups, a.group_size, a.steps, a.task, Path(t))
+        step = shared["shared"]
         drv = driver_comparison(init, a.episodes, a.task)
+        pool = downsample_comparison()
     res = {"benchmark": "rl", "planner": a.planner or "fresh tiny (constrained)", "task": a.task,
-           "grpo_step": step, "driver": drv, "torch_threads": torch.get_num_threads(),
+           "grpo_step": step, "shared_memory": shared, "downsample": pool, "driver": drv, "torch_threads": torch.get_num_threads(),
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                        "torch": torch.__version__},
            "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     print(f"GRPO step (K={a.group_size}, B={a.groups}): {step['time_step_s']:.1f}s = env {step['time_env_s']:.1f}s"
           f" + generate {step['time_generate_s']:.1f}s + learn {step['time_learn_s']:.1f}s")
+    pr = shared["per_request"]
+    print(f"  memory once per request (before): {pr['time_step_s']:.1f}s = env {pr['time_env_s']:.1f}s + generate "
+          f"{pr['time_generate_s']:.1f}s + learn {pr['time_learn_s']:.1f}s: shared {shared['speedup_step']:.2f}x; "
+          f"same rewards: {shared['same_rewards']}")
+    print(f"frame pooling 256->64: {pool['plain']['ms_per_frame']:.2f} ms -> {pool['strided']['ms_per_frame']:.2f} ms "
+          f"({pool['speedup']:.1f}x), same pixels: {pool['same']}")
     print(f"driver, {a.episodes} sampled episodes: batched {drv['batched']['wall_s']:.1f}s "
           f"({drv['batched']['generate_calls']} generate calls) vs one call per episode "
           f"{drv['per_episode']['wall_s']:.1f}s ({drv['per_episode']['generate_calls']} calls): "

@@ -118,3 +118,42 @@ def test_checkpoints_without_the_conditioner_field_still_load(tmp_path, reqs):
     q = TinyPlanner.load(tmp_path / "old")
     assert q.cfg.text_conditioning is False and q.model.cond is None
     assert [c.token_ids for c in q.generate(reqs[:2])] == [c.token_ids for c in p.generate(reqs[:2])]
+
+
+def test_duplicate_requests_share_one_memory_and_score_the_same(reqs, monkeypatch):
+    """The K episodes of an RL group send identical first calls: the memory is built once per distinct request
+    (equal frames are found by their pixels, not by object identity), and log-probabilities and gradients
+    are those of building it for every copy."""
+    import copy
+
+    p = TinyPlanner(TinyConfig(**SMALL))
+    batch = [reqs[0], copy.deepcopy(reqs[0]), reqs[1], copy.deepcopy(reqs[0]), reqs[2], copy.deepcopy(reqs[1])]
+    reps, inverse = p._distinct(batch)
+    assert reps == [0, 2, 4] and inverse == [0, 0, 1, 0, 2, 1]
+    outs = p.generate(batch, sample=True, temperature=1.2, seeds=list(range(6)))
+    built = []
+    orig = p.model.memory
+    monkeypatch.setattr(p.model, "memory", lambda px, *a: built.append(px.shape[0]) or orig(px, *a))
+
+    def score() -> tuple[torch.Tensor, list[torch.Tensor]]:
+        p.model.zero_grad()
+        lp = p.logprobs(batch, outs)
+        (lp.sum() * 0.1).backward()
+        return lp.detach(), [q.grad.clone() for q in p.trainable_parameters() if q.grad is not None]
+
+    lp_shared, g_shared = score()
+    assert built == [3]  # three distinct requests, one memory each
+    monkeypatch.setattr(p, "_distinct", lambda rs: (list(range(len(rs))), list(range(len(rs)))))
+    lp_each, g_each = score()
+    assert built == [3, 6]
+    torch.testing.assert_close(lp_shared, lp_each, rtol=1e-5, atol=1e-6)
+    assert len(g_shared) == len(g_each) > 0
+    for a, b in zip(g_shared, g_each):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    # different frames are never merged: a request whose frames differ by one pixel is its own kind
+    other = copy.deepcopy(reqs[0])
+    f = other.window[-1]
+    f.image = f.image.copy()
+    f.image[0, :8] ^= 0xFF
+    f._small = None
+    assert p._distinct([reqs[0], other])[1] == [0, 1]

@@ -46,12 +46,23 @@ def prompt_text(parts: PromptParts, image_token: str = "<image>") -> str:
 
 
 def downsample(image: np.ndarray, size: int) -> np.ndarray:
-    """Average-pool a square uint8 image to ``size`` x ``size`` (an integer factor); uint8 out."""
+    """Average-pool a square uint8 image to ``size`` x ``size`` (an integer factor); uint8 out.
+
+    Rounded integer mean. The block sums add whole rows, then whole pixel columns, as strided slices (about
+    10x faster than one ``sum`` over the two block axes, which numpy walks element by element)."""
     h = image.shape[0]
     if h == size:
         return image
     if h % size:
         raise ValueError(f"cannot pool a {h}px frame to {size}px")
     f = h // size
-    total = image.reshape(size, f, size, f, 3).sum(axis=(1, 3), dtype=np.uint32)
-    return ((total + (f * f) // 2) // (f * f)).astype(np.uint8)  # rounded mean, integer arithmetic
+    acc = np.uint16 if f <= 16 else np.uint32  # 16 * 16 * 255 < 2**16
+    rows = image.reshape(size, f, h, image.shape[-1])
+    total = rows[:, 0].astype(acc)
+    for j in range(1, f):
+        total += rows[:, j]
+    cols = total.reshape(size, size, f, image.shape[-1])
+    out = cols[:, :, 0].copy()
+    for j in range(1, f):
+        out += cols[:, :, j]
+    return ((out + (f * f) // 2) // (f * f)).astype(np.uint8)  # rounded mean, integer arithmetic

@@ -285,6 +285,8 @@ def _pixels(frames: list[Any], size: int) -> np.ndarray:
 class TinyPlanner(TeacherForced, Planner):
     """The ``tiny`` backend. ``TinyPlanner(cfg)`` builds fresh weights; ``TinyPlanner.load(dir)`` restores."""
 
+    share_memory = True  # build the frame memory once per distinct request (False: per request; benchmarks)
+
     def __init__(self, cfg: TinyConfig | None = None, **overrides: Any):
         self.cfg = cfg or TinyConfig(**overrides)
         self.tokenizer = Tokenizer()
@@ -334,7 +336,31 @@ class TinyPlanner(TeacherForced, Planner):
         return {"pixels": x.to(dev), "role": torch.from_numpy(role).to(dev), "slot": torch.from_numpy(slot).to(dev),
                 "recency": torch.from_numpy(rec).to(dev), "frame_mask": torch.from_numpy(mask).to(dev)}
 
+    def _distinct(self, requests: list[PlannerRequest]) -> tuple[list[int], list[int]]:
+        """Requests that show the model the same thing (instruction and frames, compared by the downsampled
+        pixels themselves): the first of each kind, and for every request the index of its kind in that list.
+        The K episodes of an RL group share a seed, so their first calls are identical."""
+        size = self.cfg.image_size
+        first: dict[tuple, int] = {}
+        inverse = []
+        for r in requests:
+            kf, win = r.keyframes[-MAX_KEYFRAMES:], r.window[-MAX_WINDOW:]
+            key = (r.instruction, len(kf), *(px.tobytes() for px in _pixels(list(kf) + list(win), size)))
+            inverse.append(first.setdefault(key, len(first)))
+        reps = [0] * len(first)
+        for i in range(len(requests) - 1, -1, -1):
+            reps[inverse[i]] = i
+        return reps, inverse
+
     def _memory_kv(self, requests: list[PlannerRequest], prompt: Tensor, prompt_mask: Tensor) -> tuple[list, Tensor]:
+        """Per-block cross-attention keys/values of the frame memory, and its mask [B, 1, 1, M]. The memory is
+        built once per distinct request and shared (``index_select``: gradients of the copies add up)."""
+        reps, inverse = self._distinct(requests) if self.share_memory else (None, None)
+        if reps is not None and len(reps) < len(requests):
+            sel = torch.tensor(reps, device=self.device)
+            kv, mask = self._memory_kv([requests[i] for i in reps], prompt[sel], prompt_mask[sel])
+            idx = torch.tensor(inverse, device=self.device)
+            return [(k.index_select(0, idx), v.index_select(0, idx)) for k, v in kv], mask.index_select(0, idx)
         m = self._batch_memory(requests)
         mem, mask = self.model.memory(m["pixels"], m["role"], m["slot"], m["recency"], m["frame_mask"],
                                       prompt, prompt_mask)
