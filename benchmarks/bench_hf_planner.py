@@ -202,6 +202,36 @@ def grpo_step(planner, reqs, minibatch: int, device: str) -> dict:
             "peak_mem_gib": peak, "grad_norm": float(gn), "minibatch": minibatch}
 
 
+def compiled_prefill(planner, prefill, flops: float, peak: float | None, device: str) -> dict:
+    """The same prefill with each repeated block (decoder layers, vision blocks) compiled in place; restored
+    to eager after. Reports time, TFLOP/s and how far the last-position logits move from eager."""
+    import torch._dynamo
+
+    ref = prefill().float()
+    lists = [m for n, m in planner.model.named_modules() if isinstance(m, torch.nn.ModuleList)
+             and n.split(".")[-1] in ("layers", "blocks") and len(m) > 1]
+    torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 128)
+    saved = [(blk, blk.forward) for ml in lists for blk in ml]
+    try:
+        t0 = time.perf_counter()
+        for blk, fwd in saved:
+            blk.forward = torch.compile(fwd, dynamic=False)
+        got = prefill().float()  # first call compiles
+        sync(device)
+        compile_s = time.perf_counter() - t0
+        t, _ = timed(prefill, device, 3)
+    except Exception as e:  # report, do not hide
+        return {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
+    finally:
+        for blk, fwd in saved:
+            blk.forward = fwd
+    diff = (got - ref).abs().max().item()
+    same_top = float((got.argmax(-1) == ref.argmax(-1)).float().mean())
+    return {"s": t, "tflops": flops / t / 1e12, "pct_of_bf16_peak": 100 * flops / t / peak if peak else None,
+            "compile_s": compile_s, "blocks_compiled": len(saved), "max_abs_logit_diff": diff,
+            "same_argmax_frac": same_top}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arch", default="qwen3-vl-4b", choices=["qwen3-vl-4b", "tiny"])
@@ -220,6 +250,9 @@ def main() -> None:
     ap.add_argument("--dtype", default="auto", choices=["auto", "bfloat16", "float32"],
                     help="weights (auto: bf16 on CUDA); float32 makes the same-tokens check sharp on random weights")
     ap.add_argument("--profile-prefill", action="store_true", help="torch.profiler table of one prefill (top kernels)")
+    ap.add_argument("--compile-prefill", action="store_true",
+                    help="also time the prefill with every decoder layer and vision block under torch.compile "
+                         "(fused elementwise work), checked against the eager logits")
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/hf_planner.json"))
     a = ap.parse_args()
     device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -389,6 +422,9 @@ def main() -> None:
             res["prefill_language_model"] = {"batch": b, "s": t_lm, "tflops": fl_lm / t_lm / 1e12,
                                              "pct_of_bf16_peak": 100 * fl_lm / t_lm / peak if peak else None}
             print("prefill (tower cached)", json.dumps(res["prefill_language_model"]), flush=True)
+        if a.compile_prefill:
+            res["prefill_compiled"] = compiled_prefill(planner, prefill, fl, peak, device)
+            print("prefill (compiled layers)", json.dumps(res["prefill_compiled"]), flush=True)
         save()
     if "grpo_step" not in skip:
         try:

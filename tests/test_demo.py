@@ -5,7 +5,8 @@ import json
 from robosteer.demo import DemoPreset, eval_seed_sets, run_demo
 
 MICRO = DemoPreset("micro", sft_episodes=6, sft_preset="quick", sft_steps=12, rl_steps=1, group_size=2, groups=1,
-                   eval_sets=2, eval_episodes=2, videos=1, suite_episodes=2)
+                   eval_sets=2, eval_episodes=2, videos=1, suite_episodes=2,
+                   rl_init_step=12, rl_temperature=0.7, rl_freeze="memory")  # as the study preset, in miniature
 
 
 def test_eval_seed_sets_are_disjoint_test_seeds():
@@ -37,3 +38,19 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     again = run_demo(MICRO, out, log=logs.append)
     assert [c["pooled_success"] for c in again["conditions"]] == [c["pooled_success"] for c in study["conditions"]]
     assert again["stage_seconds"]["sft"] < 5 and again["stage_seconds"]["train grpo"] < 5
+
+
+def test_rl_from_an_sft_checkpoint_that_is_never_saved_is_refused_before_any_work(tmp_path):
+    import dataclasses
+
+    import pytest
+
+    from robosteer.demo import PRESETS
+    from robosteer.errors import RobosteerError
+
+    bad = dataclasses.replace(MICRO, rl_init_step=7)  # the quick SFT preset saves every 60 steps and at 12
+    with pytest.raises(RobosteerError, match="rl_init_step 7"):
+        run_demo(bad, tmp_path / "demo")
+    assert not (tmp_path / "demo").exists()
+    study = PRESETS["study"]  # the preset that reproduces the README's GRPO-above-SFT runs
+    assert study.rl_init_step == 1000 and study.groups == 16 and study.rl_freeze == "memory"

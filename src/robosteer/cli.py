@@ -190,7 +190,9 @@ def render(
 
 @app.command()
 def demo(
-    preset: str = typer.Option("default", "--preset", help="quick (about 3 min, CI) | default (at most 20 min)"),
+    preset: str = typer.Option("default", "--preset",
+                               help="quick (about 3 min, CI) | default (at most 20 min) | study (GRPO at 16 "
+                                    "groups a step from SFT step 1,000: hours)"),
     out: Path = typer.Option(Path("runs/demo"), "--out", help="Study folder (a rerun resumes it)."),
     threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: torch's default)."),
 ) -> None:

@@ -44,6 +44,10 @@ class DemoPreset:
     ablations: tuple[str, ...] = ("reset", "no_fifo")
     videos: int = 2  # episodes rendered per planner in the HTML report
     suite_episodes: int = 50  # oracle and memoryless on every MemTable task (the report's per-task section)
+    rl_init_step: int = 0  # RL starts from this SFT checkpoint (0: the last); the SFT row evaluates the same one
+    rl_temperature: float = 1.0
+    rl_freeze: str = "none"  # none | encoder | memory (RL trains the decoder only)
+    rl_max_groups_drawn: int = 0  # DAPO budget per step (0: 3 x groups)
 
 
 PRESETS: dict[str, DemoPreset] = {
@@ -53,6 +57,12 @@ PRESETS: dict[str, DemoPreset] = {
     # the study: at most 20 minutes on this 2-core machine
     "default": DemoPreset("default", sft_episodes=1000, sft_preset="default", sft_steps=1250, rl_steps=20,
                           group_size=8, groups=4, eval_sets=5, eval_episodes=100, rl_lr=1e-4, rl_epochs=1),
+    # the configuration in which GRPO beats its warm start (README, issue 4): all SFT data, RL from SFT step
+    # 1,000 (room left: val 0.41 against the final checkpoint's 0.54), 16 groups a step, temperature 0.7, the
+    # frame memory frozen, 160 steps per condition, 5 x 200 test episodes. Hours on this 2-core machine.
+    "study": DemoPreset("study", sft_episodes=2000, sft_preset="default", sft_steps=1250, rl_steps=160,
+                        group_size=8, groups=16, eval_sets=5, eval_episodes=200, rl_lr=1e-4, rl_init_step=1000,
+                        rl_temperature=0.7, rl_freeze="memory", rl_max_groups_drawn=48),
 }
 
 BASELINES = ("oracle", "memoryless", "none")
@@ -148,6 +158,11 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
 
         raise RobosteerError(f"unknown preset {preset!r}{did_you_mean(preset, list(PRESETS))}")
     p = PRESETS[preset] if isinstance(preset, str) else preset
+    save_every = sft_preset(p.sft_preset).save_every
+    if p.rl_init_step and (p.rl_init_step > p.sft_steps or (p.rl_init_step % save_every
+                                                            and p.rl_init_step != p.sft_steps)):
+        raise RobosteerError(f"rl_init_step {p.rl_init_step}: SFT saves every {save_every} steps and at step "
+                             f"{p.sft_steps}; choose one of those")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise RobosteerError(f"--out {out} exists and is not a directory")
@@ -214,16 +229,21 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
     sft_run = out / "sft"
     sft_cfg = sft_preset(p.sft_preset, data=str(data), steps=p.sft_steps, threads=threads)
     stages.run("sft", lambda: _train_or_resume(train_sft, sft_cfg, sft_run, p.sft_steps))
-    conditions.append(stages.run("eval sft", lambda: evaluate_condition(
-        Condition("sft", f"ckpt:{sft_run / 'last'}"))))
+    warm = sft_run / "last" if not p.rl_init_step else sft_run / "checkpoints" / f"{p.rl_init_step:06d}"
+    if not (warm / "config.json").exists():
+        raise RobosteerError(f"no SFT checkpoint at step {p.rl_init_step} in {sft_run} (rl_init_step must be a "
+                             f"multiple of the SFT save interval)")
+    conditions.append(stages.run("eval sft", lambda: evaluate_condition(Condition("sft", f"ckpt:{warm}"))))
 
     rl_runs = {}
     for memory in ("standard",) + tuple(p.ablations):
         name = "grpo" if memory == "standard" else f"grpo-{memory.replace('_', '-')}"
         run = out / name
-        cfg = RLConfig(algo="grpo", init=f"ckpt:{sft_run / 'last'}", task=p.task, memory=memory, steps=p.rl_steps,
-                       group_size=p.group_size, groups_per_step=p.groups, max_groups_drawn=3 * p.groups,
-                       lr=p.rl_lr, epochs=p.rl_epochs, eval_every=0, save_every=max(1, p.rl_steps // 4), threads=threads)
+        cfg = RLConfig(algo="grpo", init=f"ckpt:{warm}", task=p.task, memory=memory, steps=p.rl_steps,
+                       group_size=p.group_size, groups_per_step=p.groups,
+                       max_groups_drawn=p.rl_max_groups_drawn or 3 * p.groups, temperature=p.rl_temperature,
+                       freeze=p.rl_freeze, lr=p.rl_lr, epochs=p.rl_epochs, eval_every=0,
+                       save_every=max(1, min(10, p.rl_steps // 4)), threads=threads)
         stages.run(f"train {name}", lambda cfg=cfg, run=run: _train_or_resume(train_rl, cfg, run, p.rl_steps))
         rl_runs[name] = run
         conditions.append(stages.run(f"eval {name}", lambda name=name, run=run, memory=memory: evaluate_condition(

@@ -199,7 +199,11 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
     intro = (f"Task {study['task']}, held-out test seeds in {len(sets)} disjoint sets of {n_per} "
              f"({sets[0][0]}-{sets[-1][1]}); greedy decoding; the oracle drives press and put-down, the planner "
              f"every pick. Success is over valid episodes (well-formed outputs), as the seed reports; mean ± std "
-             f"across the seed sets, with a Wilson interval on the pooled episodes.")
+             f"across the seed sets, with a Wilson interval on the pooled episodes. SFT: {preset.sft_episodes} "
+             f"oracle episodes per Permanence task, {preset.sft_steps} steps; RL from SFT step "
+             f"{preset.rl_init_step or preset.sft_steps} (the `sft` row), {preset.rl_steps} steps of "
+             f"{preset.groups} groups x {preset.group_size} episodes, lr {preset.rl_lr:g}, temperature "
+             f"{preset.rl_temperature:g}, frozen: {preset.rl_freeze}.")
     md = ["# robosteer demo: streaming GRPO for a memory-augmented planner", "",
           f"Command: `{study['command']}` (preset `{preset.name}`; wall time {study['wall_s'] / 60:.1f} min).", "",
           intro, "", "## Main result (seed 000 tables 4 and 6)", "", conditions_table_md(rows),
