@@ -250,6 +250,8 @@ def main() -> None:
     ap.add_argument("--dtype", default="auto", choices=["auto", "bfloat16", "float32"],
                     help="weights (auto: bf16 on CUDA); float32 makes the same-tokens check sharp on random weights")
     ap.add_argument("--profile-prefill", action="store_true", help="torch.profiler table of one prefill (top kernels)")
+    ap.add_argument("--compile-blocks", action="store_true",
+                    help="robosteer's paths prefill with HFConfig.compile_blocks=inductor (decode=graph)")
     ap.add_argument("--compile-prefill", action="store_true",
                     help="also time the prefill with every decoder layer and vision block under torch.compile "
                          "(fused elementwise work), checked against the eager logits")
@@ -260,6 +262,7 @@ def main() -> None:
     planner, build_s = build_planner(a.arch, device, a.image_size, a.new_tokens, a.grad_checkpointing, a.dtype)
     planner.cfg.cache = a.cache
     planner.cfg.decode = a.decode
+    planner.cfg.compile_blocks = "inductor" if a.compile_blocks else "none"
     cfg = planner.model.base_model.model.config
     batches = [int(b) for b in a.batches.split(",")]
     reqs_all = memer_requests(max(max(batches), 32))
@@ -268,6 +271,7 @@ def main() -> None:
     vis_tokens = int((inputs["input_ids"] == planner.image_token_id).sum())
     card = torch.cuda.get_device_name() if device == "cuda" else platform.processor() or "cpu"
     out: dict = {"card": card, "arch": a.arch, "robosteer_cache": a.cache, "robosteer_decode": a.decode,
+                 "robosteer_compile_blocks": planner.cfg.compile_blocks,
                  "dtype": str(next(planner.model.parameters()).dtype), "device": device, "build_s": build_s, "prompt_tokens": prompt_tokens,
                  "visual_tokens": vis_tokens, "new_tokens": a.new_tokens,
                  "params": planner.parameter_counts(), "torch": torch.__version__}

@@ -353,6 +353,24 @@ def test_graph_decode_loop_decodes_what_generate_does(models, arch):
         HFConfig.from_dict({"model": "x", "decode": "vllm"})
 
 
+def test_compiled_blocks_prefill_decodes_the_same_and_restores_the_modules(models):
+    """compile_blocks swaps every decoder layer's and vision block's forward for a torch.compile'd one during
+    the prefill only (dynamo tracing with the eager backend here: the swap, the guards, the restore)."""
+    arch = "qwen3-vl"
+    ref, comp = _planner(models[arch], decode="graph"), _planner(models[arch], decode="graph", compile_blocks="eager")
+    _perturb(ref), _perturb(comp)
+    reqs = _requests(3, seed=5)
+    for batch in (reqs, reqs[:1] * 2 + reqs[2:]):  # two prompt lengths: dynamic shapes, no stale graph
+        a, b = ref.generate(batch), comp.generate(batch)
+        assert [c.token_ids for c in a] == [c.token_ids for c in b]
+        np.testing.assert_allclose(np.concatenate([c.logprobs for c in a]),
+                                   np.concatenate([c.logprobs for c in b]), atol=1e-4)
+    blocks = comp._compiled_pairs
+    assert len(blocks) >= 4 and all("forward" not in blk.__dict__ for blk, *_ in blocks)  # eager again outside
+    with pytest.raises(RobosteerError, match="compile_blocks"):
+        HFConfig.from_dict({"model": "x", "compile_blocks": "tensorrt"})
+
+
 def test_grouped_query_decode_attention_equals_repeated_kv():
     """One query position: query heads laid out as their KV group's rows == transformers' repeat_kv + SDPA."""
     from transformers.modeling_utils import ALL_ATTENTION_FUNCTIONS

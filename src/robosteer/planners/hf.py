@@ -75,6 +75,9 @@ class HFConfig:
     # prefilled instead of decoded token by token (changes what an untrained model emits; off by default)
     vision_attention: str = "batched"  # batched: one SDPA call per vision layer for equal-size frames | hf:
     # transformers' loop of one call per frame (see robosteer.planners.hf_vision)
+    compile_blocks: str = "none"  # none | inductor: the prefill (decode=graph) runs every decoder layer and vision
+    # block under torch.compile, fusing the elementwise work between matmuls (H200: 23.6% -> 33.3% of bf16 peak,
+    # benchmarks/results/hf_planner_h200_compile_prefill.json); eager: dynamo tracing only (tests)
     seed: int = 0  # LoRA initialization and the unseeded sampler
 
     @classmethod
@@ -94,6 +97,8 @@ class HFConfig:
             raise RobosteerError(f"hf cache {cfg.cache!r}: use dynamic or static")
         if cfg.vision_attention not in ("batched", "hf"):
             raise RobosteerError(f"hf vision_attention {cfg.vision_attention!r}: use batched or hf")
+        if cfg.compile_blocks not in ("none", "inductor", "eager"):
+            raise RobosteerError(f"hf compile_blocks {cfg.compile_blocks!r}: use none, inductor or eager")
         if cfg.decode not in ("auto", "hf", "graph"):
             raise RobosteerError(f"hf decode {cfg.decode!r}: use auto, hf or graph")
         if cfg.dtype not in ("auto", "float32", "bfloat16", "float16"):
@@ -572,12 +577,41 @@ class HFPlanner(TeacherForced, Planner):
         Returns (the distinct prompts' inputs, their KV cache)."""
         firsts = sorted({v: i for i, v in reversed(list(enumerate(index)))}.items())
         inputs, _ = self._batch([requests[i] for _, i in firsts])
-        with torch.no_grad():
+        with torch.no_grad(), self._compiled_blocks():
             out = self.model(input_ids=inputs["input_ids"][:, :-1], attention_mask=inputs["attention_mask"][:, :-1],
                              mm_token_type_ids=inputs["mm_token_type_ids"][:, :-1],
                              pixel_values=inputs["pixel_values"], image_grid_thw=inputs["image_grid_thw"],
                              use_cache=True, logits_to_keep=1)
         return inputs, getattr(out, "cache", None) or getattr(out, "past_key_values", None)
+
+    @contextlib.contextmanager
+    def _compiled_blocks(self):
+        """Within: each repeated block (decoder layers, vision blocks) runs its ``torch.compile``d forward
+        (``cfg.compile_blocks``; compiled once, dynamic shapes, shared by blocks of one kind). Restored after, so
+        the decode graph and the gradient passes keep the eager modules."""
+        if self.cfg.compile_blocks == "none":
+            yield
+            return
+        pairs = getattr(self, "_compiled_pairs", None)
+        if pairs is None:
+            import torch._dynamo
+
+            torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 256)
+            blocks = [b for n, m in self.model.named_modules() if isinstance(m, torch.nn.ModuleList)
+                      and n.split(".")[-1] in ("layers", "blocks") and len(m) > 1 for b in m]
+            pairs = self._compiled_pairs = [
+                (b, "forward" in b.__dict__, b.forward,
+                 torch.compile(b.forward, backend=self.cfg.compile_blocks, dynamic=None)) for b in blocks]
+        for b, _, _, fast in pairs:
+            b.forward = fast
+        try:
+            yield
+        finally:
+            for b, own, fwd, _ in pairs:
+                if own:
+                    b.forward = fwd
+                else:
+                    del b.forward
 
     def _shared_prefix(self, requests: list[PlannerRequest]) -> dict[str, Any] | None:
         """``generate`` inputs for a batch with repeated prompts: each distinct prompt but its last token is
