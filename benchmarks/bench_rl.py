@@ -41,6 +41,7 @@ def _planner_path(spec: str | None, tmp: Path) -> str:
 def shared_memory_comparison(init: str, groups: int, k: int, steps: int, task: str, tmp: Path) -> dict:
     from robosteer.planners.tiny import TinyPlanner
 
+    grpo_steps(init, groups, k, 1, task, tmp / "warm-up")  # first-use costs (imports, allocator) out of both
     out = {}
     for mode in ("per_request", "shared"):
         TinyPlanner.share_memory = mode == "shared"
