@@ -358,9 +358,13 @@ class TinyPlanner(TeacherForced, Planner):
         reps, inverse = self._distinct(requests) if self.share_memory else (None, None)
         if reps is not None and len(reps) < len(requests):
             sel = torch.tensor(reps, device=self.device)
-            kv, mask = self._memory_kv([requests[i] for i in reps], prompt[sel], prompt_mask[sel])
+            kv, mask = self._build_memory_kv([requests[i] for i in reps], prompt[sel], prompt_mask[sel])
             idx = torch.tensor(inverse, device=self.device)
             return [(k.index_select(0, idx), v.index_select(0, idx)) for k, v in kv], mask.index_select(0, idx)
+        return self._build_memory_kv(requests, prompt, prompt_mask)
+
+    def _build_memory_kv(self, requests: list[PlannerRequest], prompt: Tensor,
+                         prompt_mask: Tensor) -> tuple[list, Tensor]:
         m = self._batch_memory(requests)
         mem, mask = self.model.memory(m["pixels"], m["role"], m["slot"], m["recency"], m["frame_mask"],
                                       prompt, prompt_mask)
