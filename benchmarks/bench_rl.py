@@ -65,13 +65,12 @@ def downsample_comparison(n: int = 500) -> dict:
         return ((total + (f * f) // 2) // (f * f)).astype(np.uint8)
 
     frames = np.random.default_rng(0).integers(0, 256, (n, 256, 256, 3), dtype=np.uint8)
-    out = {}
+    out, pooled = {}, {}
     for name, fn in (("plain", plain), ("strided", downsample)):
         t0 = time.perf_counter()
-        res = [fn(f, 64) for f in frames]
+        pooled[name] = [fn(f, 64) for f in frames]
         out[name] = {"ms_per_frame": (time.perf_counter() - t0) / n * 1e3}
-        out[name + "_result"] = res
-    out["same"] = all((a == b).all() for a, b in zip(out.pop("plain_result"), out.pop("strided_result")))
+    out["same"] = all((a == b).all() for a, b in zip(pooled["plain"], pooled["strided"]))
     out["speedup"] = out["plain"]["ms_per_frame"] / out["strided"]["ms_per_frame"]
     return out
 

@@ -159,8 +159,8 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
         raise RobosteerError(f"unknown preset {preset!r}{did_you_mean(preset, list(PRESETS))}")
     p = PRESETS[preset] if isinstance(preset, str) else preset
     save_every = sft_preset(p.sft_preset).save_every
-    if p.rl_init_step and (p.rl_init_step > p.sft_steps or (p.rl_init_step % save_every
-                                                            and p.rl_init_step != p.sft_steps)):
+    saved_steps = (p.sft_steps,) + tuple(range(save_every, p.sft_steps, save_every))
+    if p.rl_init_step and p.rl_init_step not in saved_steps:
         raise RobosteerError(f"rl_init_step {p.rl_init_step}: SFT saves every {save_every} steps and at step "
                              f"{p.sft_steps}; choose one of those")
     out = Path(out)
@@ -230,9 +230,6 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
     sft_cfg = sft_preset(p.sft_preset, data=str(data), steps=p.sft_steps, threads=threads)
     stages.run("sft", lambda: _train_or_resume(train_sft, sft_cfg, sft_run, p.sft_steps))
     warm = sft_run / "last" if not p.rl_init_step else sft_run / "checkpoints" / f"{p.rl_init_step:06d}"
-    if not (warm / "config.json").exists():
-        raise RobosteerError(f"no SFT checkpoint at step {p.rl_init_step} in {sft_run} (rl_init_step must be a "
-                             f"multiple of the SFT save interval)")
     conditions.append(stages.run("eval sft", lambda: evaluate_condition(Condition("sft", f"ckpt:{warm}"))))
 
     rl_runs = {}

@@ -587,8 +587,8 @@ class HFPlanner(TeacherForced, Planner):
     @contextlib.contextmanager
     def _compiled_blocks(self):
         """Within: each repeated block (decoder layers, vision blocks) runs its ``torch.compile``d forward
-        (``cfg.compile_blocks``; compiled once, dynamic shapes, shared by blocks of one kind). Restored after, so
-        the decode graph and the gradient passes keep the eager modules."""
+        (``cfg.compile_blocks``; built once; shapes specialised, so a new batch or prompt length compiles
+        again). Restored after, so the decode graph and the gradient passes keep the eager modules."""
         if self.cfg.compile_blocks == "none":
             yield
             return

@@ -341,15 +341,15 @@ class TinyPlanner(TeacherForced, Planner):
         pixels themselves): the first of each kind, and for every request the index of its kind in that list.
         The K episodes of an RL group share a seed, so their first calls are identical."""
         size = self.cfg.image_size
-        first: dict[tuple, int] = {}
-        inverse = []
-        for r in requests:
+        kind: dict[tuple, int] = {}
+        reps, inverse = [], []
+        for i, r in enumerate(requests):
             kf, win = r.keyframes[-MAX_KEYFRAMES:], r.window[-MAX_WINDOW:]
             key = (r.instruction, len(kf), *(px.tobytes() for px in _pixels(list(kf) + list(win), size)))
-            inverse.append(first.setdefault(key, len(first)))
-        reps = [0] * len(first)
-        for i in range(len(requests) - 1, -1, -1):
-            reps[inverse[i]] = i
+            if key not in kind:
+                kind[key] = len(reps)
+                reps.append(i)
+            inverse.append(kind[key])
         return reps, inverse
 
     def _memory_kv(self, requests: list[PlannerRequest], prompt: Tensor, prompt_mask: Tensor) -> tuple[list, Tensor]:
