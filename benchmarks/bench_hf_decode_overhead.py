@@ -73,11 +73,11 @@ def main() -> None:
         pick = _Pick(False, 1.0, None, pl._gen, pl.banned)
         with torch.no_grad():
             index = pl._distinct(reqs, share=False)
-            inputs, cache = pl._prefill(reqs, index)
+            inputs, cache, prefix = pl._prefill(reqs, index)
             sel = torch.tensor(index, device=pl.device)
             pos = last_positions(pl.model.base_model.model.model, inputs).to(pl.device)[sel]
             loop = pl._decode_loop()
-            loop.prepare(inputs["input_ids"][sel], inputs["attention_mask"][sel], cache, sel, pos, n)
+            loop.prepare(inputs["input_ids"][sel, -1], prefix[sel], cache, sel, pos, n)
             loop.decode(pick.choose, eos=[])  # no end token: exactly n steps
         return pick.ids
 

@@ -232,6 +232,46 @@ def compiled_prefill(planner, prefill, flops: float, peak: float | None, device:
             "same_argmax_frac": same_top}
 
 
+def prefill_variants(planner, reqs, flops: float, peak: float | None, device: str, compiled: bool) -> dict:
+    """The planner's own prefill (``HFPlanner._prefill``, what ``generate`` runs before decoding; vision tower
+    included: the frame cache is emptied first) in each padding layout and adapter dtype, and with every block
+    compiled when ``compiled``. Settings are restored after."""
+    saved = (planner.cfg.prefill_layout, planner.cfg.lora_rollout_dtype, planner.cfg.compile_blocks)
+    combos = [(lay, dt, "none") for lay in ("left", "right") for dt in ("float32", "model")]
+    if compiled:
+        combos += [("left", "float32", "inductor"), ("right", "model", "inductor")]
+    out = {}
+    index = list(range(len(reqs)))
+    try:
+        for lay, dt, comp in combos:
+            planner.cfg.prefill_layout, planner.cfg.lora_rollout_dtype, planner.cfg.compile_blocks = lay, dt, comp
+
+            def run():
+                if planner.vision_cache is not None:
+                    planner.vision_cache.clear()
+                with torch.no_grad(), planner._rollout_adapter():
+                    return planner._prefill(reqs, index, lay)
+
+            name = f"{lay}/{dt}" + ("/compiled" if comp != "none" else "")
+            try:
+                t0 = time.perf_counter()
+                run()  # warm-up (and compilation)
+                sync(device)
+                first = time.perf_counter() - t0
+                t, _ = timed(run, device, 3)
+            except Exception as e:  # report, do not hide
+                out[name] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
+                print("prefill", name, "failed:", out[name]["error"], flush=True)
+                continue
+            out[name] = {"s": t, "first_call_s": first, "tflops": flops / t / 1e12,
+                         "pct_of_bf16_peak": 100 * flops / t / peak if peak else None}
+            print(f"prefill {name:28s} {t * 1e3:8.1f} ms  {flops / t / 1e12:6.1f} TFLOP/s "
+                  f"{out[name]['pct_of_bf16_peak'] or float('nan'):5.1f}% of peak", flush=True)
+    finally:
+        planner.cfg.prefill_layout, planner.cfg.lora_rollout_dtype, planner.cfg.compile_blocks = saved
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arch", default="qwen3-vl-4b", choices=["qwen3-vl-4b", "tiny"])
@@ -255,6 +295,13 @@ def main() -> None:
     ap.add_argument("--compile-prefill", action="store_true",
                     help="also time the prefill with every decoder layer and vision block under torch.compile "
                          "(fused elementwise work), checked against the eager logits")
+    ap.add_argument("--prefill-layout", default="left", choices=["left", "right"],
+                    help="robosteer's paths: HFConfig.prefill_layout (right: no padding mask, causal kernel)")
+    ap.add_argument("--lora-rollout-dtype", default="float32", choices=["float32", "model"],
+                    help="robosteer's paths: HFConfig.lora_rollout_dtype (model: a bf16 copy of the adapter)")
+    ap.add_argument("--prefill-variants", action="store_true",
+                    help="time the planner's own prefill (tower included) in each layout x adapter dtype, and "
+                         "compiled with --compile-prefill")
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/hf_planner.json"))
     a = ap.parse_args()
     device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -263,6 +310,8 @@ def main() -> None:
     planner.cfg.cache = a.cache
     planner.cfg.decode = a.decode
     planner.cfg.compile_blocks = "inductor" if a.compile_blocks else "none"
+    planner.cfg.prefill_layout = a.prefill_layout
+    planner.cfg.lora_rollout_dtype = a.lora_rollout_dtype
     cfg = planner.model.base_model.model.config
     batches = [int(b) for b in a.batches.split(",")]
     reqs_all = memer_requests(max(max(batches), 32))
@@ -272,6 +321,7 @@ def main() -> None:
     card = torch.cuda.get_device_name() if device == "cuda" else platform.processor() or "cpu"
     out: dict = {"card": card, "arch": a.arch, "robosteer_cache": a.cache, "robosteer_decode": a.decode,
                  "robosteer_compile_blocks": planner.cfg.compile_blocks,
+                 "robosteer_prefill_layout": a.prefill_layout, "robosteer_lora_rollout_dtype": a.lora_rollout_dtype,
                  "dtype": str(next(planner.model.parameters()).dtype), "device": device, "build_s": build_s, "prompt_tokens": prompt_tokens,
                  "visual_tokens": vis_tokens, "new_tokens": a.new_tokens,
                  "params": planner.parameter_counts(), "torch": torch.__version__}
@@ -320,6 +370,8 @@ def main() -> None:
                         for lo in range(0, len(reqs), 8):
                             inp, _ = planner._batch(reqs[lo : lo + 8])
                             planner.model(**inp, logits_to_keep=1, use_cache=False)
+                    if planner.cfg.compile_blocks != "none":  # compile this shape first (one new frame each)
+                        robosteer_generate(planner, [with_new_frame(r, k + 100) for k, r in enumerate(reqs)])
                     h0, m0 = planner.vision_cache.hits, planner.vision_cache.misses
                     sync(device)
                     t0 = time.perf_counter()
@@ -429,6 +481,8 @@ def main() -> None:
         if a.compile_prefill:
             res["prefill_compiled"] = compiled_prefill(planner, prefill, fl, peak, device)
             print("prefill (compiled layers)", json.dumps(res["prefill_compiled"]), flush=True)
+        if a.prefill_variants:
+            res["prefill_variants"] = prefill_variants(planner, reqs_all[:b], fl, peak, device, a.compile_prefill)
         save()
     if "grpo_step" not in skip:
         try:

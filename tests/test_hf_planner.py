@@ -416,3 +416,56 @@ def test_original_vision_attention_is_restorable(models):
     with original_vision_attention(visual):
         assert all(m.forward == m._robosteer_orig_forward for m in mods)
     assert all(m.forward.__func__.__name__ == "_batched_forward" for m in mods)
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_right_padded_maskless_prefill_decodes_what_the_left_padded_one_does(models, arch):
+    """prefill_layout=right: prompts of different lengths start at slot 0 of their row, padding after them, and
+    the prefill runs with no mask (causal only); the decode loop then masks the pad slots. Same tokens and
+    log-probabilities as the left-padded prefill under its mask, greedy, sampled and with shared groups."""
+    left = _planner(models[arch], decode="graph")
+    right = _planner(models[arch], decode="graph", prefill_layout="right")
+    _perturb(left), _perturb(right)
+    reqs = _requests(4, seed=9)
+    assert len({len(left._encode(r)[0]) for r in reqs}) == 4  # four prompt lengths: real padding
+    for batch in (reqs, [reqs[1]] * 3 + [reqs[3]] * 2 + [reqs[0]]):
+        seeds = list(range(70, 70 + len(batch)))
+        for sample in (False, True):
+            a = left.generate(batch, sample=sample, seeds=seeds)
+            b = right.generate(batch, sample=sample, seeds=seeds)
+            assert [c.token_ids for c in a] == [c.token_ids for c in b]
+            assert all(len(c.token_ids) > 1 for c in b)
+            np.testing.assert_allclose(np.concatenate([c.logprobs for c in a]),
+                                       np.concatenate([c.logprobs for c in b]), atol=1e-4)
+    # the prefix mask marks each prompt's slots from 0, the width rounds up to 64
+    inputs, _, prefix = right._prefill(reqs, list(range(4)), "right")
+    lengths = inputs["attention_mask"].sum(1) - 1
+    assert prefix.shape[1] % 64 == 0 and prefix.sum(1).tolist() == lengths.tolist()
+    assert all(bool(prefix[i, : int(n)].all()) for i, n in enumerate(lengths))
+    with pytest.raises(RobosteerError, match="prefill_layout"):
+        HFConfig.from_dict({"model": "x", "prefill_layout": "middle"})
+
+
+def test_bfloat16_rollout_adapter_is_a_refreshed_copy(models):
+    """lora_rollout_dtype=model on a bfloat16 model: sampling reads bfloat16 copies of the float32 adapter,
+    refreshed every call (a changed adapter is seen at once), and leaves the float32 weights in place."""
+    pl = _planner(models["qwen3-vl"], decode="graph", dtype="bfloat16", lora_rollout_dtype="model")
+    _perturb(pl, seed=1, std=0.2)
+    lora = {n: q for n, q in pl.model.named_parameters() if "lora_" in n}
+    assert {q.dtype for q in lora.values()} == {torch.float32}  # peft keeps the adapter in float32
+    before = {n: q.detach().clone() for n, q in lora.items()}
+    reqs = _requests(3, seed=2)
+    comps = pl.generate(reqs, sample=True, seeds=[1, 2, 3])
+    assert all(q.dtype == torch.float32 and torch.equal(q, before[n]) for n, q in lora.items())
+    assert all(q._rollout_copy.dtype == torch.bfloat16 for q in lora.values())
+
+    def gap(cs):  # recorded log-probs against the learner's recomputation (float32 adapter)
+        lp = pl.logprobs(reqs, cs).detach().float()
+        return max(float(np.abs(lp[i, : len(c.token_ids)].numpy() - np.array(c.logprobs)).max())
+                   for i, c in enumerate(cs))
+
+    assert gap(comps) < 0.15  # bfloat16 rounding only
+    _perturb(pl, seed=7, std=0.2)  # as an optimizer step would change the adapter
+    assert gap(pl.generate(reqs, sample=True, seeds=[1, 2, 3])) < 0.15  # the copy followed the change
+    with pytest.raises(RobosteerError, match="lora_rollout_dtype"):
+        HFConfig.from_dict({"model": "x", "lora_rollout_dtype": "int8"})

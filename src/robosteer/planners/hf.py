@@ -78,6 +78,11 @@ class HFConfig:
     compile_blocks: str = "none"  # none | inductor: the prefill (decode=graph) runs every decoder layer and vision
     # block under torch.compile, fusing the elementwise work between matmuls (H200: 23.6% -> 33.3% of bf16 peak,
     # benchmarks/results/hf_planner_h200_compile_prefill.json); eager: dynamo tracing only (tests)
+    prefill_layout: str = "left"  # decode=graph's prefill: left (left-padded under a padding mask, as generate)
+    # | right (each prompt from slot 0, padding after it, no mask: the causal attention kernel; same tokens, tests)
+    lora_rollout_dtype: str = "float32"  # float32 | model: sampling (no gradient) runs the adapter in the base
+    # weights' dtype (a bfloat16 copy on GPU, refreshed every call): no float32 casts of activations; recorded
+    # log-probabilities then differ from the learner's float32 recomputation at bfloat16 precision
     seed: int = 0  # LoRA initialization and the unseeded sampler
 
     @classmethod
@@ -99,6 +104,10 @@ class HFConfig:
             raise RobosteerError(f"hf vision_attention {cfg.vision_attention!r}: use batched or hf")
         if cfg.compile_blocks not in ("none", "inductor", "eager"):
             raise RobosteerError(f"hf compile_blocks {cfg.compile_blocks!r}: use none, inductor or eager")
+        if cfg.prefill_layout not in ("left", "right"):
+            raise RobosteerError(f"hf prefill_layout {cfg.prefill_layout!r}: use left or right")
+        if cfg.lora_rollout_dtype not in ("float32", "model"):
+            raise RobosteerError(f"hf lora_rollout_dtype {cfg.lora_rollout_dtype!r}: use float32 or model")
         if cfg.decode not in ("auto", "hf", "graph"):
             raise RobosteerError(f"hf decode {cfg.decode!r}: use auto, hf or graph")
         if cfg.dtype not in ("auto", "float32", "bfloat16", "float16"):
@@ -572,17 +581,38 @@ class HFPlanner(TeacherForced, Planner):
             index.append(slot.setdefault(("alone", i) if key is None else key, len(slot)))
         return index
 
-    def _prefill(self, requests: list[PlannerRequest], index: list[int]) -> tuple[dict[str, Tensor], Any]:
+    def _prefill(self, requests: list[PlannerRequest], index: list[int],
+                 layout: str = "left") -> tuple[dict[str, Tensor], Any, Tensor]:
         """Prefill every distinct prompt (``index`` from :meth:`_distinct`) but its last token once.
-        Returns (the distinct prompts' inputs, their KV cache)."""
+        Returns (the distinct prompts' left-padded inputs, their KV cache, its prefix mask ``[U, W]``: which
+        cache slots hold prompt tokens).
+
+        ``layout="left"``: the cache is the left-padded prompts' (``W = P - 1``), computed under their padding
+        mask. ``"right"``: each prompt starts at slot 0 and the padding follows it (``W`` rounded up to a
+        multiple of 64, so similar batches share a shape); the forward then needs no mask at all, only causal
+        attention, since no prompt token can see a pad; the pads' own outputs are never read."""
         firsts = sorted({v: i for i, v in reversed(list(enumerate(index)))}.items())
         inputs, _ = self._batch([requests[i] for _, i in firsts])
+        ids, mask, mm = inputs["input_ids"], inputs["attention_mask"], inputs["mm_token_type_ids"]
+        if layout == "right":
+            u, p = ids.shape
+            n = mask.sum(1) - 1  # prompt tokens to prefill, per row
+            w = -(-int(n.max()) // 64) * 64
+            col = torch.arange(w, device=ids.device)
+            keep = col[None, :] < n[:, None]
+            src = (p - 1 - n)[:, None] + col[None, :]  # row i's prompt starts at column p - 1 - n_i
+            src = src.clamp(max=p - 1)
+            ids_in = torch.where(keep, ids.gather(1, src), self.pad_id)
+            mm_in = torch.where(keep, mm.gather(1, src), 0)
+            mask_in, prefix = None, keep.long()
+        else:
+            ids_in, mm_in, mask_in = ids[:, :-1], mm[:, :-1], mask[:, :-1]
+            prefix = mask_in
         with torch.no_grad(), self._compiled_blocks():
-            out = self.model(input_ids=inputs["input_ids"][:, :-1], attention_mask=inputs["attention_mask"][:, :-1],
-                             mm_token_type_ids=inputs["mm_token_type_ids"][:, :-1],
+            out = self.model(input_ids=ids_in, attention_mask=mask_in, mm_token_type_ids=mm_in,
                              pixel_values=inputs["pixel_values"], image_grid_thw=inputs["image_grid_thw"],
                              use_cache=True, logits_to_keep=1)
-        return inputs, getattr(out, "cache", None) or getattr(out, "past_key_values", None)
+        return inputs, getattr(out, "cache", None) or getattr(out, "past_key_values", None), prefix
 
     @contextlib.contextmanager
     def _compiled_blocks(self):
@@ -613,6 +643,32 @@ class HFPlanner(TeacherForced, Planner):
                 else:
                     del b.forward
 
+    @contextlib.contextmanager
+    def _rollout_adapter(self):
+        """Within (``cfg.lora_rollout_dtype="model"``): every adapter weight reads a copy in the base weights'
+        dtype, refreshed from the float32 weights on entry; the float32 tensors are put back on exit, so the
+        optimizer and the gradient passes never see the copies. The copies are kept (same storage each call),
+        so a decode graph captured over them stays valid."""
+        base_dt = next(q for n, q in self.model.named_parameters() if "lora_" not in n).dtype
+        params = [q for n, q in self.model.named_parameters() if "lora_" in n and q.dtype != base_dt]
+        if self.cfg.lora_rollout_dtype != "model" or not params:
+            yield
+            return
+        saved = []
+        try:
+            with torch.no_grad():
+                for q in params:
+                    copy = getattr(q, "_rollout_copy", None)
+                    if copy is None or copy.shape != q.shape or copy.device != q.device or copy.dtype != base_dt:
+                        copy = q._rollout_copy = torch.empty(q.shape, dtype=base_dt, device=q.device)
+                    copy.copy_(q.data)
+                    saved.append((q, q.data))
+                    q.data = copy
+            yield
+        finally:
+            for q, data in saved:
+                q.data = data
+
     def _shared_prefix(self, requests: list[PlannerRequest]) -> dict[str, Any] | None:
         """``generate`` inputs for a batch with repeated prompts: each distinct prompt but its last token is
         prefilled once, the KV cache (and M-RoPE offsets) copied to every request that shares it, and
@@ -620,7 +676,7 @@ class HFPlanner(TeacherForced, Planner):
         index = self._distinct(requests, share=True)
         if len(set(index)) == len(requests):
             return None
-        inputs, cache = self._prefill(requests, index)
+        inputs, cache, _ = self._prefill(requests, index)
         sel = torch.tensor(index, device=self.device)
         cache.reorder_cache(sel)
         inner = self.model.base_model.model.model
@@ -642,12 +698,11 @@ class HFPlanner(TeacherForced, Planner):
         from robosteer.planners.hf_decode import last_positions
 
         index = self._distinct(requests, share=self.cfg.share_prefix and sample)
-        inputs, cache = self._prefill(requests, index)
+        inputs, cache, prefix = self._prefill(requests, index, self.cfg.prefill_layout)
         sel = torch.tensor(index, device=self.device)
         positions = last_positions(self.model.base_model.model.model, inputs).to(self.device)[sel]
         loop = self._decode_loop()
-        loop.prepare(inputs["input_ids"][sel], inputs["attention_mask"][sel], cache, sel, positions,
-                     self.cfg.max_new_tokens)
+        loop.prepare(inputs["input_ids"][sel, -1], prefix[sel], cache, sel, positions, self.cfg.max_new_tokens)
         del cache
         loop.decode(pick.choose, self.eos_ids)
 
@@ -665,22 +720,27 @@ class HFPlanner(TeacherForced, Planner):
         keys = [self.frames.cached(f)[2] for f in frames]
         return None if any(k is None for k in keys) else (r.instruction, len(r.keyframes[-MAX_KEYFRAMES:]), tuple(keys))
 
-    def _generate(self, requests: list[PlannerRequest], sample: bool, temperature: float,
-                  seeds: list[int] | None) -> list[Completion]:
+    def _run_generate(self, requests: list[PlannerRequest], sample: bool, pick: "_Pick") -> None:
+        """One decoding pass over ``requests``; ``pick`` collects the tokens and log-probabilities."""
         from transformers import LogitsProcessorList
 
+        if self.cfg.decode == "graph" or (self.cfg.decode == "auto" and self.device.type == "cuda"):
+            self._generate_graph(requests, sample, pick)
+        else:
+            shared = self._shared_prefix(requests) if self.cfg.share_prefix and sample else None
+            inputs = self._batch(requests)[0] if shared is None else shared
+            extra = {"cache_implementation": "static"} if (self.cfg.cache == "static" and shared is None) else {}
+            self.model.generate(**inputs, logits_processor=LogitsProcessorList([pick]),
+                                max_new_tokens=self.cfg.max_new_tokens, **extra)
+
+    def _generate(self, requests: list[PlannerRequest], sample: bool, temperature: float,
+                  seeds: list[int] | None) -> list[Completion]:
         pick = _Pick(sample, temperature, seeds if sample else None, self._gen, self.banned)
         was_training = self.model.training
         self.model.eval()
         try:
-            if self.cfg.decode == "graph" or (self.cfg.decode == "auto" and self.device.type == "cuda"):
-                self._generate_graph(requests, sample, pick)
-            else:
-                shared = self._shared_prefix(requests) if self.cfg.share_prefix and sample else None
-                inputs = self._batch(requests)[0] if shared is None else shared
-                extra = {"cache_implementation": "static"} if (self.cfg.cache == "static" and shared is None) else {}
-                self.model.generate(**inputs, logits_processor=LogitsProcessorList([pick]),
-                                    max_new_tokens=self.cfg.max_new_tokens, **extra)
+            with self._rollout_adapter():
+                self._run_generate(requests, sample, pick)
         finally:
             self.model.train(was_training)
         ids = torch.stack(pick.ids, 1).cpu().tolist() if pick.ids else [[] for _ in requests]

@@ -103,10 +103,12 @@ def _layer_kv(cache: Any, i: int) -> tuple[Tensor, Tensor]:
 class DecodeLoop:
     """Greedy / sampled decoding of a batch over a static KV cache, CUDA-graph captured on CUDA.
 
-    ``prepare(input_ids, attention_mask, cache, rows, positions, max_new)`` then ``decode(pick, eos)``:
+    ``prepare(last_tokens, prefix_mask, cache, rows, positions, max_new)`` then ``decode(pick, eos)``:
 
-    * ``input_ids`` / ``attention_mask``: the batch's left-padded prompts ``[B, P]``;
-    * ``cache``: the prefill cache of the first ``P - 1`` tokens for ``U <= B`` distinct prompts;
+    * ``last_tokens``: ``[B]`` each request's last prompt token (fed at step 0);
+    * ``cache``: the prefill cache, ``W`` slots wide, of every prompt but its last token for ``U <= B``
+      distinct prompts, laid out left-padded (``W = P - 1``) or right-padded (each prompt from slot 0);
+    * ``prefix_mask``: ``[B, W]`` which of those slots hold prompt tokens (1) and which padding (0), per request;
     * ``rows``: ``[B]`` which of the ``U`` cache rows each request reads (``arange(B)`` without sharing);
     * ``positions``: ``[B]`` the M-RoPE position of each row's last prompt token;
     * ``pick``: called with the float logits ``[B, V]`` of each step, returns the chosen ids ``[B]``.
@@ -169,32 +171,34 @@ class DecodeLoop:
 
     # ------------------------------------------------------------------ the loop
     @torch.no_grad()
-    def prepare(self, input_ids: Tensor, attention_mask: Tensor, cache: Any, rows: Tensor, positions: Tensor,
+    def prepare(self, last_tokens: Tensor, prefix_mask: Tensor, cache: Any, rows: Tensor, positions: Tensor,
                 max_new: int) -> None:
         """Copy the prefill ``cache`` (fanned out by ``rows``) into the static buffers and set step 0's inputs.
         The caller may drop ``cache`` afterwards."""
-        b, p = input_ids.shape
-        device = input_ids.device
+        b, w = prefix_mask.shape
+        device = last_tokens.device
         dtype = _layer_kv(cache, 0)[0].dtype
-        length = -(-(p + max_new) // 64) * 64  # rounded up: one graph serves prompts of similar length
+        length = -(-(w + 1 + max_new) // 64) * 64  # rounded up: one graph serves prompts of similar length
         adapters = tuple(sorted(getattr(self.model, "active_adapters", None) or []))
         disabled = any(getattr(m, "disable_adapters", False) for m in self._lora)
-        st = self._buffers(b, length, dtype, device, (b, length, dtype, str(device), adapters, disabled))
+        lora_dtypes = tuple(sorted({str(p.dtype) for m in self._lora[:1] for p in m.parameters()}))
+        st = self._buffers(b, length, dtype, device, (b, length, dtype, str(device), adapters, disabled, lora_dtypes))
         kv: StaticKV = st["kv"]
         rows = rows.to(device)
         for i in range(len(self.layers)):
             k, v = _layer_kv(cache, i)
-            kv.keys[i][:, :, : p - 1].copy_(k.index_select(0, rows))
-            kv.values[i][:, :, : p - 1].copy_(v.index_select(0, rows))
-            kv.keys[i][:, :, p - 1 :].zero_()
-            kv.values[i][:, :, p - 1 :].zero_()
+            kv.keys[i][:, :, :w].copy_(k.index_select(0, rows))
+            kv.values[i][:, :, :w].copy_(v.index_select(0, rows))
+            kv.keys[i][:, :, w:].zero_()
+            kv.values[i][:, :, w:].zero_()
         neg = torch.finfo(dtype).min
         mask = torch.full((b, length), neg, dtype=dtype, device=device)
-        mask[:, :p] = torch.where(attention_mask.bool(), 0.0, neg).to(dtype)
+        mask[:, :w] = torch.where(prefix_mask.to(device).bool(), 0.0, neg).to(dtype)
+        mask[:, w] = 0.0  # step 0 writes the last prompt token here
         st["mask"].copy_(mask[:, None, None, :])
         st["pos3"].copy_(positions.to(device).view(1, b, 1).expand(3, b, 1))
-        st["tok"].copy_(input_ids[:, -1])
-        kv.pos.fill_(p - 1)
+        st["tok"].copy_(last_tokens)
+        kv.pos.fill_(w)
         st["steps_left"] = max_new
 
     @torch.no_grad()
