@@ -469,3 +469,38 @@ def test_bfloat16_rollout_adapter_is_a_refreshed_copy(models):
     assert gap(pl.generate(reqs, sample=True, seeds=[1, 2, 3])) < 0.15  # the copy followed the change
     with pytest.raises(RobosteerError, match="lora_rollout_dtype"):
         HFConfig.from_dict({"model": "x", "lora_rollout_dtype": "int8"})
+
+
+def test_equal_frames_in_separate_objects_share_the_tower_and_the_prefill(models):
+    """A GRPO group's K episodes render the same first frames as separate arrays: frames are keyed by their
+    pixels, so the tower encodes each content once and the K identical prompts share one prefill; a one-pixel
+    change is a new frame."""
+    from dataclasses import replace
+
+    pl = _planner(models["qwen3-vl"], decode="graph")
+    _perturb(pl)
+    base = _requests(2, seed=6)[1]
+
+    def copy(r):  # the same pixels in new frame objects, as another env instance renders them
+        fresh = lambda f: replace(f, image=f.image.copy())  # noqa: E731
+        return PlannerRequest(r.task, r.instruction, [fresh(f) for f in r.keyframes], [fresh(f) for f in r.window],
+                              r.seed, r.decision)
+
+    group = [copy(base) for _ in range(4)]
+    assert len({id(r.window[0]) for r in group}) == 4
+    assert len(set(pl._distinct(group, share=True))) == 1
+    n_frames = len(base.keyframes) + len(base.window)
+    inp, _ = pl._batch(group)
+    assert inp["pixel_values"].shape[0] == n_frames * pl.frames.tokens(64, 64) * pl.frames.merge ** 2
+    pl.vision_cache.clear()
+    a = pl.generate(group, sample=True, seeds=[5, 6, 7, 8])
+    assert pl.vision_cache.misses == n_frames  # once per content, not once per object
+    alone = _planner(models["qwen3-vl"], decode="graph", share_prefix=False, vision_cache=0)
+    _perturb(alone)
+    b = alone.generate(group, sample=True, seeds=[5, 6, 7, 8])
+    assert [c.token_ids for c in a] == [c.token_ids for c in b]
+    np.testing.assert_allclose(np.concatenate([c.logprobs for c in a]), np.concatenate([c.logprobs for c in b]),
+                               atol=1e-4)
+    changed = copy(base)
+    changed.window[-1].image[0, 0, 0] ^= 1
+    assert len(set(pl._distinct(group + [changed], share=True))) == 2

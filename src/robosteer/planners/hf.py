@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import itertools
+import hashlib
 import json
 import math
 import os
@@ -150,6 +150,8 @@ class FrameProcessor:
         self.min_pixels, self.max_pixels = min(int(lo), cap), min(int(hi), cap)
         self.key = (self.patch, self.merge, self.tp, self.min_pixels, self.max_pixels)
         self.dim = 3 * self.tp * self.patch * self.patch  # values per patch
+        self.patch_capacity = 512  # distinct frame contents whose patches are kept (1.5 MB each at 256 px)
+        self._by_content: "OrderedDict[Any, tuple]" = OrderedDict()
 
     def tokens(self, h: int, w: int) -> int:
         """Merged visual tokens a frame of h x w pixels becomes."""
@@ -172,24 +174,36 @@ class FrameProcessor:
         x = np.broadcast_to(x[:, :, :, :, :, None], (*x.shape[:5], self.tp, p, p))
         return np.ascontiguousarray(x.reshape(gh * gw, 3 * self.tp * p * p)), (1, gh, gw)
 
-    def cached(self, frame: Any) -> tuple[np.ndarray, tuple[int, int, int], int | None]:
-        """Patches of a frame object, computed once per frame and processor settings, and the frame's key for
-        the visual-embedding cache (None for a bare array, which is never cached)."""
+    def cached(self, frame: Any) -> tuple[np.ndarray, tuple[int, int, int], Any]:
+        """Patches of a frame object, computed once per frame content and processor settings, and the frame's
+        key for the visual-embedding cache (None for a bare array, which is never cached).
+
+        The key is the frame's content (shape and a 128-bit BLAKE2 digest of its pixels), not the object: the K
+        episodes of a GRPO group render the same first frames as separate arrays, and those must share one
+        tower pass and one prefill. The last :attr:`patch_capacity` distinct contents keep their patches."""
         store = getattr(frame, "_hf_patches", None)
         if store is not None and store[0] == self.key:
             return store[1]
-        patches, grid = self(frame.image if hasattr(frame, "image") else frame)
-        out = (patches, grid, None)
-        if hasattr(frame, "image"):
-            out = (patches, grid, next(_FRAME_KEYS))
-            try:
-                frame._hf_patches = (self.key, out)
-            except AttributeError:
-                out = (patches, grid, None)
+        img = frame.image if hasattr(frame, "image") else frame
+        if not hasattr(frame, "image"):
+            patches, grid = self(img)
+            return patches, grid, None
+        arr = np.ascontiguousarray(img)
+        key = (arr.shape, hashlib.blake2b(arr.data, digest_size=16).digest())
+        out = self._by_content.get(key)
+        if out is None:
+            patches, grid = self(arr)
+            out = (patches, grid, key)
+            self._by_content[key] = out
+            while len(self._by_content) > self.patch_capacity:
+                self._by_content.popitem(last=False)
+        else:
+            self._by_content.move_to_end(key)
+        try:
+            frame._hf_patches = (self.key, out)
+        except AttributeError:
+            pass
         return out
-
-
-_FRAME_KEYS = itertools.count()
 
 
 class VisionCache:
@@ -219,9 +233,17 @@ class VisionCache:
         :meth:`missing` lists (the rest never leave the host)."""
         self.keys, self.packed = keys, packed and keys is not None
 
-    def missing(self, keys: list[int | None]) -> list[bool]:
-        """Which of a batch's frames the tower must encode (unkeyed, or not in the store)."""
-        return [k is None or k not in self.store for k in keys]
+    def missing(self, keys: list[Any]) -> list[bool]:
+        """Which of a batch's frames the tower must encode: unkeyed ones, and the first of each key that is
+        not in the store (a repeat later in the batch reuses that first one's output)."""
+        seen: set = set()
+        out = []
+        for k in keys:
+            new = k is None or (k not in self.store and k not in seen)
+            if k is not None and new:
+                seen.add(k)
+            out.append(new)
+        return out
 
     def __call__(self, pixel_values: Tensor, image_grid_thw: Tensor, **kwargs: Any) -> Any:
         keys, self.keys = self.keys, None
@@ -233,7 +255,8 @@ class VisionCache:
             return self.original(pixel_values, image_grid_thw, **kwargs)
         n_patch = image_grid_thw.prod(-1).tolist()
         starts = np.concatenate([[0], np.cumsum(n_patch)]).tolist()
-        todo = [i for i, k in enumerate(keys) if k is None or k not in self.store]
+        need = self.missing(keys)
+        todo = [i for i, n in enumerate(need) if n]
         fresh: dict[int, tuple[Tensor, list[Tensor] | None]] = {}
         if todo:
             if packed:
@@ -258,11 +281,16 @@ class VisionCache:
         self.misses += len(todo)
         self.hits += len(keys) - len(todo)
         parts = []
+        first: dict[Any, tuple[Tensor, list[Tensor] | None]] = {}  # this batch's new keys
         for i, k in enumerate(keys):
             if i in fresh:
                 parts.append(fresh[i])
-                if k is not None and self.capacity > 0:
-                    self.store[k] = fresh[i]
+                if k is not None:
+                    first[k] = fresh[i]
+                    if self.capacity > 0:
+                        self.store[k] = fresh[i]
+            elif k in first:
+                parts.append(first[k])
             else:
                 self.store.move_to_end(k)
                 parts.append(self.store[k])
