@@ -1,0 +1,150 @@
+"""A real GRPO step's planner calls, answered by the hf planner, with plain HF ``generate`` on the same calls.
+
+The decisions/s of ``bench_hf_planner.py`` come from made-up batches (every prompt distinct, or groups of
+one prompt repeated). This benchmark takes the calls from a real rollout instead:
+
+1. a **driver** planner (the tiny SFT planner on the CPU, sampling at ``--temperature``) plays one GRPO step
+   on MemTable: ``--groups`` groups of ``--k`` episodes, each group on one train seed, through the lock-step
+   driver, and every planner call (the batch of all pending requests of that round) is recorded with its
+   frames: real keyframe buffers, FIFO windows and episode divergence inside a group;
+2. the **hf planner** (the Qwen3-VL-4B architecture, random bf16 weights, LoRA rank 16; ``--arch tiny`` on the
+   CPU) answers each recorded call with ``HFPlanner.generate`` (sampled, shared prefill of identical prompts,
+   frames keyed by content, vision cache, decode loop), and plain HF ``generate`` answers the same calls
+   (greedy, every prompt through the tower) as the baseline. Both decode exactly ``--new-tokens`` tokens a
+   decision (``min_new_tokens`` for plain HF; an untrained model seldom emits its end token).
+
+Reported: decisions/s over the whole step for each path, per-call batch size, distinct prompts and frames
+the tower encoded, prompt tokens per decision. The driver's outputs decide what the env does; the hf
+planner's outputs are discarded (random weights).
+
+Usage (device machine): python benchmarks/bench_hf_rollout.py --driver ckpt:runs/sft/checkpoints/001000 \\
+    --json $OUT/hf_rollout.json [--prefill-layout right --lora-rollout-dtype model]
+CPU smoke test: python benchmarks/bench_hf_rollout.py --arch tiny --groups 2 --new-tokens 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def record_step(driver_spec: str, task: str, groups: int, k: int, temperature: float, seed: int):
+    """The planner calls of one GRPO step's rollouts: a list of calls, each the list of that round's requests."""
+    from robosteer.envs.memtable.tasks import SPLITS
+    from robosteer.planners.base import load_planner
+    from robosteer.rollout.driver import RolloutConfig, RolloutStats, rollout
+
+    driver = load_planner(driver_spec)
+    rng = np.random.default_rng(seed)
+    lo, hi = SPLITS["train"]
+    seeds = [int(x) for x in rng.integers(lo, hi, size=groups)]  # as the trainer draws them
+    eps = [s for s in seeds for _ in range(k)]
+    sample_seeds = [int(x) for x in rng.integers(2**62, size=len(eps))]
+    rec: list = []
+    stats = RolloutStats()
+    t0 = time.perf_counter()
+    res = rollout(task, eps, driver, RolloutConfig(sample=True, temperature=temperature), stats=stats, record=rec,
+                  sample_seeds=sample_seeds)
+    wall = time.perf_counter() - t0
+    rounds = max(len(r) for r in rec)
+    calls = [[rec[i][j][0] for i in range(len(rec)) if len(rec[i]) > j] for j in range(rounds)]
+    if rounds != stats.planner_calls or sum(map(len, calls)) != stats.planner_requests:
+        raise RuntimeError("the recorded rounds do not match the driver's planner calls")
+    info = {"driver": driver_spec, "task": task, "groups": groups, "k": k, "temperature": temperature,
+            "train_seeds": seeds, "episodes": len(eps), "success": float(np.mean([r.success for r in res])),
+            "rollout_s": wall, "calls": len(calls), "decisions": sum(map(len, calls))}
+    return calls, info
+
+
+def main() -> None:
+    from bench_hf_planner import build_planner, plain_generate, sync
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--driver", default="ckpt:runs/sft/checkpoints/001000",
+                    help="the planner that plays the episodes (a tiny SFT checkpoint)")
+    ap.add_argument("--task", default="ButtonUnmaskSwap")
+    ap.add_argument("--groups", type=int, default=8)
+    ap.add_argument("--k", type=int, default=8)
+    ap.add_argument("--temperature", type=float, default=0.7)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--arch", default="qwen3-vl-4b", choices=["qwen3-vl-4b", "tiny"])
+    ap.add_argument("--new-tokens", type=int, default=40)
+    ap.add_argument("--image-size", type=int, default=256)
+    ap.add_argument("--prefill-layout", default="left", choices=["left", "right"])
+    ap.add_argument("--lora-rollout-dtype", default="float32", choices=["float32", "model"])
+    ap.add_argument("--compile-blocks", action="store_true", help="HFConfig.compile_blocks=inductor")
+    ap.add_argument("--skip-plain", action="store_true", help="no plain-HF baseline (only to save time)")
+    ap.add_argument("--json", type=Path, default=Path("benchmarks/results/hf_rollout.json"))
+    a = ap.parse_args()
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+
+    calls, info = record_step(a.driver, a.task, a.groups, a.k, a.temperature, a.seed)
+    print(json.dumps(info), flush=True)
+    planner, _ = build_planner(a.arch, device, a.image_size, a.new_tokens)
+    planner.cfg.decode = "graph"
+    planner.cfg.max_new_tokens = a.new_tokens
+    planner.cfg.prefill_layout = a.prefill_layout
+    planner.cfg.lora_rollout_dtype = a.lora_rollout_dtype
+    planner.cfg.compile_blocks = "inductor" if a.compile_blocks else "none"
+    card = torch.cuda.get_device_name() if device == "cuda" else "cpu"
+    import transformers
+
+    out = {"card": card, "arch": a.arch, "torch": torch.__version__, "transformers": transformers.__version__,
+           "settings": {"prefill_layout": a.prefill_layout, "lora_rollout_dtype": a.lora_rollout_dtype,
+                        "compile_blocks": planner.cfg.compile_blocks, "new_tokens": a.new_tokens},
+           "rollout": info, "calls": []}
+    a.json.parent.mkdir(parents=True, exist_ok=True)
+
+    # warm-up on a copy of the first call's shape (CUDA graph capture, allocator; compilation if on): not timed
+    planner.generate(calls[0][:8], sample=True, temperature=a.temperature, seeds=list(range(8)))
+    if planner.vision_cache is not None:
+        planner.vision_cache.clear()
+    total = {"robosteer_s": 0.0, "plain_s": 0.0}
+    for j, batch in enumerate(calls):
+        index = planner._distinct(batch, share=True)
+        lengths = [len(planner._encode(r)[0]) for r in batch]
+        m0 = planner.vision_cache.misses if planner.vision_cache is not None else 0
+        sync(device)
+        t0 = time.perf_counter()
+        planner.generate(batch, sample=True, temperature=a.temperature, seeds=list(range(len(batch))))
+        sync(device)
+        t_r = time.perf_counter() - t0
+        row = {"requests": len(batch), "distinct_prompts": len(set(index)),
+               "frames": sum(len(r.keyframes[-8:]) + len(r.window[-8:]) for r in batch),
+               "frames_encoded": (planner.vision_cache.misses - m0) if planner.vision_cache is not None else None,
+               "prompt_tokens_mean": float(np.mean(lengths)), "robosteer_s": t_r}
+        if not a.skip_plain:
+            sync(device)
+            t0 = time.perf_counter()
+            plain_generate(planner, batch, a.new_tokens)
+            sync(device)
+            row["plain_s"] = time.perf_counter() - t0
+            total["plain_s"] += row["plain_s"]
+        total["robosteer_s"] += t_r
+        out["calls"].append(row)
+        print(f"call {j:2d}: {row['requests']:3d} requests, {row['distinct_prompts']:3d} distinct, frames encoded "
+              f"{row['frames_encoded']}/{row['frames']}, {row['prompt_tokens_mean']:.0f} prompt tokens: robosteer "
+              f"{t_r:6.2f} s" + (f", plain HF {row['plain_s']:6.2f} s" if "plain_s" in row else ""), flush=True)
+        a.json.write_text(json.dumps(out, indent=2) + "\n")
+    n = info["decisions"]
+    out["decisions_per_s"] = {"robosteer": n / total["robosteer_s"]}
+    if not a.skip_plain:
+        out["decisions_per_s"]["plain_hf"] = n / total["plain_s"]
+        out["speedup"] = total["plain_s"] / total["robosteer_s"]
+    out["totals"] = total
+    a.json.write_text(json.dumps(out, indent=2) + "\n")
+    print(json.dumps({"decisions": n, **out["decisions_per_s"], **total}), flush=True)
+    print(f"wrote {a.json}")
+
+
+if __name__ == "__main__":
+    main()
