@@ -65,6 +65,52 @@ def record_step(driver_spec: str, task: str, groups: int, k: int, temperature: f
     return calls, info
 
 
+def breakdown(planner, calls, temperature: float, device: str) -> dict:
+    """Where one pass over ``calls`` spends its time (seconds per part, summed over the calls)."""
+    import robosteer.planners.hf_decode as hd
+    from bench_hf_planner import sync
+
+    parts: dict[str, float] = {}
+
+    def wrap(obj, name, label):
+        fn = getattr(obj, name)
+
+        def timed_fn(*args, **kw):
+            sync(device)
+            t0 = time.perf_counter()
+            r = fn(*args, **kw)
+            sync(device)
+            parts[label] = parts.get(label, 0.0) + time.perf_counter() - t0
+            return r
+
+        setattr(obj, name, timed_fn)
+        return fn
+
+    loop = planner._decode_loop()
+    saved = [(planner, "_batch", wrap(planner, "_batch", "inputs (tokens, patches, host->device)")),
+             (planner.model, "forward", wrap(planner.model, "forward", "prefill forward (tower + LM)")),
+             (hd, "last_positions", wrap(hd, "last_positions", "M-RoPE positions of the last tokens")),
+             (loop, "prepare", wrap(loop, "prepare", "KV copy into the static cache")),
+             (loop, "decode", wrap(loop, "decode", "decode loop"))]
+    if planner.vision_cache is not None:
+        planner.vision_cache.clear()
+    try:
+        sync(device)
+        t0 = time.perf_counter()
+        for batch in calls:
+            planner.generate(batch, sample=True, temperature=temperature, seeds=list(range(len(batch))))
+        sync(device)
+        parts["total"] = time.perf_counter() - t0
+    finally:
+        for obj, name, fn in saved:
+            if obj is planner.model or obj is planner or obj is loop:
+                obj.__dict__.pop(name, None)
+            else:
+                setattr(obj, name, fn)
+    parts["other (python, sampling, outputs)"] = parts["total"] - sum(v for k, v in parts.items() if k != "total")
+    return parts
+
+
 def main() -> None:
     from bench_hf_planner import build_planner, plain_generate, sync
 
@@ -83,6 +129,9 @@ def main() -> None:
     ap.add_argument("--lora-rollout-dtype", default="float32", choices=["float32", "model"])
     ap.add_argument("--compile-blocks", action="store_true", help="HFConfig.compile_blocks=inductor")
     ap.add_argument("--skip-plain", action="store_true", help="no plain-HF baseline (only to save time)")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="a second, instrumented pass: time in input building, prefill, M-RoPE positions, "
+                         "KV copy and decode (synchronised around each, so it runs a little slower)")
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/hf_rollout.json"))
     a = ap.parse_args()
     device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -141,6 +190,9 @@ def main() -> None:
         out["decisions_per_s"]["plain_hf"] = n / total["plain_s"]
         out["speedup"] = total["plain_s"] / total["robosteer_s"]
     out["totals"] = total
+    if a.breakdown:
+        out["breakdown_s"] = breakdown(planner, calls, a.temperature, device)
+        print("breakdown", json.dumps(out["breakdown_s"]), flush=True)
     a.json.write_text(json.dumps(out, indent=2) + "\n")
     print(json.dumps({"decisions": n, **out["decisions_per_s"], **total}), flush=True)
     print(f"wrote {a.json}")
