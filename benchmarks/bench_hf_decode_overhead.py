@@ -68,14 +68,13 @@ def main() -> None:
 
     def decode_loop(n):
         from robosteer.planners.hf import _Pick
-        from robosteer.planners.hf_decode import last_positions
 
         pick = _Pick(False, 1.0, None, pl._gen, pl.banned)
         with torch.no_grad():
             index = pl._distinct(reqs, share=False)
-            inputs, cache, prefix = pl._prefill(reqs, index)
+            inputs, cache, prefix, last = pl._prefill(reqs, index)
             sel = torch.tensor(index, device=pl.device)
-            pos = last_positions(pl.model.base_model.model.model, inputs).to(pl.device)[sel]
+            pos = last.to(pl.device)[sel]
             loop = pl._decode_loop()
             loop.prepare(inputs["input_ids"][sel, -1], prefix[sel], cache, sel, pos, n)
             loop.decode(pick.choose, eos=[])  # no end token: exactly n steps

@@ -67,7 +67,6 @@ def record_step(driver_spec: str, task: str, groups: int, k: int, temperature: f
 
 def breakdown(planner, calls, temperature: float, device: str) -> dict:
     """Where one pass over ``calls`` spends its time (seconds per part, summed over the calls)."""
-    import robosteer.planners.hf_decode as hd
     from bench_hf_planner import sync
 
     parts: dict[str, float] = {}
@@ -89,7 +88,7 @@ def breakdown(planner, calls, temperature: float, device: str) -> dict:
     loop = planner._decode_loop()
     saved = [(planner, "_batch", wrap(planner, "_batch", "inputs (tokens, patches, host->device)")),
              (planner.model, "forward", wrap(planner.model, "forward", "prefill forward (tower + LM)")),
-             (hd, "last_positions", wrap(hd, "last_positions", "M-RoPE positions of the last tokens")),
+             (planner, "_positions", wrap(planner, "_positions", "M-RoPE positions (cached per layout)")),
              (loop, "prepare", wrap(loop, "prepare", "KV copy into the static cache")),
              (loop, "decode", wrap(loop, "decode", "decode loop"))]
     if planner.vision_cache is not None:
@@ -103,10 +102,7 @@ def breakdown(planner, calls, temperature: float, device: str) -> dict:
         parts["total"] = time.perf_counter() - t0
     finally:
         for obj, name, fn in saved:
-            if obj is planner.model or obj is planner or obj is loop:
-                obj.__dict__.pop(name, None)
-            else:
-                setattr(obj, name, fn)
+            obj.__dict__.pop(name, None)
     parts["other (python, sampling, outputs)"] = parts["total"] - sum(v for k, v in parts.items() if k != "total")
     return parts
 

@@ -438,7 +438,7 @@ def test_right_padded_maskless_prefill_decodes_what_the_left_padded_one_does(mod
             np.testing.assert_allclose(np.concatenate([c.logprobs for c in a]),
                                        np.concatenate([c.logprobs for c in b]), atol=1e-4)
     # the prefix mask marks each prompt's slots from 0, the width rounds up to 64
-    inputs, _, prefix = right._prefill(reqs, list(range(4)), "right")
+    inputs, _, prefix, _ = right._prefill(reqs, list(range(4)), "right")
     lengths = inputs["attention_mask"].sum(1) - 1
     assert prefix.shape[1] % 64 == 0 and prefix.sum(1).tolist() == lengths.tolist()
     assert all(bool(prefix[i, : int(n)].all()) for i, n in enumerate(lengths))
@@ -504,3 +504,26 @@ def test_equal_frames_in_separate_objects_share_the_tower_and_the_prefill(models
     changed = copy(base)
     changed.window[-1].image[0, 0, 0] ^= 1
     assert len(set(pl._distinct(group + [changed], share=True))) == 2
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_cached_rope_positions_equal_the_models_batch_positions(models, arch):
+    """The per-layout M-RoPE positions (computed once per prompt layout on the CPU) equal what the model's
+    get_rope_index gives the left-padded batch, row by row, and the last one is what the decode loop starts from."""
+    from robosteer.planners.hf_decode import last_positions
+
+    pl = _planner(models[arch])
+    reqs = _requests(4, seed=1)
+    inputs, p = pl._batch(reqs)
+    inner = pl.model.base_model.model.model
+    fn = inner.get_rope_index
+    import inspect
+
+    kw = {"image_grid_thw": inputs["image_grid_thw"], "attention_mask": inputs["attention_mask"]}
+    if "mm_token_type_ids" in inspect.signature(fn).parameters:
+        kw["mm_token_type_ids"] = inputs["mm_token_type_ids"]
+    ref, _ = fn(inputs["input_ids"], **kw)
+    for i, r in enumerate(reqs):
+        q = pl._positions(r)
+        np.testing.assert_array_equal(q, ref[:, i, p - q.shape[1]:].numpy())
+    assert [int(pl._positions(r)[0, -1]) for r in reqs] == last_positions(inner, inputs).tolist()

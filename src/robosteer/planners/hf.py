@@ -609,21 +609,42 @@ class HFPlanner(TeacherForced, Planner):
             index.append(slot.setdefault(("alone", i) if key is None else key, len(slot)))
         return index
 
+    def _positions(self, r: PlannerRequest) -> np.ndarray:
+        """``[3, L]`` M-RoPE positions of a request's prompt, from the model's own ``get_rope_index`` run once
+        per prompt layout (instruction, frame counts and grids, forced prefix) on the CPU; a batch then needs
+        no per-image loop on the GPU."""
+        ids, _, grids, _ = self._encode(r)
+        key = (r.instruction, len(r.keyframes[-MAX_KEYFRAMES:]), len(r.window[-MAX_WINDOW:]), tuple(grids),
+               tuple(self.prefix_ids))
+        cache = self.__dict__.setdefault("_pos_cache", {})
+        pos = cache.get(key)
+        if pos is None:
+            from robosteer.planners.hf_decode import rope_positions
+
+            pos = rope_positions(self.model.base_model.model.model, ids, self.image_token_id, grids)
+            if len(cache) > 4096:
+                cache.clear()
+            cache[key] = pos
+        return pos
+
     def _prefill(self, requests: list[PlannerRequest], index: list[int],
-                 layout: str = "left") -> tuple[dict[str, Tensor], Any, Tensor]:
+                 layout: str = "left") -> tuple[dict[str, Tensor], Any, Tensor, Tensor]:
         """Prefill every distinct prompt (``index`` from :meth:`_distinct`) but its last token once.
         Returns (the distinct prompts' left-padded inputs, their KV cache, its prefix mask ``[U, W]``: which
-        cache slots hold prompt tokens).
+        cache slots hold prompt tokens, ``[U]`` the M-RoPE position of each prompt's last token).
 
         ``layout="left"``: the cache is the left-padded prompts' (``W = P - 1``), computed under their padding
         mask. ``"right"``: each prompt starts at slot 0 and the padding follows it (``W`` rounded up to a
         multiple of 64, so similar batches share a shape); the forward then needs no mask at all, only causal
         attention, since no prompt token can see a pad; the pads' own outputs are never read."""
         firsts = sorted({v: i for i, v in reversed(list(enumerate(index)))}.items())
-        inputs, _ = self._batch([requests[i] for _, i in firsts])
+        reqs = [requests[i] for _, i in firsts]
+        inputs, _ = self._batch(reqs)
         ids, mask, mm = inputs["input_ids"], inputs["attention_mask"], inputs["mm_token_type_ids"]
+        u, p = ids.shape
+        rows = [self._positions(r) for r in reqs]
+        last = torch.tensor([int(q[0, -1]) for q in rows], dtype=torch.long)
         if layout == "right":
-            u, p = ids.shape
             n = mask.sum(1) - 1  # prompt tokens to prefill, per row
             w = -(-int(n.max()) // 64) * 64
             col = torch.arange(w, device=ids.device)
@@ -633,14 +654,21 @@ class HFPlanner(TeacherForced, Planner):
             ids_in = torch.where(keep, ids.gather(1, src), self.pad_id)
             mm_in = torch.where(keep, mm.gather(1, src), 0)
             mask_in, prefix = None, keep.long()
+            pos = np.zeros((3, u, w), np.int64)
+            for i, q in enumerate(rows):
+                pos[:, i, : q.shape[1] - 1] = q[:, :-1]
         else:
             ids_in, mm_in, mask_in = ids[:, :-1], mm[:, :-1], mask[:, :-1]
             prefix = mask_in
+            pos = np.zeros((3, u, p - 1), np.int64)
+            for i, q in enumerate(rows):
+                pos[:, i, p - q.shape[1] : p - 1] = q[:, :-1]
         with torch.no_grad(), self._compiled_blocks():
             out = self.model(input_ids=ids_in, attention_mask=mask_in, mm_token_type_ids=mm_in,
+                             position_ids=torch.from_numpy(pos).to(self.device),
                              pixel_values=inputs["pixel_values"], image_grid_thw=inputs["image_grid_thw"],
                              use_cache=True, logits_to_keep=1)
-        return inputs, getattr(out, "cache", None) or getattr(out, "past_key_values", None), prefix
+        return inputs, getattr(out, "cache", None) or getattr(out, "past_key_values", None), prefix, last
 
     @contextlib.contextmanager
     def _compiled_blocks(self):
@@ -704,11 +732,16 @@ class HFPlanner(TeacherForced, Planner):
         index = self._distinct(requests, share=True)
         if len(set(index)) == len(requests):
             return None
-        inputs, cache, _ = self._prefill(requests, index)
+        inputs, cache, _, _ = self._prefill(requests, index)
         sel = torch.tensor(index, device=self.device)
         cache.reorder_cache(sel)
+        # generate's later steps place tokens by the model's M-RoPE offsets (max position + 1 - length), which
+        # the prefill, given its positions, did not set
+        firsts = sorted({v: i for i, v in reversed(list(enumerate(index)))}.items())
+        rows = [self._positions(requests[i]) for _, i in firsts]
+        deltas = torch.tensor([[int(q.max()) + 1 - q.shape[1]] for q in rows], dtype=torch.long, device=self.device)
         inner = self.model.base_model.model.model
-        inner.rope_deltas = inner.rope_deltas.index_select(0, sel.to(inner.rope_deltas.device))
+        inner.rope_deltas = deltas.index_select(0, sel)
         ids, mask = inputs["input_ids"][sel], inputs["attention_mask"][sel]
         return {"input_ids": ids, "attention_mask": mask, self._cache_kwarg: cache}
 
@@ -723,12 +756,10 @@ class HFPlanner(TeacherForced, Planner):
         return loop
 
     def _generate_graph(self, requests: list[PlannerRequest], sample: bool, pick: "_Pick") -> None:
-        from robosteer.planners.hf_decode import last_positions
-
         index = self._distinct(requests, share=self.cfg.share_prefix and sample)
-        inputs, cache, prefix = self._prefill(requests, index, self.cfg.prefill_layout)
+        inputs, cache, prefix, last = self._prefill(requests, index, self.cfg.prefill_layout)
         sel = torch.tensor(index, device=self.device)
-        positions = last_positions(self.model.base_model.model.model, inputs).to(self.device)[sel]
+        positions = last.to(self.device)[sel]
         loop = self._decode_loop()
         loop.prepare(inputs["input_ids"][sel, -1], prefix[sel], cache, sel, positions, self.cfg.max_new_tokens)
         del cache

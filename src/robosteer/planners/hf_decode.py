@@ -257,4 +257,18 @@ def last_positions(inner: Any, inputs: dict[str, Tensor]) -> Tensor:
     return last[0]
 
 
-__all__ = ["DecodeLoop", "StaticKV", "gqa_decode_attention", "last_positions"]
+def rope_positions(inner: Any, ids: list[int], image_token_id: int, grids: list[tuple[int, int, int]]) -> Any:
+    """``[3, L]`` (numpy int64) M-RoPE positions of one unpadded prompt, by the model's own ``get_rope_index``
+    run on CPU tensors (it loops over images with host syncs: cheap here, slow on a GPU batch)."""
+    fn = inner.get_rope_index
+    params = inspect.signature(fn).parameters
+    t = torch.tensor([ids], dtype=torch.long)
+    kw: dict[str, Any] = {"image_grid_thw": torch.tensor(grids, dtype=torch.long) if grids else None,
+                          "attention_mask": torch.ones_like(t)}
+    if "mm_token_type_ids" in params:
+        kw["mm_token_type_ids"] = (t == image_token_id).long()
+    pos, _ = fn(t, **kw)
+    return pos[:, 0].cpu().numpy().astype("int64")
+
+
+__all__ = ["DecodeLoop", "StaticKV", "gqa_decode_attention", "last_positions", "rope_positions"]
