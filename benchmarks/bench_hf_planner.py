@@ -236,7 +236,7 @@ def prefill_variants(planner, reqs, flops: float, peak: float | None, device: st
     """The planner's own prefill (``HFPlanner._prefill``, what ``generate`` runs before decoding; vision tower
     included: the frame cache is emptied first) in each padding layout and adapter dtype, and with every block
     compiled when ``compiled``. Settings are restored after."""
-    saved = (planner.cfg.prefill_layout, planner.cfg.lora_rollout_dtype, planner.cfg.compile_blocks)
+    saved = (planner.cfg.padding, planner.cfg.lora_rollout_dtype, planner.cfg.compile_blocks)
     combos = [(lay, dt, "none") for lay in ("left", "right") for dt in ("float32", "model")]
     if compiled:
         combos += [("left", "float32", "inductor"), ("right", "model", "inductor")]
@@ -244,7 +244,7 @@ def prefill_variants(planner, reqs, flops: float, peak: float | None, device: st
     index = list(range(len(reqs)))
     try:
         for lay, dt, comp in combos:
-            planner.cfg.prefill_layout, planner.cfg.lora_rollout_dtype, planner.cfg.compile_blocks = lay, dt, comp
+            planner.cfg.padding, planner.cfg.lora_rollout_dtype, planner.cfg.compile_blocks = lay, dt, comp
 
             def run():
                 if planner.vision_cache is not None:
@@ -268,7 +268,7 @@ def prefill_variants(planner, reqs, flops: float, peak: float | None, device: st
             print(f"prefill {name:28s} {t * 1e3:8.1f} ms  {flops / t / 1e12:6.1f} TFLOP/s "
                   f"{out[name]['pct_of_bf16_peak'] or float('nan'):5.1f}% of peak", flush=True)
     finally:
-        planner.cfg.prefill_layout, planner.cfg.lora_rollout_dtype, planner.cfg.compile_blocks = saved
+        planner.cfg.padding, planner.cfg.lora_rollout_dtype, planner.cfg.compile_blocks = saved
     return out
 
 
@@ -295,8 +295,8 @@ def main() -> None:
     ap.add_argument("--compile-prefill", action="store_true",
                     help="also time the prefill with every decoder layer and vision block under torch.compile "
                          "(fused elementwise work), checked against the eager logits")
-    ap.add_argument("--prefill-layout", default="left", choices=["left", "right"],
-                    help="robosteer's paths: HFConfig.prefill_layout (right: no padding mask, causal kernel)")
+    ap.add_argument("--padding", default="left", choices=["left", "right"],
+                    help="robosteer's paths: HFConfig.padding (right: no padding mask, causal kernel)")
     ap.add_argument("--lora-rollout-dtype", default="float32", choices=["float32", "model"],
                     help="robosteer's paths: HFConfig.lora_rollout_dtype (model: a bf16 copy of the adapter)")
     ap.add_argument("--prefill-variants", action="store_true",
@@ -310,7 +310,7 @@ def main() -> None:
     planner.cfg.cache = a.cache
     planner.cfg.decode = a.decode
     planner.cfg.compile_blocks = "inductor" if a.compile_blocks else "none"
-    planner.cfg.prefill_layout = a.prefill_layout
+    planner.cfg.padding = a.padding
     planner.cfg.lora_rollout_dtype = a.lora_rollout_dtype
     cfg = planner.model.base_model.model.config
     batches = [int(b) for b in a.batches.split(",")]
@@ -321,7 +321,7 @@ def main() -> None:
     card = torch.cuda.get_device_name() if device == "cuda" else platform.processor() or "cpu"
     out: dict = {"card": card, "arch": a.arch, "robosteer_cache": a.cache, "robosteer_decode": a.decode,
                  "robosteer_compile_blocks": planner.cfg.compile_blocks,
-                 "robosteer_prefill_layout": a.prefill_layout, "robosteer_lora_rollout_dtype": a.lora_rollout_dtype,
+                 "robosteer_padding": a.padding, "robosteer_lora_rollout_dtype": a.lora_rollout_dtype,
                  "dtype": str(next(planner.model.parameters()).dtype), "device": device, "build_s": build_s, "prompt_tokens": prompt_tokens,
                  "visual_tokens": vis_tokens, "new_tokens": a.new_tokens,
                  "params": planner.parameter_counts(), "torch": torch.__version__}

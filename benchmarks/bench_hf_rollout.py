@@ -18,7 +18,7 @@ the tower encoded, prompt tokens per decision. The driver's outputs decide what 
 planner's outputs are discarded (random weights).
 
 Usage (device machine): python benchmarks/bench_hf_rollout.py --driver ckpt:runs/sft/checkpoints/001000 \\
-    --json $OUT/hf_rollout.json [--prefill-layout right --lora-rollout-dtype model]
+    --json $OUT/hf_rollout.json [--padding right --lora-rollout-dtype model]
 CPU smoke test: python benchmarks/bench_hf_rollout.py --arch tiny --groups 2 --new-tokens 4
 """
 
@@ -121,7 +121,7 @@ def main() -> None:
     ap.add_argument("--arch", default="qwen3-vl-4b", choices=["qwen3-vl-4b", "tiny"])
     ap.add_argument("--new-tokens", type=int, default=40)
     ap.add_argument("--image-size", type=int, default=256)
-    ap.add_argument("--prefill-layout", default="left", choices=["left", "right"])
+    ap.add_argument("--padding", default="left", choices=["left", "right"])
     ap.add_argument("--lora-rollout-dtype", default="float32", choices=["float32", "model"])
     ap.add_argument("--compile-blocks", action="store_true", help="HFConfig.compile_blocks=inductor")
     ap.add_argument("--skip-plain", action="store_true", help="no plain-HF baseline (only to save time)")
@@ -137,14 +137,14 @@ def main() -> None:
     planner, _ = build_planner(a.arch, device, a.image_size, a.new_tokens)
     planner.cfg.decode = "graph"
     planner.cfg.max_new_tokens = a.new_tokens
-    planner.cfg.prefill_layout = a.prefill_layout
+    planner.cfg.padding = a.padding
     planner.cfg.lora_rollout_dtype = a.lora_rollout_dtype
     planner.cfg.compile_blocks = "inductor" if a.compile_blocks else "none"
     card = torch.cuda.get_device_name() if device == "cuda" else "cpu"
     import transformers
 
     out = {"card": card, "arch": a.arch, "torch": torch.__version__, "transformers": transformers.__version__,
-           "settings": {"prefill_layout": a.prefill_layout, "lora_rollout_dtype": a.lora_rollout_dtype,
+           "settings": {"padding": a.padding, "lora_rollout_dtype": a.lora_rollout_dtype,
                         "compile_blocks": planner.cfg.compile_blocks, "new_tokens": a.new_tokens},
            "rollout": info, "calls": []}
     a.json.parent.mkdir(parents=True, exist_ok=True)

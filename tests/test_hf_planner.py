@@ -420,11 +420,11 @@ def test_original_vision_attention_is_restorable(models):
 
 @pytest.mark.parametrize("arch", ARCHS)
 def test_right_padded_maskless_prefill_decodes_what_the_left_padded_one_does(models, arch):
-    """prefill_layout=right: prompts of different lengths start at slot 0 of their row, padding after them, and
+    """padding=right: prompts of different lengths start at slot 0 of their row, padding after them, and
     the prefill runs with no mask (causal only); the decode loop then masks the pad slots. Same tokens and
     log-probabilities as the left-padded prefill under its mask, greedy, sampled and with shared groups."""
     left = _planner(models[arch], decode="graph")
-    right = _planner(models[arch], decode="graph", prefill_layout="right")
+    right = _planner(models[arch], decode="graph", padding="right")
     _perturb(left), _perturb(right)
     reqs = _requests(4, seed=9)
     assert len({len(left._encode(r)[0]) for r in reqs}) == 4  # four prompt lengths: real padding
@@ -442,8 +442,8 @@ def test_right_padded_maskless_prefill_decodes_what_the_left_padded_one_does(mod
     lengths = inputs["attention_mask"].sum(1) - 1
     assert prefix.shape[1] % 64 == 0 and prefix.sum(1).tolist() == lengths.tolist()
     assert all(bool(prefix[i, : int(n)].all()) for i, n in enumerate(lengths))
-    with pytest.raises(RobosteerError, match="prefill_layout"):
-        HFConfig.from_dict({"model": "x", "prefill_layout": "middle"})
+    with pytest.raises(RobosteerError, match="padding"):
+        HFConfig.from_dict({"model": "x", "padding": "middle"})
 
 
 def test_bfloat16_rollout_adapter_is_a_refreshed_copy(models):
@@ -527,3 +527,26 @@ def test_cached_rope_positions_equal_the_models_batch_positions(models, arch):
         q = pl._positions(r)
         np.testing.assert_array_equal(q, ref[:, i, p - q.shape[1]:].numpy())
     assert [int(pl._positions(r)[0, -1]) for r in reqs] == last_positions(inner, inputs).tolist()
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_right_padded_teacher_forcing_gives_the_same_logprobs_and_gradients(models, arch):
+    """padding=right for scoring: each prompt + completion from slot 0, no mask, causal only. The log-
+    probabilities and the LoRA gradients of a loss on them equal the left-padded, masked pass's."""
+    left, right = _planner(models[arch]), _planner(models[arch], padding="right")
+    _perturb(left), _perturb(right)
+    reqs = _requests(4, seed=12)
+    comps = left.generate(reqs, sample=True, seeds=[3, 4, 5, 6])
+    comps[1] = comps[1].token_ids[:2]  # completions of different lengths
+    grads = []
+    for pl in (left, right):
+        pl.model.zero_grad()
+        lp = pl.logprobs(reqs, comps)
+        (lp.sum() * 0.1).backward()
+        grads.append({n: q.grad.clone() for n, q in pl.model.named_parameters() if q.requires_grad})
+        if pl is left:
+            ref = lp.detach()
+    torch.testing.assert_close(lp.detach(), ref, atol=1e-5, rtol=1e-5)
+    assert set(grads[0]) == set(grads[1]) and len(grads[0]) > 0
+    for n in grads[0]:
+        torch.testing.assert_close(grads[1][n], grads[0][n], atol=1e-5, rtol=1e-4)

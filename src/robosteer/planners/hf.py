@@ -78,8 +78,9 @@ class HFConfig:
     compile_blocks: str = "none"  # none | inductor: the prefill (decode=graph) runs every decoder layer and vision
     # block under torch.compile, fusing the elementwise work between matmuls (H200: 23.6% -> 33.3% of bf16 peak,
     # benchmarks/results/hf_planner_h200_compile_prefill.json); eager: dynamo tracing only (tests)
-    prefill_layout: str = "left"  # decode=graph's prefill: left (left-padded under a padding mask, as generate)
-    # | right (each prompt from slot 0, padding after it, no mask: the causal attention kernel; same tokens, tests)
+    padding: str = "left"  # left: prompts left-padded under a padding mask (transformers' layout) | right: each
+    # sequence from slot 0, padding after it, no mask (the causal attention kernel, forward and backward), for
+    # decode=graph's prefill and for teacher forcing (SFT, RL log-probabilities); same outputs (tests)
     lora_rollout_dtype: str = "float32"  # float32 | model: sampling (no gradient) runs the adapter in the base
     # weights' dtype (a bfloat16 copy on GPU, refreshed every call): no float32 casts of activations; recorded
     # log-probabilities then differ from the learner's float32 recomputation at bfloat16 precision
@@ -104,8 +105,8 @@ class HFConfig:
             raise RobosteerError(f"hf vision_attention {cfg.vision_attention!r}: use batched or hf")
         if cfg.compile_blocks not in ("none", "inductor", "eager"):
             raise RobosteerError(f"hf compile_blocks {cfg.compile_blocks!r}: use none, inductor or eager")
-        if cfg.prefill_layout not in ("left", "right"):
-            raise RobosteerError(f"hf prefill_layout {cfg.prefill_layout!r}: use left or right")
+        if cfg.padding not in ("left", "right"):
+            raise RobosteerError(f"hf padding {cfg.padding!r}: use left or right")
         if cfg.lora_rollout_dtype not in ("float32", "model"):
             raise RobosteerError(f"hf lora_rollout_dtype {cfg.lora_rollout_dtype!r}: use float32 or model")
         if cfg.decode not in ("auto", "hf", "graph"):
@@ -757,7 +758,7 @@ class HFPlanner(TeacherForced, Planner):
 
     def _generate_graph(self, requests: list[PlannerRequest], sample: bool, pick: "_Pick") -> None:
         index = self._distinct(requests, share=self.cfg.share_prefix and sample)
-        inputs, cache, prefix, last = self._prefill(requests, index, self.cfg.prefill_layout)
+        inputs, cache, prefix, last = self._prefill(requests, index, self.cfg.padding)
         sel = torch.tensor(index, device=self.device)
         positions = last.to(self.device)[sel]
         loop = self._decode_loop()
@@ -828,13 +829,48 @@ class HFPlanner(TeacherForced, Planner):
         loop = getattr(self, "_loop", None)
         if loop is not None and torch.is_grad_enabled():  # learning: the decode buffers' memory is needed
             loop.release()
-        inputs, p = self._batch(requests, [list(s) if s else [self.end_id] for s in seqs])
-        out = self.model(**inputs, logits_to_keep=t, use_cache=False)
-        logits = _ban(out.logits.float(), self.banned)  # [B, t, V]: predictions at positions p-1 .. p+t-2
+        comps = [list(s) if s else [self.end_id] for s in seqs]
+        if self.cfg.padding == "right":
+            logits = _ban(self._teacher_forced_right(requests, comps, t).float(), self.banned)
+        else:
+            inputs, p = self._batch(requests, comps)
+            out = self.model(**inputs, logits_to_keep=t, use_cache=False)
+            logits = _ban(out.logits.float(), self.banned)  # [B, t, V]: predictions at positions p-1 .. p+t-2
         cmask = torch.zeros((len(seqs), t), dtype=torch.float32)
         for i, s in enumerate(seqs):
             cmask[i, : len(s)] = 1.0
         return logits, cmask.to(logits.device)
+
+    def _teacher_forced_right(self, requests: list[PlannerRequest], comps: list[list[int]], t: int) -> Tensor:
+        """Logits ``[B, t, V]`` of each completion's tokens, every sequence (prompt, then its completion but the
+        last token) from slot 0 with the padding after it, under causal attention alone (no mask: no token can
+        see a pad). Positions from :meth:`_positions`, the completion continuing the prompt's last text
+        position; the final norm's output is gathered at the predicting slots before ``lm_head``."""
+        inputs, p = self._batch(requests)
+        ids, mask, mm = inputs["input_ids"].cpu(), inputs["attention_mask"].cpu(), inputs["mm_token_type_ids"].cpu()
+        b = len(requests)
+        lengths = mask.sum(1).tolist()
+        w = max(n + len(c) - 1 for n, c in zip(lengths, comps))
+        ids_r = torch.full((b, w), self.pad_id, dtype=torch.long)
+        mm_r = torch.zeros((b, w), dtype=torch.long)
+        pos = np.zeros((3, b, w), np.int64)
+        at = torch.zeros((b, t), dtype=torch.long)  # the slot predicting each completion token
+        for i, (r, n, c) in enumerate(zip(requests, lengths, comps)):
+            ids_r[i, :n] = ids[i, p - n :]
+            mm_r[i, :n] = mm[i, p - n :]
+            ids_r[i, n : n + len(c) - 1] = torch.tensor(c[:-1], dtype=torch.long)
+            q = self._positions(r)
+            pos[:, i, :n] = q
+            pos[:, i, n : n + len(c) - 1] = int(q[0, -1]) + 1 + np.arange(len(c) - 1)
+            at[i] = (n - 1 + torch.arange(t)).clamp(max=w - 1)
+        dev = self.device
+        outer = self.model.base_model.model
+        out = outer.model(input_ids=ids_r.to(dev), attention_mask=None, mm_token_type_ids=mm_r.to(dev),
+                          position_ids=torch.from_numpy(pos).to(dev), pixel_values=inputs["pixel_values"],
+                          image_grid_thw=inputs["image_grid_thw"], use_cache=False)
+        h = out.last_hidden_state
+        h = h.gather(1, at.to(dev)[..., None].expand(-1, -1, h.shape[-1]))
+        return outer.lm_head(h)
 
     def features(self, requests: list[PlannerRequest]) -> Tensor:
         """[B, hidden]: the last layer's hidden state at the last prompt token (what a value head reads)."""
