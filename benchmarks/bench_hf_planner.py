@@ -299,6 +299,9 @@ def main() -> None:
                     help="robosteer's paths: HFConfig.padding (right: no padding mask, causal kernel)")
     ap.add_argument("--lora-rollout-dtype", default="float32", choices=["float32", "model"],
                     help="robosteer's paths: HFConfig.lora_rollout_dtype (model: a bf16 copy of the adapter)")
+    ap.add_argument("--grpo-compare", action="store_true",
+                    help="the GRPO step with padding left (minibatch 2) and right (minibatch 2 and 8) in one run, "
+                         "after one untimed warm-up generate")
     ap.add_argument("--prefill-variants", action="store_true",
                     help="time the planner's own prefill (tower included) in each layout x adapter dtype, and "
                          "compiled with --compile-prefill")
@@ -484,6 +487,23 @@ def main() -> None:
         if a.prefill_variants:
             res["prefill_variants"] = prefill_variants(planner, reqs_all[:b], fl, peak, device, a.compile_prefill)
         save()
+    if a.grpo_compare:
+        saved = planner.cfg.padding
+        planner.generate(reqs_all[:32], sample=True, seeds=list(range(32)))  # warm-up: graph capture
+        res["grpo_compare"] = {}
+        for pad, mb in (("left", 2), ("right", 2), ("right", 8)):
+            planner.cfg.padding = pad
+            try:
+                r = grpo_step(planner, reqs_all[:32], mb, device)
+            except Exception as e:  # OOM included: recorded, not hidden
+                r = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
+            planner.model.zero_grad(set_to_none=True)
+            if device.startswith("cuda"):
+                torch.cuda.empty_cache()
+            res["grpo_compare"][f"{pad}/mb{mb}"] = r
+            print("grpo_step", pad, mb, json.dumps(r), flush=True)
+            save()
+        planner.cfg.padding = saved
     if "grpo_step" not in skip:
         try:
             res["grpo_step"] = grpo_step(planner, reqs_all[:32], a.minibatch, device)
