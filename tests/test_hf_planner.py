@@ -341,6 +341,13 @@ def test_graph_decode_loop_decodes_what_generate_does(models, arch):
     # a batch of another shape reuses nothing stale; the adapter switched off changes the outputs as it should
     one = loop.generate(reqs[2:3])
     assert one[0].token_ids == hf.generate(reqs[2:3])[0].token_ids
+    # batches pad to a bucket (6 -> 8 above, 3 -> 4 here): the padding rows never reach the outputs
+    from robosteer.planners.hf_decode import batch_bucket
+
+    assert [batch_bucket(n) for n in (1, 3, 5, 9, 57, 64, 65)] == [1, 4, 8, 16, 64, 64, 128]
+    three = loop.generate(reqs[1:4], sample=True, seeds=[7, 8, 9])
+    assert loop._loop._state["tok"].shape[0] == 4
+    assert [c.token_ids for c in three] == [c.token_ids for c in hf.generate(reqs[1:4], sample=True, seeds=[7, 8, 9])]
     with loop.adapter(None), hf.adapter(None):
         assert [c.token_ids for c in loop.generate(reqs)] == [c.token_ids for c in hf.generate(reqs)]
     # a gradient pass frees the decode buffers; the next call rebuilds them and still decodes the same

@@ -112,6 +112,9 @@ class DecodeLoop:
     * ``rows``: ``[B]`` which of the ``U`` cache rows each request reads (``arange(B)`` without sharing);
     * ``positions``: ``[B]`` the M-RoPE position of each row's last prompt token;
     * ``pick``: called with the float logits ``[B, V]`` of each step, returns the chosen ids ``[B]``.
+
+    The buffers (and the graph) are built for :func:`batch_bucket` ``(B)`` rows; the rows past ``B`` copy row 0
+    and are never passed to ``pick``.
     """
 
     def __init__(self, model: Any, language_model: Any, lm_head: Any, use_graph: bool):
@@ -175,7 +178,14 @@ class DecodeLoop:
                 max_new: int) -> None:
         """Copy the prefill ``cache`` (fanned out by ``rows``) into the static buffers and set step 0's inputs.
         The caller may drop ``cache`` afterwards."""
-        b, w = prefix_mask.shape
+        n, w = prefix_mask.shape
+        b = batch_bucket(n)
+        if b > n:  # padded to a bucket so a rollout's shrinking batches reuse a few graphs; extra rows copy row 0
+            extra = b - n
+            last_tokens = torch.cat([last_tokens, last_tokens[:1].expand(extra)])
+            prefix_mask = torch.cat([prefix_mask, prefix_mask[:1].expand(extra, -1)])
+            rows = torch.cat([rows, rows[:1].expand(extra)])
+            positions = torch.cat([positions, positions[:1].expand(extra)])
         device = last_tokens.device
         dtype = _layer_kv(cache, 0)[0].dtype
         length = -(-(w + 1 + max_new) // 64) * 64  # rounded up: one graph serves prompts of similar length
@@ -200,6 +210,7 @@ class DecodeLoop:
         st["tok"].copy_(last_tokens)
         kv.pos.fill_(w)
         st["steps_left"] = max_new
+        st["rows_used"] = n
 
     @torch.no_grad()
     def decode(self, pick: Callable[[Tensor], Tensor], eos: list[int]) -> int:
@@ -222,7 +233,8 @@ class DecodeLoop:
                 self.graph_error = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
                 warnings.warn(f"hf decode=graph: CUDA graph capture failed, decoding eagerly ({self.graph_error})")
         eos_t = torch.tensor(eos, dtype=torch.long, device=device)
-        done = torch.zeros(st["tok"].shape[0], dtype=torch.bool, device=device)
+        n = st["rows_used"]  # the requests' rows; any after them only pad the batch to its bucket
+        done = torch.zeros(n, dtype=torch.bool, device=device)
         max_new, steps = st.pop("steps_left"), 0
         for t in range(max_new):
             if use_graph:
@@ -230,16 +242,24 @@ class DecodeLoop:
                 logits = st["logits"]
             else:
                 logits = self._step(st)
-            nxt = pick(logits)
+            nxt = pick(logits[:n])
             steps += 1
             done |= torch.isin(nxt, eos_t)
             if t + 1 == max_new or bool(done.all()):
                 break
-            st["tok"].copy_(nxt)
+            st["tok"][:n].copy_(nxt)
             st["pos3"].add_(1)
             kv.pos.add_(1)
             st["mask"].index_fill_(3, kv.pos, 0.0)
         return steps
+
+
+def batch_bucket(n: int) -> int:
+    """The batch size a decode graph is built for: the next power of two up to 64, then multiples of 64 (a
+    rollout's calls shrink as episodes end: 64, 57, 15, 9, 7, 6, ... become four shapes, not ten)."""
+    if n <= 64:
+        return 1 << max(0, (n - 1).bit_length())
+    return -(-n // 64) * 64
 
 
 def last_positions(inner: Any, inputs: dict[str, Tensor]) -> Tensor:
@@ -271,4 +291,4 @@ def rope_positions(inner: Any, ids: list[int], image_token_id: int, grids: list[
     return pos[:, 0].cpu().numpy().astype("int64")
 
 
-__all__ = ["DecodeLoop", "StaticKV", "gqa_decode_attention", "last_positions", "rope_positions"]
+__all__ = ["DecodeLoop", "StaticKV", "batch_bucket", "gqa_decode_attention", "last_positions", "rope_positions"]
