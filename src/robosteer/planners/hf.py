@@ -185,11 +185,10 @@ class FrameProcessor:
         store = getattr(frame, "_hf_patches", None)
         if store is not None and store[0] == self.key:
             return store[1]
-        img = frame.image if hasattr(frame, "image") else frame
         if not hasattr(frame, "image"):
-            patches, grid = self(img)
+            patches, grid = self(frame)
             return patches, grid, None
-        arr = np.ascontiguousarray(img)
+        arr = np.ascontiguousarray(frame.image)
         key = (arr.shape, hashlib.blake2b(arr.data, digest_size=16).digest())
         out = self._by_content.get(key)
         if out is None:
