@@ -14,7 +14,9 @@ one prompt repeated). This benchmark takes the calls from a real rollout instead
    decision (``min_new_tokens`` for plain HF; an untrained model seldom emits its end token).
 
 Reported: decisions/s over the whole step for each path, per-call batch size, distinct prompts and frames
-the tower encoded, prompt tokens per decision. The driver's outputs decide what the env does; the hf
+the tower encoded, prompt tokens per decision; with ``--learn left/2,right/8``, the learner's half of the step
+on the same decisions (log-probabilities with gradient, clipped loss with the driver's rewards as group-centred
+advantages, LoRA backward, AdamW) per padding layout and minibatch, with peak memory. The driver's outputs decide what the env does; the hf
 planner's outputs are discarded (random weights).
 
 Usage (device machine): python benchmarks/bench_hf_rollout.py --driver ckpt:runs/sft/checkpoints/001000 \\
@@ -57,12 +59,56 @@ def record_step(driver_spec: str, task: str, groups: int, k: int, temperature: f
     wall = time.perf_counter() - t0
     rounds = max(len(r) for r in rec)
     calls = [[rec[i][j][0] for i in range(len(rec)) if len(rec[i]) > j] for j in range(rounds)]
+    episodes = [[i for i in range(len(rec)) if len(rec[i]) > j] for j in range(rounds)]  # who asked, per call
     if rounds != stats.planner_calls or sum(map(len, calls)) != stats.planner_requests:
         raise RuntimeError("the recorded rounds do not match the driver's planner calls")
     info = {"driver": driver_spec, "task": task, "groups": groups, "k": k, "temperature": temperature,
             "train_seeds": seeds, "episodes": len(eps), "success": float(np.mean([r.success for r in res])),
-            "rollout_s": wall, "calls": len(calls), "decisions": sum(map(len, calls))}
-    return calls, info
+            "rollout_s": wall, "calls": len(calls), "decisions": sum(map(len, calls)),
+            "progress": [float(r.progress) for r in res]}
+    return calls, episodes, info
+
+
+def learn_step(planner, calls, episodes, comps, progress, k: int, minibatch: int, device: str) -> dict:
+    """The learner's half of the GRPO step on the replayed decisions: log-probabilities with gradient of the
+    hf planner's own sampled completions, the clipped loss with group-centred advantages from the driver's
+    episode rewards, LoRA backward in minibatches, one AdamW step (lr 0: the weights stay as they were, so
+    variants compare on the same model). Time and peak memory."""
+    from bench_hf_planner import sync
+
+    from robosteer.rl.losses import clipped_pg_loss
+
+    reqs = [r for batch in calls for r in batch]
+    outs = [c for batch in comps for c in batch]
+    eps = [e for batch in episodes for e in batch]
+    reward = torch.tensor(progress)
+    group_mean = reward.view(-1, k).mean(1).repeat_interleave(k)
+    adv = (reward - group_mean)[torch.tensor(eps)]
+    norm = float(len(reqs) * planner.cfg.max_new_tokens)
+    opt = torch.optim.AdamW(planner.trainable_parameters(), lr=0.0)
+    if device.startswith("cuda"):
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats()
+    sync(device)
+    t0 = time.perf_counter()
+    planner.model.train()
+    opt.zero_grad(set_to_none=True)
+    for lo in range(0, len(reqs), minibatch):
+        sl = slice(lo, lo + minibatch)
+        st = planner.token_stats(reqs[sl], [c.token_ids for c in outs[sl]])
+        logp = torch.log_softmax(st["logits"], -1).gather(-1, st["targets"].clamp(min=0)[..., None])[..., 0] * st["mask"]
+        old = torch.zeros_like(logp)
+        for i, c in enumerate(outs[sl]):
+            old[i, : len(c.logprobs)] = torch.tensor(c.logprobs, device=logp.device)
+        loss, _ = clipped_pg_loss(logp, old, adv[sl].to(logp.device), st["mask"], 0.2, 0.28, norm)
+        loss.backward()
+        del st, logp, loss
+    opt.step()
+    planner.model.eval()
+    sync(device)
+    peak = torch.cuda.max_memory_allocated() / 2**30 if device.startswith("cuda") else float("nan")
+    return {"decisions": len(reqs), "minibatch": minibatch, "learn_s": time.perf_counter() - t0,
+            "peak_mem_gib": peak}
 
 
 def breakdown(planner, calls, temperature: float, device: str) -> dict:
@@ -128,12 +174,15 @@ def main() -> None:
     ap.add_argument("--breakdown", action="store_true",
                     help="a second, instrumented pass: time in input building, prefill, M-RoPE positions, "
                          "KV copy and decode (synchronised around each, so it runs a little slower)")
+    ap.add_argument("--learn", default="",
+                    help="comma list of padding/minibatch variants of the learner's step on the replayed "
+                         "decisions, e.g. left/2,right/2,right/8 (errors such as OOM are recorded)")
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/hf_rollout.json"))
     a = ap.parse_args()
     device = "cuda" if torch.cuda.is_available() else "cpu"
 
-    calls, info = record_step(a.driver, a.task, a.groups, a.k, a.temperature, a.seed)
-    print(json.dumps(info), flush=True)
+    calls, episodes, info = record_step(a.driver, a.task, a.groups, a.k, a.temperature, a.seed)
+    print(json.dumps({k: v for k, v in info.items() if k != "progress"}), flush=True)
     planner, _ = build_planner(a.arch, device, a.image_size, a.new_tokens)
     planner.cfg.decode = "graph"
     planner.cfg.max_new_tokens = a.new_tokens
@@ -154,13 +203,14 @@ def main() -> None:
     if planner.vision_cache is not None:
         planner.vision_cache.clear()
     total = {"robosteer_s": 0.0, "plain_s": 0.0}
+    comps: list = []
     for j, batch in enumerate(calls):
         index = planner._distinct(batch, share=True)
         lengths = [len(planner._encode(r)[0]) for r in batch]
         m0 = planner.vision_cache.misses if planner.vision_cache is not None else 0
         sync(device)
         t0 = time.perf_counter()
-        planner.generate(batch, sample=True, temperature=a.temperature, seeds=list(range(len(batch))))
+        comps.append(planner.generate(batch, sample=True, temperature=a.temperature, seeds=list(range(len(batch)))))
         sync(device)
         t_r = time.perf_counter() - t0
         row = {"requests": len(batch), "distinct_prompts": len(set(index)),
@@ -189,6 +239,20 @@ def main() -> None:
     if a.breakdown:
         out["breakdown_s"] = breakdown(planner, calls, a.temperature, device)
         print("breakdown", json.dumps(out["breakdown_s"]), flush=True)
+        a.json.write_text(json.dumps(out, indent=2) + "\n")
+    saved = planner.cfg.padding
+    for variant in filter(None, a.learn.split(",")):
+        pad, mb = variant.split("/")
+        planner.cfg.padding = pad
+        try:
+            r = learn_step(planner, calls, episodes, comps, info["progress"], a.k, int(mb), device)
+        except Exception as e:  # OOM included: recorded, not hidden
+            r = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
+        planner.model.zero_grad(set_to_none=True)
+        out.setdefault("learn", {})[variant] = r
+        print("learn", variant, json.dumps(r), flush=True)
+        a.json.write_text(json.dumps(out, indent=2) + "\n")
+    planner.cfg.padding = saved
     a.json.write_text(json.dumps(out, indent=2) + "\n")
     print(json.dumps({"decisions": n, **out["decisions_per_s"], **total}), flush=True)
     print(f"wrote {a.json}")
