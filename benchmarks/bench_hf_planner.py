@@ -166,9 +166,43 @@ def flops_per_decision(cfg, prompt_tokens: float, visual_patches: float) -> floa
     return 2 * lm * prompt_tokens + attn + 2 * vis * visual_patches + vis_attn
 
 
-def grpo_step(planner, reqs, minibatch: int, device: str) -> dict:
+def add_hf_settings(ap: argparse.ArgumentParser) -> None:
+    """The planner settings both hf benchmarks set on robosteer's paths."""
+    ap.add_argument("--padding", default="left", choices=["left", "right"],
+                    help="robosteer's paths: HFConfig.padding (right: no padding mask, causal kernel)")
+    ap.add_argument("--lora-rollout-dtype", default="float32", choices=["float32", "model"],
+                    help="robosteer's paths: HFConfig.lora_rollout_dtype (model: a bf16 copy of the adapter)")
+    ap.add_argument("--compile-blocks", action="store_true",
+                    help="robosteer's paths prefill with HFConfig.compile_blocks=inductor (decode=graph)")
+
+
+def apply_hf_settings(planner, a: argparse.Namespace) -> None:
+    planner.cfg.padding = a.padding
+    planner.cfg.lora_rollout_dtype = a.lora_rollout_dtype
+    planner.cfg.compile_blocks = "inductor" if a.compile_blocks else "none"
+
+
+def policy_backward(planner, reqs, comps, adv: torch.Tensor, minibatch: int) -> None:
+    """The learner's pass of a GRPO step: log-probabilities with gradient of ``comps`` (the sampled
+    completions), the clipped loss against their recorded log-probabilities with advantages ``adv`` [N]
+    (Dr.GRPO constant normalisation), LoRA backward, in minibatches. Gradients accumulate."""
     from robosteer.rl.losses import clipped_pg_loss
 
+    norm = float(len(reqs) * planner.cfg.max_new_tokens)
+    for lo in range(0, len(reqs), minibatch):
+        sl = slice(lo, lo + minibatch)
+        logp = planner.logprobs(reqs[sl], comps[sl])
+        mask = torch.zeros_like(logp)
+        old = torch.zeros_like(logp)
+        for i, c in enumerate(comps[sl]):
+            mask[i, : len(c.token_ids)] = 1.0
+            old[i, : len(c.logprobs)] = torch.tensor(c.logprobs, device=logp.device)
+        loss, _ = clipped_pg_loss(logp, old, adv[sl].to(logp.device), mask, 0.2, 0.28, norm)
+        loss.backward()
+        del logp, loss
+
+
+def grpo_step(planner, reqs, minibatch: int, device: str) -> dict:
     opt = torch.optim.AdamW(planner.trainable_parameters(), lr=1e-5)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
@@ -179,19 +213,9 @@ def grpo_step(planner, reqs, minibatch: int, device: str) -> dict:
     t1 = time.perf_counter()
     rewards = torch.rand(len(reqs) // 8, 8)
     adv = (rewards - rewards.mean(1, keepdim=True)).flatten()
-    norm = float(len(reqs) * planner.cfg.max_new_tokens)
     planner.model.train()
     opt.zero_grad(set_to_none=True)
-    for lo in range(0, len(reqs), minibatch):
-        sl = slice(lo, lo + minibatch)
-        st = planner.token_stats(reqs[sl], [c.token_ids for c in comps[sl]])
-        logp = torch.log_softmax(st["logits"], -1).gather(-1, st["targets"].clamp(min=0)[..., None])[..., 0] * st["mask"]
-        old = torch.zeros_like(logp)
-        for i, c in enumerate(comps[sl]):
-            old[i, : len(c.logprobs)] = torch.tensor(c.logprobs, device=logp.device)
-        loss, _ = clipped_pg_loss(logp, old, adv[sl].to(logp.device), st["mask"], 0.2, 0.28, norm)
-        loss.backward()
-        del st, logp, loss
+    policy_backward(planner, reqs, comps, adv, minibatch)
     gn = torch.nn.utils.clip_grad_norm_(planner.trainable_parameters(), 1.0)
     opt.step()
     planner.model.eval()
@@ -290,15 +314,10 @@ def main() -> None:
     ap.add_argument("--dtype", default="auto", choices=["auto", "bfloat16", "float32"],
                     help="weights (auto: bf16 on CUDA); float32 makes the same-tokens check sharp on random weights")
     ap.add_argument("--profile-prefill", action="store_true", help="torch.profiler table of one prefill (top kernels)")
-    ap.add_argument("--compile-blocks", action="store_true",
-                    help="robosteer's paths prefill with HFConfig.compile_blocks=inductor (decode=graph)")
+    add_hf_settings(ap)
     ap.add_argument("--compile-prefill", action="store_true",
                     help="also time the prefill with every decoder layer and vision block under torch.compile "
                          "(fused elementwise work), checked against the eager logits")
-    ap.add_argument("--padding", default="left", choices=["left", "right"],
-                    help="robosteer's paths: HFConfig.padding (right: no padding mask, causal kernel)")
-    ap.add_argument("--lora-rollout-dtype", default="float32", choices=["float32", "model"],
-                    help="robosteer's paths: HFConfig.lora_rollout_dtype (model: a bf16 copy of the adapter)")
     ap.add_argument("--grpo-compare", action="store_true",
                     help="the GRPO step with padding left (minibatch 2) and right (minibatch 2 and 8) in one run, "
                          "after one untimed warm-up generate")
@@ -312,9 +331,7 @@ def main() -> None:
     planner, build_s = build_planner(a.arch, device, a.image_size, a.new_tokens, a.grad_checkpointing, a.dtype)
     planner.cfg.cache = a.cache
     planner.cfg.decode = a.decode
-    planner.cfg.compile_blocks = "inductor" if a.compile_blocks else "none"
-    planner.cfg.padding = a.padding
-    planner.cfg.lora_rollout_dtype = a.lora_rollout_dtype
+    apply_hf_settings(planner, a)
     cfg = planner.model.base_model.model.config
     batches = [int(b) for b in a.batches.split(",")]
     reqs_all = memer_requests(max(max(batches), 32))

@@ -74,9 +74,7 @@ def learn_step(planner, calls, episodes, comps, progress, k: int, minibatch: int
     hf planner's own sampled completions, the clipped loss with group-centred advantages from the driver's
     episode rewards, LoRA backward in minibatches, one AdamW step (lr 0: the weights stay as they were, so
     variants compare on the same model). Time and peak memory."""
-    from bench_hf_planner import sync
-
-    from robosteer.rl.losses import clipped_pg_loss
+    from bench_hf_planner import policy_backward, sync
 
     reqs = [r for batch in calls for r in batch]
     outs = [c for batch in comps for c in batch]
@@ -84,7 +82,6 @@ def learn_step(planner, calls, episodes, comps, progress, k: int, minibatch: int
     reward = torch.tensor(progress)
     group_mean = reward.view(-1, k).mean(1).repeat_interleave(k)
     adv = (reward - group_mean)[torch.tensor(eps)]
-    norm = float(len(reqs) * planner.cfg.max_new_tokens)
     opt = torch.optim.AdamW(planner.trainable_parameters(), lr=0.0)
     if device.startswith("cuda"):
         torch.cuda.empty_cache()
@@ -93,16 +90,7 @@ def learn_step(planner, calls, episodes, comps, progress, k: int, minibatch: int
     t0 = time.perf_counter()
     planner.model.train()
     opt.zero_grad(set_to_none=True)
-    for lo in range(0, len(reqs), minibatch):
-        sl = slice(lo, lo + minibatch)
-        st = planner.token_stats(reqs[sl], [c.token_ids for c in outs[sl]])
-        logp = torch.log_softmax(st["logits"], -1).gather(-1, st["targets"].clamp(min=0)[..., None])[..., 0] * st["mask"]
-        old = torch.zeros_like(logp)
-        for i, c in enumerate(outs[sl]):
-            old[i, : len(c.logprobs)] = torch.tensor(c.logprobs, device=logp.device)
-        loss, _ = clipped_pg_loss(logp, old, adv[sl].to(logp.device), st["mask"], 0.2, 0.28, norm)
-        loss.backward()
-        del st, logp, loss
+    policy_backward(planner, reqs, outs, adv, minibatch)
     opt.step()
     planner.model.eval()
     sync(device)
@@ -154,7 +142,7 @@ def breakdown(planner, calls, temperature: float, device: str) -> dict:
 
 
 def main() -> None:
-    from bench_hf_planner import build_planner, plain_generate, sync
+    from bench_hf_planner import add_hf_settings, apply_hf_settings, build_planner, plain_generate, sync
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--driver", default="ckpt:runs/sft/checkpoints/001000",
@@ -167,9 +155,7 @@ def main() -> None:
     ap.add_argument("--arch", default="qwen3-vl-4b", choices=["qwen3-vl-4b", "tiny"])
     ap.add_argument("--new-tokens", type=int, default=40)
     ap.add_argument("--image-size", type=int, default=256)
-    ap.add_argument("--padding", default="left", choices=["left", "right"])
-    ap.add_argument("--lora-rollout-dtype", default="float32", choices=["float32", "model"])
-    ap.add_argument("--compile-blocks", action="store_true", help="HFConfig.compile_blocks=inductor")
+    add_hf_settings(ap)
     ap.add_argument("--skip-plain", action="store_true", help="no plain-HF baseline (only to save time)")
     ap.add_argument("--breakdown", action="store_true",
                     help="a second, instrumented pass: time in input building, prefill, M-RoPE positions, "
@@ -179,6 +165,12 @@ def main() -> None:
                          "decisions, e.g. left/2,right/2,right/8 (errors such as OOM are recorded)")
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/hf_rollout.json"))
     a = ap.parse_args()
+    learn = []
+    for v in filter(None, a.learn.split(",")):
+        pad, _, mb = v.partition("/")
+        if pad not in ("left", "right") or not mb.isdigit() or int(mb) < 1:
+            ap.error(f"--learn {v!r}: use PADDING/MINIBATCH, padding left or right, e.g. right/8")
+        learn.append((v, pad, int(mb)))
     device = "cuda" if torch.cuda.is_available() else "cpu"
 
     calls, episodes, info = record_step(a.driver, a.task, a.groups, a.k, a.temperature, a.seed)
@@ -186,9 +178,7 @@ def main() -> None:
     planner, _ = build_planner(a.arch, device, a.image_size, a.new_tokens)
     planner.cfg.decode = "graph"
     planner.cfg.max_new_tokens = a.new_tokens
-    planner.cfg.padding = a.padding
-    planner.cfg.lora_rollout_dtype = a.lora_rollout_dtype
-    planner.cfg.compile_blocks = "inductor" if a.compile_blocks else "none"
+    apply_hf_settings(planner, a)
     card = torch.cuda.get_device_name() if device == "cuda" else "cpu"
     import transformers
 
@@ -241,11 +231,10 @@ def main() -> None:
         print("breakdown", json.dumps(out["breakdown_s"]), flush=True)
         a.json.write_text(json.dumps(out, indent=2) + "\n")
     saved = planner.cfg.padding
-    for variant in filter(None, a.learn.split(",")):
-        pad, mb = variant.split("/")
+    for variant, pad, mb in learn:
         planner.cfg.padding = pad
         try:
-            r = learn_step(planner, calls, episodes, comps, info["progress"], a.k, int(mb), device)
+            r = learn_step(planner, calls, episodes, comps, info["progress"], a.k, mb, device)
         except Exception as e:  # OOM included: recorded, not hidden
             r = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
         planner.model.zero_grad(set_to_none=True)
@@ -259,4 +248,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from robosteer.errors import RobosteerError
+
+    try:
+        main()
+    except RobosteerError as e:  # a missing driver checkpoint, a bad setting: one line
+        sys.exit(f"bench_hf_rollout: {e}")

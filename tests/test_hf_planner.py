@@ -517,8 +517,6 @@ def test_equal_frames_in_separate_objects_share_the_tower_and_the_prefill(models
 def test_cached_rope_positions_equal_the_models_batch_positions(models, arch):
     """The per-layout M-RoPE positions (computed once per prompt layout on the CPU) equal what the model's
     get_rope_index gives the left-padded batch, row by row, and the last one is what the decode loop starts from."""
-    from robosteer.planners.hf_decode import last_positions
-
     pl = _planner(models[arch])
     reqs = _requests(4, seed=1)
     inputs, p = pl._batch(reqs)
@@ -533,7 +531,8 @@ def test_cached_rope_positions_equal_the_models_batch_positions(models, arch):
     for i, r in enumerate(reqs):
         q = pl._positions(r)
         np.testing.assert_array_equal(q, ref[:, i, p - q.shape[1]:].numpy())
-    assert [int(pl._positions(r)[0, -1]) for r in reqs] == last_positions(inner, inputs).tolist()
+    assert [int(pl._positions(r)[0, -1]) for r in reqs] == ref[0, :, -1].tolist()
+    assert bool((ref[:, :, -1] == ref[0:1, :, -1]).all())  # a text token: its three components are equal
 
 
 @pytest.mark.parametrize("arch", ARCHS)

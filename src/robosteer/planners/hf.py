@@ -643,6 +643,8 @@ class HFPlanner(TeacherForced, Planner):
         ids, mask, mm = inputs["input_ids"], inputs["attention_mask"], inputs["mm_token_type_ids"]
         u, p = ids.shape
         rows = [self._positions(r) for r in reqs]
+        if not all((q[:, -1] == q[0, -1]).all() for q in rows):
+            raise RobosteerError("hf: the prompt does not end in a text token (its M-RoPE components differ)")
         last = torch.tensor([int(q[0, -1]) for q in rows], dtype=torch.long)
         if layout == "right":
             n = mask.sum(1) - 1  # prompt tokens to prefill, per row
@@ -732,16 +734,14 @@ class HFPlanner(TeacherForced, Planner):
         index = self._distinct(requests, share=True)
         if len(set(index)) == len(requests):
             return None
-        inputs, cache, _, _ = self._prefill(requests, index)
+        inputs, cache, _, last = self._prefill(requests, index)
         sel = torch.tensor(index, device=self.device)
         cache.reorder_cache(sel)
-        # generate's later steps place tokens by the model's M-RoPE offsets (max position + 1 - length), which
-        # the prefill, given its positions, did not set
-        firsts = sorted({v: i for i, v in reversed(list(enumerate(index)))}.items())
-        rows = [self._positions(requests[i]) for _, i in firsts]
-        deltas = torch.tensor([[int(q.max()) + 1 - q.shape[1]] for q in rows], dtype=torch.long, device=self.device)
+        # generate's later steps place tokens by the model's M-RoPE offsets (max position + 1 - length; the last
+        # prompt token holds the max), which the prefill, given its positions, did not set
+        deltas = last.to(self.device) + 1 - inputs["attention_mask"].sum(1)
         inner = self.model.base_model.model.model
-        inner.rope_deltas = deltas.index_select(0, sel)
+        inner.rope_deltas = deltas[:, None].index_select(0, sel)
         ids, mask = inputs["input_ids"][sel], inputs["attention_mask"][sel]
         return {"input_ids": ids, "attention_mask": mask, self._cache_kwarg: cache}
 

@@ -14,7 +14,7 @@ model on an H100, against about 5 ms of GPU work (see the README's hf section). 
   few microseconds whatever the number of layers and LoRA modules. Elsewhere the same step runs eagerly.
 
 Positions follow the Qwen-VL rule: the last prompt token is text, so its three M-RoPE components are equal
-(taken from the model's ``get_rope_index``) and every generated token adds one. Step 0 feeds that last prompt
+(taken from the model's ``get_rope_index``, see :func:`rope_positions`) and every generated token adds one. Step 0 feeds that last prompt
 token; step t feeds the token chosen at step t-1. Token choice (greedy / seeded sampling / log-probabilities)
 is the same :class:`~robosteer.planners.hf._Pick` the ``generate`` path uses, outside the graph.
 
@@ -262,21 +262,6 @@ def batch_bucket(n: int) -> int:
     return -(-n // 64) * 64
 
 
-def last_positions(inner: Any, inputs: dict[str, Tensor]) -> Tensor:
-    """[B] the M-RoPE position of each row's last prompt token (text, so its three components are equal),
-    from the model's own ``get_rope_index`` (whose signature differs across transformers versions)."""
-    fn = inner.get_rope_index
-    params = inspect.signature(fn).parameters
-    kw: dict[str, Any] = {"image_grid_thw": inputs.get("image_grid_thw"), "attention_mask": inputs["attention_mask"]}
-    if "mm_token_type_ids" in params:
-        kw["mm_token_type_ids"] = inputs["mm_token_type_ids"]
-    pos, _ = fn(inputs["input_ids"], **kw)
-    last = pos[:, :, -1]  # [3, B]
-    if not bool((last == last[0:1]).all()):
-        raise RobosteerError("hf decode=graph: the prompt does not end in a text token")
-    return last[0]
-
-
 def rope_positions(inner: Any, ids: list[int], image_token_id: int, grids: list[tuple[int, int, int]]) -> Any:
     """``[3, L]`` (numpy int64) M-RoPE positions of one unpadded prompt, by the model's own ``get_rope_index``
     run on CPU tensors (it loops over images with host syncs: cheap here, slow on a GPU batch)."""
@@ -291,4 +276,4 @@ def rope_positions(inner: Any, ids: list[int], image_token_id: int, grids: list[
     return pos[:, 0].cpu().numpy().astype("int64")
 
 
-__all__ = ["DecodeLoop", "StaticKV", "batch_bucket", "gqa_decode_attention", "last_positions", "rope_positions"]
+__all__ = ["DecodeLoop", "StaticKV", "batch_bucket", "gqa_decode_attention", "rope_positions"]
