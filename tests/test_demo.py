@@ -35,7 +35,7 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     assert metrics[-1]["step"] == 1 and "rewards" in metrics[-1]
     # a rerun finds every stage done and recomputes nothing but the report
     logs.clear()
-    again = run_demo(MICRO, out, log=logs.append)
+    again = run_demo(MICRO, out, log=logs.append, workers=2)  # the parallel path finds them done too
     assert [c["pooled_success"] for c in again["conditions"]] == [c["pooled_success"] for c in study["conditions"]]
     assert again["stage_seconds"]["sft"] < 5 and again["stage_seconds"]["train grpo"] < 5
 
@@ -54,3 +54,23 @@ def test_rl_from_an_sft_checkpoint_that_is_never_saved_is_refused_before_any_wor
     assert not (tmp_path / "demo").exists()
     study = PRESETS["study"]  # the preset that reproduces the README's GRPO-above-SFT runs
     assert study.rl_init_step == 1000 and study.groups == 16 and study.rl_freeze == "memory"
+
+
+def test_conditions_in_worker_processes_equal_the_one_process_run(tmp_path):
+    """The GRPO conditions trained and evaluated in two worker processes (one torch thread each) give the
+    same rows and the same training rewards as the whole study in this process on one thread."""
+    import torch
+
+    saved = torch.get_num_threads()
+    try:
+        one = run_demo(MICRO, tmp_path / "one", log=lambda m: None, threads=1)
+        two = run_demo(MICRO, tmp_path / "two", log=lambda m: None, threads=1, workers=2)
+    finally:
+        torch.set_num_threads(saved)
+    assert "conditions in parallel (wall)" in two["stage_seconds"]
+    keys = ("name", "memory", "per_set", "pooled_success", "valid_episodes", "mean_progress", "stage_funnel")
+    assert [{k: c[k] for k in keys} for c in two["conditions"]] == [{k: c[k] for k in keys} for c in one["conditions"]]
+    for name in ("grpo", "grpo-reset", "grpo-no-fifo"):
+        r1, r2 = ([json.loads(x)["rewards"] for x in (tmp_path / d / name / "metrics.jsonl").read_text().splitlines()]
+                  for d in ("one", "two"))
+        assert r1 == r2, name

@@ -195,6 +195,9 @@ def demo(
                                     "groups a step from SFT step 1,000: hours)"),
     out: Path = typer.Option(Path("runs/demo"), "--out", help="Study folder (a rerun resumes it)."),
     threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: torch's default)."),
+    workers: int = typer.Option(0, "--workers", min=0,
+                                help="Processes that train and evaluate the GRPO conditions side by side "
+                                     "(0: one per CPU core, at most 4; 1: all in this process)."),
 ) -> None:
     """The main job on the embedded default: baselines, SFT warm start, streaming GRPO and the buffer
     ablations trained the same way, each evaluated on held-out test seeds over 5 seed sets; writes
@@ -203,7 +206,10 @@ def demo(
 
     from robosteer.demo import run_demo
 
-    study = run_demo(preset, out, log=console.print, threads=threads)
+    import os
+
+    study = run_demo(preset, out, log=console.print, threads=threads,
+                     workers=workers or max(1, min(4, os.cpu_count() or 1)))
     table = Table(title=f"{study['task']}: held-out test seeds, {len(study['eval_seed_sets'])} seed sets")
     for col in ("condition", "memory", "success (mean ± std)", "pooled 95% CI", "valid/episodes", "progress"):
         table.add_column(col)

@@ -139,15 +139,19 @@ class _Stages:
 
 
 def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], None] = print,
-             threads: int = 0) -> dict[str, Any]:
-    """Run (or resume) the study into ``out``; returns what ``study.json`` holds."""
+             threads: int = 0, workers: int = 1) -> dict[str, Any]:
+    """Run (or resume) the study into ``out``; returns what ``study.json`` holds.
+
+    ``workers > 1``: the SFT evaluation and the three GRPO conditions (train, then evaluate) run in that many
+    processes side by side, each with ``threads // workers`` torch threads (one when ``threads`` is 0). The
+    conditions are independent, so only their wall time changes; their numbers differ from a one-process run
+    only by the thread count's effect on floating-point sums."""
     import torch
 
     from robosteer.envs.memtable.tasks import resolve_tasks
     from robosteer.eval.evaluator import EvalSpec, evaluate, write_json
-    from robosteer.memory.window import MemoryMode
     from robosteer.planners import make_planner
-    from robosteer.rl.trainer import RLConfig, train_rl
+    from robosteer.rl.trainer import RLConfig
     from robosteer.rollout.driver import RolloutConfig
     from robosteer.sft.dataset import build_dataset
     from robosteer.sft.trainer import preset as sft_preset
@@ -171,6 +175,8 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
     if saved.exists() and json.loads(saved.read_text()) != json.loads(json.dumps(asdict(p))):
         raise RobosteerError(f"{out} holds a study with another preset; choose a new --out or delete it")
     saved.write_text(json.dumps(asdict(p), indent=2) + "\n")
+    if workers < 1:
+        raise RobosteerError(f"--workers must be >= 1, got {workers}")
     if threads:
         torch.set_num_threads(threads)
     stages = _Stages(log)
@@ -179,18 +185,7 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
     get_task(p.task)
 
     def evaluate_condition(c: Condition) -> Condition:
-        planner = make_planner(c.planner)
-        cfg = RolloutConfig(memory=MemoryMode.parse(c.memory))
-        for j, seeds in enumerate(sets):
-            path = out / "evals" / f"{c.name}-set{j}.json"
-            if path.exists():
-                c.sets.append(json.loads(path.read_text()))
-                continue
-            res = evaluate(EvalSpec(p.task, c.planner, seeds, "test"), planner, cfg)
-            res.pop("per_episode", None)
-            write_json(path, res)
-            c.sets.append(res)
-        return c
+        return _evaluate_condition(c, p.task, sets, out)
 
     conditions: list[Condition] = []
     for b in BASELINES:
@@ -230,8 +225,8 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
     sft_cfg = sft_preset(p.sft_preset, data=str(data), steps=p.sft_steps, threads=threads)
     stages.run("sft", lambda: _train_or_resume(train_sft, sft_cfg, sft_run, p.sft_steps))
     warm = sft_run / "last" if not p.rl_init_step else sft_run / "checkpoints" / f"{p.rl_init_step:06d}"
-    conditions.append(stages.run("eval sft", lambda: evaluate_condition(Condition("sft", f"ckpt:{warm}"))))
 
+    jobs = [{"condition": Condition("sft", f"ckpt:{warm}"), "task": p.task, "sets": sets, "out": str(out)}]
     rl_runs = {}
     for memory in ("standard",) + tuple(p.ablations):
         name = "grpo" if memory == "standard" else f"grpo-{memory.replace('_', '-')}"
@@ -241,10 +236,10 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
                        max_groups_drawn=p.rl_max_groups_drawn or 3 * p.groups, temperature=p.rl_temperature,
                        freeze=p.rl_freeze, lr=p.rl_lr, epochs=p.rl_epochs, eval_every=0,
                        save_every=max(1, min(10, p.rl_steps // 4)), threads=threads)
-        stages.run(f"train {name}", lambda cfg=cfg, run=run: _train_or_resume(train_rl, cfg, run, p.rl_steps))
         rl_runs[name] = run
-        conditions.append(stages.run(f"eval {name}", lambda name=name, run=run, memory=memory: evaluate_condition(
-            Condition(name, f"ckpt:{run / 'last'}", memory))))
+        jobs.append({"condition": Condition(name, f"ckpt:{run / 'last'}", memory), "task": p.task, "sets": sets,
+                     "out": str(out), "rl": asdict(cfg), "run": str(run), "steps": p.rl_steps})
+    conditions += _run_jobs(jobs, workers, threads, stages)
 
     from robosteer.eval.study_report import write_report
 
@@ -257,6 +252,73 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
     study["stage_seconds"] = stages.times
     write_json(out / "study.json", study)
     return study
+
+
+def _evaluate_condition(c: Condition, task: str, sets: list[list[int]], out: Path) -> Condition:
+    """Evaluate ``c`` greedily on every seed set (a set already written under ``out/evals`` is read back)."""
+    from robosteer.eval.evaluator import EvalSpec, evaluate, write_json
+    from robosteer.memory.window import MemoryMode
+    from robosteer.planners import make_planner
+    from robosteer.rollout.driver import RolloutConfig
+
+    planner = make_planner(c.planner)
+    cfg = RolloutConfig(memory=MemoryMode.parse(c.memory))
+    for j, seeds in enumerate(sets):
+        path = out / "evals" / f"{c.name}-set{j}.json"
+        if path.exists():
+            c.sets.append(json.loads(path.read_text()))
+            continue
+        res = evaluate(EvalSpec(task, c.planner, seeds, "test"), planner, cfg)
+        res.pop("per_episode", None)
+        write_json(path, res)
+        c.sets.append(res)
+    return c
+
+
+def _condition_job(job: dict[str, Any], threads: int = 0,
+                   log: Callable[[str], None] | None = None) -> tuple[Condition, dict[str, float]]:
+    """One condition of the study: GRPO training when the job has ``rl`` (resumed or skipped as
+    :func:`_train_or_resume` decides), then its evaluation. What a worker process runs; returns the evaluated
+    condition and the wall time of each part."""
+    import torch
+
+    from robosteer.rl.trainer import RLConfig, train_rl
+
+    if threads:
+        torch.set_num_threads(threads)
+    stages = _Stages(log or (lambda m: print(m, flush=True)))
+    c: Condition = job["condition"]
+    if job.get("rl"):
+        cfg = RLConfig(**{**job["rl"], "threads": threads or job["rl"]["threads"]})
+        stages.run(f"train {c.name}", lambda: _train_or_resume(train_rl, cfg, Path(job["run"]), job["steps"]))
+    c = stages.run(f"eval {c.name}", lambda: _evaluate_condition(c, job["task"], job["sets"], Path(job["out"])))
+    return c, stages.times
+
+
+def _run_jobs(jobs: list[dict[str, Any]], workers: int, threads: int, stages: _Stages) -> list[Condition]:
+    """Run the condition jobs in order in this process, or ``workers`` at a time in worker processes (the GRPO
+    runs, the longest, first); conditions come back in job order."""
+    if workers <= 1:
+        out = []
+        for job in jobs:
+            c, times = _condition_job(job, 0, stages.log)
+            stages.times.update(times)
+            out.append(c)
+        return out
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    per = max(1, threads // workers) if threads else 1
+    order = sorted(range(len(jobs)), key=lambda j: not jobs[j].get("rl"))
+    t0 = time.perf_counter()
+    stages.log(f"[demo] {len(jobs)} conditions in {workers} worker processes ({per} torch thread(s) each) ...")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        futs = {j: pool.submit(_condition_job, jobs[j], per) for j in order}
+        done = {j: f.result() for j, f in futs.items()}
+    for j in range(len(jobs)):
+        stages.times.update(done[j][1])
+    stages.times["conditions in parallel (wall)"] = time.perf_counter() - t0
+    return [done[j][0] for j in range(len(jobs))]
 
 
 def _train_or_resume(fn: Callable[..., Any], cfg: Any, run: Path, steps: int) -> Any:
