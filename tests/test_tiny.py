@@ -132,8 +132,8 @@ def test_duplicate_requests_share_one_memory_and_score_the_same(reqs, monkeypatc
     assert reps == [0, 2, 4] and inverse == [0, 0, 1, 0, 2, 1]
     outs = p.generate(batch, sample=True, temperature=1.2, seeds=list(range(6)))
     built = []
-    orig = p.model.memory
-    monkeypatch.setattr(p.model, "memory", lambda px, *a: built.append(px.shape[0]) or orig(px, *a))
+    orig = p.model.frame_memory
+    monkeypatch.setattr(p.model, "frame_memory", lambda px, *a: built.append(px.shape[0]) or orig(px, *a))
 
     def score() -> tuple[torch.Tensor, list[torch.Tensor]]:
         p.model.zero_grad()
@@ -157,3 +157,47 @@ def test_duplicate_requests_share_one_memory_and_score_the_same(reqs, monkeypatc
     f.image[0, :8] ^= 0xFF
     f._small = None
     assert p._distinct([reqs[0], other])[1] == [0, 1]
+
+
+def test_frame_caches_change_no_output_and_expire_with_the_weights(reqs, monkeypatch):
+    """Frame encodings, and with the frame memory frozen whole per-request frame memories, are reused across
+    calls and by the learner: generate, log-probabilities and gradients equal those of a planner that
+    rebuilds everything, and once the weights change nothing stale is served."""
+    import copy
+
+    cfg = TinyConfig(**SMALL, seed=6)
+    cached, plain = TinyPlanner(cfg).freeze("memory"), TinyPlanner(cfg).freeze("memory")
+    plain.cache_frames = False
+    rc, rp = copy.deepcopy(reqs), copy.deepcopy(reqs)
+    seeds = list(range(len(reqs)))
+    gc = cached.generate(rc, sample=True, temperature=0.9, seeds=seeds)
+    gp = plain.generate(rp, sample=True, temperature=0.9, seeds=seeds)
+    assert [c.token_ids for c in gc] == [c.token_ids for c in gp]
+    assert hasattr(rc[0], "_tiny_mem") and hasattr(rc[0].window[-1], "_tiny_patch")
+    assert not hasattr(rp[0], "_tiny_mem") and not hasattr(rp[0].window[-1], "_tiny_patch")
+    rows = []
+    orig = cached.model.frame_memory
+    monkeypatch.setattr(cached.model, "frame_memory", lambda px, *a: rows.append(px.shape[0]) or orig(px, *a))
+    lps = []
+    for p, r, g in ((cached, rc, gc), (plain, rp, gp)):
+        p.model.zero_grad()
+        lp = p.logprobs(r, g, temperature=0.9)
+        (lp.sum() * 0.1).backward()
+        lps.append((lp.detach(), [q.grad.clone() for q in p.trainable_parameters()]))
+    assert rows == []  # the learner's pass built no frame memory: every request kept its own
+    torch.testing.assert_close(lps[0][0], lps[1][0], rtol=1e-5, atol=1e-5)
+    for a, b in zip(lps[0][1], lps[1][1]):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    # the weights change (an optimizer step moves them in place): the caches are not served again
+    for p in (cached, plain):
+        with torch.no_grad():
+            p.model.encoder.net[0].weight.mul_(1.5)
+            p.model.temporal.qkv.weight.mul_(0.5)
+    again_c = cached.generate(rc)
+    again_p = plain.generate(rp)
+    assert [c.token_ids for c in again_c] == [c.token_ids for c in again_p]
+    np.testing.assert_allclose([x for c in again_c for x in c.logprobs], [x for c in again_p for x in c.logprobs],
+                               rtol=0, atol=1e-5)
+    assert rows  # rebuilt
+    ref = cached.reference()  # a copy of the weights is its own cache owner
+    assert ref._token is not cached._token

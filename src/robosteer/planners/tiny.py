@@ -17,6 +17,7 @@ frozen ``reference`` copy.
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -227,16 +228,25 @@ class TinyVLM(nn.Module):
         -> memory [B, F*64, d], mask [B, F*64]."""
         b, f = pixels.shape[:2]
         patches = self.encoder(pixels.flatten(0, 1)).view(b, f, 64, -1)
+        mem = self.frame_memory(patches, role, slot, recency, frame_mask)
+        return self.condition(mem, prompt, prompt_mask), frame_mask[:, :, None].expand(b, f, 64).flatten(1)
+
+    def frame_memory(self, patches: Tensor, role: Tensor, slot: Tensor, recency: Tensor,
+                     frame_mask: Tensor) -> Tensor:
+        """The part of the memory that sees no text: patches [B, F, 64, d] (the encoder's, per frame) plus
+        the frame embeddings, through the temporal attention -> [B, F*64, d]."""
         emb = self.role(role) + self.slot(slot) + self.recency(recency)  # [B, F, d]
         mem = patches + emb[:, :, None, :]
         if self.temporal is not None:
             mem = self.temporal(mem, frame_mask)
-        mem = mem.flatten(1, 2)
-        if self.cond is not None:
-            positions = (prompt_mask.cumsum(1) - 1).clamp(min=0)
-            mem = self.cond(mem, self.tok(prompt) + self.pos(positions), prompt_mask)
-        mask = frame_mask[:, :, None].expand(b, f, 64).flatten(1)
-        return mem, mask
+        return mem.flatten(1, 2)
+
+    def condition(self, mem: Tensor, prompt: Tensor, prompt_mask: Tensor) -> Tensor:
+        """The text conditioning of a frame memory [B, M, d] on its prompt (identity without it)."""
+        if self.cond is None:
+            return mem
+        positions = (prompt_mask.cumsum(1) - 1).clamp(min=0)
+        return self.cond(mem, self.tok(prompt) + self.pos(positions), prompt_mask)
 
     def decode(self, ids: Tensor, positions: Tensor, self_mask: Tensor, mem_kv: list, mem_mask: Tensor,
                caches: list | None = None, hidden: bool = False) -> Tensor:
@@ -265,20 +275,47 @@ class _decode_threads:
             torch.set_num_threads(self.saved)
 
 
+def _small_of(f: Any, size: int) -> np.ndarray:
+    """A frame pooled to ``size`` px, kept on the frame object (``f._small``) for its next use."""
+    img = f.image if hasattr(f, "image") else f
+    small = getattr(f, "_small", None) if hasattr(f, "image") else None
+    if small is None or small.shape[0] != size:
+        small = downsample(np.asarray(img), size)
+        if hasattr(f, "image"):
+            try:
+                f._small = small
+            except AttributeError:
+                pass
+    return small
+
+
 def _pixels(frames: list[Any], size: int) -> np.ndarray:
-    out = []
-    for f in frames:
-        img = f.image if hasattr(f, "image") else f
-        small = getattr(f, "_small", None) if hasattr(f, "image") else None
-        if small is None or small.shape[0] != size:
-            small = downsample(np.asarray(img), size)
-            if hasattr(f, "image"):
-                try:
-                    f._small = small
-                except AttributeError:
-                    pass
-        out.append(small)
+    out = [_small_of(f, size) for f in frames]
     return np.stack(out) if out else np.zeros((0, size, size, 3), np.uint8)
+
+
+def _frame_key(f: Any, size: int) -> bytes:
+    """A 16-byte digest of a frame's pooled pixels (equal frames in different objects get equal keys), kept
+    on the frame beside the pooled pixels it was computed from."""
+    small = _small_of(f, size)
+    c = getattr(f, "_tiny_key", None)
+    if c is not None and c[0] is small:
+        return c[1]
+    key = hashlib.blake2b(small.tobytes(), digest_size=16).digest()
+    if hasattr(f, "image"):
+        try:
+            f._tiny_key = (small, key)
+        except AttributeError:
+            pass
+    return key
+
+
+def _normalize(pix: np.ndarray, device: torch.device) -> Tensor:
+    """uint8 [N, 64, 64, 3] -> float [N, 3, 64, 64]: each frame minus its background (per-channel median),
+    times 4. The table goes to ~0 and the small objects that carry the task stand out, which the
+    cross-attention needs to find them early in training."""
+    x = torch.from_numpy(pix).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+    return (x - x[..., ::2, ::2].flatten(-2).median(-1).values[..., None, None]) * 4.0  # median of every 4th px
 
 
 @register_planner("tiny")
@@ -286,6 +323,7 @@ class TinyPlanner(TeacherForced, Planner):
     """The ``tiny`` backend. ``TinyPlanner(cfg)`` builds fresh weights; ``TinyPlanner.load(dir)`` restores."""
 
     share_memory = True  # build the frame memory once per distinct request (False: per request; benchmarks)
+    cache_frames = True  # reuse frame encodings / frozen frame memories while their weights are unchanged
 
     def __init__(self, cfg: TinyConfig | None = None, **overrides: Any):
         self.cfg = cfg or TinyConfig(**overrides)
@@ -298,6 +336,7 @@ class TinyPlanner(TeacherForced, Planner):
         self.grammar = OutputGrammar(self.tokenizer)
         self._gen = torch.Generator().manual_seed(self.cfg.seed + 1)
         self.device = torch.device("cpu")
+        self._token = object()  # names this planner's weights in the frame caches (see _cache_tag)
 
     def to(self, device: str | torch.device) -> "TinyPlanner":
         """Move the weights (and every tensor built from now on) to ``device``; returns self."""
@@ -306,46 +345,120 @@ class TinyPlanner(TeacherForced, Planner):
         return self
 
     # ------------------------------------------------------------------ inputs
-    def _batch_memory(self, requests: list[PlannerRequest]) -> dict[str, Tensor]:
-        n_f = max(1, max(len(r.keyframes) + len(r.window) for r in requests))
-        size = self.cfg.image_size
+    def _cache_tag(self, *modules: nn.Module | None) -> tuple | None:
+        """What a tensor computed by ``modules`` stays valid for: this planner, its device and the version of
+        every parameter (an optimizer step or a load bumps it). None when it cannot be reused: caching is
+        off, or the modules train under autograd right now (their graph is needed)."""
+        if not self.cache_frames:
+            return None
+        params = [q for m in modules if m is not None for q in m.parameters()]
+        if torch.is_grad_enabled() and any(q.requires_grad for q in params):
+            return None
+        return (self._token, str(self.device), tuple(q._version for q in params))
+
+    def _patches(self, frames: list[Any]) -> Tensor:
+        """The encoder's patch tokens [N, 64, d] of each frame (None: a blank frame). A frame object keeps
+        its encoding while the encoder's weights are unchanged, so a frame shown again in a later call (the
+        keyframe buffer, the window that slides by a few frames) or scored by the learner is encoded once."""
+        tag = self._cache_tag(self.model.encoder)
+        out: list[Tensor | None] = [None] * len(frames)
+        todo = []
+        for j, f in enumerate(frames):
+            c = getattr(f, "_tiny_patch", None) if tag is not None and f is not None else None
+            if c is not None and c[0] == tag and c[1] is getattr(f, "_small", None):
+                out[j] = c[2]
+            else:
+                todo.append(j)
+        if todo:
+            size = self.cfg.image_size
+            blank = np.zeros((size, size, 3), np.uint8)
+            pix = np.stack([blank if frames[j] is None else _small_of(frames[j], size) for j in todo])
+            enc = self.model.encoder(_normalize(pix, self.device))
+            for j, e in zip(todo, enc):
+                out[j] = e
+                f = frames[j]
+                if tag is not None and f is not None and hasattr(f, "image"):
+                    try:
+                        f._tiny_patch = (tag, f._small, e)
+                    except AttributeError:
+                        pass
+        return torch.stack(out)
+
+    def _layout(self, requests: list[PlannerRequest]) -> dict[str, Any]:
+        """Frames shown per request (keyframes, then the window; None pads) and their role / slot / recency
+        embeddings' indices and mask, [B, F] each (F: the most frames in the batch, at least 1)."""
+        n_f = max(1, max(len(r.keyframes[-MAX_KEYFRAMES:]) + len(r.window[-MAX_WINDOW:]) for r in requests))
         b = len(requests)
-        pix = np.zeros((b, n_f, size, size, 3), np.uint8)
         role = np.zeros((b, n_f), np.int64)
         slot = np.zeros((b, n_f), np.int64)
         rec = np.zeros((b, n_f), np.int64)
         mask = np.zeros((b, n_f), bool)
+        frames: list[list[Any]] = []
         for i, r in enumerate(requests):
             kf, win = r.keyframes[-MAX_KEYFRAMES:], r.window[-MAX_WINDOW:]
-            frames = list(kf) + list(win)
-            if frames:
-                pix[i, : len(frames)] = _pixels(frames, size)
+            shown = list(kf) + list(win)
             nk = len(kf)
             role[i, nk : nk + len(win)] = 1
             slot[i, :nk] = np.arange(1, nk + 1)
             slot[i, nk : nk + len(win)] = np.arange(1, len(win) + 1)
             rec[i, nk : nk + len(win)] = np.arange(len(win) - 1, -1, -1)
-            mask[i, : len(frames)] = True
-            if not frames:
+            mask[i, : len(shown)] = True
+            if not shown:
                 mask[i, 0] = True  # attend to a blank frame rather than to nothing
-        x = torch.from_numpy(pix).to(self.device).permute(0, 1, 4, 2, 3).float().div_(255.0)
-        # subtract each frame's background (per-channel median): the table goes to ~0 and the small objects
-        # that carry the task stand out, which the cross-attention needs to find them early in training
-        x = (x - x[..., ::2, ::2].flatten(-2).median(-1).values[..., None, None]) * 4.0  # median of every 4th px
+            frames.append(shown + [None] * (n_f - len(shown)))
         dev = self.device
-        return {"pixels": x.to(dev), "role": torch.from_numpy(role).to(dev), "slot": torch.from_numpy(slot).to(dev),
+        return {"frames": frames, "n": [max(1, sum(f is not None for f in fr)) for fr in frames],
+                "role": torch.from_numpy(role).to(dev), "slot": torch.from_numpy(slot).to(dev),
                 "recency": torch.from_numpy(rec).to(dev), "frame_mask": torch.from_numpy(mask).to(dev)}
+
+    def _frame_memory(self, requests: list[PlannerRequest]) -> tuple[Tensor, Tensor]:
+        """The text-free frame memory [B, F*64, d] and its frame mask [B, F].
+
+        With the whole frame memory frozen (``freeze("memory")``) a request keeps its memory while the
+        weights are unchanged, so the learner's recomputation of the rollout's calls skips the encoder and the
+        temporal attention (the text conditioning, which reads the trainable token embeddings, still runs)."""
+        m = self.model
+        parts = (m.encoder, m.role, m.slot, m.recency, m.temporal)
+        tag = self._cache_tag(*parts)
+        keep = tag is not None and not any(q.requires_grad for p in parts if p is not None for q in p.parameters())
+        lay = self._layout(requests)
+        n_f = lay["frame_mask"].shape[1]
+        todo = [i for i, r in enumerate(requests)
+                if tag is None or getattr(r, "_tiny_mem", (None,))[0] != tag]
+        if len(todo) == len(requests):
+            pre = self._build_frame_memory(lay, todo)
+        else:
+            pre = torch.zeros(len(requests), n_f * 64, self.cfg.d_model, device=self.device)
+            if todo:
+                pre[todo] = self._build_frame_memory(lay, todo)
+            computed = set(todo)
+            for i, r in enumerate(requests):
+                if i not in computed:
+                    pre[i, : r._tiny_mem[1].shape[0]] = r._tiny_mem[1]
+        if keep:
+            for i in todo:
+                requests[i]._tiny_mem = (tag, pre[i, : lay["n"][i] * 64])
+        return pre, lay["frame_mask"]
+
+    def _build_frame_memory(self, lay: dict[str, Any], rows: list[int]) -> Tensor:
+        """Frame memory [len(rows), F*64, d] of the layout's ``rows``."""
+        frames = [f for i in rows for f in lay["frames"][i]]
+        n_f = lay["frame_mask"].shape[1]
+        patches = self._patches(frames).view(len(rows), n_f, 64, -1)
+        sel = torch.tensor(rows, device=self.device)
+        return self.model.frame_memory(patches, lay["role"][sel], lay["slot"][sel], lay["recency"][sel],
+                                       lay["frame_mask"][sel])
 
     def _distinct(self, requests: list[PlannerRequest]) -> tuple[list[int], list[int]]:
         """Requests that show the model the same thing (instruction and frames, compared by the downsampled
-        pixels themselves): the first of each kind, and for every request the index of its kind in that list.
+        pixels' digests): the first of each kind, and for every request the index of its kind in that list.
         The K episodes of an RL group share a seed, so their first calls are identical."""
         size = self.cfg.image_size
         kind: dict[tuple, int] = {}
         reps, inverse = [], []
         for i, r in enumerate(requests):
             kf, win = r.keyframes[-MAX_KEYFRAMES:], r.window[-MAX_WINDOW:]
-            key = (r.instruction, len(kf), *(px.tobytes() for px in _pixels(list(kf) + list(win), size)))
+            key = (r.instruction, len(kf), *(_frame_key(f, size) for f in list(kf) + list(win)))
             if key not in kind:
                 kind[key] = len(reps)
                 reps.append(i)
@@ -365,9 +478,10 @@ class TinyPlanner(TeacherForced, Planner):
 
     def _build_memory_kv(self, requests: list[PlannerRequest], prompt: Tensor,
                          prompt_mask: Tensor) -> tuple[list, Tensor]:
-        m = self._batch_memory(requests)
-        mem, mask = self.model.memory(m["pixels"], m["role"], m["slot"], m["recency"], m["frame_mask"],
-                                      prompt, prompt_mask)
+        pre, frame_mask = self._frame_memory(requests)
+        mem = self.model.condition(pre, prompt, prompt_mask)
+        b, f = frame_mask.shape
+        mask = frame_mask[:, :, None].expand(b, f, 64).flatten(1)
         kv = [blk.memory_kv(mem) for blk in self.model.blocks]
         return kv, mask[:, None, None, :]
 
@@ -514,6 +628,7 @@ class TinyPlanner(TeacherForced, Planner):
     def reference(self) -> "TinyPlanner":
         """A frozen copy (for the KL term of the RL losses)."""
         ref = copy.deepcopy(self)
+        ref._token = object()  # its own weights: never served the policy's cached frame memories
         for p in ref.model.parameters():
             p.requires_grad_(False)
         ref.model.eval()
