@@ -5,6 +5,10 @@
 * ``shared_memory``: the same GRPO steps (same seeds, so the same rewards) with the tiny planner building
   the frame memory once per distinct request (the default: a group's K first calls are identical) and once
   per request (``TinyPlanner.share_memory = False``, as before);
+* ``frame_cache``: the same GRPO steps with the tiny planner keeping frame encodings on the frames and, the
+  frame memory frozen (``--freeze memory``, the study preset's setting), frame memories on the requests
+  (``TinyPlanner.cache_frames``, the default) against rebuilding them on every call (``False``, as before),
+  for ``freeze`` none and memory;
 * ``downsample``: the frame pooling (256 -> 64 px) against the plain one-``sum`` version it replaced;
 * ``batched`` vs ``per_episode``: the same sampled rollouts (same seeds, same per-episode sample seeds, so the
   same outputs) run by the lock-step driver (one ``generate`` answers every pending request) and with one
@@ -54,6 +58,27 @@ def shared_memory_comparison(init: str, groups: int, k: int, steps: int, task: s
     return out
 
 
+def frame_cache_comparison(init: str, groups: int, k: int, steps: int, task: str, tmp: Path) -> dict:
+    from robosteer.planners.tiny import TinyPlanner
+
+    out = {}
+    for freeze in ("none", "memory"):
+        row = {}
+        for mode in ("rebuild", "cached"):
+            TinyPlanner.cache_frames = mode == "cached"
+            try:
+                row[mode] = grpo_steps(init, groups, k, steps, task, tmp / f"cache-{freeze}-{mode}", freeze=freeze,
+                                       temperature=0.7)
+            finally:
+                TinyPlanner.cache_frames = True
+        row["speedup_step"] = row["rebuild"]["time_step_s"] / row["cached"]["time_step_s"]
+        row["speedup_generate"] = row["rebuild"]["time_generate_s"] / row["cached"]["time_generate_s"]
+        row["speedup_learn"] = row["rebuild"]["time_learn_s"] / row["cached"]["time_learn_s"]
+        row["same_rewards"] = row["rebuild"]["rewards"] == row["cached"]["rewards"]
+        out[f"freeze_{freeze}"] = row
+    return out
+
+
 def downsample_comparison(n: int = 500) -> dict:
     import numpy as np
 
@@ -75,11 +100,11 @@ def downsample_comparison(n: int = 500) -> dict:
     return out
 
 
-def grpo_steps(init: str, groups: int, k: int, steps: int, task: str, out: Path) -> dict:
+def grpo_steps(init: str, groups: int, k: int, steps: int, task: str, out: Path, **kw) -> dict:
     from robosteer.rl.trainer import RLConfig, train_rl
 
     cfg = RLConfig(algo="grpo", init=f"ckpt:{init}", task=task, steps=steps, group_size=k, groups_per_step=groups,
-                   max_groups_drawn=groups, eval_every=0, save_every=steps, device="cpu")
+                   max_groups_drawn=groups, eval_every=0, save_every=steps, device="cpu", **kw)
     t0 = time.perf_counter()
     train_rl(cfg, out)
     wall = time.perf_counter() - t0
@@ -134,11 +159,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as t:
         init = _planner_path(a.planner, Path(t))
         shared = shared_memory_comparison(init, a.groups, a.group_size, a.steps, a.task, Path(t))
+        cache = frame_cache_comparison(init, a.groups, a.group_size, a.steps, a.task, Path(t))
         step = shared["shared"]
         drv = driver_comparison(init, a.episodes, a.task)
         pool = downsample_comparison()
     res = {"benchmark": "rl", "planner": a.planner or "fresh tiny (constrained)", "task": a.task,
-           "grpo_step": step, "shared_memory": shared, "downsample": pool, "driver": drv, "torch_threads": torch.get_num_threads(),
+           "grpo_step": step, "shared_memory": shared, "frame_cache": cache, "downsample": pool, "driver": drv, "torch_threads": torch.get_num_threads(),
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                        "torch": torch.__version__},
            "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
@@ -148,6 +174,12 @@ def main() -> None:
     print(f"  memory once per request (before): {pr['time_step_s']:.1f}s = env {pr['time_env_s']:.1f}s + generate "
           f"{pr['time_generate_s']:.1f}s + learn {pr['time_learn_s']:.1f}s: shared {shared['speedup_step']:.2f}x; "
           f"same rewards: {shared['same_rewards']}")
+    for name, row in cache.items():
+        c, r = row["cached"], row["rebuild"]
+        print(f"  {name}, temperature 0.7: frames cached {c['time_step_s']:.1f}s (generate {c['time_generate_s']:.1f}s,"
+              f" learn {c['time_learn_s']:.1f}s) vs rebuilt {r['time_step_s']:.1f}s (generate "
+              f"{r['time_generate_s']:.1f}s, learn {r['time_learn_s']:.1f}s): {row['speedup_step']:.2f}x; "
+              f"same rewards: {row['same_rewards']}")
     print(f"frame pooling 256->64: {pool['plain']['ms_per_frame']:.2f} ms -> {pool['strided']['ms_per_frame']:.2f} ms "
           f"({pool['speedup']:.1f}x), same pixels: {pool['same']}")
     print(f"driver, {a.episodes} sampled episodes: batched {drv['batched']['wall_s']:.1f}s "

@@ -131,6 +131,12 @@ def test_duplicate_requests_share_one_memory_and_score_the_same(reqs, monkeypatc
     reps, inverse = p._distinct(batch)
     assert reps == [0, 2, 4] and inverse == [0, 0, 1, 0, 2, 1]
     outs = p.generate(batch, sample=True, temperature=1.2, seeds=list(range(6)))
+    p.share_memory = False  # each row its own copy of the memory: the same samples
+    each = p.generate(batch, sample=True, temperature=1.2, seeds=list(range(6)))
+    del p.share_memory
+    assert [c.token_ids for c in each] == [c.token_ids for c in outs]
+    np.testing.assert_allclose([x for c in each for x in c.logprobs], [x for c in outs for x in c.logprobs],
+                               rtol=0, atol=1e-5)
     built = []
     orig = p.model.frame_memory
     monkeypatch.setattr(p.model, "frame_memory", lambda px, *a: built.append(px.shape[0]) or orig(px, *a))
@@ -159,16 +165,15 @@ def test_duplicate_requests_share_one_memory_and_score_the_same(reqs, monkeypatc
     assert p._distinct([reqs[0], other])[1] == [0, 1]
 
 
-def test_frame_caches_change_no_output_and_expire_with_the_weights(reqs, monkeypatch):
+def test_frame_caches_change_no_output_and_expire_with_the_weights(monkeypatch):
     """Frame encodings, and with the frame memory frozen whole per-request frame memories, are reused across
     calls and by the learner: generate, log-probabilities and gradients equal those of a planner that
     rebuilds everything, and once the weights change nothing stale is served."""
-    import copy
-
     cfg = TinyConfig(**SMALL, seed=6)
     cached, plain = TinyPlanner(cfg).freeze("memory"), TinyPlanner(cfg).freeze("memory")
     plain.cache_frames = False
-    rc, rp = copy.deepcopy(reqs), copy.deepcopy(reqs)
+    rc, rp = _requests(), _requests()  # fresh objects: no planner has cached anything on them
+    reqs = rc
     seeds = list(range(len(reqs)))
     gc = cached.generate(rc, sample=True, temperature=0.9, seeds=seeds)
     gp = plain.generate(rp, sample=True, temperature=0.9, seeds=seeds)

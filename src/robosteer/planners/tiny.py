@@ -177,8 +177,13 @@ class Block(nn.Module):
         return self._split(k), self._split(v)
 
     def forward(self, x: Tensor, self_mask: Tensor, mem_kv: tuple[Tensor, Tensor], mem_mask: Tensor,
-                cache: dict | None = None) -> Tensor:
-        """x [B, T, d]; self_mask [B, 1, T, S] bool (True = attend); mem_mask [B, 1, 1, M] bool."""
+                cache: dict | None = None, share: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """x [B, T, d]; self_mask [B, 1, T, S] bool (True = attend); mem_mask [B, 1, 1, M] bool.
+
+        ``share = (groups, where)``: the memory keys/values and mask hold R distinct memories, not B;
+        ``groups`` [R, n] lists the rows that read each (padded by repeating one), ``where`` [B] is each row's
+        place in ``groups.flatten()``. The rows of a memory attend to it as one batch of ``n * T`` queries, so
+        its keys and values are read once instead of once per row."""
         b, t, d = x.shape
         q, k, v = self.qkv(self.ln1(x)).chunk(3, dim=-1)
         q, k, v = self._split(q), self._split(k), self._split(v)
@@ -189,8 +194,16 @@ class Block(nn.Module):
             cache["k"], cache["v"] = k, v
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=self_mask)
         x = x + self.proj(a.transpose(1, 2).reshape(b, t, d))
-        xq = self._split(self.xq(self.ln2(x)))
-        a = F.scaled_dot_product_attention(xq, mem_kv[0], mem_kv[1], attn_mask=mem_mask)
+        xq = self._split(self.xq(self.ln2(x)))  # [B, h, T, dh]
+        if share is None:
+            a = F.scaled_dot_product_attention(xq, mem_kv[0], mem_kv[1], attn_mask=mem_mask)
+        else:
+            groups, where = share
+            r, n = groups.shape
+            h, dh = xq.shape[1], xq.shape[3]
+            qg = xq[groups.flatten()].view(r, n, h, t, dh).transpose(1, 2).reshape(r, h, n * t, dh)
+            a = F.scaled_dot_product_attention(qg, mem_kv[0], mem_kv[1], attn_mask=mem_mask)
+            a = a.view(r, h, n, t, dh).transpose(1, 2).reshape(r * n, h, t, dh)[where]
         x = x + self.xproj(a.transpose(1, 2).reshape(b, t, d))
         return x + self.mlp(self.ln3(x))
 
@@ -249,11 +262,12 @@ class TinyVLM(nn.Module):
         return self.cond(mem, self.tok(prompt) + self.pos(positions), prompt_mask)
 
     def decode(self, ids: Tensor, positions: Tensor, self_mask: Tensor, mem_kv: list, mem_mask: Tensor,
-               caches: list | None = None, hidden: bool = False) -> Tensor:
-        """Logits [B, T, V], or the final normed hidden states [B, T, d] when ``hidden``."""
+               caches: list | None = None, hidden: bool = False, share: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """Logits [B, T, V], or the final normed hidden states [B, T, d] when ``hidden``. ``share``: see
+        :meth:`Block.forward`."""
         x = self.tok(ids) + self.pos(positions)
         for k, blk in enumerate(self.blocks):
-            x = blk(x, self_mask, mem_kv[k], mem_mask, None if caches is None else caches[k])
+            x = blk(x, self_mask, mem_kv[k], mem_mask, None if caches is None else caches[k], share)
         x = self.ln_f(x)
         return x if hidden else self.head(x)
 
@@ -465,16 +479,26 @@ class TinyPlanner(TeacherForced, Planner):
             inverse.append(kind[key])
         return reps, inverse
 
-    def _memory_kv(self, requests: list[PlannerRequest], prompt: Tensor, prompt_mask: Tensor) -> tuple[list, Tensor]:
-        """Per-block cross-attention keys/values of the frame memory, and its mask [B, 1, 1, M]. The memory is
-        built once per distinct request and shared (``index_select``: gradients of the copies add up)."""
+    def _memory_kv(self, requests: list[PlannerRequest], prompt: Tensor,
+                   prompt_mask: Tensor) -> tuple[list, Tensor, tuple[Tensor, Tensor] | None]:
+        """Per-block cross-attention keys/values of the frame memory, its mask [R, 1, 1, M] and the ``share``
+        layout of :meth:`Block.forward`. The memory is built once per distinct request (R of them) and every
+        row reading it attends to that one copy (gradients of its readers add up); ``share`` is None when every
+        request is distinct (R = B)."""
         reps, inverse = self._distinct(requests) if self.share_memory else (None, None)
-        if reps is not None and len(reps) < len(requests):
-            sel = torch.tensor(reps, device=self.device)
-            kv, mask = self._build_memory_kv([requests[i] for i in reps], prompt[sel], prompt_mask[sel])
-            idx = torch.tensor(inverse, device=self.device)
-            return [(k.index_select(0, idx), v.index_select(0, idx)) for k, v in kv], mask.index_select(0, idx)
-        return self._build_memory_kv(requests, prompt, prompt_mask)
+        if reps is None or len(reps) == len(requests):
+            kv, mask = self._build_memory_kv(requests, prompt, prompt_mask)
+            return kv, mask, None
+        sel = torch.tensor(reps, device=self.device)
+        kv, mask = self._build_memory_kv([requests[i] for i in reps], prompt[sel], prompt_mask[sel])
+        members: list[list[int]] = [[] for _ in reps]
+        for row, kind in enumerate(inverse):
+            members[kind].append(row)
+        n = max(len(m) for m in members)
+        groups = torch.tensor([m + [m[0]] * (n - len(m)) for m in members], device=self.device)
+        where = torch.tensor([kind * n + members[kind].index(row) for row, kind in enumerate(inverse)],
+                             device=self.device)
+        return kv, mask, (groups, where)
 
     def _build_memory_kv(self, requests: list[PlannerRequest], prompt: Tensor,
                          prompt_mask: Tensor) -> tuple[list, Tensor]:
@@ -521,20 +545,21 @@ class TinyPlanner(TeacherForced, Planner):
         b = len(requests)
         gens = [torch.Generator().manual_seed(int(s)) for s in seeds] if (sample and seeds is not None) else None
         ids, key_mask = self._prompts(requests)
-        mem_kv, mem_mask = self._memory_kv(requests, ids, key_mask)
+        mem_kv, mem_mask, share = self._memory_kv(requests, ids, key_mask)
         caches: list[dict] = [{} for _ in self.model.blocks]
         positions = (key_mask.cumsum(1) - 1).clamp(min=0)
-        logits = self.model.decode(ids, positions, self._self_mask(key_mask, ids.shape[1]), mem_kv, mem_mask, caches)
+        logits = self.model.decode(ids, positions, self._self_mask(key_mask, ids.shape[1]), mem_kv, mem_mask, caches,
+                                   share=share)
         last = logits[:, -1]
         pos = positions[:, -1]
         states = [self.grammar.start() for _ in range(b)] if self.cfg.constrained else None
         budget = min(self.cfg.max_new_tokens, self.cfg.max_len - ids.shape[1])
         with _decode_threads(self.device):
             return self._decode_loop(b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, states, budget,
-                                     sample, temperature, gens)
+                                     sample, temperature, gens, share)
 
     def _decode_loop(self, b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, states, budget, sample,
-                     temperature, gens) -> list[Completion]:
+                     temperature, gens, share=None) -> list[Completion]:
         out_ids: list[list[int]] = [[] for _ in range(b)]
         out_lp: list[list[float]] = [[] for _ in range(b)]
         done = torch.zeros(b, dtype=torch.bool, device=self.device)
@@ -562,7 +587,8 @@ class TinyPlanner(TeacherForced, Planner):
                 break
             key_mask = torch.cat([key_mask, torch.ones(b, 1, dtype=torch.bool, device=self.device)], 1)
             pos = pos + 1
-            logits = self.model.decode(nxt[:, None], pos[:, None], self._self_mask(key_mask, 1), mem_kv, mem_mask, caches)
+            logits = self.model.decode(nxt[:, None], pos[:, None], self._self_mask(key_mask, 1), mem_kv, mem_mask, caches,
+                                       share=share)
             last = logits[:, -1]
         return [Completion(self.tokenizer.decode(t), t, lp) for t, lp in zip(out_ids, out_lp)]
 
@@ -574,7 +600,7 @@ class TinyPlanner(TeacherForced, Planner):
         if len(requests) != len(seqs):
             raise ValueError(f"{len(requests)} requests but {len(seqs)} completions")
         ids, pmask = self._prompts(requests)
-        mem_kv, mem_mask = self._memory_kv(requests, ids, pmask)
+        mem_kv, mem_mask, share = self._memory_kv(requests, ids, pmask)
         t = max(1, max(len(s) for s in seqs))
         b, p = ids.shape
         if p + t > self.cfg.max_len:
@@ -590,15 +616,17 @@ class TinyPlanner(TeacherForced, Planner):
         full = torch.cat([ids, comp[:, :-1]], 1)
         key_mask = torch.cat([pmask, torch.ones(b, t - 1, dtype=torch.bool, device=self.device)], 1)
         positions = (key_mask.cumsum(1) - 1).clamp(min=0)
-        logits = self.model.decode(full, positions, self._self_mask(key_mask, full.shape[1]), mem_kv, mem_mask)
+        logits = self.model.decode(full, positions, self._self_mask(key_mask, full.shape[1]), mem_kv, mem_mask,
+                                   share=share)
         return logits[:, p - 1 :], cmask.float()
 
     def features(self, requests: list[PlannerRequest]) -> Tensor:
         """[B, d_model]: the decoder's final hidden state at the last prompt token (what a value head reads)."""
         ids, pmask = self._prompts(requests)
-        mem_kv, mem_mask = self._memory_kv(requests, ids, pmask)
+        mem_kv, mem_mask, share = self._memory_kv(requests, ids, pmask)
         positions = (pmask.cumsum(1) - 1).clamp(min=0)
-        h = self.model.decode(ids, positions, self._self_mask(pmask, ids.shape[1]), mem_kv, mem_mask, hidden=True)
+        h = self.model.decode(ids, positions, self._self_mask(pmask, ids.shape[1]), mem_kv, mem_mask, hidden=True,
+                              share=share)
         return h[:, -1]
 
     @property
