@@ -3,8 +3,9 @@
 * ``grpo_step``: full GRPO optimizer steps (rollouts of B groups of K episodes, DAPO filtering, the clipped
   loss, AdamW) at K=8, B=8 by default on ButtonUnmaskSwap, with the time split into env / generate / learn;
 * ``shared_memory``: the same GRPO steps (same seeds, so the same rewards) with the tiny planner building
-  the frame memory once per distinct request (the default: a group's K first calls are identical) and once
-  per request (``TinyPlanner.share_memory = False``, as before);
+  the frame memory once per distinct request and letting every row that reads it attend to that one copy
+  (the default: a group's K first calls are identical) and once per request (``TinyPlanner.share_memory =
+  False``);
 * ``frame_cache``: the same GRPO steps with the tiny planner keeping frame encodings on the frames and, the
   frame memory frozen (``--freeze memory``, the study preset's setting), frame memories on the requests
   (``TinyPlanner.cache_frames``, the default) against rebuilding them on every call (``False``, as before),

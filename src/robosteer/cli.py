@@ -208,7 +208,7 @@ def demo(
 
     import os
 
-    study = run_demo(preset, out, log=console.print, threads=threads,
+    study = run_demo(preset, out, log=lambda m: console.print(m, markup=False, highlight=False), threads=threads,
                      workers=workers or max(1, min(4, os.cpu_count() or 1)))
     table = Table(title=f"{study['task']}: held-out test seeds, {len(study['eval_seed_sets'])} seed sets")
     for col in ("condition", "memory", "success (mean ± std)", "pooled 95% CI", "valid/episodes", "progress"):
