@@ -1,3 +1,4 @@
 from robosteer.cli import main
 
-main()
+if __name__ == "__main__":  # not when a spawned worker process imports this module as __mp_main__
+    main()

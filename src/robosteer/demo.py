@@ -16,6 +16,7 @@ Stages, each resumable (a rerun skips what is finished and continues what was cu
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -295,6 +296,19 @@ def _condition_job(job: dict[str, Any], threads: int = 0,
     return c, stages.times
 
 
+def _exit_with_parent(parent: int) -> None:
+    """In a worker: exit as soon as the demo process is gone (killed with SIGKILL, say), so no orphan keeps
+    writing a run folder that a resumed demo is about to continue."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def _run_jobs(jobs: list[dict[str, Any]], workers: int, threads: int, stages: _Stages) -> list[Condition]:
     """Run the condition jobs in order in this process, or ``workers`` at a time in worker processes (the GRPO
     runs, the longest, first); conditions come back in job order."""
@@ -312,7 +326,8 @@ def _run_jobs(jobs: list[dict[str, Any]], workers: int, threads: int, stages: _S
     order = sorted(range(len(jobs)), key=lambda j: not jobs[j].get("rl"))
     t0 = time.perf_counter()
     stages.log(f"[demo] {len(jobs)} conditions in {workers} worker processes ({per} torch thread(s) each) ...")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_exit_with_parent,
+                             initargs=(os.getpid(),)) as pool:
         futs = {j: pool.submit(_condition_job, jobs[j], per) for j in order}
         done = {j: f.result() for j, f in futs.items()}
     for j in range(len(jobs)):
