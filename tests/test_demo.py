@@ -52,6 +52,9 @@ def test_rl_from_an_sft_checkpoint_that_is_never_saved_is_refused_before_any_wor
     with pytest.raises(RobosteerError, match="rl_init_step 7"):
         run_demo(bad, tmp_path / "demo")
     assert not (tmp_path / "demo").exists()
+    with pytest.raises(RobosteerError, match="--workers must be >= 1"):
+        run_demo(MICRO, tmp_path / "demo", workers=0)
+    assert not (tmp_path / "demo").exists()
     study = PRESETS["study"]  # the preset that reproduces the README's GRPO-above-SFT runs
     assert study.rl_init_step == 1000 and study.groups == 16 and study.rl_freeze == "memory"
 

@@ -150,7 +150,7 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
     import torch
 
     from robosteer.envs.memtable.tasks import resolve_tasks
-    from robosteer.eval.evaluator import EvalSpec, evaluate, write_json
+    from robosteer.eval.evaluator import EvalSpec, write_json
     from robosteer.planners import make_planner
     from robosteer.rl.trainer import RLConfig
     from robosteer.rollout.driver import RolloutConfig
@@ -163,6 +163,8 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
 
         raise RobosteerError(f"unknown preset {preset!r}{did_you_mean(preset, list(PRESETS))}")
     p = PRESETS[preset] if isinstance(preset, str) else preset
+    if workers < 1:
+        raise RobosteerError(f"--workers must be >= 1, got {workers}")
     save_every = sft_preset(p.sft_preset).save_every
     saved_steps = (p.sft_steps,) + tuple(range(save_every, p.sft_steps, save_every))
     if p.rl_init_step and p.rl_init_step not in saved_steps:
@@ -176,8 +178,6 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
     if saved.exists() and json.loads(saved.read_text()) != json.loads(json.dumps(asdict(p))):
         raise RobosteerError(f"{out} holds a study with another preset; choose a new --out or delete it")
     saved.write_text(json.dumps(asdict(p), indent=2) + "\n")
-    if workers < 1:
-        raise RobosteerError(f"--workers must be >= 1, got {workers}")
     if threads:
         torch.set_num_threads(threads)
     stages = _Stages(log)
@@ -199,14 +199,9 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
         for t in resolve_tasks("suite:all"):
             row: dict[str, Any] = {"task": t, "suite": get_task(t).suite}
             for name in ("oracle", "memoryless"):
-                path = out / "evals" / f"suite-{t}-{name}.json"
-                if path.exists():
-                    res = json.loads(path.read_text())
-                else:
-                    res = evaluate(EvalSpec(t, name, split_seeds("test", p.suite_episodes), "test"),
+                res = _cached_eval(out / "evals" / f"suite-{t}-{name}.json",
+                                   EvalSpec(t, name, split_seeds("test", p.suite_episodes), "test"),
                                    make_planner(name), RolloutConfig())
-                    res.pop("per_episode", None)
-                    write_json(path, res)
                 row[name] = {"success": res["success_rate_all"], "ci95": res["success_ci95_all"],
                              "episodes": res["episodes"], "planner_stages": res["planner_stages"]}
             rows.append(row)
@@ -255,9 +250,21 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
     return study
 
 
+def _cached_eval(path: Path, spec: Any, planner: Any, cfg: Any) -> dict[str, Any]:
+    """The evaluation summary at ``path``, or evaluate ``spec`` and write it there (per-episode rows dropped)."""
+    from robosteer.eval.evaluator import evaluate, write_json
+
+    if path.exists():
+        return json.loads(path.read_text())
+    res = evaluate(spec, planner, cfg)
+    res.pop("per_episode", None)
+    write_json(path, res)
+    return res
+
+
 def _evaluate_condition(c: Condition, task: str, sets: list[list[int]], out: Path) -> Condition:
     """Evaluate ``c`` greedily on every seed set (a set already written under ``out/evals`` is read back)."""
-    from robosteer.eval.evaluator import EvalSpec, evaluate, write_json
+    from robosteer.eval.evaluator import EvalSpec
     from robosteer.memory.window import MemoryMode
     from robosteer.planners import make_planner
     from robosteer.rollout.driver import RolloutConfig
@@ -265,14 +272,8 @@ def _evaluate_condition(c: Condition, task: str, sets: list[list[int]], out: Pat
     planner = make_planner(c.planner)
     cfg = RolloutConfig(memory=MemoryMode.parse(c.memory))
     for j, seeds in enumerate(sets):
-        path = out / "evals" / f"{c.name}-set{j}.json"
-        if path.exists():
-            c.sets.append(json.loads(path.read_text()))
-            continue
-        res = evaluate(EvalSpec(task, c.planner, seeds, "test"), planner, cfg)
-        res.pop("per_episode", None)
-        write_json(path, res)
-        c.sets.append(res)
+        c.sets.append(_cached_eval(out / "evals" / f"{c.name}-set{j}.json", EvalSpec(task, c.planner, seeds, "test"),
+                                   planner, cfg))
     return c
 
 

@@ -235,15 +235,6 @@ class TinyVLM(nn.Module):
         elif isinstance(m, nn.Embedding):
             nn.init.normal_(m.weight, std=0.02)
 
-    def memory(self, pixels: Tensor, role: Tensor, slot: Tensor, recency: Tensor, frame_mask: Tensor,
-               prompt: Tensor, prompt_mask: Tensor) -> tuple[Tensor, Tensor]:
-        """pixels [B, F, 3, 64, 64]; role/slot/recency/frame_mask [B, F]; prompt ids [B, P] and mask
-        -> memory [B, F*64, d], mask [B, F*64]."""
-        b, f = pixels.shape[:2]
-        patches = self.encoder(pixels.flatten(0, 1)).view(b, f, 64, -1)
-        mem = self.frame_memory(patches, role, slot, recency, frame_mask)
-        return self.condition(mem, prompt, prompt_mask), frame_mask[:, :, None].expand(b, f, 64).flatten(1)
-
     def frame_memory(self, patches: Tensor, role: Tensor, slot: Tensor, recency: Tensor,
                      frame_mask: Tensor) -> Tensor:
         """The part of the memory that sees no text: patches [B, F, 64, d] (the encoder's, per frame) plus
@@ -289,23 +280,22 @@ class _decode_threads:
             torch.set_num_threads(self.saved)
 
 
+def _keep(f: Any, name: str, value: Any) -> None:
+    """Store a derived value on a frame object (a bare array cannot hold one: nothing is kept)."""
+    if hasattr(f, "image"):
+        try:
+            setattr(f, name, value)
+        except AttributeError:
+            pass
+
+
 def _small_of(f: Any, size: int) -> np.ndarray:
     """A frame pooled to ``size`` px, kept on the frame object (``f._small``) for its next use."""
-    img = f.image if hasattr(f, "image") else f
     small = getattr(f, "_small", None) if hasattr(f, "image") else None
     if small is None or small.shape[0] != size:
-        small = downsample(np.asarray(img), size)
-        if hasattr(f, "image"):
-            try:
-                f._small = small
-            except AttributeError:
-                pass
+        small = downsample(np.asarray(f.image if hasattr(f, "image") else f), size)
+        _keep(f, "_small", small)
     return small
-
-
-def _pixels(frames: list[Any], size: int) -> np.ndarray:
-    out = [_small_of(f, size) for f in frames]
-    return np.stack(out) if out else np.zeros((0, size, size, 3), np.uint8)
 
 
 def _frame_key(f: Any, size: int) -> bytes:
@@ -316,11 +306,7 @@ def _frame_key(f: Any, size: int) -> bytes:
     if c is not None and c[0] is small:
         return c[1]
     key = hashlib.blake2b(small.tobytes(), digest_size=16).digest()
-    if hasattr(f, "image"):
-        try:
-            f._tiny_key = (small, key)
-        except AttributeError:
-            pass
+    _keep(f, "_tiny_key", (small, key))
     return key
 
 
@@ -390,12 +376,8 @@ class TinyPlanner(TeacherForced, Planner):
             enc = self.model.encoder(_normalize(pix, self.device))
             for j, e in zip(todo, enc):
                 out[j] = e
-                f = frames[j]
-                if tag is not None and f is not None and hasattr(f, "image"):
-                    try:
-                        f._tiny_patch = (tag, f._small, e)
-                    except AttributeError:
-                        pass
+                if tag is not None and frames[j] is not None:
+                    _keep(frames[j], "_tiny_patch", (tag, frames[j]._small, e))
         return torch.stack(out)
 
     def _layout(self, requests: list[PlannerRequest]) -> dict[str, Any]:
@@ -435,6 +417,7 @@ class TinyPlanner(TeacherForced, Planner):
         parts = (m.encoder, m.role, m.slot, m.recency, m.temporal)
         tag = self._cache_tag(*parts)
         keep = tag is not None and not any(q.requires_grad for p in parts if p is not None for q in p.parameters())
+        # (a tag under no_grad with trainable parts serves this call only: the learner will need their graph)
         lay = self._layout(requests)
         n_f = lay["frame_mask"].shape[1]
         todo = [i for i, r in enumerate(requests)
@@ -492,12 +475,13 @@ class TinyPlanner(TeacherForced, Planner):
         sel = torch.tensor(reps, device=self.device)
         kv, mask = self._build_memory_kv([requests[i] for i in reps], prompt[sel], prompt_mask[sel])
         members: list[list[int]] = [[] for _ in reps]
+        place = []  # each row's index among its memory's readers
         for row, kind in enumerate(inverse):
+            place.append(len(members[kind]))
             members[kind].append(row)
         n = max(len(m) for m in members)
         groups = torch.tensor([m + [m[0]] * (n - len(m)) for m in members], device=self.device)
-        where = torch.tensor([kind * n + members[kind].index(row) for row, kind in enumerate(inverse)],
-                             device=self.device)
+        where = torch.tensor([kind * n + j for kind, j in zip(inverse, place)], device=self.device)
         return kv, mask, (groups, where)
 
     def _build_memory_kv(self, requests: list[PlannerRequest], prompt: Tensor,
