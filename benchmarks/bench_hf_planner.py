@@ -170,8 +170,9 @@ def add_hf_settings(ap: argparse.ArgumentParser) -> None:
     """The planner settings both hf benchmarks set on robosteer's paths."""
     ap.add_argument("--padding", default="left", choices=["left", "right"],
                     help="robosteer's paths: HFConfig.padding (right: no padding mask, causal kernel)")
-    ap.add_argument("--lora-rollout-dtype", default="float32", choices=["float32", "model"],
-                    help="robosteer's paths: HFConfig.lora_rollout_dtype (model: a bf16 copy of the adapter)")
+    ap.add_argument("--lora-rollout-dtype", default="float32", choices=["float32", "model", "merged"],
+                    help="robosteer's paths: HFConfig.lora_rollout_dtype (model: a bf16 copy of the adapter; "
+                         "merged: W + s*B@A copies, no adapter branch)")
     ap.add_argument("--compile-blocks", action="store_true",
                     help="robosteer's paths prefill with HFConfig.compile_blocks=inductor (decode=graph)")
 
@@ -262,8 +263,9 @@ def prefill_variants(planner, reqs, flops: float, peak: float | None, device: st
     compiled when ``compiled``. Settings are restored after."""
     saved = (planner.cfg.padding, planner.cfg.lora_rollout_dtype, planner.cfg.compile_blocks)
     combos = [(lay, dt, "none") for lay in ("left", "right") for dt in ("float32", "model")]
+    combos.append(("right", "merged", "none"))
     if compiled:
-        combos += [("left", "float32", "inductor"), ("right", "model", "inductor")]
+        combos += [("left", "float32", "inductor"), ("right", "model", "inductor"), ("right", "merged", "inductor")]
     out = {}
     index = list(range(len(reqs)))
     try:

@@ -478,6 +478,46 @@ def test_bfloat16_rollout_adapter_is_a_refreshed_copy(models):
         HFConfig.from_dict({"model": "x", "lora_rollout_dtype": "int8"})
 
 
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_merged_rollout_adapter_matches_the_adapter_and_puts_everything_back(models, dtype):
+    """lora_rollout_dtype=merged: sampling reads W + s*B@A copies with the adapter branch off. In float32 the
+    tokens and log-probabilities are the unmerged planner's; in bfloat16 they stay within bfloat16 rounding of
+    the learner's float32-adapter recomputation. The base weights and adapter flags come back untouched, and a
+    changed adapter is merged again on the next call (decode graph keyed by the weights' storage)."""
+    pl = _planner(models["qwen3-vl"], decode="graph", dtype=dtype, lora_rollout_dtype="merged")
+    ref = _planner(models["qwen3-vl"], decode="graph", dtype=dtype)
+    for p in (pl, ref):
+        _perturb(p, seed=1, std=0.2)
+    layers = [m for m in pl.model.modules() if hasattr(m, "lora_A") and hasattr(m, "base_layer")]
+    assert layers
+    bases = {id(m): m.base_layer.weight.detach().clone() for m in layers}
+    reqs = _requests(3, seed=2)
+
+    def gap(cs):  # recorded log-probs against the learner's recomputation (the adapter, unmerged)
+        lp = pl.logprobs(reqs, cs).detach().float()
+        return max(float(np.abs(lp[i, : len(c.token_ids)].numpy() - np.array(c.logprobs)).max())
+                   for i, c in enumerate(cs))
+
+    comps = pl.generate(reqs, sample=True, seeds=[1, 2, 3])
+    assert all(torch.equal(m.base_layer.weight, bases[id(m)]) for m in layers)
+    assert not any(m.disable_adapters for m in layers)
+    assert all(m._rollout_merged.dtype == m.base_layer.weight.dtype for m in layers)
+    if dtype == "float32":
+        want = ref.generate(reqs, sample=True, seeds=[1, 2, 3])
+        assert [c.token_ids for c in comps] == [c.token_ids for c in want]
+        np.testing.assert_allclose(np.concatenate([c.logprobs for c in comps]),
+                                   np.concatenate([c.logprobs for c in want]), atol=1e-4)
+        assert gap(comps) < 1e-4
+    else:
+        assert gap(comps) < 0.15  # bfloat16 rounding only
+    _perturb(pl, seed=7, std=0.2)  # as an optimizer step would change the adapter
+    assert gap(pl.generate(reqs, sample=True, seeds=[1, 2, 3])) < (1e-4 if dtype == "float32" else 0.15)
+    with pl.adapter(None):  # the reference policy (adapter off) is the base model: nothing merged into it
+        base = pl.generate(reqs[:1], sample=False)
+    with ref.adapter(None):
+        assert [c.token_ids for c in base] == [c.token_ids for c in ref.generate(reqs[:1], sample=False)]
+
+
 def test_equal_frames_in_separate_objects_share_the_tower_and_the_prefill(models):
     """A GRPO group's K episodes render the same first frames as separate arrays: frames are keyed by their
     pixels, so the tower encodes each content once and the K identical prompts share one prefill; a one-pixel

@@ -83,7 +83,10 @@ class HFConfig:
     # decode=graph's prefill and for teacher forcing (SFT, RL log-probabilities); same outputs (tests)
     lora_rollout_dtype: str = "float32"  # float32 | model: sampling (no gradient) runs the adapter in the base
     # weights' dtype (a bfloat16 copy on GPU, refreshed every call): no float32 casts of activations; recorded
-    # log-probabilities then differ from the learner's float32 recomputation at bfloat16 precision
+    # log-probabilities then differ from the learner's float32 recomputation at bfloat16 precision | merged:
+    # sampling reads merged copies W + s*B@A of the adapted weights (rebuilt every call, one rounding to the
+    # base dtype; the adapter branch is skipped): the base model's own kernels, no LoRA work at all; one more
+    # copy of the adapted projections in memory (q/k/v/o of a 4B model: 1.9 GB in bf16)
     seed: int = 0  # LoRA initialization and the unseeded sampler
 
     @classmethod
@@ -107,8 +110,8 @@ class HFConfig:
             raise RobosteerError(f"hf compile_blocks {cfg.compile_blocks!r}: use none, inductor or eager")
         if cfg.padding not in ("left", "right"):
             raise RobosteerError(f"hf padding {cfg.padding!r}: use left or right")
-        if cfg.lora_rollout_dtype not in ("float32", "model"):
-            raise RobosteerError(f"hf lora_rollout_dtype {cfg.lora_rollout_dtype!r}: use float32 or model")
+        if cfg.lora_rollout_dtype not in ("float32", "model", "merged"):
+            raise RobosteerError(f"hf lora_rollout_dtype {cfg.lora_rollout_dtype!r}: use float32, model or merged")
         if cfg.decode not in ("auto", "hf", "graph"):
             raise RobosteerError(f"hf decode {cfg.decode!r}: use auto, hf or graph")
         if cfg.dtype not in ("auto", "float32", "bfloat16", "float16"):
@@ -707,6 +710,10 @@ class HFPlanner(TeacherForced, Planner):
         dtype, refreshed from the float32 weights on entry; the float32 tensors are put back on exit, so the
         optimizer and the gradient passes never see the copies. The copies are kept (same storage each call),
         so a decode graph captured over them stays valid."""
+        if self.cfg.lora_rollout_dtype == "merged":
+            with self._merged_adapter():
+                yield
+            return
         base_dt = next(q for n, q in self.model.named_parameters() if "lora_" not in n).dtype
         params = [q for n, q in self.model.named_parameters() if "lora_" in n and q.dtype != base_dt]
         if self.cfg.lora_rollout_dtype != "model" or not params:
@@ -726,6 +733,40 @@ class HFPlanner(TeacherForced, Planner):
         finally:
             for q, data in saved:
                 q.data = data
+
+    @contextlib.contextmanager
+    def _merged_adapter(self):
+        """Within (``cfg.lora_rollout_dtype="merged"``): every adapted layer's base weight reads a merged copy
+        ``W + sum_a s_a * B_a @ A_a`` (the active adapters; summed in float32, rounded once to the base dtype)
+        and its adapter branch is off, so a forward costs what the base model's does. The copies are rebuilt
+        from the current adapter on every entry (an optimizer step is seen at once) into the same storage (a
+        decode graph captured over them stays valid); the base weights and adapter flags are put back on
+        exit. Nothing is merged when the adapters are already off (the reference policy)."""
+        layers = [m for m in self.model.modules() if hasattr(m, "lora_A") and hasattr(m, "base_layer")
+                  and not getattr(m, "disable_adapters", False)
+                  and any(a in m.lora_A for a in m.active_adapters)]
+        saved = []
+        try:
+            with torch.no_grad():
+                for m in layers:
+                    w = m.base_layer.weight
+                    buf = getattr(m, "_rollout_merged", None)
+                    if buf is None or buf.shape != w.shape or buf.device != w.device or buf.dtype != w.dtype:
+                        buf = m._rollout_merged = torch.empty_like(w.data)
+                    acc = w.data.to(torch.float32, copy=True)  # .float() of a float32 weight is itself
+                    for a in m.active_adapters:
+                        if a in m.lora_A:
+                            acc += m.get_delta_weight(a).float()
+                    buf.copy_(acc)
+                    del acc
+                    saved.append((m, w, w.data, m._disable_adapters))
+                    w.data = buf
+                    m._disable_adapters = True
+            yield
+        finally:
+            for m, w, data, flag in saved:
+                w.data = data
+                m._disable_adapters = flag
 
     def _shared_prefix(self, requests: list[PlannerRequest]) -> dict[str, Any] | None:
         """``generate`` inputs for a batch with repeated prompts: each distinct prompt but its last token is

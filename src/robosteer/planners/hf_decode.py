@@ -192,7 +192,10 @@ class DecodeLoop:
         adapters = tuple(sorted(getattr(self.model, "active_adapters", None) or []))
         disabled = any(getattr(m, "disable_adapters", False) for m in self._lora)
         lora_dtypes = tuple(sorted({str(p.dtype) for m in self._lora[:1] for p in m.parameters()}))
-        st = self._buffers(b, length, dtype, device, (b, length, dtype, str(device), adapters, disabled, lora_dtypes))
+        # which storage the first adapted layer's base weight reads (its own, or a merged rollout copy)
+        weights = tuple(m.base_layer.weight.data_ptr() for m in self._lora[:1] if hasattr(m, "base_layer"))
+        st = self._buffers(b, length, dtype, device,
+                           (b, length, dtype, str(device), adapters, disabled, lora_dtypes, weights))
         kv: StaticKV = st["kv"]
         rows = rows.to(device)
         for i in range(len(self.layers)):
