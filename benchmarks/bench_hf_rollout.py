@@ -52,16 +52,23 @@ def record_step(driver_spec: str, task: str, groups: int, k: int, temperature: f
     eps = [s for s in seeds for _ in range(k)]
     sample_seeds = [int(x) for x in rng.integers(2**62, size=len(eps))]
     rec: list = []
+    calls: list = []  # each generate call's requests, as the driver batched them
+    inner = driver.generate
+
+    def generate(requests, *args, **kw):
+        calls.append(list(requests))
+        return inner(requests, *args, **kw)
+
+    driver.generate = generate
     stats = RolloutStats()
     t0 = time.perf_counter()
     res = rollout(task, eps, driver, RolloutConfig(sample=True, temperature=temperature), stats=stats, record=rec,
                   sample_seeds=sample_seeds)
     wall = time.perf_counter() - t0
-    rounds = max(len(r) for r in rec)
-    calls = [[rec[i][j][0] for i in range(len(rec)) if len(rec[i]) > j] for j in range(rounds)]
-    episodes = [[i for i in range(len(rec)) if len(rec[i]) > j] for j in range(rounds)]  # who asked, per call
-    if rounds != stats.planner_calls or sum(map(len, calls)) != stats.planner_requests:
-        raise RuntimeError("the recorded rounds do not match the driver's planner calls")
+    owner = {id(q): i for i, r in enumerate(rec) for q, _ in r}  # request -> the episode that asked
+    episodes = [[owner[id(q)] for q in batch] for batch in calls]  # who asked, per call
+    if len(calls) != stats.planner_calls or sum(map(len, calls)) != stats.planner_requests:
+        raise RuntimeError("the recorded calls do not match the driver's planner calls")
     info = {"driver": driver_spec, "task": task, "groups": groups, "k": k, "temperature": temperature,
             "train_seeds": seeds, "episodes": len(eps), "success": float(np.mean([r.success for r in res])),
             "rollout_s": wall, "calls": len(calls), "decisions": sum(map(len, calls)),
