@@ -511,11 +511,16 @@ def test_merged_rollout_adapter_matches_the_adapter_and_puts_everything_back(mod
     else:
         assert gap(comps) < 0.15  # bfloat16 rounding only
     _perturb(pl, seed=7, std=0.2)  # as an optimizer step would change the adapter
-    assert gap(pl.generate(reqs, sample=True, seeds=[1, 2, 3])) < (1e-4 if dtype == "float32" else 0.15)
+    again = pl.generate(reqs, sample=True, seeds=[1, 2, 3])
+    merged_key = pl._loop._state["key"]  # (read before the learner's pass below frees the decode buffers)
+    assert gap(again) < (1e-4 if dtype == "float32" else 0.15)
     with pl.adapter(None):  # the reference policy (adapter off) is the base model: nothing merged into it
-        base = pl.generate(reqs[:1], sample=False)
+        base = pl.generate(reqs, sample=False)
+    # both runs have every adapter branch off; only the weights' storage tells them apart, so a CUDA graph
+    # captured over the merged copies is not replayed for the reference
+    assert pl._loop._state["key"] != merged_key
     with ref.adapter(None):
-        assert [c.token_ids for c in base] == [c.token_ids for c in ref.generate(reqs[:1], sample=False)]
+        assert [c.token_ids for c in base] == [c.token_ids for c in ref.generate(reqs, sample=False)]
 
 
 def test_equal_frames_in_separate_objects_share_the_tower_and_the_prefill(models):

@@ -761,6 +761,7 @@ class HFPlanner(TeacherForced, Planner):
                     del acc
                     saved.append((m, w, w.data, m._disable_adapters))
                     w.data = buf
+                    # the flag itself: peft's enable_adapters(False) would also change requires_grad
                     m._disable_adapters = True
             yield
         finally:
