@@ -282,6 +282,20 @@ def test_gradient_cosines_are_bounded_and_reproducible(warm):
     assert len(out["pairwise_cosine"]) == 1 and -1.0 <= out["pairwise_cosine"][0] <= 1.0
     again = gradient_cosines(load_planner(str(warm)), cfg, n=1, first_step=5)
     assert again["grad_norms"][0] == pytest.approx(out["grad_norms"][0], rel=1e-5)  # same step seed, same batch
+    planner = load_planner(str(warm))
+    by = out["by_module"]  # every trainable weight lands in exactly one module's slice
+    assert sum(r["params"] for r in by.values()) == sum(p.numel() for p in planner.trainable_parameters())
+    assert {"head", "tok", "encoder", "blocks.0.qkv"} <= set(by)
+    assert all(-1.0 <= r["mean_cosine"] <= 1.0 for r in by.values())
+
+
+def test_module_names_for_the_breakdown():
+    from robosteer.rl.diagnostics import _module_of
+
+    assert _module_of("blocks.2.xkv.weight") == "blocks.2.xkv"
+    assert _module_of("blocks.0.mlp.0.bias") == "blocks.0.mlp"
+    assert _module_of("tok.weight") == "tok"
+    assert _module_of("base_model.model.model.layers.3.self_attn.q_proj.lora_A.default.weight") == "layers.3.self_attn"
 
 
 def test_freeze_choices_match_the_tiny_planner():

@@ -10,7 +10,7 @@ coordinate (which container is picked; tiny planner only): the part of the outpu
 one task: a yardstick for how many labelled rows an RL batch is worth.
 
 Usage: python -m robosteer.rl.diagnostics --planner ckpt:runs/sft/last [--groups 4] [--group-size 8] [--n 4]
-       [--temperature 0.7] [--freeze memory] [--tokens coarse] [--sft-data runs/sft-data --sft-rows 32,8]
+       [--temperature 0.7] [--freeze memory] [--tokens coarse] [--by-module] [--sft-data runs/sft-data --sft-rows 32,8]
 """
 
 from __future__ import annotations
@@ -99,7 +99,36 @@ def gradient_cosines(planner: Any, cfg: RLConfig, n: int = 4, first_step: int = 
         planner.__dict__.pop("token_stats", None)
     cos = _pairwise(grads)
     return {"pairwise_cosine": cos, "mean_cosine": sum(cos) / len(cos) if cos else 0.0,
-            "grad_norms": [float(g.norm()) for g in grads], "reward_mean": rewards}
+            "grad_norms": [float(g.norm()) for g in grads], "reward_mean": rewards,
+            "by_module": _by_module(planner, params, grads)}
+
+
+def _module_of(name: str) -> str:
+    """``blocks.2.xkv.weight`` -> ``blocks.2.xkv``; ``tok.weight`` -> ``tok``; peft prefixes dropped."""
+    parts = [q for q in name.split(".") if q not in ("base_model", "model", "default")]
+    parts = parts[:-1] or parts
+    return ".".join(parts[:3] if parts[0] in ("blocks", "layers") else parts[:1])
+
+
+def _by_module(planner: Any, params: list[torch.nn.Parameter], grads: list[torch.Tensor]) -> dict[str, Any]:
+    """Mean pairwise cosine and parameter count of each module's slice of the flat gradients: where in the
+    network the batches agree (a signal concentrated in a few modules is worth training alone)."""
+    model = getattr(planner, "model", None)
+    if model is None or len(grads) < 2:
+        return {}
+    names = {id(p): n for n, p in model.named_parameters()}
+    spans: dict[str, list[tuple[int, int]]] = {}
+    at = 0
+    for p in params:
+        spans.setdefault(_module_of(names.get(id(p), "?")), []).append((at, at + p.numel()))
+        at += p.numel()
+    out = {}
+    for mod, sp in spans.items():
+        sub = [torch.cat([g[a:b] for a, b in sp]) for g in grads]
+        c = _pairwise(sub)
+        out[mod] = {"params": sum(b - a for a, b in sp), "mean_cosine": sum(c) / len(c),
+                    "grad_norm": float(sum(float(s.norm()) for s in sub) / len(sub))}
+    return out
 
 
 def sft_gradient_cosines(planner: Any, data: str, task: str, rows: int, n: int = 4, seed: int = 0) -> dict[str, Any]:
@@ -147,6 +176,7 @@ def _main() -> None:
     ap.add_argument("--tokens", default="all", help="all | coarse (first digit of each coordinate)")
     ap.add_argument("--sft-data", default="", help="also: SFT gradient cosines on this dataset's rows")
     ap.add_argument("--sft-rows", default="32,8")
+    ap.add_argument("--by-module", action="store_true", help="also: the RL cosines of each module's gradient")
     a = ap.parse_args()
     cfg = RLConfig(init=a.planner, task=a.task, group_size=a.group_size, groups_per_step=a.groups,
                    max_groups_drawn=3 * a.groups, temperature=a.temperature)
@@ -162,6 +192,10 @@ def _main() -> None:
     print(f"RL ({a.groups} groups x {a.group_size}, tokens {a.tokens}) pairwise gradient cosines:",
           " ".join(f"{c:+.3f}" for c in out["pairwise_cosine"]),
           f"(mean {out['mean_cosine']:+.3f}); gradient norms:", " ".join(f"{g:.3f}" for g in out["grad_norms"]))
+    if a.by_module:
+        for mod, r in sorted(out["by_module"].items(), key=lambda kv: -kv[1]["mean_cosine"]):
+            print(f"  {mod:<18} {r['params']:>8} params  mean cosine {r['mean_cosine']:+.3f}  "
+                  f"mean |g| {r['grad_norm']:.4f}")
     for rows in sizes:
         s = sft_gradient_cosines(planner, a.sft_data, a.task, int(rows), a.n)
         print(f"SFT ({rows} rows) pairwise gradient cosines:", " ".join(f"{c:+.3f}" for c in s["pairwise_cosine"]),
