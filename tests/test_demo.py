@@ -38,6 +38,17 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     again = run_demo(MICRO, out, log=logs.append, workers=2)  # the parallel path finds them done too
     assert [c["pooled_success"] for c in again["conditions"]] == [c["pooled_success"] for c in study["conditions"]]
     assert again["stage_seconds"]["sft"] < 5 and again["stage_seconds"]["train grpo"] < 5
+    # ... and the report still tells what the stages cost, summed over both runs
+    assert again["invocations"] == 2 and again["wall_s_total"] >= study["wall_s"] + again["wall_s"] - 1e-6
+    for k in ("sft", "train grpo", "baseline oracle"):
+        assert again["stage_seconds_total"][k] >= study["stage_seconds"][k]
+    md = (out / "report.md").read_text()
+    assert "over 2 runs" in md and "seconds, all runs" in md
+    (out / "timings.json").write_text("{not json")  # a damaged ledger costs its history, not the study
+    logs.clear()
+    third = run_demo(MICRO, out, log=logs.append)
+    assert any("timings.json is unreadable" in m for m in logs) and third["invocations"] == 1
+    assert [c["pooled_success"] for c in third["conditions"]] == [c["pooled_success"] for c in study["conditions"]]
 
 
 def test_rl_from_an_sft_checkpoint_that_is_never_saved_is_refused_before_any_work(tmp_path):

@@ -124,17 +124,46 @@ def _merge_funnels(funnels: list[list[dict]]) -> list[dict]:
 
 
 class _Stages:
-    """Wall time per stage, for the report."""
+    """Wall time per stage, for the report: this invocation's (``times``) and, with a ``ledger`` file, the sum
+    over every invocation that worked on the study (``total``, ``wall_total``, ``invocations``), so a resumed
+    study still reports what its stages cost. The ledger is rewritten after each stage; a run killed mid-stage
+    adds nothing for that stage."""
 
-    def __init__(self, log: Callable[[str], None]):
+    def __init__(self, log: Callable[[str], None], ledger: Path | None = None):
         self.times: dict[str, float] = {}
         self.log = log
+        self.ledger = ledger
+        self.total: dict[str, float] = {}
+        self.wall_before, self.invocations = 0.0, 1
+        self.t0 = time.perf_counter()
+        if ledger is not None and ledger.exists():
+            try:
+                d = json.loads(ledger.read_text())
+                self.total = {str(k): float(v) for k, v in d["stage_seconds"].items()}
+                self.wall_before, self.invocations = float(d["wall_s"]), int(d["invocations"]) + 1
+            except (ValueError, KeyError, TypeError, AttributeError):
+                log(f"[demo] {ledger} is unreadable; timings of earlier runs are not counted")
+                self.total = {}
+
+    @property
+    def wall_total(self) -> float:
+        return self.wall_before + time.perf_counter() - self.t0
+
+    def add(self, name: str, seconds: float) -> None:
+        self.times[name] = self.times.get(name, 0.0) + seconds
+        self.total[name] = self.total.get(name, 0.0) + seconds
+        self.save()
+
+    def save(self) -> None:
+        if self.ledger is not None:
+            self.ledger.write_text(json.dumps({"invocations": self.invocations, "wall_s": self.wall_total,
+                                               "stage_seconds": self.total}, indent=2) + "\n")
 
     def run(self, name: str, fn: Callable[[], Any]) -> Any:
         t0 = time.perf_counter()
         self.log(f"[demo] {name} ...")
         out = fn()
-        self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
+        self.add(name, time.perf_counter() - t0)
         self.log(f"[demo] {name} done in {self.times[name]:.0f}s")
         return out
 
@@ -180,7 +209,7 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
     saved.write_text(json.dumps(asdict(p), indent=2) + "\n")
     if threads:
         torch.set_num_threads(threads)
-    stages = _Stages(log)
+    stages = _Stages(log, out / "timings.json")
     t_all = time.perf_counter()
     sets = eval_seed_sets(p.eval_sets, p.eval_episodes)
     get_task(p.task)
@@ -243,9 +272,12 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
     study = {"preset": asdict(p), "task": p.task, "eval_seed_sets": [[s[0], s[-1]] for s in sets],
              "conditions": rows, "rl_runs": {k: str(v) for k, v in rl_runs.items()}, "suite": suite_rows,
              "stage_seconds": stages.times, "wall_s": time.perf_counter() - t_all,
+             "stage_seconds_total": stages.total, "wall_s_total": stages.wall_total,
+             "invocations": stages.invocations,
              "command": f"robosteer demo --preset {p.name} --out {out}"}
     stages.run("report", lambda: write_report(out, study, rl_runs, p))
-    study["stage_seconds"] = stages.times
+    study.update(stage_seconds=stages.times, stage_seconds_total=stages.total, wall_s_total=stages.wall_total)
+    stages.save()
     write_json(out / "study.json", study)
     return study
 
@@ -317,7 +349,8 @@ def _run_jobs(jobs: list[dict[str, Any]], workers: int, threads: int, stages: _S
         out = []
         for job in jobs:
             c, times = _condition_job(job, 0, stages.log)
-            stages.times.update(times)
+            for k, v in times.items():
+                stages.add(k, v)
             out.append(c)
         return out
     import multiprocessing as mp
@@ -332,8 +365,9 @@ def _run_jobs(jobs: list[dict[str, Any]], workers: int, threads: int, stages: _S
         futs = {j: pool.submit(_condition_job, jobs[j], per) for j in order}
         done = {j: f.result() for j, f in futs.items()}
     for j in range(len(jobs)):
-        stages.times.update(done[j][1])
-    stages.times["conditions in parallel (wall)"] = time.perf_counter() - t0
+        for k, v in done[j][1].items():
+            stages.add(k, v)
+    stages.add("conditions in parallel (wall)", time.perf_counter() - t0)
     return [done[j][0] for j in range(len(jobs))]
 
 

@@ -205,13 +205,13 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
              f"{preset.groups} groups x {preset.group_size} episodes, lr {preset.rl_lr:g}, temperature "
              f"{preset.rl_temperature:g}, frozen: {preset.rl_freeze}.")
     md = ["# robosteer demo: streaming GRPO for a memory-augmented planner", "",
-          f"Command: `{study['command']}` (preset `{preset.name}`; wall time {study['wall_s'] / 60:.1f} min).", "",
+          f"Command: `{study['command']}` (preset `{preset.name}`; wall time {_wall(study)}).", "",
           intro, "", "## Main result (seed 000 tables 4 and 6)", "", conditions_table_md(rows),
           "## Buffer ablation, RL-trained the same way (seed 000 table 8)", "", ablation_table_md(rows),
           "## Where episodes end (stages passed / reached, pooled)", "", funnel_md(rows),
           "## RL training", "", rl_table_md(runs), "![training](training.png)", "", "![success](success.png)", "",
-          "## Stage timings", "", "| stage | seconds |", "|---|---|"]
-    md += [f"| {k} | {v:.0f} |" for k, v in study["stage_seconds"].items()]
+          "## Stage timings", ""]
+    md += _timings_md(study)
     md += ["", "## Episodes", ""] + [f"- {label}: ![{label}]({p.relative_to(out)})" for label, p in vids] + [""]
     task_vids: list[tuple[str, Path]] = []
     if study.get("suite"):
@@ -223,6 +223,25 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
         md += [f"- {label}: ![{label}]({p.relative_to(out)})" for label, p in task_vids] + [""]
     (out / "report.md").write_text("\n".join(md))
     _write_html(out, md, plots, vids, task_vids)
+
+
+def _wall(study: dict[str, Any]) -> str:
+    """``12.3 min``, or for a resumed study ``0.1 min in this run, 142.0 min over 3 runs``."""
+    this = f"{study['wall_s'] / 60:.1f} min"
+    n = study.get("invocations", 1)
+    return this if n <= 1 else f"{this} in this run, {study['wall_s_total'] / 60:.1f} min over {n} runs"
+
+
+def _timings_md(study: dict[str, Any]) -> list[str]:
+    """Seconds per stage; a resumed study also gets the sum over every run that worked on it (what the stage
+    cost), beside this run's (near 0 for a stage it found done)."""
+    if study.get("invocations", 1) <= 1:
+        return ["| stage | seconds |", "|---|---|"] + [f"| {k} | {v:.0f} |" for k, v in study["stage_seconds"].items()]
+    total = study["stage_seconds_total"]
+    md = [f"Resumed: {study['invocations']} runs worked on this study. Time a killed run spent in a stage it did "
+          f"not finish is not counted; a stage done outside `robosteer demo` (a copied folder) counts as 0.", "",
+          "| stage | seconds, all runs | seconds, this run |", "|---|---|---|"]
+    return md + [f"| {k} | {v:.0f} | {study['stage_seconds'].get(k, 0.0):.0f} |" for k, v in total.items()]
 
 
 def _inline(path: Path, mime: str) -> str:
