@@ -31,6 +31,10 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     assert "Buffer ablation" in md and "grpo-no-fifo" in md and "robosteer demo --preset micro" in md
     assert "Every task" in md and md.count("task-") >= 16  # the per-task section: table and one video each
     assert len(study["suite"]) == 16 and all(r["oracle"]["episodes"] == 2 for r in study["suite"])
+    by = {c["name"]: c for c in study["conditions"]}  # per-seed outcomes feed the paired tests
+    assert all(len(c["outcomes"]) == 4 for c in study["conditions"])
+    assert sum(by["grpo"]["outcomes"].values()) == round(by["grpo"]["pooled_success_all"] * 4)
+    assert "Paired on the same seeds" in md and "grpo vs sft" in md
     metrics = [json.loads(x) for x in (out / "grpo" / "metrics.jsonl").read_text().splitlines()]
     assert metrics[-1]["step"] == 1 and "rewards" in metrics[-1]
     # a rerun finds every stage done and recomputes nothing but the report
@@ -45,10 +49,15 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     md = (out / "report.md").read_text()
     assert "over 2 runs" in md and "seconds, all runs" in md
     (out / "timings.json").write_text("{not json")  # a damaged ledger costs its history, not the study
+    old = out / "evals" / "sft-set0.json"  # a summary from before outcomes were kept is evaluated again
+    d = json.loads(old.read_text())
+    kept = d.pop("outcomes")
+    old.write_text(json.dumps(d))
     logs.clear()
     third = run_demo(MICRO, out, log=logs.append)
     assert any("timings.json is unreadable" in m for m in logs) and third["invocations"] == 1
     assert [c["pooled_success"] for c in third["conditions"]] == [c["pooled_success"] for c in study["conditions"]]
+    assert json.loads(old.read_text())["outcomes"] == kept
 
 
 def test_rl_from_an_sft_checkpoint_that_is_never_saved_is_refused_before_any_work(tmp_path):

@@ -101,7 +101,8 @@ class Condition:
                 "pooled_ci95_all": list(wilson(k, n)), "per_set": per_set,
                 "mean_progress": sum(s["mean_progress"] * s["episodes"] for s in self.sets) / max(1, n),
                 "invalid_outputs": _merge([s["invalid_outputs"] for s in self.sets]),
-                "stage_funnel": _merge_funnels([s.get("stage_funnel", []) for s in self.sets])}
+                "stage_funnel": _merge_funnels([s.get("stage_funnel", []) for s in self.sets]),
+                "outcomes": {k: v for s in self.sets for k, v in s.get("outcomes", {}).items()}}
 
 
 def _merge(dicts: list[dict[str, int]]) -> dict[str, int]:
@@ -283,13 +284,17 @@ def run_demo(preset: str | DemoPreset, out: str | Path, log: Callable[[str], Non
 
 
 def _cached_eval(path: Path, spec: Any, planner: Any, cfg: Any) -> dict[str, Any]:
-    """The evaluation summary at ``path``, or evaluate ``spec`` and write it there (per-episode rows dropped)."""
+    """The evaluation summary at ``path``, or evaluate ``spec`` and write it there. Per-episode rows are cut
+    down to ``outcomes`` (seed -> success over all episodes, an invalid one failing), which the report's paired
+    tests read; a summary written before outcomes were kept is evaluated again (greedy, so the same numbers)."""
     from robosteer.eval.evaluator import evaluate, write_json
 
     if path.exists():
-        return json.loads(path.read_text())
+        res = json.loads(path.read_text())
+        if "outcomes" in res:
+            return res
     res = evaluate(spec, planner, cfg)
-    res.pop("per_episode", None)
+    res["outcomes"] = {str(r["seed"]): bool(r["success"]) for r in res.pop("per_episode")}
     write_json(path, res)
     return res
 

@@ -44,6 +44,33 @@ def ablation_table_md(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out) + "\n"
 
 
+PAIRS = (("grpo", "sft", "does RL improve on its warm start?"),
+         ("grpo-reset", "grpo", "is cross-pick persistence needed?"),
+         ("grpo-no-fifo", "grpo", "is the recent window needed?"),
+         ("sft", "memoryless", "does the trained memory beat the current frame alone?"))
+
+
+def paired_md(rows: list[dict[str, Any]]) -> str:
+    """Paired comparisons on the same test seeds (success over all episodes; an invalid episode fails):
+    discordant counts and the exact McNemar p-value. Empty when the summaries hold no per-seed outcomes."""
+    from robosteer.eval.stats import paired
+
+    by = {r["name"]: r for r in rows}
+    out = ["| comparison (A vs B) | question | seeds | A only | B only | A - B | exact McNemar p |",
+           "|---|---|---|---|---|---|---|"]
+    for a, b, q in PAIRS:
+        if a not in by or b not in by or not by[a].get("outcomes") or not by[b].get("outcomes"):
+            continue
+        r = paired(by[a]["outcomes"], by[b]["outcomes"])
+        out.append(f"| {a} vs {b} | {q} | {r['n']} | {r['only_a']} | {r['only_b']} | {r['difference']:+.3f} | "
+                   f"{_p(r['p_mcnemar'])} |")
+    return "\n".join(out) + "\n" if len(out) > 2 else ""
+
+
+def _p(p: float) -> str:
+    return f"{p:.3f}" if p >= 0.001 else f"{p:.1e}"
+
+
 def funnel_md(rows: list[dict[str, Any]]) -> str:
     out = ["| condition | " + " | ".join(f"stage {f['stage']}: {f['verb']} ({f['driver']})"
                                          for f in rows[0]["stage_funnel"]) + " |",
@@ -208,6 +235,10 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
           f"Command: `{study['command']}` (preset `{preset.name}`; wall time {_wall(study)}).", "",
           intro, "", "## Main result (seed 000 tables 4 and 6)", "", conditions_table_md(rows),
           "## Buffer ablation, RL-trained the same way (seed 000 table 8)", "", ablation_table_md(rows),
+          *(["## Paired on the same seeds", "", "Each comparison runs both planners on the same held-out "
+             "seeds; the counts are the episodes that succeed under one only (success over all episodes). The "
+             "exact McNemar test asks whether those two counts differ by more than chance.", "",
+             paired_md(rows)] if paired_md(rows) else []),
           "## Where episodes end (stages passed / reached, pooled)", "", funnel_md(rows),
           "## RL training", "", rl_table_md(runs), "![training](training.png)", "", "![success](success.png)", "",
           "## Stage timings", ""]
