@@ -112,3 +112,29 @@ def test_sft_build_train_eval_probe_end_to_end(tmp_path):
 def test_missing_checkpoint_is_one_line(tmp_path):
     p = run("eval", "--task", "ButtonUnmask", "--planner", f"ckpt:{tmp_path}/nope", check=False)
     assert p.returncode == 2 and "checkpoint not found" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_compare_pairs_two_evaluations_seed_by_seed(tmp_path):
+    a, b, out = tmp_path / "oracle.json", tmp_path / "memoryless.json", tmp_path / "cmp.json"
+    run("eval", "--task", "ButtonUnmaskSwap", "--planner", "oracle", "--seeds", "500-529", "--json", str(a))
+    run("eval", "--task", "ButtonUnmaskSwap", "--planner", "memoryless", "--seeds", "510-539", "--json", str(b))
+    p = run("compare", str(a), str(b), "--json", str(out))
+    assert "exact McNemar p" in p.stdout and "not paired: 10 episodes of A, 10 of B" in p.stdout
+    r = json.loads(out.read_text())
+    ea = {e["seed"]: e["success"] for e in json.loads(a.read_text())["per_episode"]}
+    eb = {e["seed"]: e["success"] for e in json.loads(b.read_text())["per_episode"]}
+    common = range(510, 530)  # only the 20 seeds both ran are paired
+    assert r["n"] == 20 and r["only_a"] == sum(ea[s] and not eb[s] for s in common)
+    assert r["only_b"] == sum(eb[s] and not ea[s] for s in common)
+    assert r["a"]["successes"] == sum(ea[s] for s in common) and r["only_a"] > r["only_b"]  # the oracle remembers
+    assert 0.0 < r["p_mcnemar"] <= 1.0
+
+
+@pytest.mark.parametrize("content,needle", [(None, "no such evaluation file"), ("{oops", "not JSON"),
+                                            ('{"x": 1}', "not an evaluation summary")])
+def test_compare_refuses_bad_files_in_one_line(tmp_path, content, needle):
+    bad = tmp_path / "bad.json"
+    if content is not None:
+        bad.write_text(content)
+    p = run("compare", str(bad), str(bad), check=False)
+    assert p.returncode != 0 and needle in p.stderr and "Traceback" not in p.stderr

@@ -159,6 +159,35 @@ def _print_eval(rows: list[dict]) -> None:
 
 
 @app.command()
+def compare(
+    a: Path = typer.Argument(..., help="Evaluation JSON of planner A (`robosteer eval ... --json A.json`)."),
+    b: Path = typer.Argument(..., help="Evaluation JSON of planner B, on the same task and seeds."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the comparison here."),
+) -> None:
+    """Pair two evaluations seed by seed: who succeeds where the other fails, and the exact McNemar p."""
+    from robosteer.eval.compare import compare_files
+    from robosteer.eval.evaluator import write_json
+
+    out = _out_path(json_path)
+    r = compare_files(a, b)
+    table = Table(title=f"paired on {r['n']} episodes ({', '.join(r['a']['tasks'])})")
+    for col in ("", "planner", "memory", "success", "95% CI", "succeeds alone"):
+        table.add_column(col)
+    for side, alone in (("a", r["only_a"]), ("b", r["only_b"])):
+        s = r[side]
+        table.add_row(side.upper(), s["planner"], s["memory"], f"{s['success']:.3f}",
+                      f"[{s['ci95'][0]:.3f}, {s['ci95'][1]:.3f}]", str(alone))
+    console.print(table)
+    console.print(f"A - B = {r['difference']:+.3f}; both succeed {r['both']}, neither {r['neither']}; "
+                  f"exact McNemar p = {r['p_mcnemar']:.2g}")
+    if r["unpaired_a"] or r["unpaired_b"]:
+        console.print(f"not paired: {r['unpaired_a']} episodes of A, {r['unpaired_b']} of B (seeds the other lacks)")
+    if out is not None:
+        write_json(out, r)
+        console.print(f"wrote {out}")
+
+
+@app.command()
 def render(
     task: str = typer.Option(..., "--task"),
     seed: int = typer.Option(..., "--seed", min=0),
