@@ -138,3 +138,11 @@ def test_compare_refuses_bad_files_in_one_line(tmp_path, content, needle):
         bad.write_text(content)
     p = run("compare", str(bad), str(bad), check=False)
     assert p.returncode != 0 and needle in p.stderr and "Traceback" not in p.stderr
+
+
+def test_compare_refuses_evaluations_on_different_seeds(tmp_path):
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    run("eval", "--task", "ButtonUnmask", "--planner", "oracle", "--seeds", "100-104", "--json", str(a))
+    run("eval", "--task", "ButtonUnmask", "--planner", "oracle", "--seeds", "200-204", "--json", str(b))
+    p = run("compare", str(a), str(b), check=False)
+    assert p.returncode != 0 and "share no (task, seed) episodes" in p.stderr and "Traceback" not in p.stderr
