@@ -247,10 +247,9 @@ def demo(
         table.add_row(r["name"], r["memory"], f"{r['success_mean']:.3f} ± {r['success_std']:.3f}",
                       f"[{lo:.3f}, {hi:.3f}]", f"{r['valid_episodes']}/{r['episodes']}", f"{r['mean_progress']:.3f}")
     console.print(table)
-    resumed = (f" ({study['wall_s_total'] / 60:.1f} min over the {study['invocations']} runs that worked on it)"
-               if study.get("invocations", 1) > 1 else "")
-    console.print(f"wrote {out / 'report.md'}, {out / 'report.html'}, {out / 'study.json'} "
-                  f"in {study['wall_s'] / 60:.1f} min{resumed}")
+    from robosteer.eval.study_report import wall_text
+
+    console.print(f"wrote {out / 'report.md'}, {out / 'report.html'}, {out / 'study.json'} in {wall_text(study)}")
 
 
 sft_app = typer.Typer(no_args_is_help=True, help="Oracle SFT: build a dataset, train a planner.")

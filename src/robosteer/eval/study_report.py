@@ -231,14 +231,15 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
              f"{preset.rl_init_step or preset.sft_steps} (the `sft` row), {preset.rl_steps} steps of "
              f"{preset.groups} groups x {preset.group_size} episodes, lr {preset.rl_lr:g}, temperature "
              f"{preset.rl_temperature:g}, frozen: {preset.rl_freeze}.")
+    pairs = paired_md(rows)
     md = ["# robosteer demo: streaming GRPO for a memory-augmented planner", "",
-          f"Command: `{study['command']}` (preset `{preset.name}`; wall time {_wall(study)}).", "",
+          f"Command: `{study['command']}` (preset `{preset.name}`; wall time {wall_text(study)}).", "",
           intro, "", "## Main result (seed 000 tables 4 and 6)", "", conditions_table_md(rows),
           "## Buffer ablation, RL-trained the same way (seed 000 table 8)", "", ablation_table_md(rows),
           *(["## Paired on the same seeds", "", "Each comparison runs both planners on the same held-out "
              "seeds; the counts are the episodes that succeed under one only (success over all episodes). The "
              "exact McNemar test asks whether those two counts differ by more than chance.", "",
-             paired_md(rows)] if paired_md(rows) else []),
+             pairs] if pairs else []),
           "## Where episodes end (stages passed / reached, pooled)", "", funnel_md(rows),
           "## RL training", "", rl_table_md(runs), "![training](training.png)", "", "![success](success.png)", "",
           "## Stage timings", ""]
@@ -256,7 +257,7 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
     _write_html(out, md, plots, vids, task_vids)
 
 
-def _wall(study: dict[str, Any]) -> str:
+def wall_text(study: dict[str, Any]) -> str:
     """``12.3 min``, or for a resumed study ``0.1 min in this run, 142.0 min over 3 runs``."""
     this = f"{study['wall_s'] / 60:.1f} min"
     n = study.get("invocations", 1)
