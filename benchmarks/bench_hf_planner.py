@@ -173,6 +173,8 @@ def add_hf_settings(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--lora-rollout-dtype", default="float32", choices=["float32", "model", "merged"],
                     help="robosteer's paths: HFConfig.lora_rollout_dtype (model: a bf16 copy of the adapter; "
                          "merged: W + s*B@A copies, no adapter branch)")
+    ap.add_argument("--decode-cache-gib", type=float, default=16.0,
+                    help="robosteer's paths: HFConfig.decode_cache_gib (earlier calls' decode graphs kept; 0: none)")
     ap.add_argument("--compile-blocks", action="store_true",
                     help="robosteer's paths prefill with HFConfig.compile_blocks=inductor (decode=graph)")
 
@@ -181,6 +183,7 @@ def apply_hf_settings(planner, a: argparse.Namespace) -> None:
     planner.cfg.padding = a.padding
     planner.cfg.lora_rollout_dtype = a.lora_rollout_dtype
     planner.cfg.compile_blocks = "inductor" if a.compile_blocks else "none"
+    planner.cfg.decode_cache_gib = a.decode_cache_gib
 
 
 def policy_backward(planner, reqs, comps, adv: torch.Tensor, minibatch: int) -> None:

@@ -131,9 +131,12 @@ def breakdown(planner, calls, temperature: float, device: str) -> dict:
              (planner.model, "forward", wrap(planner.model, "forward", "prefill forward (tower + LM)")),
              (planner, "_positions", wrap(planner, "_positions", "M-RoPE positions (cached per layout)")),
              (loop, "prepare", wrap(loop, "prepare", "KV copy into the static cache")),
-             (loop, "decode", wrap(loop, "decode", "decode loop"))]
+             (loop, "decode", wrap(loop, "decode", "decode loop")),
+             (loop, "_capture", wrap(loop, "_capture", "decode graph capture"))]
     if planner.vision_cache is not None:
         planner.vision_cache.clear()
+    loop.release()  # as after a learner's pass: every shape's graph is captured again, once
+    c0 = loop.captures
     try:
         sync(device)
         t0 = time.perf_counter()
@@ -144,7 +147,10 @@ def breakdown(planner, calls, temperature: float, device: str) -> dict:
     finally:
         for obj, name, fn in saved:
             obj.__dict__.pop(name, None)
+    # capture runs inside decode: the decode row is replays and token choice only
+    parts["decode loop"] = parts.get("decode loop", 0.0) - parts.get("decode graph capture", 0.0)
     parts["other (python, sampling, outputs)"] = parts["total"] - sum(v for k, v in parts.items() if k != "total")
+    parts["graphs captured"] = loop.captures - c0
     return parts
 
 
@@ -170,6 +176,9 @@ def main() -> None:
     ap.add_argument("--learn", default="",
                     help="comma list of padding/minibatch variants of the learner's step on the replayed "
                          "decisions, e.g. left/2,right/2,right/8 (errors such as OOM are recorded)")
+    ap.add_argument("--passes", type=int, default=1,
+                    help="answer the recorded calls this many times (robosteer only after the first): later passes "
+                         "show a step whose compiled kernels exist, as every GRPO step after the first")
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/hf_rollout.json"))
     a = ap.parse_args()
     learn = []
@@ -191,7 +200,8 @@ def main() -> None:
 
     out = {"card": card, "arch": a.arch, "torch": torch.__version__, "transformers": transformers.__version__,
            "settings": {"padding": a.padding, "lora_rollout_dtype": a.lora_rollout_dtype,
-                        "compile_blocks": planner.cfg.compile_blocks, "new_tokens": a.new_tokens},
+                        "compile_blocks": planner.cfg.compile_blocks, "new_tokens": a.new_tokens,
+                        "decode_cache_gib": planner.cfg.decode_cache_gib},
            "rollout": info, "calls": []}
     a.json.parent.mkdir(parents=True, exist_ok=True)
 
@@ -199,6 +209,9 @@ def main() -> None:
     planner.generate(calls[0][:8], sample=True, temperature=a.temperature, seeds=list(range(8)))
     if planner.vision_cache is not None:
         planner.vision_cache.clear()
+    loop = planner._decode_loop()
+    loop.release()  # the timed pass starts as a GRPO step does after the learner's pass: no decode graph kept
+    c0, a0 = loop.captures, loop.allocations
     total = {"robosteer_s": 0.0, "plain_s": 0.0}
     comps: list = []
     for j, batch in enumerate(calls):
@@ -233,6 +246,25 @@ def main() -> None:
         out["decisions_per_s"]["plain_hf"] = n / total["plain_s"]
         out["speedup"] = total["plain_s"] / total["robosteer_s"]
     out["totals"] = total
+    out["decode_graphs"] = {"captured": loop.captures - c0, "buffers_built": loop.allocations - a0,
+                            "decode_cache_gib": planner.cfg.decode_cache_gib}
+    for k in range(1, a.passes):  # the same calls again, as the next GRPO step would make them: compiled
+        # kernels kept, decode graphs freed by the learner, the new step's frames not yet encoded
+        if planner.vision_cache is not None:
+            planner.vision_cache.clear()
+        loop.release()
+        c1 = loop.captures
+        sync(device)
+        t0 = time.perf_counter()
+        for batch in calls:
+            planner.generate(batch, sample=True, temperature=a.temperature, seeds=list(range(len(batch))))
+        sync(device)
+        t_p = time.perf_counter() - t0
+        out.setdefault("later_passes", []).append({"robosteer_s": t_p, "decisions_per_s": n / t_p,
+                                                   "graphs_captured": loop.captures - c1})
+        print(f"pass {k + 1}: robosteer {t_p:6.2f} s, {n / t_p:6.2f} decisions/s, "
+              f"{loop.captures - c1} graphs captured", flush=True)
+        a.json.write_text(json.dumps(out, indent=2) + "\n")
     if a.breakdown:
         out["breakdown_s"] = breakdown(planner, calls, a.temperature, device)
         print("breakdown", json.dumps(out["breakdown_s"]), flush=True)

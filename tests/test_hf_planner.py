@@ -322,6 +322,40 @@ def test_shared_prefix_sampling_equals_separate_prefills(models, arch):
         np.testing.assert_allclose(lp[i, : len(c.token_ids)].numpy(), c.logprobs, atol=1e-4)
 
 
+def test_decode_loop_keeps_earlier_shapes_and_replays_them(models):
+    """A rollout's calls cycle through a few batch buckets and prompt lengths: the decode loop keeps each
+    shape's static buffers (and CUDA graph) and reuses them, a longer one for a shorter prompt within its
+    slack; outputs stay generate's; a byte budget of 0 keeps only the current call's; a gradient pass frees
+    them all."""
+    hf, pl = _planner(models["qwen3-vl"]), _planner(models["qwen3-vl"], decode="graph")
+    _perturb(hf), _perturb(pl)
+    reqs = _requests(4, seed=5)
+    calls = [reqs, [reqs[3], reqs[1]], [reqs[0], reqs[2]], reqs, [reqs[3], reqs[1]], reqs[:1]]
+    for batch in calls:
+        assert [c.token_ids for c in pl.generate(batch)] == [c.token_ids for c in hf.generate(batch)]
+    loop = pl._loop
+    built = loop.allocations
+    for batch in calls[:3]:  # every shape seen before: nothing new built
+        assert [c.token_ids for c in pl.generate(batch)] == [c.token_ids for c in hf.generate(batch)]
+    assert loop.allocations == built and 1 < len(loop._states) <= built < len(calls)
+    cpu = torch.device("cpu")
+    a = loop._buffers(2, 256, torch.float32, cpu, ("x",))
+    assert loop._buffers(2, 200, torch.float32, cpu, ("x",)) is a  # within a quarter: the longer one serves
+    assert loop._buffers(2, 128, torch.float32, cpu, ("x",)) is not a  # 128 slots more than needed: too long
+    assert loop._buffers(4, 256, torch.float32, cpu, ("x",)) is not a  # other rows
+    assert loop._buffers(2, 256, torch.float32, cpu, ("y",)) is not a  # other adapter state or weights
+    pl.cfg.decode_cache_gib = 0.0
+    assert [c.token_ids for c in pl.generate(reqs)] == [c.token_ids for c in hf.generate(reqs)]
+    assert len(loop._states) == 1
+    pl.cfg.decode_cache_gib = 16.0
+    pl.generate(calls[1])
+    assert len(loop._states) == 2
+    pl.logprobs(reqs, pl.generate(reqs)).sum().backward()
+    assert loop._state is None and not loop._states
+    with pytest.raises(RobosteerError, match="decode_cache_gib"):
+        HFConfig.from_dict({"model": "x", "decode_cache_gib": -1})
+
+
 @pytest.mark.parametrize("arch", ARCHS)
 def test_graph_decode_loop_decodes_what_generate_does(models, arch):
     """robosteer's static-cache decode loop (a CUDA graph on CUDA, the same step eagerly here) against

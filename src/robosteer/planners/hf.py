@@ -69,6 +69,10 @@ class HFConfig:
     decode: str = "auto"  # hf: transformers' generate | graph: robosteer's loop over a static KV cache, one
     # decode step captured as a CUDA graph on CUDA (eager elsewhere); same tokens (tests), a fraction of the host
     # time | auto: graph on CUDA, hf elsewhere
+    decode_cache_gib: float = 16.0  # decode=graph: the decode graphs (and static KV buffers) of earlier calls kept
+    # for reuse, least recently used dropped first, up to this many GiB of buffers (the current call's always
+    # kept; 0: none other); a rollout's calls cycle through a few batch buckets and prompt lengths, so most calls
+    # replay a graph instead of capturing one. A gradient pass frees them all
     grad_checkpointing: bool = False  # recompute the decoder layers' activations in backward (long prompts, big
     # minibatches: a 4B model's K=8 x B=4 step at minibatch 8 overflows 80 GB without it)
     forced_prefix: bool = False  # the output's fixed opening ('{"current_subtask": "') goes in the prompt,
@@ -100,6 +104,9 @@ class HFConfig:
             raise RobosteerError(f"unknown hf setting {k!r}{did_you_mean(k, sorted(names))}")
         cfg = cls(**d)
         cfg.target_modules = list(cfg.target_modules)
+        if isinstance(cfg.decode_cache_gib, bool) or not isinstance(cfg.decode_cache_gib, (int, float)) \
+                or not cfg.decode_cache_gib >= 0:
+            raise RobosteerError(f"hf decode_cache_gib {cfg.decode_cache_gib!r}: use a number of GiB >= 0")
         if cfg.lora_rank < 1 or cfg.image_size < 28 or cfg.max_new_tokens < 1:
             raise RobosteerError("hf settings: lora_rank >= 1, image_size >= 28 and max_new_tokens >= 1 needed")
         if cfg.cache not in ("dynamic", "static"):
@@ -803,6 +810,7 @@ class HFPlanner(TeacherForced, Planner):
         sel = torch.tensor(index, device=self.device)
         positions = last.to(self.device)[sel]
         loop = self._decode_loop()
+        loop.keep_bytes = int(self.cfg.decode_cache_gib * 2**30)
         loop.prepare(inputs["input_ids"][sel, -1], prefix[sel], cache, sel, positions, self.cfg.max_new_tokens)
         del cache
         loop.decode(pick.choose, self.eos_ids)

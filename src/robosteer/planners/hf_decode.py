@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import inspect
+from collections import OrderedDict
 from typing import Any, Callable, Iterator
 
 import torch
@@ -130,7 +131,11 @@ class DecodeLoop:
         self._lora = [m for m in model.modules() if hasattr(m, "lora_A")]  # their adapter state keys a graph
         self.use_graph = use_graph
         self.graph_error: str | None = None
-        self._state: dict[str, Any] | None = None  # buffers (+ graph) of the last shape
+        self._state: dict[str, Any] | None = None  # buffers (+ graph) of the current call
+        self._states: "OrderedDict[tuple, dict[str, Any]]" = OrderedDict()  # kept for reuse, least recent first
+        self.keep_bytes = 16 * 2**30  # the kept states' static KV buffers may hold this much (the current: always)
+        self.captures = 0  # CUDA graphs captured (a count for benchmarks and tests)
+        self.allocations = 0  # sets of static buffers built
 
     # ------------------------------------------------------------------ one step
     def _step(self, st: dict[str, Any]) -> Tensor:
@@ -145,21 +150,46 @@ class DecodeLoop:
         st["logits"] = self.lm_head(h[:, -1]).float()
         return st["logits"]
 
-    def _buffers(self, b: int, length: int, dtype: torch.dtype, device: torch.device, key: tuple) -> dict[str, Any]:
-        st = self._state
-        if st is not None and st["key"] == key:
-            return st
-        self._state = None  # free the old shape's buffers (and graph) before allocating
-        st = {"key": key, "kv": StaticKV(len(self.layers), (b, self.kv_heads, length, self.head_dim), dtype, device),
+    def _buffers(self, b: int, need: int, dtype: torch.dtype, device: torch.device, ident: tuple) -> dict[str, Any]:
+        """The static buffers (and graph) for ``b`` rows and at least ``need`` cache slots: a kept state of the
+        same rows and identity whose length is at least ``need`` and at most a quarter (and 64 slots) more is
+        reused (the mask hides its extra slots; their cost is reading them); otherwise a new one of ``need``
+        slots is built, and the least recently used states are dropped until the kept ones fit
+        ``keep_bytes``. A rollout's calls cycle through a few batch buckets and prompt lengths, so after the
+        first of each they replay a graph instead of capturing one."""
+        slack = max(need // 4, 64)
+        fits = [k for k, st in self._states.items()
+                if k[0] == b and k[2:] == ident and need <= k[1] <= need + slack]
+        if fits:
+            key = min(fits, key=lambda k: k[1])
+            self._states.move_to_end(key)
+            self._state = self._states.pop(key)
+            self._trim(self._state["bytes"])
+            self._states[key] = self._state
+            return self._state
+        key = (b, need) + ident
+        size = 2 * len(self.layers) * b * self.kv_heads * need * self.head_dim * torch.empty((), dtype=dtype).element_size()
+        self._state = None
+        self._trim(size)  # free before allocating
+        st = {"key": key, "bytes": size,
+              "kv": StaticKV(len(self.layers), (b, self.kv_heads, need, self.head_dim), dtype, device),
               "tok": torch.zeros(b, dtype=torch.long, device=device),
               "pos3": torch.zeros((3, b, 1), dtype=torch.long, device=device),
-              "mask": torch.zeros((b, 1, 1, length), dtype=dtype, device=device), "graph": None}
+              "mask": torch.zeros((b, 1, 1, need), dtype=dtype, device=device), "graph": None}
+        self.allocations += 1
+        self._states[key] = st
         self._state = st
         return st
 
+    def _trim(self, extra: int) -> None:
+        """Drop the least recently used kept states until they and ``extra`` more bytes fit ``keep_bytes``."""
+        while self._states and sum(st["bytes"] for st in self._states.values()) + extra > self.keep_bytes:
+            self._states.popitem(last=False)
+
     def release(self) -> None:
-        """Free the static buffers and the graph (training needs the memory; the next call recaptures)."""
+        """Free every kept state's static buffers and graph (training needs the memory; later calls rebuild)."""
         self._state = None
+        self._states.clear()
 
     def _capture(self, st: dict[str, Any]) -> None:
         stream = torch.cuda.Stream()
@@ -171,6 +201,7 @@ class DecodeLoop:
         with torch.cuda.graph(graph):
             self._step(st)
         st["graph"] = graph
+        self.captures += 1
 
     # ------------------------------------------------------------------ the loop
     @torch.no_grad()
@@ -194,9 +225,9 @@ class DecodeLoop:
         lora_dtypes = tuple(sorted({str(p.dtype) for m in self._lora[:1] for p in m.parameters()}))
         # which storage the first adapted layer's base weight reads (its own, or a merged rollout copy)
         weights = tuple(m.base_layer.weight.data_ptr() for m in self._lora[:1] if hasattr(m, "base_layer"))
-        st = self._buffers(b, length, dtype, device,
-                           (b, length, dtype, str(device), adapters, disabled, lora_dtypes, weights))
+        st = self._buffers(b, length, dtype, device, (dtype, str(device), adapters, disabled, lora_dtypes, weights))
         kv: StaticKV = st["kv"]
+        length = st["kv"].keys[0].shape[2]  # a reused state may be longer than this call needs
         rows = rows.to(device)
         for i in range(len(self.layers)):
             k, v = _layer_kv(cache, i)
