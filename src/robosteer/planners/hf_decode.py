@@ -134,6 +134,7 @@ class DecodeLoop:
         self._state: dict[str, Any] | None = None  # buffers (+ graph) of the current call
         self._states: "OrderedDict[tuple, dict[str, Any]]" = OrderedDict()  # kept for reuse, least recent first
         self.keep_bytes = 16 * 2**30  # the kept states' static KV buffers may hold this much (the current: always)
+        self.check_every = 4  # decode steps between checks whether every row has ended
         self.captures = 0  # CUDA graphs captured (a count for benchmarks and tests)
         self.allocations = 0  # sets of static buffers built
 
@@ -249,7 +250,9 @@ class DecodeLoop:
     @torch.no_grad()
     def decode(self, pick: Callable[[Tensor], Tensor], eos: list[int]) -> int:
         """Run the steps :meth:`prepare` set up; ``pick(logits [B, V] float) -> ids [B]`` chooses each token.
-        Stops when every row has emitted an ``eos`` id (as ``generate`` does); returns the steps run."""
+        Stops when every row has emitted an ``eos`` id (checked every ``check_every`` steps: up to that many - 1
+        steps more than ``generate`` runs, whose tokens follow every row's end and are cut off by the caller);
+        returns the steps run."""
         st = self._state
         if st is None or "steps_left" not in st:
             raise RuntimeError("DecodeLoop.decode before prepare")
@@ -279,7 +282,9 @@ class DecodeLoop:
             nxt = pick(logits[:n])
             steps += 1
             done |= torch.isin(nxt, eos_t)
-            if t + 1 == max_new or bool(done.all()):
+            # reading ``done`` waits for the GPU; every few steps only, so the host queues the next replay and
+            # token choice while the GPU runs this one (a row's tokens after its end token are cut off later)
+            if t + 1 == max_new or ((t + 1) % self.check_every == 0 and bool(done.all())):
                 break
             st["tok"][:n].copy_(nxt)
             st["pos3"].add_(1)
