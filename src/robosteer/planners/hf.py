@@ -375,6 +375,8 @@ class _Pick:
 
     def choose(self, scores: Tensor) -> Tensor:
         """[B] the next token of each row from its logits [B, V] (recorded with its log-probability)."""
+        if self.banned.device != scores.device:  # moved once: a blocking copy each step would wait for the GPU
+            self.banned = self.banned.to(scores.device)
         scores = _ban(scores.float(), self.banned)
         logp = F.log_softmax(scores / (self.t if self.sample else 1.0), dim=-1)
         if not self.sample:  # greedy
