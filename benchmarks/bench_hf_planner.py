@@ -175,6 +175,9 @@ def add_hf_settings(ap: argparse.ArgumentParser) -> None:
                          "merged: W + s*B@A copies, no adapter branch)")
     ap.add_argument("--decode-cache-gib", type=float, default=16.0,
                     help="robosteer's paths: HFConfig.decode_cache_gib (earlier calls' decode graphs kept; 0: none)")
+    ap.add_argument("--compile-decode", action="store_true",
+                    help="robosteer's paths: HFConfig.compile_decode=inductor (the decode step's layers compiled, "
+                         "then captured in the CUDA graph)")
     ap.add_argument("--compile-blocks", action="store_true",
                     help="robosteer's paths prefill with HFConfig.compile_blocks=inductor (decode=graph)")
 
@@ -184,6 +187,7 @@ def apply_hf_settings(planner, a: argparse.Namespace) -> None:
     planner.cfg.lora_rollout_dtype = a.lora_rollout_dtype
     planner.cfg.compile_blocks = "inductor" if a.compile_blocks else "none"
     planner.cfg.decode_cache_gib = a.decode_cache_gib
+    planner.cfg.compile_decode = "inductor" if a.compile_decode else "none"
 
 
 def policy_backward(planner, reqs, comps, adv: torch.Tensor, minibatch: int) -> None:
@@ -346,6 +350,7 @@ def main() -> None:
     card = torch.cuda.get_device_name() if device == "cuda" else platform.processor() or "cpu"
     out: dict = {"card": card, "arch": a.arch, "robosteer_cache": a.cache, "robosteer_decode": a.decode,
                  "robosteer_compile_blocks": planner.cfg.compile_blocks,
+                 "robosteer_compile_decode": planner.cfg.compile_decode,
                  "robosteer_padding": a.padding, "robosteer_lora_rollout_dtype": a.lora_rollout_dtype,
                  "dtype": str(next(planner.model.parameters()).dtype), "device": device, "build_s": build_s, "prompt_tokens": prompt_tokens,
                  "visual_tokens": vis_tokens, "new_tokens": a.new_tokens,

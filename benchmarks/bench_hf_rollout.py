@@ -201,7 +201,7 @@ def main() -> None:
     out = {"card": card, "arch": a.arch, "torch": torch.__version__, "transformers": transformers.__version__,
            "settings": {"padding": a.padding, "lora_rollout_dtype": a.lora_rollout_dtype,
                         "compile_blocks": planner.cfg.compile_blocks, "new_tokens": a.new_tokens,
-                        "decode_cache_gib": planner.cfg.decode_cache_gib},
+                        "decode_cache_gib": planner.cfg.decode_cache_gib, "compile_decode": planner.cfg.compile_decode},
            "rollout": info, "calls": []}
     a.json.parent.mkdir(parents=True, exist_ok=True)
 

@@ -412,6 +412,30 @@ def test_compiled_blocks_prefill_decodes_the_same_and_restores_the_modules(model
         HFConfig.from_dict({"model": "x", "compile_blocks": "tensorrt"})
 
 
+def test_compiled_decode_step_decodes_the_same_and_restores_the_layers(models):
+    """compile_decode runs the decode step's decoder layers through torch.compile'd forwards of their own
+    (static shapes; dynamo tracing with the eager backend here) only while a step runs or is captured: same
+    tokens and log-probabilities, greedy and sampled, over two batch buckets; eager layers outside."""
+    arch = "qwen3-vl"
+    ref = _planner(models[arch], decode="graph")
+    comp = _planner(models[arch], decode="graph", compile_decode="eager")
+    _perturb(ref), _perturb(comp)
+    reqs = _requests(3, seed=6)
+    for batch in (reqs, reqs[1:]):
+        for sample in (False, True):
+            seeds = list(range(10, 10 + len(batch)))
+            a, b = ref.generate(batch, sample=sample, seeds=seeds), comp.generate(batch, sample=sample, seeds=seeds)
+            assert [c.token_ids for c in a] == [c.token_ids for c in b]
+            np.testing.assert_allclose(np.concatenate([c.logprobs for c in a]),
+                                       np.concatenate([c.logprobs for c in b]), atol=1e-4)
+    layers = comp._decode_pairs
+    assert len(layers) == len(comp.model.base_model.model.model.language_model.layers)
+    assert all("forward" not in layer.__dict__ for layer, *_ in layers)  # eager again outside a step
+    assert comp.logprobs(reqs, comp.generate(reqs)).shape[0] == 3  # the learner's pass runs the eager layers
+    with pytest.raises(RobosteerError, match="compile_decode"):
+        HFConfig.from_dict({"model": "x", "compile_decode": "tvm"})
+
+
 def test_grouped_query_decode_attention_equals_repeated_kv():
     """One query position: query heads laid out as their KV group's rows == transformers' repeat_kv + SDPA."""
     from transformers.modeling_utils import ALL_ATTENTION_FUNCTIONS

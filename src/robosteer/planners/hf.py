@@ -82,6 +82,9 @@ class HFConfig:
     compile_blocks: str = "none"  # none | inductor: the prefill (decode=graph) runs every decoder layer and vision
     # block under torch.compile, fusing the elementwise work between matmuls (H200: 23.6% -> 33.3% of bf16 peak,
     # benchmarks/results/hf_planner_h200_compile_prefill.json); eager: dynamo tracing only (tests)
+    compile_decode: str = "none"  # none | inductor: decode=graph's decode step runs the decoder layers under
+    # torch.compile (static shapes: one compilation per batch bucket and cache length) and the CUDA graph
+    # captures the fused kernels | eager: dynamo tracing only (tests)
     padding: str = "left"  # left: prompts left-padded under a padding mask (transformers' layout) | right: each
     # sequence from slot 0, padding after it, no mask (the causal attention kernel, forward and backward), for
     # decode=graph's prefill and for teacher forcing (SFT, RL log-probabilities); same outputs (tests)
@@ -113,8 +116,9 @@ class HFConfig:
             raise RobosteerError(f"hf cache {cfg.cache!r}: use dynamic or static")
         if cfg.vision_attention not in ("batched", "hf"):
             raise RobosteerError(f"hf vision_attention {cfg.vision_attention!r}: use batched or hf")
-        if cfg.compile_blocks not in ("none", "inductor", "eager"):
-            raise RobosteerError(f"hf compile_blocks {cfg.compile_blocks!r}: use none, inductor or eager")
+        for name in ("compile_blocks", "compile_decode"):
+            if getattr(cfg, name) not in ("none", "inductor", "eager"):
+                raise RobosteerError(f"hf {name} {getattr(cfg, name)!r}: use none, inductor or eager")
         if cfg.padding not in ("left", "right"):
             raise RobosteerError(f"hf padding {cfg.padding!r}: use left or right")
         if cfg.lora_rollout_dtype not in ("float32", "model", "merged"):
@@ -343,6 +347,30 @@ def _ban(logits: Tensor, banned: Tensor) -> Tensor:
     """``logits`` [..., V] with the vision placeholder tokens pushed to ``BANNED`` (never emitted: a
     placeholder inside a completion would be read as an image slot when the completion is scored)."""
     return logits.index_fill(-1, banned.to(logits.device), BANNED) if banned.numel() else logits
+
+
+def _compile_forwards(modules: list, backend: str, dynamic: bool | None) -> list[tuple]:
+    """``(module, had its own forward, that forward, its torch.compile'd version)`` for each module."""
+    import torch._dynamo
+
+    torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 256)
+    return [(m, "forward" in m.__dict__, m.forward, torch.compile(m.forward, backend=backend, dynamic=dynamic))
+            for m in modules]
+
+
+@contextlib.contextmanager
+def _swapped_forwards(pairs: list[tuple]) -> Iterator[None]:
+    """Within: each module of ``pairs`` (from :func:`_compile_forwards`) runs its compiled forward."""
+    for m, _, _, fast in pairs:
+        m.forward = fast
+    try:
+        yield
+    finally:
+        for m, own, fwd, _ in pairs:
+            if own:
+                m.forward = fwd
+            else:
+                del m.forward
 
 
 class _Pick:
@@ -692,26 +720,26 @@ class HFPlanner(TeacherForced, Planner):
         if self.cfg.compile_blocks == "none":
             yield
             return
-        pairs = getattr(self, "_compiled_pairs", None)
-        if pairs is None:
-            import torch._dynamo
-
-            torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 256)
+        if getattr(self, "_compiled_pairs", None) is None:
             blocks = [b for n, m in self.model.named_modules() if isinstance(m, torch.nn.ModuleList)
                       and n.split(".")[-1] in ("layers", "blocks") and len(m) > 1 for b in m]
-            pairs = self._compiled_pairs = [
-                (b, "forward" in b.__dict__, b.forward,
-                 torch.compile(b.forward, backend=self.cfg.compile_blocks, dynamic=None)) for b in blocks]
-        for b, _, _, fast in pairs:
-            b.forward = fast
-        try:
+            self._compiled_pairs = _compile_forwards(blocks, self.cfg.compile_blocks, None)
+        with _swapped_forwards(self._compiled_pairs):
             yield
-        finally:
-            for b, own, fwd, _ in pairs:
-                if own:
-                    b.forward = fwd
-                else:
-                    del b.forward
+
+    @contextlib.contextmanager
+    def _compiled_decode(self):
+        """Within (``cfg.compile_decode``): the language model's decoder layers run ``torch.compile``d forwards
+        of their own (static shapes: one compilation per decode batch bucket and cache length), so the decode
+        step's CUDA graph captures fused kernels instead of each layer's dozens of small ones."""
+        if self.cfg.compile_decode == "none":
+            yield
+            return
+        if getattr(self, "_decode_pairs", None) is None:
+            layers = list(self.model.base_model.model.model.language_model.layers)
+            self._decode_pairs = _compile_forwards(layers, self.cfg.compile_decode, False)
+        with _swapped_forwards(self._decode_pairs):
+            yield
 
     @contextlib.contextmanager
     def _rollout_adapter(self):
@@ -804,6 +832,7 @@ class HFPlanner(TeacherForced, Planner):
 
             outer = self.model.base_model.model
             loop = self._loop = DecodeLoop(self.model, outer.model.language_model, outer.lm_head, use_graph=True)
+            loop.step_context = self._compiled_decode
         return loop
 
     def _generate_graph(self, requests: list[PlannerRequest], sample: bool, pick: "_Pick") -> None:

@@ -134,6 +134,7 @@ class DecodeLoop:
         self._state: dict[str, Any] | None = None  # buffers (+ graph) of the current call
         self._states: "OrderedDict[tuple, dict[str, Any]]" = OrderedDict()  # kept for reuse, least recent first
         self.keep_bytes = 16 * 2**30  # the kept states' static KV buffers may hold this much (the current: always)
+        self.step_context: Callable[[], Any] = contextlib.nullcontext  # entered around every step run or captured
         self.check_every = 4  # decode steps between checks whether every row has ended
         self.captures = 0  # CUDA graphs captured (a count for benchmarks and tests)
         self.allocations = 0  # sets of static buffers built
@@ -195,11 +196,11 @@ class DecodeLoop:
     def _capture(self, st: dict[str, Any]) -> None:
         stream = torch.cuda.Stream()
         stream.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(stream):  # warm-up: recomputes step 0 exactly (idempotent writes)
-            self._step(st)
+        with torch.cuda.stream(stream), self.step_context():  # warm-up (and compilation): recomputes step 0
+            self._step(st)  # exactly (idempotent writes)
         torch.cuda.current_stream().wait_stream(stream)
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
+        with torch.cuda.graph(graph), self.step_context():
             self._step(st)
         st["graph"] = graph
         self.captures += 1
@@ -278,7 +279,8 @@ class DecodeLoop:
                 st["graph"].replay()
                 logits = st["logits"]
             else:
-                logits = self._step(st)
+                with self.step_context():
+                    logits = self._step(st)
             nxt = pick(logits[:n])
             steps += 1
             done |= torch.isin(nxt, eos_t)
