@@ -264,6 +264,54 @@ def compiled_prefill(planner, prefill, flops: float, peak: float | None, device:
             "same_argmax_frac": same_top}
 
 
+def profile_decode(planner, device: str, table_path: Path, reps: int = 20) -> dict:
+    """One decode step of the last decode loop state (the largest batch's): milliseconds per graph replay and
+    per eager step, the bytes a step must read (decoder weights and ``lm_head`` once, every static KV buffer
+    whole: the mask hides unwritten slots but SDPA still reads them) and the bandwidth that implies; the
+    eager step's kernels (the graph replays the same ones) as a profiler table."""
+    loop = planner._decode_loop()
+    st = loop._state
+    if st is None:
+        return {"error": "no decode state: run a robosteer batch first"}
+    kv = st["kv"]
+    kv_bytes = sum(t.numel() * t.element_size() for t in kv.keys + kv.values)
+    with planner._rollout_adapter():  # the weights the graph was captured over (merged copies, if any)
+        w_bytes = sum(p.numel() * p.element_size() for layer in loop.layers for n, p in layer.named_parameters()
+                      if "lora_" not in n)  # (LoRA's own weights are a rounding error; merged: not read at all)
+        w_bytes += sum(p.numel() * p.element_size() for p in loop.lm_head.parameters())
+        out = {"batch": int(st["tok"].shape[0]), "cache_slots": int(kv.keys[0].shape[2]),
+               "weight_gb": w_bytes / 1e9, "kv_gb": kv_bytes / 1e9}
+        with torch.no_grad(), loop.step_context():
+            if st["graph"] is not None:
+                st["graph"].replay()
+                sync(device)
+                t0 = time.perf_counter()
+                for _ in range(reps):
+                    st["graph"].replay()
+                sync(device)
+                out["graph_ms"] = (time.perf_counter() - t0) / reps * 1e3
+            loop._step(st)
+            sync(device)
+            t0 = time.perf_counter()
+            for _ in range(5):
+                loop._step(st)
+            sync(device)
+            out["eager_ms"] = (time.perf_counter() - t0) / 5 * 1e3
+            from torch.profiler import ProfilerActivity, profile
+
+            acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
+            with profile(activities=acts) as prof:
+                loop._step(st)
+                sync(device)
+    ms = out.get("graph_ms", out["eager_ms"])
+    out["implied_tb_per_s"] = (w_bytes + kv_bytes) / (ms / 1e3) / 1e12
+    key = "cuda_time_total" if device == "cuda" else "cpu_time_total"
+    table = prof.key_averages().table(sort_by=key, row_limit=30)
+    table_path.write_text(table)
+    print(table, flush=True)
+    return out
+
+
 def prefill_variants(planner, reqs, flops: float, peak: float | None, device: str, compiled: bool) -> dict:
     """The planner's own prefill (``HFPlanner._prefill``, what ``generate`` runs before decoding; vision tower
     included: the frame cache is emptied first) in each padding layout and adapter dtype, and with every block
@@ -323,6 +371,9 @@ def main() -> None:
     ap.add_argument("--dtype", default="auto", choices=["auto", "bfloat16", "float32"],
                     help="weights (auto: bf16 on CUDA); float32 makes the same-tokens check sharp on random weights")
     ap.add_argument("--profile-prefill", action="store_true", help="torch.profiler table of one prefill (top kernels)")
+    ap.add_argument("--profile-decode", action="store_true",
+                    help="after the largest batch: one decode step's time (graph replay and eager), the bytes it "
+                         "must read (weights + KV buffers) and the bandwidth that implies, and a kernel table")
     add_hf_settings(ap)
     ap.add_argument("--compile-prefill", action="store_true",
                     help="also time the prefill with every decoder layer and vision block under torch.compile "
@@ -463,6 +514,13 @@ def main() -> None:
             except Exception as e:  # report, do not hide
                 res["static_compiled"][b] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
                 print("static failed:", res["static_compiled"][b]["error"], flush=True)
+        save()
+    if a.profile_decode:
+        try:
+            res["decode_step"] = profile_decode(planner, device, a.json.with_suffix(".decode_profile.txt"))
+        except Exception as e:  # report, do not hide
+            res["decode_step"] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
+        print("decode step", json.dumps(res["decode_step"]), flush=True)
         save()
     if "prefill" not in skip:
         # prefill
