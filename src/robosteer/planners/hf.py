@@ -542,6 +542,8 @@ class HFPlanner(TeacherForced, Planner):
                 if "lora_" not in name:
                     p.data = p.data.to(torch.bfloat16)
         self.model.to(self.device)
+        if getattr(self, "_loop", None) is not None:  # graphs and buffers of the old placement: never replayed again
+            self._loop.release()
         return self
 
     # ------------------------------------------------------------------ inputs
