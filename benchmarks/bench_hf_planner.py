@@ -308,7 +308,7 @@ def profile_decode(planner, device: str, table_path: Path, reps: int = 20) -> di
     key = "cuda_time_total" if device == "cuda" else "cpu_time_total"
     table = prof.key_averages().table(sort_by=key, row_limit=30)
     table_path.write_text(table)
-    print(table, flush=True)
+    out["kernel_table"] = table_path.name
     return out
 
 
@@ -354,7 +354,7 @@ def prefill_variants(planner, reqs, flops: float, peak: float | None, device: st
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--arch", default="qwen3-vl-4b", choices=["qwen3-vl-4b", "tiny"])
     ap.add_argument("--batches", default="1,8,32,64")
     ap.add_argument("--new-tokens", type=int, default=40)

@@ -157,7 +157,7 @@ def breakdown(planner, calls, temperature: float, device: str) -> dict:
 def main() -> None:
     from bench_hf_planner import add_hf_settings, apply_hf_settings, build_planner, plain_generate, sync
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--driver", default="ckpt:runs/sft/checkpoints/001000",
                     help="the planner that plays the episodes (a tiny SFT checkpoint)")
     ap.add_argument("--task", default="ButtonUnmaskSwap")
