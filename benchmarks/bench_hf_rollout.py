@@ -106,6 +106,12 @@ def learn_step(planner, calls, episodes, comps, progress, k: int, minibatch: int
             "peak_mem_gib": peak}
 
 
+def answer_all(planner, calls, temperature: float) -> list:
+    """The hf planner's completions of every recorded call, as the driver batched them (sampled, seeds 0..)."""
+    return [planner.generate(batch, sample=True, temperature=temperature, seeds=list(range(len(batch))))
+            for batch in calls]
+
+
 def breakdown(planner, calls, temperature: float, device: str) -> dict:
     """Where one pass over ``calls`` spends its time (seconds per part, summed over the calls)."""
     from bench_hf_planner import sync
@@ -140,8 +146,7 @@ def breakdown(planner, calls, temperature: float, device: str) -> dict:
     try:
         sync(device)
         t0 = time.perf_counter()
-        for batch in calls:
-            planner.generate(batch, sample=True, temperature=temperature, seeds=list(range(len(batch))))
+        answer_all(planner, calls, temperature)
         sync(device)
         parts["total"] = time.perf_counter() - t0
     finally:
@@ -256,8 +261,7 @@ def main() -> None:
         c1 = loop.captures
         sync(device)
         t0 = time.perf_counter()
-        for batch in calls:
-            planner.generate(batch, sample=True, temperature=a.temperature, seeds=list(range(len(batch))))
+        answer_all(planner, calls, a.temperature)
         sync(device)
         t_p = time.perf_counter() - t0
         out.setdefault("later_passes", []).append({"robosteer_s": t_p, "decisions_per_s": n / t_p,

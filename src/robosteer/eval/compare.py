@@ -49,11 +49,10 @@ def compare_files(a: str | Path, b: str | Path) -> dict[str, Any]:
     """Pair the two evaluations on their common (task, seed) episodes; refuses when they share none."""
     oa, ha = load_outcomes(a)
     ob, hb = load_outcomes(b)
-    common = set(oa) & set(ob)
-    if not common:
-        raise RobosteerError(f"{a} and {b} share no (task, seed) episodes: evaluate both on the same task and seeds")
     r = paired(oa, ob)
+    if not r["n"]:
+        raise RobosteerError(f"{a} and {b} share no (task, seed) episodes: evaluate both on the same task and seeds")
     ka, kb = r["both"] + r["only_a"], r["both"] + r["only_b"]
     return {"a": {"file": str(a), **ha, "successes": ka, "success": ka / r["n"], "ci95": list(wilson(ka, r["n"]))},
             "b": {"file": str(b), **hb, "successes": kb, "success": kb / r["n"], "ci95": list(wilson(kb, r["n"]))},
-            "unpaired_a": len(oa) - len(common), "unpaired_b": len(ob) - len(common), **r}
+            "unpaired_a": len(oa) - r["n"], "unpaired_b": len(ob) - r["n"], **r}

@@ -164,8 +164,7 @@ class DecodeLoop:
                 if k[0] == b and k[2:] == ident and need <= k[1] <= need + slack]
         if fits:
             key = min(fits, key=lambda k: k[1])
-            self._states.move_to_end(key)
-            self._state = self._states.pop(key)
+            self._state = self._states.pop(key)  # out while trimming (never dropped), back in as the most recent
             self._trim(self._state["bytes"])
             self._states[key] = self._state
             return self._state
