@@ -312,6 +312,41 @@ def profile_decode(planner, device: str, table_path: Path, reps: int = 20) -> di
     return out
 
 
+def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool) -> dict:
+    """One batch of distinct prompts under the planner's current ``compile_decode``: cold (every frame through
+    the tower) and rollout (one new frame a decision), each timed after an untimed call of its shape (which
+    captures, and compiles where asked); with ``parts`` where each spends its time; with ``table`` one decode
+    step's profile."""
+    from bench_hf_rollout import breakdown
+
+    b = len(reqs)
+    planner._decode_loop().release()
+
+    def cold():
+        if planner.vision_cache is not None:
+            planner.vision_cache.clear()
+        return robosteer_generate(planner, reqs)
+
+    t_c, _ = timed(cold, device, 1)
+    out: dict = {"batch": b, "cold_s": t_c, "cold_decisions_per_s": b / t_c}
+    if planner.vision_cache is not None:  # the cache holds every frame of reqs after cold()
+        robosteer_generate(planner, [with_new_frame(r, k + 400) for k, r in enumerate(reqs)])
+        sync(device)
+        t0 = time.perf_counter()
+        robosteer_generate(planner, [with_new_frame(r, k + 500) for k, r in enumerate(reqs)])
+        sync(device)
+        t_r = time.perf_counter() - t0
+        out.update({"rollout_s": t_r, "rollout_decisions_per_s": b / t_r})
+    if parts:
+        out["breakdown_cold"] = breakdown(planner, [reqs], 1.0, device)
+        if planner.vision_cache is not None:
+            out["breakdown_rollout"] = breakdown(planner, [[with_new_frame(r, k + 600) for k, r in enumerate(reqs)]],
+                                                 1.0, device, clear_vision=False)
+    if table is not None:
+        out["decode_step"] = profile_decode(planner, device, table)
+    return out
+
+
 def prefill_variants(planner, reqs, flops: float, peak: float | None, device: str, compiled: bool) -> dict:
     """The planner's own prefill (``HFPlanner._prefill``, what ``generate`` runs before decoding; vision tower
     included: the frame cache is emptied first) in each padding layout and adapter dtype, and with every block
@@ -374,6 +409,14 @@ def main() -> None:
     ap.add_argument("--profile-decode", action="store_true",
                     help="after the largest batch: one decode step's time (graph replay and eager), the bytes it "
                          "must read (weights + KV buffers) and the bandwidth that implies, and a kernel table")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="after the largest batch: where one cold batch and one rollout batch (one new frame a "
+                         "decision) spend their time: inputs, prefill (vision tower on its own row), KV copy, "
+                         "graph capture, decode replays")
+    ap.add_argument("--then-compile-decode", action="store_true",
+                    help="after the batches: the largest batch (cold and rollout; with --breakdown and "
+                         "--profile-decode, theirs) under the compile_decode setting given and then under "
+                         "inductor, in this process")
     add_hf_settings(ap)
     ap.add_argument("--compile-prefill", action="store_true",
                     help="also time the prefill with every decoder layer and vision block under torch.compile "
@@ -515,7 +558,40 @@ def main() -> None:
                 res["static_compiled"][b] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
                 print("static failed:", res["static_compiled"][b]["error"], flush=True)
         save()
-    if a.profile_decode:
+    if a.then_compile_decode and "robosteer" not in skip:
+        res["decode_modes"] = {}
+        reqs = reqs_all[: max(batches)]
+        for mode in dict.fromkeys((planner.cfg.compile_decode, "inductor")):
+            planner.cfg.compile_decode = mode
+            table = a.json.with_suffix(f".decode_profile_{mode}.txt") if a.profile_decode else None
+            try:
+                res["decode_modes"][mode] = decode_mode(planner, reqs, device, table, a.breakdown)
+            except Exception as e:  # report, do not hide
+                failed(f"decode_mode_{mode}", len(reqs), e)
+                continue
+            r = res["decode_modes"][mode]
+            print(f"compile_decode={mode} b={len(reqs)}: cold {r['cold_decisions_per_s']:.2f}/s, rollout "
+                  f"{r.get('rollout_decisions_per_s', float('nan')):.2f}/s", flush=True)
+            for k in ("breakdown_cold", "breakdown_rollout", "decode_step"):
+                if k in r:
+                    print(f"  {k}", json.dumps(r[k]), flush=True)
+            save()
+    elif a.breakdown and "robosteer" not in skip:
+        from bench_hf_rollout import breakdown
+
+        b = max(batches)
+        reqs = reqs_all[:b]
+        try:
+            cold_parts = breakdown(planner, [reqs], 1.0, device)
+            # the cache now holds every frame of reqs: one new frame each, as in a rollout's later call
+            roll_parts = breakdown(planner, [[with_new_frame(r, k + 300) for k, r in enumerate(reqs)]], 1.0, device,
+                                   clear_vision=False)
+            res["breakdown"] = {"batch": b, "cold": cold_parts, "rollout": roll_parts}
+        except Exception as e:  # report, do not hide
+            res["breakdown"] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
+        print("breakdown", json.dumps(res["breakdown"]), flush=True)
+        save()
+    if a.profile_decode and not a.then_compile_decode:
         try:
             res["decode_step"] = profile_decode(planner, device, a.json.with_suffix(".decode_profile.txt"))
         except Exception as e:  # report, do not hide

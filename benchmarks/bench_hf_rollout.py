@@ -112,8 +112,10 @@ def answer_all(planner, calls, temperature: float) -> list:
             for batch in calls]
 
 
-def breakdown(planner, calls, temperature: float, device: str) -> dict:
-    """Where one pass over ``calls`` spends its time (seconds per part, summed over the calls)."""
+def breakdown(planner, calls, temperature: float, device: str, clear_vision: bool = True) -> dict:
+    """Where one pass over ``calls`` spends its time (seconds per part, summed over the calls). The vision
+    tower's share is timed inside the prefill forward and reported on its own row as well (``of which``).
+    ``clear_vision=False`` keeps the frames the vision cache already holds (as in a rollout's later calls)."""
     from bench_hf_planner import sync
 
     parts: dict[str, float] = {}
@@ -139,8 +141,13 @@ def breakdown(planner, calls, temperature: float, device: str) -> dict:
              (loop, "prepare", wrap(loop, "prepare", "KV copy into the static cache")),
              (loop, "decode", wrap(loop, "decode", "decode loop")),
              (loop, "_capture", wrap(loop, "_capture", "decode graph capture"))]
-    if planner.vision_cache is not None:
-        planner.vision_cache.clear()
+    tower_label = "of which: vision tower (frames not cached)"
+    vc = planner.vision_cache
+    tower_owner = vc if vc is not None else planner.model.base_model.model.model
+    saved.append((tower_owner, "original" if vc is not None else "get_image_features",
+                  wrap(tower_owner, "original" if vc is not None else "get_image_features", tower_label)))
+    if vc is not None and clear_vision:
+        vc.clear()
     loop.release()  # as after a learner's pass: every shape's graph is captured again, once
     c0 = loop.captures
     try:
@@ -151,10 +158,14 @@ def breakdown(planner, calls, temperature: float, device: str) -> dict:
         parts["total"] = time.perf_counter() - t0
     finally:
         for obj, name, fn in saved:
-            obj.__dict__.pop(name, None)
+            if obj is vc:  # the vision cache keeps the tower's function as a plain attribute
+                setattr(obj, name, fn)
+            else:
+                obj.__dict__.pop(name, None)
     # capture runs inside decode: the decode row is replays and token choice only
     parts["decode loop"] = parts.get("decode loop", 0.0) - parts.get("decode graph capture", 0.0)
-    parts["other (python, sampling, outputs)"] = parts["total"] - sum(v for k, v in parts.items() if k != "total")
+    parts["other (python, sampling, outputs)"] = parts["total"] - sum(v for k, v in parts.items()
+                                                                      if k not in ("total", tower_label))
     parts["graphs captured"] = loop.captures - c0
     return parts
 
@@ -184,6 +195,9 @@ def main() -> None:
     ap.add_argument("--passes", type=int, default=1,
                     help="answer the recorded calls this many times (robosteer only after the first): later passes "
                          "show a step whose compiled kernels exist, as every GRPO step after the first")
+    ap.add_argument("--then-compile-decode", action="store_true",
+                    help="after the passes (and breakdown): as many passes again (at least 2; the first compiles) "
+                         "with compile_decode=inductor, in this process")
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/hf_rollout.json"))
     a = ap.parse_args()
     learn = []
@@ -253,25 +267,35 @@ def main() -> None:
     out["totals"] = total
     out["decode_graphs"] = {"captured": loop.captures - c0, "buffers_built": loop.allocations - a0,
                             "decode_cache_gib": planner.cfg.decode_cache_gib}
-    for k in range(1, a.passes):  # the same calls again, as the next GRPO step would make them: compiled
-        # kernels kept, decode graphs freed by the learner, the new step's frames not yet encoded
-        if planner.vision_cache is not None:
-            planner.vision_cache.clear()
-        loop.release()
-        c1 = loop.captures
-        sync(device)
-        t0 = time.perf_counter()
-        answer_all(planner, calls, a.temperature)
-        sync(device)
-        t_p = time.perf_counter() - t0
-        out.setdefault("later_passes", []).append({"robosteer_s": t_p, "decisions_per_s": n / t_p,
-                                                   "graphs_captured": loop.captures - c1})
-        print(f"pass {k + 1}: robosteer {t_p:6.2f} s, {n / t_p:6.2f} decisions/s, "
-              f"{loop.captures - c1} graphs captured", flush=True)
-        a.json.write_text(json.dumps(out, indent=2) + "\n")
+    def later_passes(count: int, key: str) -> None:
+        for k in range(count):  # the same calls again, as the next GRPO step would make them: compiled kernels
+            # kept, decode graphs freed by the learner, the new step's frames not yet encoded
+            if planner.vision_cache is not None:
+                planner.vision_cache.clear()
+            loop.release()
+            c1 = loop.captures
+            sync(device)
+            t0 = time.perf_counter()
+            answer_all(planner, calls, a.temperature)
+            sync(device)
+            t_p = time.perf_counter() - t0
+            out.setdefault(key, []).append({"robosteer_s": t_p, "decisions_per_s": n / t_p,
+                                            "graphs_captured": loop.captures - c1})
+            print(f"{key} {k + 1}: robosteer {t_p:6.2f} s, {n / t_p:6.2f} decisions/s, "
+                  f"{loop.captures - c1} graphs captured", flush=True)
+            a.json.write_text(json.dumps(out, indent=2) + "\n")
+
+    later_passes(a.passes - 1, "later_passes")
     if a.breakdown:
         out["breakdown_s"] = breakdown(planner, calls, a.temperature, device)
         print("breakdown", json.dumps(out["breakdown_s"]), flush=True)
+        a.json.write_text(json.dumps(out, indent=2) + "\n")
+    if a.then_compile_decode and planner.cfg.compile_decode != "inductor":
+        planner.cfg.compile_decode = "inductor"  # the same process: same machine, model and compiled prefill
+        later_passes(max(a.passes, 2), "compile_decode_passes")  # the first of them compiles the decode steps
+        if a.breakdown:
+            out["compile_decode_breakdown_s"] = breakdown(planner, calls, a.temperature, device)
+            print("breakdown (compile_decode)", json.dumps(out["compile_decode_breakdown_s"]), flush=True)
         a.json.write_text(json.dumps(out, indent=2) + "\n")
     saved = planner.cfg.padding
     for variant, pad, mb in learn:

@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# The next GPU measurements of the hf planner's decode steps, as one device call (about 8 minutes on an H100).
+# The next GPU measurements of the hf planner's decode steps, as one device call (about 9 minutes on an H100).
 #
 #   bash benchmarks/gpu_decode_session.sh OUT_DIR [DRIVER]
 #
 # OUT_DIR gets one JSON (and profiler table) per step; DRIVER is a tiny SFT planner checkpoint that plays the
 # recorded GRPO step (default ckpt:runs/demo-lite/sft/checkpoints/001250). Each step has its own time limit, so
-# a slow one costs only itself; plain HF is rerun in the same process for every decisions/s figure except the
-# --skip-plain rollout rows, whose baseline is step 3's eager process.
+# a slow one costs only itself; each step reruns plain HF in its own process and measures both decode settings
+# there, so every comparison is within one process on one card.
 # ARCH=tiny runs the same steps on the tiny random model (a CPU smoke test: ARCH=tiny bash ... /tmp/g).
 # Wheels: where transformers is missing and a .whl/ folder of the project's wheels is here (the device has no
 # package index), they are installed first.
@@ -26,15 +26,9 @@ size=""
 P="python3 benchmarks/bench_hf_planner.py $size --decode graph --padding right --lora-rollout-dtype merged"
 R="python3 benchmarks/bench_hf_rollout.py $size --driver $driver --padding right --lora-rollout-dtype merged"
 quiet() { grep -v -i -e warn -e '^ *warnings' -e '^USDT' ; }
-echo "== 1. batch 64, compiled prefill, eager decode layers, decode-step profile"
-timeout 150 $P --batches 64 --compile-blocks --profile-decode --skip static_compiled,grpo_step,prefill,forced_prefix,group \
-  --json "$out/planner_b64.json" 2>&1 | quiet | tail -6
-echo "== 2. the same with compiled decode layers"
-timeout 170 $P --batches 64 --compile-blocks --compile-decode --profile-decode \
-  --skip static_compiled,grpo_step,prefill,forced_prefix,group --json "$out/planner_b64_compile_decode.json" 2>&1 \
-  | quiet | tail -6
-echo "== 3. a real GRPO step's calls, compiled prefill (plain HF baseline in this process)"
-timeout 120 $R --passes 3 --compile-blocks --json "$out/rollout.json" 2>&1 | quiet | tail -4
-echo "== 4. the same with compiled decode layers"
-timeout 120 $R --passes 3 --compile-blocks --compile-decode --skip-plain --json "$out/rollout_compile_decode.json" 2>&1 \
-  | quiet | tail -4
+echo "== 1. batch 64, compiled prefill: eager then compiled decode layers (one process), breakdowns, decode-step profiles"
+timeout 270 $P --batches 64 --compile-blocks --breakdown --profile-decode --then-compile-decode \
+  --skip static_compiled,grpo_step,prefill,forced_prefix,group --json "$out/planner_b64.json" 2>&1 | quiet | tail -12
+echo "== 2. a real GRPO step's calls, compiled prefill: eager then compiled decode layers (plain HF baseline in this process)"
+timeout 300 $R --passes 3 --compile-blocks --breakdown --then-compile-decode --json "$out/rollout.json" 2>&1 \
+  | quiet | tail -14

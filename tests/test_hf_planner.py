@@ -432,6 +432,14 @@ def test_compiled_decode_step_decodes_the_same_and_restores_the_layers(models):
     assert len(layers) == len(comp.model.base_model.model.model.language_model.layers)
     assert all("forward" not in layer.__dict__ for layer, *_ in layers)  # eager again outside a step
     assert comp.logprobs(reqs, comp.generate(reqs)).shape[0] == 3  # the learner's pass runs the eager layers
+    # the setting is part of a kept state's key: switching it never replays a step made under the other one
+    loop = ref._decode_loop()
+    a0 = loop.allocations
+    before = [c.token_ids for c in ref.generate(reqs)]
+    assert loop.allocations == a0  # the same shape and setting: the kept state is reused
+    ref.cfg.compile_decode = "eager"
+    assert [c.token_ids for c in ref.generate(reqs)] == before
+    assert loop.allocations == a0 + 1 and loop.variant == ("eager",)
     with pytest.raises(RobosteerError, match="compile_decode"):
         HFConfig.from_dict({"model": "x", "compile_decode": "tvm"})
 

@@ -844,6 +844,7 @@ class HFPlanner(TeacherForced, Planner):
         positions = last.to(self.device)[sel]
         loop = self._decode_loop()
         loop.keep_bytes = int(self.cfg.decode_cache_gib * 2**30)
+        loop.variant = (self.cfg.compile_decode,)  # a graph captured under one setting is not replayed under another
         loop.prepare(inputs["input_ids"][sel, -1], prefix[sel], cache, sel, positions, self.cfg.max_new_tokens)
         del cache
         loop.decode(pick.choose, self.eos_ids)

@@ -135,6 +135,7 @@ class DecodeLoop:
         self._states: "OrderedDict[tuple, dict[str, Any]]" = OrderedDict()  # kept for reuse, least recent first
         self.keep_bytes = 16 * 2**30  # the kept states' static KV buffers may hold this much (the current: always)
         self.step_context: Callable[[], Any] = contextlib.nullcontext  # entered around every step run or captured
+        self.variant: tuple = ()  # what step_context makes of a step (e.g. compiled or not): part of a graph's key
         self.check_every = 4  # decode steps between checks whether every row has ended
         self.captures = 0  # CUDA graphs captured (a count for benchmarks and tests)
         self.allocations = 0  # sets of static buffers built
@@ -226,7 +227,8 @@ class DecodeLoop:
         lora_dtypes = tuple(sorted({str(p.dtype) for m in self._lora[:1] for p in m.parameters()}))
         # which storage the first adapted layer's base weight reads (its own, or a merged rollout copy)
         weights = tuple(m.base_layer.weight.data_ptr() for m in self._lora[:1] if hasattr(m, "base_layer"))
-        st = self._buffers(b, length, dtype, device, (dtype, str(device), adapters, disabled, lora_dtypes, weights))
+        st = self._buffers(b, length, dtype, device,
+                           (dtype, str(device), adapters, disabled, lora_dtypes, weights, self.variant))
         kv: StaticKV = st["kv"]
         length = st["kv"].keys[0].shape[2]  # a reused state may be longer than this call needs
         rows = rows.to(device)
