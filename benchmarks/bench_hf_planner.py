@@ -312,11 +312,12 @@ def profile_decode(planner, device: str, table_path: Path, reps: int = 20) -> di
     return out
 
 
-def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool) -> dict:
+def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, cold_table: Path | None = None) -> dict:
     """One batch of distinct prompts under the planner's current ``compile_decode``: cold (every frame through
     the tower) and rollout (one new frame a decision), each timed after an untimed call of its shape (which
     captures, and compiles where asked); with ``parts`` where each spends its time; with ``table`` one decode
-    step's profile."""
+    step's profile; with ``cold_table`` a profiler table of one whole cold call (tower, compiled prefill, KV
+    copy; the decode graph's replays appear as graph launches)."""
     from bench_hf_rollout import breakdown
 
     b = len(reqs)
@@ -342,6 +343,16 @@ def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool) -> 
         if planner.vision_cache is not None:
             out["breakdown_rollout"] = breakdown(planner, [[with_new_frame(r, k + 600) for k, r in enumerate(reqs)]],
                                                  1.0, device, clear_vision=False)
+    if cold_table is not None:
+        from torch.profiler import ProfilerActivity, profile
+
+        acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
+        with profile(activities=acts) as prof:
+            cold()
+            sync(device)
+        key = "cuda_time_total" if device == "cuda" else "cpu_time_total"
+        cold_table.write_text(prof.key_averages().table(sort_by=key, row_limit=45))
+        out["cold_profile"] = cold_table.name
     if table is not None:
         out["decode_step"] = profile_decode(planner, device, table)
     return out
@@ -561,11 +572,12 @@ def main() -> None:
     if a.then_compile_decode and "robosteer" not in skip:
         res["decode_modes"] = {}
         reqs = reqs_all[: max(batches)]
-        for mode in dict.fromkeys((planner.cfg.compile_decode, "inductor")):
+        for j, mode in enumerate(dict.fromkeys((planner.cfg.compile_decode, "inductor"))):
             planner.cfg.compile_decode = mode
             table = a.json.with_suffix(f".decode_profile_{mode}.txt") if a.profile_decode else None
+            cold_table = a.json.with_suffix(".cold_profile.txt") if a.profile_decode and j == 0 else None
             try:
-                res["decode_modes"][mode] = decode_mode(planner, reqs, device, table, a.breakdown)
+                res["decode_modes"][mode] = decode_mode(planner, reqs, device, table, a.breakdown, cold_table)
             except Exception as e:  # report, do not hide
                 failed(f"decode_mode_{mode}", len(reqs), e)
                 continue
