@@ -100,15 +100,15 @@ def memer_requests(n: int, seed: int = 0):
         pick = sorted(rng.choice(len(frames), size=16, replace=False).tolist())
         kf, win = [frames[k] for k in pick[:8]], [frames[k] for k in pick[8:]]
         out.append(PlannerRequest("ButtonUnmaskSwap", f"pick up the red cube, then the blue cube (episode {j})",
-                                  kf, win, 20260601, 0))
+                                  window=win, keyframes=kf, seed=20260601, decision=0))
     return out
 
 
 def with_new_frame(r, k: int):
-    """``r`` with its newest window frame replaced by a frame never shown before (a slightly changed copy)."""
+    """``r`` with its newest window frame replaced by a frame never shown before (a slightly changed copy),
+    its keyframes kept (until session 11 the copy swapped window and keyframes, which the frame cache does
+    not see but a prefix cache does)."""
     from dataclasses import replace
-
-    from robosteer.planners.base import PlannerRequest
 
     last = r.window[-1]
     img = last.image.copy()
@@ -117,7 +117,7 @@ def with_new_frame(r, k: int):
     for attr in ("_hf_patches", "_small"):
         if hasattr(new, attr):
             delattr(new, attr)
-    return PlannerRequest(r.task, r.instruction, r.keyframes, r.window[:-1] + [new], r.seed, r.decision + 1)
+    return replace(r, window=r.window[:-1] + [new], decision=r.decision + 1)
 
 
 def sync(device: str) -> None:
@@ -180,6 +180,9 @@ def add_hf_settings(ap: argparse.ArgumentParser) -> None:
                          "then captured in the CUDA graph)")
     ap.add_argument("--compile-blocks", action="store_true",
                     help="robosteer's paths prefill with HFConfig.compile_blocks=inductor (decode=graph)")
+    ap.add_argument("--prefix-cache-gib", type=float, default=0.0,
+                    help="robosteer's paths: HFConfig.prefix_cache_gib (prompt prefixes' KV kept across calls; "
+                         "needs --padding right; 0: off)")
 
 
 def apply_hf_settings(planner, a: argparse.Namespace) -> None:
@@ -188,6 +191,7 @@ def apply_hf_settings(planner, a: argparse.Namespace) -> None:
     planner.cfg.compile_blocks = "inductor" if a.compile_blocks else "none"
     planner.cfg.decode_cache_gib = a.decode_cache_gib
     planner.cfg.compile_decode = "inductor" if a.compile_decode else "none"
+    planner.cfg.prefix_cache_gib = a.prefix_cache_gib
 
 
 def policy_backward(planner, reqs, comps, adv: torch.Tensor, minibatch: int) -> None:
@@ -326,10 +330,13 @@ def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, col
     def cold():
         if planner.vision_cache is not None:
             planner.vision_cache.clear()
+        if getattr(planner, "_prefixes", None) is not None:
+            planner._prefixes.clear()
         return robosteer_generate(planner, reqs)
 
     t_c, _ = timed(cold, device, 1)
-    out: dict = {"batch": b, "cold_s": t_c, "cold_decisions_per_s": b / t_c}
+    out: dict = {"batch": b, "prefix_cache_gib": planner.cfg.prefix_cache_gib, "cold_s": t_c,
+                 "cold_decisions_per_s": b / t_c}
     if planner.vision_cache is not None:  # the cache holds every frame of reqs after cold()
         robosteer_generate(planner, [with_new_frame(r, k + 400) for k, r in enumerate(reqs)])
         sync(device)
@@ -338,6 +345,10 @@ def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, col
         sync(device)
         t_r = time.perf_counter() - t0
         out.update({"rollout_s": t_r, "rollout_decisions_per_s": b / t_r})
+        store = getattr(planner, "_prefixes", None)
+        if store is not None and planner.cfg.prefix_cache_gib > 0:
+            out["prefix_store"] = {"hits": store.hits, "misses": store.misses, "tokens_reused": store.tokens_reused,
+                                   "gib": store.bytes / 2**30}
     if parts:
         out["breakdown_cold"] = breakdown(planner, [reqs], 1.0, device)
         if planner.vision_cache is not None:
@@ -424,6 +435,10 @@ def main() -> None:
                     help="after the largest batch: where one cold batch and one rollout batch (one new frame a "
                          "decision) spend their time: inputs, prefill (vision tower on its own row), KV copy, "
                          "graph capture, decode replays")
+    ap.add_argument("--then-prefix-cache", type=float, default=0.0, metavar="GIB",
+                    help="with --then-compile-decode: then the largest batch once more, compiled decode layers and "
+                         "HFConfig.prefix_cache_gib=GIB (rollout decisions prefill only what follows their kept "
+                         "prefix; the cold batch starts with none kept)")
     ap.add_argument("--then-compile-decode", action="store_true",
                     help="after the batches: the largest batch (cold and rollout; with --breakdown and "
                          "--profile-decode, theirs) under the compile_decode setting given and then under "
@@ -572,8 +587,13 @@ def main() -> None:
     if a.then_compile_decode and "robosteer" not in skip:
         res["decode_modes"] = {}
         reqs = reqs_all[: max(batches)]
-        for j, mode in enumerate(dict.fromkeys((planner.cfg.compile_decode, "inductor"))):
-            planner.cfg.compile_decode = mode
+        modes = list(dict.fromkeys((planner.cfg.compile_decode, "inductor")))
+        if a.then_prefix_cache > 0:
+            modes.append("inductor+prefix")
+        for j, mode in enumerate(modes):
+            planner.cfg.compile_decode = mode.split("+")[0]
+            if mode.endswith("+prefix"):
+                planner.cfg.prefix_cache_gib = a.then_prefix_cache
             table = a.json.with_suffix(f".decode_profile_{mode}.txt") if a.profile_decode else None
             cold_table = a.json.with_suffix(".cold_profile.txt") if a.profile_decode and j == 0 else None
             try:

@@ -148,6 +148,8 @@ def breakdown(planner, calls, temperature: float, device: str, clear_vision: boo
                   wrap(tower_owner, "original" if vc is not None else "get_image_features", tower_label)))
     if vc is not None and clear_vision:
         vc.clear()
+    if clear_vision and getattr(planner, "_prefixes", None) is not None:
+        planner._prefixes.clear()  # cold: no kept prompt prefix either
     loop.release()  # as after a learner's pass: every shape's graph is captured again, once
     c0 = loop.captures
     try:

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The next GPU measurements of the hf planner's decode steps, as one device call (about 9 minutes on an H100).
+# The next GPU measurements of the hf planner's decode steps, as one device call (about 9.5 minutes on an H100).
 #
 #   bash benchmarks/gpu_decode_session.sh OUT_DIR [DRIVER]
 #
@@ -26,9 +26,10 @@ size=""
 P="python3 benchmarks/bench_hf_planner.py $size --decode graph --padding right --lora-rollout-dtype merged"
 R="python3 benchmarks/bench_hf_rollout.py $size --driver $driver --padding right --lora-rollout-dtype merged"
 quiet() { grep -v -i -e warn -e '^ *warnings' -e '^USDT' ; }
-echo "== 1. batch 64, compiled prefill: eager then compiled decode layers (one process), breakdowns, decode-step profiles"
-timeout 270 $P --batches 64 --compile-blocks --breakdown --profile-decode --then-compile-decode \
+echo "== 1. batch 64, compiled prefill: eager then compiled decode layers, then kept prompt prefixes (one process);"
+echo "   breakdowns, decode-step profiles"
+timeout 330 $P --batches 64 --compile-blocks --breakdown --profile-decode --then-compile-decode --then-prefix-cache 8 \
   --skip static_compiled,grpo_step,prefill,forced_prefix,group --json "$out/planner_b64.json" 2>&1 | quiet | tail -12
 echo "== 2. a real GRPO step's calls, compiled prefill: eager then compiled decode layers (plain HF baseline in this process)"
-timeout 300 $R --passes 3 --compile-blocks --breakdown --then-compile-decode --json "$out/rollout.json" 2>&1 \
+timeout 250 $R --passes 3 --compile-blocks --breakdown --then-compile-decode --json "$out/rollout.json" 2>&1 \
   | quiet | tail -14

@@ -2,6 +2,7 @@
 ``from_pretrained`` (no download)."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -601,8 +602,7 @@ def test_equal_frames_in_separate_objects_share_the_tower_and_the_prefill(models
 
     def copy(r):  # the same pixels in new frame objects, as another env instance renders them
         fresh = lambda f: replace(f, image=f.image.copy())  # noqa: E731
-        return PlannerRequest(r.task, r.instruction, [fresh(f) for f in r.keyframes], [fresh(f) for f in r.window],
-                              r.seed, r.decision)
+        return replace(r, keyframes=[fresh(f) for f in r.keyframes], window=[fresh(f) for f in r.window])
 
     group = [copy(base) for _ in range(4)]
     assert len({id(r.window[0]) for r in group}) == 4
@@ -667,3 +667,52 @@ def test_right_padded_teacher_forcing_gives_the_same_logprobs_and_gradients(mode
     assert set(grads[0]) == set(grads[1]) and len(grads[0]) > 0
     for n in grads[0]:
         torch.testing.assert_close(grads[1][n], grads[0][n], atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_prefix_cache_across_calls_decodes_the_same_and_is_dropped_when_weights_change(models, arch):
+    """prefix_cache_gib keeps each prompt's prefix KV (system, task, keyframes) across calls: a rollout's next
+    calls (windows slid, keyframes kept; a new keyframe; a group repeating one prompt; a prompt with no
+    keyframe) prefill only their remainders on top of kept prefixes, and decode the same tokens and
+    log-probabilities as without the cache, greedy and sampled. An in-place weight update drops every kept
+    prefix, so the next call recomputes them and matches the updated planner."""
+    ref = _planner(models[arch], decode="graph", padding="right")
+    got = _planner(models[arch], decode="graph", padding="right", prefix_cache_gib=1.0)
+    _perturb(ref), _perturb(got)
+    rng = np.random.default_rng(3)
+
+    def new_frame(i):
+        return Frame(100 + i, 500 + i, rng.integers(0, 256, (256, 256, 3), dtype=np.uint8), False, False)
+
+    def slid(r, i):
+        return replace(r, window=r.window[1:] + [new_frame(i)], decision=r.decision + 1)
+
+    def same(batch, sample):
+        seeds = list(range(20, 20 + len(batch)))
+        a, b = ref.generate(batch, sample=sample, seeds=seeds), got.generate(batch, sample=sample, seeds=seeds)
+        assert [c.token_ids for c in a] == [c.token_ids for c in b]
+        np.testing.assert_allclose(np.concatenate([c.logprobs for c in a]), np.concatenate([c.logprobs for c in b]),
+                                   atol=1e-4)
+
+    reqs = _requests(4, seed=7)[1:]  # recent frames and keyframes: 3 and 2, 1 and 1, 8 and 3
+    reqs.append(replace(reqs[0], instruction="open the drawer", keyframes=[]))  # no keyframe: system and task
+    same(reqs, False)
+    store = got._prefixes
+    assert store.misses == 4 and store.hits == 0 and store.tokens_reused == 0
+    call2 = [slid(r, i) for i, r in enumerate(reqs)]
+    same(call2, True)
+    assert store.hits == 4 and store.misses == 4 and store.tokens_reused > 0
+    extra_kf = replace(call2[1], keyframes=call2[1].keyframes + [new_frame(9)], decision=2)
+    call3 = [slid(call2[0], 5), extra_kf, call2[2], call2[2]]  # kept, new keyframe, a group of two
+    same(call3, True)
+    assert store.misses == 5  # only the new keyframe's prefix was computed
+    with torch.no_grad():  # as an optimizer step: in place, seen by autograd's version counters
+        for pl in (ref, got):
+            for n, p in pl.model.named_parameters():
+                if "lora_B" in n:
+                    p.mul_(1.5)
+    same(call3, False)
+    assert store.misses == 8  # all three distinct prefixes again: the weights they came from are gone
+    assert got.logprobs(call3, got.generate(call3)).shape[0] == 4 and len(store.entries) == 0  # learning frees them
+    with pytest.raises(RobosteerError, match="prefix_cache_gib"):
+        HFConfig.from_dict({"model": "x", "prefix_cache_gib": -1})

@@ -73,6 +73,10 @@ class HFConfig:
     # for reuse, least recently used dropped first, up to this many GiB of buffers (the current call's always
     # kept; 0: none other); a rollout's calls cycle through a few batch buckets and prompt lengths, so most calls
     # replay a graph instead of capturing one. A gradient pass frees them all
+    prefix_cache_gib: float = 0.0  # decode=graph with padding=right: keep the KV of each prompt's prefix (system,
+    # task, keyframes: everything before the first recent frame) across calls, up to this many GiB (least recently
+    # used dropped first), so a later call with the same prefix prefills only the rest; dropped whenever the
+    # weights change (an optimizer step) and by a gradient pass; same outputs (tests) | 0: off
     grad_checkpointing: bool = False  # recompute the decoder layers' activations in backward (long prompts, big
     # minibatches: a 4B model's K=8 x B=4 step at minibatch 8 overflows 80 GB without it)
     forced_prefix: bool = False  # the output's fixed opening ('{"current_subtask": "') goes in the prompt,
@@ -110,6 +114,9 @@ class HFConfig:
         if isinstance(cfg.decode_cache_gib, bool) or not isinstance(cfg.decode_cache_gib, (int, float)) \
                 or not cfg.decode_cache_gib >= 0:
             raise RobosteerError(f"hf decode_cache_gib {cfg.decode_cache_gib!r}: use a number of GiB >= 0")
+        if isinstance(cfg.prefix_cache_gib, bool) or not isinstance(cfg.prefix_cache_gib, (int, float)) \
+                or not cfg.prefix_cache_gib >= 0:
+            raise RobosteerError(f"hf prefix_cache_gib {cfg.prefix_cache_gib!r}: use a number of GiB >= 0")
         if cfg.lora_rank < 1 or cfg.image_size < 28 or cfg.max_new_tokens < 1:
             raise RobosteerError("hf settings: lora_rank >= 1, image_size >= 28 and max_new_tokens >= 1 needed")
         if cfg.cache not in ("dynamic", "static"):
@@ -121,6 +128,8 @@ class HFConfig:
                 raise RobosteerError(f"hf {name} {getattr(cfg, name)!r}: use none, inductor or eager")
         if cfg.padding not in ("left", "right"):
             raise RobosteerError(f"hf padding {cfg.padding!r}: use left or right")
+        if cfg.prefix_cache_gib > 0 and cfg.padding != "right":
+            raise RobosteerError("hf prefix_cache_gib needs padding=right (kept prefixes start at slot 0)")
         if cfg.lora_rollout_dtype not in ("float32", "model", "merged"):
             raise RobosteerError(f"hf lora_rollout_dtype {cfg.lora_rollout_dtype!r}: use float32, model or merged")
         if cfg.decode not in ("auto", "hf", "graph"):
@@ -471,6 +480,7 @@ class HFPlanner(TeacherForced, Planner):
         self.frames = FrameProcessor(preprocessor, self.cfg.image_size)
         vocab = self.tokenizer.get_vocab()
         self.image_token_id = int(base.config.image_token_id)
+        self.vision_start_id = int(vocab.get("<|vision_start|>", getattr(base.config, "vision_start_token_id", -1)))
         self.pad_id = int(self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None
                           else vocab.get("<|endoftext|>", 0))
         self.eos_ids = sorted({vocab[t] for t in ("<|im_end|>", "<|endoftext|>") if t in vocab}
@@ -544,6 +554,8 @@ class HFPlanner(TeacherForced, Planner):
         self.model.to(self.device)
         if getattr(self, "_loop", None) is not None:  # graphs and buffers of the old placement: never replayed again
             self._loop.release()
+        if getattr(self, "_prefixes", None) is not None:
+            self._prefixes.clear()
         return self
 
     # ------------------------------------------------------------------ inputs
@@ -681,6 +693,8 @@ class HFPlanner(TeacherForced, Planner):
         attention, since no prompt token can see a pad; the pads' own outputs are never read."""
         firsts = sorted({v: i for i, v in reversed(list(enumerate(index)))}.items())
         reqs = [requests[i] for _, i in firsts]
+        if layout == "right" and self.cfg.prefix_cache_gib > 0:
+            return self._prefill_cached(reqs)
         inputs, _ = self._batch(reqs)
         ids, mask, mm = inputs["input_ids"], inputs["attention_mask"], inputs["mm_token_type_ids"]
         u, p = ids.shape
@@ -713,6 +727,139 @@ class HFPlanner(TeacherForced, Planner):
                              pixel_values=inputs["pixel_values"], image_grid_thw=inputs["image_grid_thw"],
                              use_cache=True, logits_to_keep=1)
         return inputs, getattr(out, "cache", None) or getattr(out, "past_key_values", None), prefix, last
+
+    def _prefix_store(self) -> Any:
+        from robosteer.planners.hf_prefix import PrefixStore
+
+        store = getattr(self, "_prefixes", None)
+        if store is None:
+            store = self._prefixes = PrefixStore(0)
+        store.max_bytes = int(self.cfg.prefix_cache_gib * 2**30)
+        store.check(getattr(self, "_ident_now", None) or ())
+        return store
+
+    def _segment_forward(self, enc: list, rows: list[np.ndarray], lo: list[int], hi: list[int],
+                         past: tuple[list[Tensor], list[Tensor], list[int]] | None = None) -> tuple[Any, Tensor | None]:
+        """One forward over tokens ``lo[i]:hi[i]`` of each encoded prompt (right-padded, width rounded up to 64),
+        with the images whose tokens lie there; ``past`` = (per-layer keys and values ``[U, kv_heads, P, d]``,
+        each row's valid past length): each row attends to its own first ``len`` past slots. Returns the cache
+        (past slots then this segment's) and the ``[U, P + S]`` mask of its valid slots (None without past)."""
+        from transformers import DynamicCache
+
+        u = len(enc)
+        s = -(-max(h - l for l, h in zip(lo, hi)) // 64) * 64
+        ids_in = torch.full((u, s), self.pad_id, dtype=torch.long)
+        pos = np.zeros((3, u, s), np.int64)
+        keys, patches, grids = [], [], []
+        for i, ((ids, pix, grid, fkeys), q) in enumerate(zip(enc, rows)):
+            seg = torch.tensor(ids[lo[i] : hi[i]], dtype=torch.long)
+            ids_in[i, : len(seg)] = seg
+            pos[:, i, : len(seg)] = q[:, lo[i] : hi[i]]
+            starts = [t for t in range(len(ids)) if ids[t] == self.image_token_id
+                      and (t == 0 or ids[t - 1] != self.image_token_id)]
+            for j, t in enumerate(starts):
+                if lo[i] <= t < hi[i]:
+                    keys.append(fkeys[j]), patches.append(pix[j]), grids.append(grid[j])
+        if self.vision_cache is not None:
+            need = self.vision_cache.missing(keys)
+            self.vision_cache.expect(keys, packed=True)
+            patches = [x for x, n in zip(patches, need) if n]
+        dev = self.device
+        dt = next(q for n, q in self.model.named_parameters() if "lora_" not in n).dtype
+        pix = np.concatenate(patches) if patches else np.zeros((0, self.frames.dim), np.float32)
+        mask = cache = None
+        if past is not None:
+            pk, pv, plen = past
+            cache = DynamicCache()
+            for layer, (k, v) in enumerate(zip(pk, pv)):
+                cache.update(k, v, layer)
+            p = pk[0].shape[2]
+            mask = torch.zeros((u, p + s), dtype=torch.long)
+            for i in range(u):
+                mask[i, : plen[i]] = 1
+                mask[i, p : p + hi[i] - lo[i]] = 1
+        kw = {self._cache_kwarg: cache} if cache is not None else {}
+        if grids:
+            kw.update(pixel_values=torch.from_numpy(pix).to(dev, dt),
+                      image_grid_thw=torch.tensor(grids, dtype=torch.long).to(dev))
+        elif self.vision_cache is not None:
+            self.vision_cache.expect(None)
+        with torch.no_grad(), self._compiled_blocks():
+            out = self.model(input_ids=ids_in.to(dev), attention_mask=None if mask is None else mask.to(dev),
+                             mm_token_type_ids=(ids_in == self.image_token_id).long().to(dev),
+                             position_ids=torch.from_numpy(pos).to(dev), use_cache=True, logits_to_keep=1, **kw)
+        return getattr(out, "cache", None) or getattr(out, "past_key_values", None), mask
+
+    def _prefill_cached(self, reqs: list[PlannerRequest]) -> tuple[dict[str, Tensor], Any, Tensor, Tensor]:
+        """:meth:`_prefill` (right layout) with kept prompt prefixes (``cfg.prefix_cache_gib``): the prefixes no
+        earlier call kept are prefilled first (each distinct one once) and kept; then every prompt's remainder
+        is prefilled on top of its prefix. Same return values; the cache's slots are the longest prefix's
+        (shorter ones followed by masked slack), then the remainders, right-padded."""
+        from robosteer.planners.hf_decode import _layer_kv
+        from robosteer.planners.hf_prefix import prefix_end, prefix_key
+
+        store = self._prefix_store()
+        enc = [self._encode(r) for r in reqs]
+        rows = [self._positions(r) for r in reqs]
+        if not all((q[:, -1] == q[0, -1]).all() for q in rows):
+            raise RobosteerError("hf: the prompt does not end in a text token (its M-RoPE components differ)")
+        last = torch.tensor([int(q[0, -1]) for q in rows], dtype=torch.long)
+        n = [len(e[0]) - 1 for e in enc]  # tokens to prefill, per prompt
+        cut, keys = [], []
+        for r, e, ni in zip(reqs, enc, n):
+            nk = len(r.keyframes[-MAX_KEYFRAMES:])
+            b = prefix_end(e[0], self.vision_start_id, nk, ni)
+            k = prefix_key(e[0][:b], e[3][:nk], e[2][:nk]) if b else None
+            cut.append(b if k is not None else 0)
+            keys.append(k)
+        got: dict[bytes, tuple] = {}
+        todo: dict[bytes, int] = {}
+        for i, k in enumerate(keys):
+            if k is None or k in got or k in todo:
+                continue
+            hit = store.get(k)
+            if hit is not None:
+                got[k] = hit
+                store.hits += 1
+            else:
+                todo[k] = i
+        if todo:  # the prefixes not kept yet: prefilled once each, sliced out of the batch's cache
+            idx = list(todo.values())
+            cache, _ = self._segment_forward([enc[i] for i in idx], [rows[i] for i in idx], [0] * len(idx),
+                                             [cut[i] for i in idx])
+            kv = [_layer_kv(cache, layer) for layer in range(len(cache.layers if hasattr(cache, "layers")
+                                                                 else cache.key_cache))]
+            for j, i in enumerate(idx):
+                entry = ([k[j, :, : cut[i]].clone() for k, _ in kv], [v[j, :, : cut[i]].clone() for _, v in kv])
+                store.put(keys[i], *entry)
+                got[keys[i]] = entry + (0,)
+            store.misses += len(idx)
+            del cache, kv
+        plen = [cut[i] if keys[i] is not None else 0 for i in range(len(reqs))]
+        store.tokens_reused += sum(plen[i] for i in range(len(reqs)) if keys[i] is not None and keys[i] not in todo)
+        past = None
+        if max(plen) > 0:
+            p = -(-max(plen) // 64) * 64
+            first = next(got[k] for k in keys if k is not None)
+            n_layers = len(first[0])
+            u = len(reqs)
+            pk, pv = [], []
+            for layer in range(n_layers):
+                ref = first[0][layer]
+                k_l = ref.new_zeros((u, ref.shape[0], p, ref.shape[2]))
+                v_l = ref.new_zeros((u, ref.shape[0], p, ref.shape[2]))
+                for i, k in enumerate(keys):
+                    if k is not None:
+                        k_l[i, :, : plen[i]] = got[k][0][layer]
+                        v_l[i, :, : plen[i]] = got[k][1][layer]
+                pk.append(k_l), pv.append(v_l)
+            past = (pk, pv, plen)
+        cache, mask = self._segment_forward(enc, rows, plen, n, past)
+        if mask is None:  # no prefix anywhere: the plain right-padded layout
+            w = -(-max(n) // 64) * 64
+            mask = (torch.arange(w)[None, :] < torch.tensor(n)[:, None]).long()
+        last_ids = torch.tensor([[e[0][-1]] for e in enc], dtype=torch.long, device=self.device)
+        return {"input_ids": last_ids}, cache, mask, last
 
     @contextlib.contextmanager
     def _compiled_blocks(self):
@@ -881,6 +1028,10 @@ class HFPlanner(TeacherForced, Planner):
         pick = _Pick(sample, temperature, seeds if sample else None, self._gen, self.banned)
         was_training = self.model.training
         self.model.eval()
+        if self.cfg.prefix_cache_gib > 0:  # what kept prefixes were computed with (outside the rollout copies)
+            from robosteer.planners.hf_prefix import weights_ident
+
+            self._ident_now = weights_ident(self.model) + (self.cfg.lora_rollout_dtype, self.cfg.compile_blocks)
         try:
             with self._rollout_adapter():
                 self._run_generate(requests, sample, pick)
@@ -912,6 +1063,8 @@ class HFPlanner(TeacherForced, Planner):
         loop = getattr(self, "_loop", None)
         if loop is not None and torch.is_grad_enabled():  # learning: the decode buffers' memory is needed
             loop.release()
+        if getattr(self, "_prefixes", None) is not None and torch.is_grad_enabled():  # (and stale after the step)
+            self._prefixes.clear()
         comps = [list(s) if s else [self.end_id] for s in seqs]
         if self.cfg.padding == "right":
             logits = _ban(self._teacher_forced_right(requests, comps, t).float(), self.banned)
