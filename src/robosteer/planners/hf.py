@@ -755,8 +755,8 @@ class HFPlanner(TeacherForced, Planner):
             seg = torch.tensor(ids[lo[i] : hi[i]], dtype=torch.long)
             ids_in[i, : len(seg)] = seg
             pos[:, i, : len(seg)] = q[:, lo[i] : hi[i]]
-            starts = [t for t in range(len(ids)) if ids[t] == self.image_token_id
-                      and (t == 0 or ids[t - 1] != self.image_token_id)]
+            img = np.asarray(ids) == self.image_token_id
+            starts = np.flatnonzero(img & ~np.r_[False, img[:-1]])  # each image's first token
             for j, t in enumerate(starts):
                 if lo[i] <= t < hi[i]:
                     keys.append(fkeys[j]), patches.append(pix[j]), grids.append(grid[j])

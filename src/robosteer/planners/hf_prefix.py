@@ -33,13 +33,11 @@ def prefix_end(ids: list[int], vision_start_id: int, n_keyframes: int, n_prefill
     """The length of a prompt's cacheable prefix: everything before the first recent frame (the
     ``n_keyframes + 1``-th vision-start token); 0 when the prompt has no recent frame, when that prefix is
     shorter than :data:`MIN_PREFIX` or when it is not shorter than the ``n_prefill`` tokens to prefill."""
-    seen = 0
-    for t, tok in enumerate(ids):
-        if tok == vision_start_id:
-            if seen == n_keyframes:
-                return t if MIN_PREFIX <= t < n_prefill else 0
-            seen += 1
-    return 0
+    at = np.flatnonzero(np.asarray(ids) == vision_start_id)
+    if len(at) <= n_keyframes:
+        return 0
+    t = int(at[n_keyframes])
+    return t if MIN_PREFIX <= t < n_prefill else 0
 
 
 def prefix_key(ids: list[int], frame_keys: list[Any], grids: list[tuple[int, int, int]]) -> bytes | None:
