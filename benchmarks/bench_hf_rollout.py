@@ -221,6 +221,7 @@ def main() -> None:
 
     out = {"card": card, "arch": a.arch, "torch": torch.__version__, "transformers": transformers.__version__,
            "settings": {"padding": a.padding, "lora_rollout_dtype": a.lora_rollout_dtype,
+                        "prefix_cache_gib": planner.cfg.prefix_cache_gib,
                         "compile_blocks": planner.cfg.compile_blocks, "new_tokens": a.new_tokens,
                         "decode_cache_gib": planner.cfg.decode_cache_gib, "compile_decode": planner.cfg.compile_decode},
            "rollout": info, "calls": []}
@@ -230,6 +231,8 @@ def main() -> None:
     planner.generate(calls[0][:8], sample=True, temperature=a.temperature, seeds=list(range(8)))
     if planner.vision_cache is not None:
         planner.vision_cache.clear()
+    if getattr(planner, "_prefixes", None) is not None:
+        planner._prefixes.clear()  # a step starts with no kept prefix (the weights changed since the last one)
     loop = planner._decode_loop()
     loop.release()  # the timed pass starts as a GRPO step does after the learner's pass: no decode graph kept
     c0, a0 = loop.captures, loop.allocations
@@ -269,11 +272,19 @@ def main() -> None:
     out["totals"] = total
     out["decode_graphs"] = {"captured": loop.captures - c0, "buffers_built": loop.allocations - a0,
                             "decode_cache_gib": planner.cfg.decode_cache_gib}
+    store = getattr(planner, "_prefixes", None)
+    if store is not None and planner.cfg.prefix_cache_gib > 0:  # the first pass's kept-prefix use
+        out["prefix_store"] = {"hits": store.hits, "misses": store.misses, "tokens_reused": store.tokens_reused,
+                               "prompt_tokens": int(sum(r["prompt_tokens_mean"] * r["distinct_prompts"]
+                                                        for r in out["calls"]))}
+        print("kept prefixes", json.dumps(out["prefix_store"]), flush=True)
     def later_passes(count: int, key: str) -> None:
         for k in range(count):  # the same calls again, as the next GRPO step would make them: compiled kernels
             # kept, decode graphs freed by the learner, the new step's frames not yet encoded
             if planner.vision_cache is not None:
                 planner.vision_cache.clear()
+            if getattr(planner, "_prefixes", None) is not None:
+                planner._prefixes.clear()  # the next step's weights are new: nothing kept is valid
             loop.release()
             c1 = loop.captures
             sync(device)
