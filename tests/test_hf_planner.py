@@ -716,3 +716,22 @@ def test_prefix_cache_across_calls_decodes_the_same_and_is_dropped_when_weights_
     assert got.logprobs(call3, got.generate(call3)).shape[0] == 4 and len(store.entries) == 0  # learning frees them
     with pytest.raises(RobosteerError, match="prefix_cache_gib"):
         HFConfig.from_dict({"model": "x", "prefix_cache_gib": -1})
+
+
+def test_prefix_end_and_key_rules():
+    """The cacheable prefix ends at the first recent frame's vision-start token; none without a recent frame,
+    when it is shorter than MIN_PREFIX or would cover every token to prefill; keys need every frame keyed and
+    see token ids, frames and grids."""
+    from robosteer.planners.hf_prefix import MIN_PREFIX, prefix_end, prefix_key
+
+    vs = 7
+    ids = [1] * 20 + [vs, 9, 9, 8] + [2] * 5 + [vs, 9, 9, 8] + [3] * 4  # text, keyframe, text, recent frame, text
+    assert prefix_end(ids, vs, 1, len(ids) - 1) == 29  # before the second image: the first recent frame
+    assert prefix_end(ids, vs, 2, len(ids) - 1) == 0  # no recent frame after two keyframes
+    assert prefix_end(ids, vs, 0, len(ids) - 1) == 20  # no keyframe: the recent frames start at the first image
+    assert MIN_PREFIX > 15 and prefix_end(ids[5:], vs, 0, len(ids) - 6) == 0  # 15 tokens: too short to keep
+    assert prefix_end(ids, vs, 1, 29) == 0  # nothing would be left to prefill
+    k = prefix_key(ids[:29], ["a"], [(1, 4, 4)])
+    assert k == prefix_key(list(ids[:29]), ["a"], [(1, 4, 4)]) and len(k) == 20
+    assert k != prefix_key(ids[:29], ["b"], [(1, 4, 4)]) != prefix_key(ids[:29], ["a"], [(1, 2, 8)])
+    assert prefix_key(ids[:28] + [4], ["a"], [(1, 4, 4)]) != k and prefix_key(ids[:29], [None], [(1, 4, 4)]) is None
