@@ -135,6 +135,21 @@ def timed(fn, device: str, reps: int = 1) -> tuple[float, object]:
     return (time.perf_counter() - t0) / reps, out
 
 
+def profiler_table(fn, device: str, path: Path, rows: int = 30) -> str:
+    """Run ``fn`` once under torch.profiler (CUDA kernels too on a GPU); its table, sorted by device time, is
+    written to ``path`` and returned."""
+    from torch.profiler import ProfilerActivity, profile
+
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
+    with profile(activities=acts) as prof:
+        fn()
+        sync(device)
+    key = "cuda_time_total" if device == "cuda" else "cpu_time_total"
+    table = prof.key_averages().table(sort_by=key, row_limit=rows)
+    path.write_text(table)
+    return table
+
+
 def plain_generate(planner, reqs, new_tokens: int, **kw):
     from robosteer.planners.hf_vision import original_vision_attention
 
@@ -186,12 +201,18 @@ def add_hf_settings(ap: argparse.ArgumentParser) -> None:
 
 
 def apply_hf_settings(planner, a: argparse.Namespace) -> None:
+    """Set the flags on ``planner.cfg``, checked as any HFConfig is (a bad value: one RobosteerError line)."""
+    from dataclasses import asdict
+
+    from robosteer.planners.hf import HFConfig
+
     planner.cfg.padding = a.padding
     planner.cfg.lora_rollout_dtype = a.lora_rollout_dtype
     planner.cfg.compile_blocks = "inductor" if a.compile_blocks else "none"
     planner.cfg.decode_cache_gib = a.decode_cache_gib
     planner.cfg.compile_decode = "inductor" if a.compile_decode else "none"
     planner.cfg.prefix_cache_gib = a.prefix_cache_gib
+    HFConfig.from_dict(asdict(planner.cfg))
 
 
 def policy_backward(planner, reqs, comps, adv: torch.Tensor, minibatch: int) -> None:
@@ -301,17 +322,9 @@ def profile_decode(planner, device: str, table_path: Path, reps: int = 20) -> di
                 loop._step(st)
             sync(device)
             out["eager_ms"] = (time.perf_counter() - t0) / 5 * 1e3
-            from torch.profiler import ProfilerActivity, profile
-
-            acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
-            with profile(activities=acts) as prof:
-                loop._step(st)
-                sync(device)
+            profiler_table(lambda: loop._step(st), device, table_path)
     ms = out.get("graph_ms", out["eager_ms"])
     out["implied_tb_per_s"] = (w_bytes + kv_bytes) / (ms / 1e3) / 1e12
-    key = "cuda_time_total" if device == "cuda" else "cpu_time_total"
-    table = prof.key_averages().table(sort_by=key, row_limit=30)
-    table_path.write_text(table)
     out["kernel_table"] = table_path.name
     return out
 
@@ -325,13 +338,10 @@ def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, col
     from bench_hf_rollout import breakdown
 
     b = len(reqs)
-    planner._decode_loop().release()
+    planner.clear_caches()  # the last setting's graphs and buffers: memory this one needs
 
-    def cold():
-        if planner.vision_cache is not None:
-            planner.vision_cache.clear()
-        if getattr(planner, "_prefixes", None) is not None:
-            planner._prefixes.clear()
+    def cold():  # no frame and no prompt prefix kept (the decode graph is: captured by the untimed call)
+        planner.clear_caches(graphs=False)
         return robosteer_generate(planner, reqs)
 
     t_c, _ = timed(cold, device, 1)
@@ -353,16 +363,9 @@ def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, col
         out["breakdown_cold"] = breakdown(planner, [reqs], 1.0, device)
         if planner.vision_cache is not None:
             out["breakdown_rollout"] = breakdown(planner, [[with_new_frame(r, k + 600) for k, r in enumerate(reqs)]],
-                                                 1.0, device, clear_vision=False)
+                                                 1.0, device, cold=False)
     if cold_table is not None:
-        from torch.profiler import ProfilerActivity, profile
-
-        acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
-        with profile(activities=acts) as prof:
-            cold()
-            sync(device)
-        key = "cuda_time_total" if device == "cuda" else "cpu_time_total"
-        cold_table.write_text(prof.key_averages().table(sort_by=key, row_limit=45))
+        profiler_table(cold, device, cold_table, rows=45)
         out["cold_profile"] = cold_table.name
     if table is not None:
         out["decode_step"] = profile_decode(planner, device, table)
@@ -429,12 +432,13 @@ def main() -> None:
                     help="weights (auto: bf16 on CUDA); float32 makes the same-tokens check sharp on random weights")
     ap.add_argument("--profile-prefill", action="store_true", help="torch.profiler table of one prefill (top kernels)")
     ap.add_argument("--profile-decode", action="store_true",
-                    help="after the largest batch: one decode step's time (graph replay and eager), the bytes it "
-                         "must read (weights + KV buffers) and the bandwidth that implies, and a kernel table")
+                    help="after the batches, the largest once more (per decode setting): one decode step's time "
+                         "(graph replay and eager), the bytes it must read (weights + KV buffers) and the bandwidth "
+                         "that implies, a kernel table, and a profiler table of one whole cold call")
     ap.add_argument("--breakdown", action="store_true",
-                    help="after the largest batch: where one cold batch and one rollout batch (one new frame a "
-                         "decision) spend their time: inputs, prefill (vision tower on its own row), KV copy, "
-                         "graph capture, decode replays")
+                    help="after the batches, the largest once more (per decode setting): where one cold batch and "
+                         "one rollout batch (one new frame a decision) spend their time: inputs, prefill (vision "
+                         "tower on its own row), KV copy, graph capture, decode replays")
     ap.add_argument("--then-prefix-cache", type=float, default=0.0, metavar="GIB",
                     help="with --then-compile-decode: then the largest batch once more, compiled decode layers and "
                          "HFConfig.prefix_cache_gib=GIB (rollout decisions prefill only what follows their kept "
@@ -584,12 +588,14 @@ def main() -> None:
                 res["static_compiled"][b] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
                 print("static failed:", res["static_compiled"][b]["error"], flush=True)
         save()
-    if a.then_compile_decode and "robosteer" not in skip:
+    if (a.then_compile_decode or a.breakdown or a.profile_decode) and "robosteer" not in skip:
+        # the largest batch once more per decode setting: the one given, then (--then-compile-decode) compiled
+        # layers, then (--then-prefix-cache) compiled layers with kept prompt prefixes
         res["decode_modes"] = {}
         reqs = reqs_all[: max(batches)]
-        modes = list(dict.fromkeys((planner.cfg.compile_decode, "inductor")))
-        if a.then_prefix_cache > 0:
-            modes.append("inductor+prefix")
+        modes = [planner.cfg.compile_decode]
+        if a.then_compile_decode:
+            modes = list(dict.fromkeys(modes + ["inductor"])) + (["inductor+prefix"] if a.then_prefix_cache > 0 else [])
         for j, mode in enumerate(modes):
             planner.cfg.compile_decode = mode.split("+")[0]
             if mode.endswith("+prefix"):
@@ -608,28 +614,6 @@ def main() -> None:
                 if k in r:
                     print(f"  {k}", json.dumps(r[k]), flush=True)
             save()
-    elif a.breakdown and "robosteer" not in skip:
-        from bench_hf_rollout import breakdown
-
-        b = max(batches)
-        reqs = reqs_all[:b]
-        try:
-            cold_parts = breakdown(planner, [reqs], 1.0, device)
-            # the cache now holds every frame of reqs: one new frame each, as in a rollout's later call
-            roll_parts = breakdown(planner, [[with_new_frame(r, k + 300) for k, r in enumerate(reqs)]], 1.0, device,
-                                   clear_vision=False)
-            res["breakdown"] = {"batch": b, "cold": cold_parts, "rollout": roll_parts}
-        except Exception as e:  # report, do not hide
-            res["breakdown"] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
-        print("breakdown", json.dumps(res["breakdown"]), flush=True)
-        save()
-    if a.profile_decode and not a.then_compile_decode:
-        try:
-            res["decode_step"] = profile_decode(planner, device, a.json.with_suffix(".decode_profile.txt"))
-        except Exception as e:  # report, do not hide
-            res["decode_step"] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"}
-        print("decode step", json.dumps(res["decode_step"]), flush=True)
-        save()
     if "prefill" not in skip:
         # prefill
         b = min(a.prefill_batch, len(reqs_all))
@@ -643,16 +627,7 @@ def main() -> None:
 
         t, _ = timed(prefill, device, 3)
         if a.profile_prefill:
-            from torch.profiler import ProfilerActivity, profile
-
-            acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
-            with profile(activities=acts) as prof:
-                prefill()
-                sync(device)
-            key = "cuda_time_total" if device == "cuda" else "cpu_time_total"
-            table = prof.key_averages().table(sort_by=key, row_limit=30)
-            print(table, flush=True)
-            a.json.with_suffix(".prefill_profile.txt").write_text(table)
+            print(profiler_table(prefill, device, a.json.with_suffix(".prefill_profile.txt")), flush=True)
         patches = float(inp["pixel_values"].shape[0]) / b
         fl = flops_per_decision(cfg, prompt_tokens, patches) * b
         peak = next((v for k, v in PEAK_BF16.items() if k in card), None)
@@ -715,4 +690,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from robosteer.errors import RobosteerError
+
+    try:
+        main()
+    except RobosteerError as e:  # a bad setting: one line
+        sys.exit(f"bench_hf_planner: {e}")

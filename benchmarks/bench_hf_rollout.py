@@ -112,10 +112,10 @@ def answer_all(planner, calls, temperature: float) -> list:
             for batch in calls]
 
 
-def breakdown(planner, calls, temperature: float, device: str, clear_vision: bool = True) -> dict:
+def breakdown(planner, calls, temperature: float, device: str, cold: bool = True) -> dict:
     """Where one pass over ``calls`` spends its time (seconds per part, summed over the calls). The vision
     tower's share is timed inside the prefill forward and reported on its own row as well (``of which``).
-    ``clear_vision=False`` keeps the frames the vision cache already holds (as in a rollout's later calls)."""
+    ``cold=False`` keeps the frames and prompt prefixes already held (as in a rollout's later calls)."""
     from bench_hf_planner import sync
 
     parts: dict[str, float] = {}
@@ -146,11 +146,9 @@ def breakdown(planner, calls, temperature: float, device: str, clear_vision: boo
     tower_owner = vc if vc is not None else planner.model.base_model.model.model
     saved.append((tower_owner, "original" if vc is not None else "get_image_features",
                   wrap(tower_owner, "original" if vc is not None else "get_image_features", tower_label)))
-    if vc is not None and clear_vision:
-        vc.clear()
-    if clear_vision and getattr(planner, "_prefixes", None) is not None:
-        planner._prefixes.clear()  # cold: no kept prompt prefix either
     loop.release()  # as after a learner's pass: every shape's graph is captured again, once
+    if cold:
+        planner.clear_caches(graphs=False)  # no frame and no prompt prefix kept either
     c0 = loop.captures
     try:
         sync(device)
@@ -229,12 +227,10 @@ def main() -> None:
 
     # warm-up on a copy of the first call's shape (CUDA graph capture, allocator; compilation if on): not timed
     planner.generate(calls[0][:8], sample=True, temperature=a.temperature, seeds=list(range(8)))
-    if planner.vision_cache is not None:
-        planner.vision_cache.clear()
-    if getattr(planner, "_prefixes", None) is not None:
-        planner._prefixes.clear()  # a step starts with no kept prefix (the weights changed since the last one)
+    # the timed pass starts as a GRPO step does after the learner's pass: no decode graph, no frame and no
+    # prompt prefix kept (the weights changed since the last step)
+    planner.clear_caches()
     loop = planner._decode_loop()
-    loop.release()  # the timed pass starts as a GRPO step does after the learner's pass: no decode graph kept
     c0, a0 = loop.captures, loop.allocations
     total = {"robosteer_s": 0.0, "plain_s": 0.0}
     comps: list = []
@@ -281,11 +277,7 @@ def main() -> None:
     def later_passes(count: int, key: str) -> None:
         for k in range(count):  # the same calls again, as the next GRPO step would make them: compiled kernels
             # kept, decode graphs freed by the learner, the new step's frames not yet encoded
-            if planner.vision_cache is not None:
-                planner.vision_cache.clear()
-            if getattr(planner, "_prefixes", None) is not None:
-                planner._prefixes.clear()  # the next step's weights are new: nothing kept is valid
-            loop.release()
+            planner.clear_caches()  # the next step's weights are new: nothing kept is valid
             c1 = loop.captures
             sync(device)
             t0 = time.perf_counter()

@@ -38,7 +38,7 @@ if [[ $steps == *1* ]]; then
 echo "== 1. batch 64, compiled prefill: eager then compiled decode layers, then kept prompt prefixes (one process);"
 echo "   breakdowns, decode-step profiles"
 timeout ${STEP1_S:-330} $P --batches 64 --compile-blocks --breakdown --profile-decode --then-compile-decode --then-prefix-cache 8 \
-  --skip static_compiled,grpo_step,prefill,forced_prefix,group --json "$out/planner_b64.json" 2>&1 | quiet | tail -12
+  --skip static_compiled,grpo_step,prefill,forced_prefix,group --json "$out/planner_b64.json" 2>&1 | quiet | tail -16
 fi
 if [[ $steps == *2* ]]; then
 echo "== 2. a real GRPO step's calls, compiled prefill: eager then compiled decode layers (plain HF baseline in this process)"

@@ -714,8 +714,12 @@ def test_prefix_cache_across_calls_decodes_the_same_and_is_dropped_when_weights_
     same(call3, False)
     assert store.misses == 8  # all three distinct prefixes again: the weights they came from are gone
     assert got.logprobs(call3, got.generate(call3)).shape[0] == 4 and len(store.entries) == 0  # learning frees them
+    got.clear_caches()  # what an edit through .data needs: nothing kept, frames included
+    assert len(store.entries) == 0 and len(got.vision_cache.store) == 0 and not got._decode_loop()._states
     with pytest.raises(RobosteerError, match="prefix_cache_gib"):
         HFConfig.from_dict({"model": "x", "prefix_cache_gib": -1})
+    with pytest.raises(RobosteerError, match="needs padding=right"):
+        HFConfig.from_dict({"model": "x", "prefix_cache_gib": 1, "padding": "left"})
 
 
 def test_prefix_end_and_key_rules():

@@ -552,11 +552,20 @@ class HFPlanner(TeacherForced, Planner):
                 if "lora_" not in name:
                     p.data = p.data.to(torch.bfloat16)
         self.model.to(self.device)
-        if getattr(self, "_loop", None) is not None:  # graphs and buffers of the old placement: never replayed again
+        self.clear_caches(vision=False)  # graphs, buffers and prefixes of the old placement: never read again
+        return self
+
+    def clear_caches(self, vision: bool = True, graphs: bool = True) -> None:
+        """Drop what earlier calls kept: kept prompt prefixes, (with ``graphs``) decode graphs and static KV
+        buffers and (with ``vision``) the frames' visual embeddings. A gradient pass and :meth:`to` do this
+        themselves (not the frames, which a frozen tower never changes); call it after editing weights through
+        ``.data``, which the prefixes' weight check cannot see."""
+        if graphs and getattr(self, "_loop", None) is not None:
             self._loop.release()
         if getattr(self, "_prefixes", None) is not None:
             self._prefixes.clear()
-        return self
+        if vision and self.vision_cache is not None:
+            self.vision_cache.clear()
 
     # ------------------------------------------------------------------ inputs
     def _messages(self, r: PlannerRequest, nk: int, nw: int) -> list[dict]:
@@ -616,22 +625,26 @@ class HFPlanner(TeacherForced, Planner):
                 if c:
                     ids[i, p : p + len(c)] = torch.tensor(c, dtype=torch.long)
                     mask[i, p : p + len(c)] = 1
-        keys = [k for e in enc for k in e[3]]
-        patches = [x for e in enc for x in e[1]]
+        dev = self.device
+        inputs = {"input_ids": ids.to(dev), "attention_mask": mask.to(dev),
+                  "mm_token_type_ids": (ids == self.image_token_id).long().to(dev),
+                  **self._vision_inputs([k for e in enc for k in e[3]], [x for e in enc for x in e[1]],
+                                        [g for e in enc for g in e[2]], pack)}
+        return inputs, p
+
+    def _vision_inputs(self, keys: list, patches: list[np.ndarray], grids: list, pack: bool = True) -> dict[str, Tensor]:
+        """``pixel_values`` and ``image_grid_thw`` of the next forward's frames, which are named to the vision
+        cache; with the cache on (and ``pack``) only the patches of frames it lacks go to the device."""
         pack = pack and self.vision_cache is not None  # the cache exists only over a frozen tower
         if pack:
             need = self.vision_cache.missing(keys)
             patches = [x for x, n in zip(patches, need) if n]
-        pix = np.concatenate(patches) if patches else np.zeros((0, self.frames.dim), np.float32)
-        grid = torch.tensor([g for e in enc for g in e[2]], dtype=torch.long)
-        dt = next(q for n, q in self.model.named_parameters() if "lora_" not in n).dtype
-        dev = self.device
         if self.vision_cache is not None:
             self.vision_cache.expect(keys, packed=pack)
-        inputs = {"input_ids": ids.to(dev), "attention_mask": mask.to(dev),
-                  "mm_token_type_ids": (ids == self.image_token_id).long().to(dev),
-                  "pixel_values": torch.from_numpy(pix).to(dev, dt), "image_grid_thw": grid.to(dev)}
-        return inputs, p
+        pix = np.concatenate(patches) if patches else np.zeros((0, self.frames.dim), np.float32)
+        dt = next(q for n, q in self.model.named_parameters() if "lora_" not in n).dtype
+        return {"pixel_values": torch.from_numpy(pix).to(self.device, dt),
+                "image_grid_thw": torch.tensor(grids, dtype=torch.long).reshape(-1, 3).to(self.device)}
 
     # ------------------------------------------------------------------ interface
     @torch.no_grad()
@@ -693,15 +706,15 @@ class HFPlanner(TeacherForced, Planner):
         attention, since no prompt token can see a pad; the pads' own outputs are never read."""
         firsts = sorted({v: i for i, v in reversed(list(enumerate(index)))}.items())
         reqs = [requests[i] for _, i in firsts]
-        if layout == "right" and self.cfg.prefix_cache_gib > 0:
-            return self._prefill_cached(reqs)
-        inputs, _ = self._batch(reqs)
-        ids, mask, mm = inputs["input_ids"], inputs["attention_mask"], inputs["mm_token_type_ids"]
-        u, p = ids.shape
         rows = [self._positions(r) for r in reqs]
         if not all((q[:, -1] == q[0, -1]).all() for q in rows):
             raise RobosteerError("hf: the prompt does not end in a text token (its M-RoPE components differ)")
         last = torch.tensor([int(q[0, -1]) for q in rows], dtype=torch.long)
+        if layout == "right" and self.cfg.prefix_cache_gib > 0:
+            return (*self._prefill_cached(reqs, rows), last)
+        inputs, _ = self._batch(reqs)
+        ids, mask, mm = inputs["input_ids"], inputs["attention_mask"], inputs["mm_token_type_ids"]
+        u, p = ids.shape
         if layout == "right":
             n = mask.sum(1) - 1  # prompt tokens to prefill, per row
             w = -(-int(n.max()) // 64) * 64
@@ -739,11 +752,11 @@ class HFPlanner(TeacherForced, Planner):
         return store
 
     def _segment_forward(self, enc: list, rows: list[np.ndarray], lo: list[int], hi: list[int],
-                         past: tuple[list[Tensor], list[Tensor], list[int]] | None = None) -> tuple[Any, Tensor | None]:
+                         past: tuple[list[Tensor], list[Tensor], list[int]] | None = None) -> tuple[Any, Tensor]:
         """One forward over tokens ``lo[i]:hi[i]`` of each encoded prompt (right-padded, width rounded up to 64),
         with the images whose tokens lie there; ``past`` = (per-layer keys and values ``[U, kv_heads, P, d]``,
         each row's valid past length): each row attends to its own first ``len`` past slots. Returns the cache
-        (past slots then this segment's) and the ``[U, P + S]`` mask of its valid slots (None without past)."""
+        (past slots then this segment's) and the ``[U, P + S]`` mask of its valid slots (``P = 0`` without past)."""
         from transformers import DynamicCache
 
         u = len(enc)
@@ -760,50 +773,41 @@ class HFPlanner(TeacherForced, Planner):
             for j, t in enumerate(starts):
                 if lo[i] <= t < hi[i]:
                     keys.append(fkeys[j]), patches.append(pix[j]), grids.append(grid[j])
-        if self.vision_cache is not None:
-            need = self.vision_cache.missing(keys)
-            self.vision_cache.expect(keys, packed=True)
-            patches = [x for x, n in zip(patches, need) if n]
         dev = self.device
-        dt = next(q for n, q in self.model.named_parameters() if "lora_" not in n).dtype
-        pix = np.concatenate(patches) if patches else np.zeros((0, self.frames.dim), np.float32)
-        mask = cache = None
+        p, plen, kw = 0, [0] * u, {}
         if past is not None:
             pk, pv, plen = past
             cache = DynamicCache()
             for layer, (k, v) in enumerate(zip(pk, pv)):
                 cache.update(k, v, layer)
-            p = pk[0].shape[2]
-            mask = torch.zeros((u, p + s), dtype=torch.long)
-            for i in range(u):
-                mask[i, : plen[i]] = 1
-                mask[i, p : p + hi[i] - lo[i]] = 1
-        kw = {self._cache_kwarg: cache} if cache is not None else {}
-        if grids:
-            kw.update(pixel_values=torch.from_numpy(pix).to(dev, dt),
-                      image_grid_thw=torch.tensor(grids, dtype=torch.long).to(dev))
+            p, kw = pk[0].shape[2], {self._cache_kwarg: cache}
+        mask = torch.zeros((u, p + s), dtype=torch.long)
+        for i in range(u):
+            mask[i, : plen[i]] = 1
+            mask[i, p : p + hi[i] - lo[i]] = 1
+        if grids:  # a segment without images (a prefix of text only) passes none
+            kw.update(self._vision_inputs(keys, patches, grids))
         elif self.vision_cache is not None:
             self.vision_cache.expect(None)
         with torch.no_grad(), self._compiled_blocks():
-            out = self.model(input_ids=ids_in.to(dev), attention_mask=None if mask is None else mask.to(dev),
+            # without a past no mask at all: right padding under causal attention (see _prefill)
+            out = self.model(input_ids=ids_in.to(dev), attention_mask=None if past is None else mask.to(dev),
                              mm_token_type_ids=(ids_in == self.image_token_id).long().to(dev),
                              position_ids=torch.from_numpy(pos).to(dev), use_cache=True, logits_to_keep=1, **kw)
         return getattr(out, "cache", None) or getattr(out, "past_key_values", None), mask
 
-    def _prefill_cached(self, reqs: list[PlannerRequest]) -> tuple[dict[str, Tensor], Any, Tensor, Tensor]:
-        """:meth:`_prefill` (right layout) with kept prompt prefixes (``cfg.prefix_cache_gib``): the prefixes no
-        earlier call kept are prefilled first (each distinct one once) and kept; then every prompt's remainder
-        is prefilled on top of its prefix. Same return values; the cache's slots are the longest prefix's
-        (shorter ones followed by masked slack), then the remainders, right-padded."""
+    def _prefill_cached(self, reqs: list[PlannerRequest], rows: list[np.ndarray]) -> tuple[dict[str, Tensor], Any, Tensor]:
+        """:meth:`_prefill` (right layout) with kept prompt prefixes (``cfg.prefix_cache_gib``), given the
+        prompts' M-RoPE positions: the prefixes no earlier call kept are prefilled first (each distinct one
+        once) and kept; then every prompt's remainder is prefilled on top of its prefix. Returns the inputs
+        (each prompt's last token), the cache and its mask: the longest prefix's slots (shorter ones followed
+        by masked slack), then the remainders, right-padded."""
         from robosteer.planners.hf_decode import _layer_kv
         from robosteer.planners.hf_prefix import prefix_end, prefix_key
 
         store = self._prefix_store()
+        n_layers = len(self._decode_loop().layers)
         enc = [self._encode(r) for r in reqs]
-        rows = [self._positions(r) for r in reqs]
-        if not all((q[:, -1] == q[0, -1]).all() for q in rows):
-            raise RobosteerError("hf: the prompt does not end in a text token (its M-RoPE components differ)")
-        last = torch.tensor([int(q[0, -1]) for q in rows], dtype=torch.long)
         n = [len(e[0]) - 1 for e in enc]  # tokens to prefill, per prompt
         cut, keys = [], []
         for r, e, ni in zip(reqs, enc, n):
@@ -827,21 +831,18 @@ class HFPlanner(TeacherForced, Planner):
             idx = list(todo.values())
             cache, _ = self._segment_forward([enc[i] for i in idx], [rows[i] for i in idx], [0] * len(idx),
                                              [cut[i] for i in idx])
-            kv = [_layer_kv(cache, layer) for layer in range(len(cache.layers if hasattr(cache, "layers")
-                                                                 else cache.key_cache))]
+            kv = [_layer_kv(cache, layer) for layer in range(n_layers)]
             for j, i in enumerate(idx):
                 entry = ([k[j, :, : cut[i]].clone() for k, _ in kv], [v[j, :, : cut[i]].clone() for _, v in kv])
                 store.put(keys[i], *entry)
                 got[keys[i]] = entry + (0,)
             store.misses += len(idx)
             del cache, kv
-        plen = [cut[i] if keys[i] is not None else 0 for i in range(len(reqs))]
-        store.tokens_reused += sum(plen[i] for i in range(len(reqs)) if keys[i] is not None and keys[i] not in todo)
+        store.tokens_reused += sum(c for c, k in zip(cut, keys) if k is not None and k not in todo)
         past = None
-        if max(plen) > 0:
-            p = -(-max(plen) // 64) * 64
+        if max(cut) > 0:
+            p = -(-max(cut) // 64) * 64
             first = next(got[k] for k in keys if k is not None)
-            n_layers = len(first[0])
             u = len(reqs)
             pk, pv = [], []
             for layer in range(n_layers):
@@ -850,16 +851,13 @@ class HFPlanner(TeacherForced, Planner):
                 v_l = ref.new_zeros((u, ref.shape[0], p, ref.shape[2]))
                 for i, k in enumerate(keys):
                     if k is not None:
-                        k_l[i, :, : plen[i]] = got[k][0][layer]
-                        v_l[i, :, : plen[i]] = got[k][1][layer]
+                        k_l[i, :, : cut[i]] = got[k][0][layer]
+                        v_l[i, :, : cut[i]] = got[k][1][layer]
                 pk.append(k_l), pv.append(v_l)
-            past = (pk, pv, plen)
-        cache, mask = self._segment_forward(enc, rows, plen, n, past)
-        if mask is None:  # no prefix anywhere: the plain right-padded layout
-            w = -(-max(n) // 64) * 64
-            mask = (torch.arange(w)[None, :] < torch.tensor(n)[:, None]).long()
+            past = (pk, pv, cut)
+        cache, mask = self._segment_forward(enc, rows, cut, n, past)  # no prefix anywhere: plain right padding
         last_ids = torch.tensor([[e[0][-1]] for e in enc], dtype=torch.long, device=self.device)
-        return {"input_ids": last_ids}, cache, mask, last
+        return {"input_ids": last_ids}, cache, mask
 
     @contextlib.contextmanager
     def _compiled_blocks(self):
@@ -1060,11 +1058,8 @@ class HFPlanner(TeacherForced, Planner):
         if len(requests) != len(seqs):
             raise ValueError(f"{len(requests)} requests but {len(seqs)} completions")
         t = max(1, max(len(s) for s in seqs))
-        loop = getattr(self, "_loop", None)
-        if loop is not None and torch.is_grad_enabled():  # learning: the decode buffers' memory is needed
-            loop.release()
-        if getattr(self, "_prefixes", None) is not None and torch.is_grad_enabled():  # (and stale after the step)
-            self._prefixes.clear()
+        if torch.is_grad_enabled():  # learning: the decode buffers' memory is needed (and kept prefixes go stale)
+            self.clear_caches(vision=False)
         comps = [list(s) if s else [self.end_id] for s in seqs]
         if self.cfg.padding == "right":
             logits = _ban(self._teacher_forced_right(requests, comps, t).float(), self.banned)

@@ -53,7 +53,7 @@ def prefix_key(ids: list[int], frame_keys: list[Any], grids: list[tuple[int, int
 def weights_ident(model: Any) -> tuple:
     """Changes whenever a parameter is updated in place by autograd-visible ops (optimizer steps,
     ``load_state_dict``), moved or swapped, and with the active adapter and its on/off state. Writes through
-    ``.data`` are invisible to it (as to autograd): call :meth:`PrefixStore.clear` after such edits."""
+    ``.data`` are invisible to it (as to autograd): call ``HFPlanner.clear_caches()`` after such edits."""
     params = list(model.parameters())
     lora = [m for m in model.modules() if hasattr(m, "lora_A")]
     return (sum(p._version for p in params), tuple(p.data_ptr() for p in params[:2]), str(params[0].device),
