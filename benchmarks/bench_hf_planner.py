@@ -609,7 +609,8 @@ def main() -> None:
                 continue
             r = res["decode_modes"][mode]
             print(f"compile_decode={mode} b={len(reqs)}: cold {r['cold_decisions_per_s']:.2f}/s, rollout "
-                  f"{r.get('rollout_decisions_per_s', float('nan')):.2f}/s", flush=True)
+                  f"{r.get('rollout_decisions_per_s', float('nan')):.2f}/s"
+                  + (f", kept prefixes {json.dumps(r['prefix_store'])}" if "prefix_store" in r else ""), flush=True)
             for k in ("breakdown_cold", "breakdown_rollout", "decode_step"):
                 if k in r:
                     print(f"  {k}", json.dumps(r[k]), flush=True)

@@ -8,7 +8,10 @@
 # a slow one costs only itself; each step reruns plain HF in its own process and measures both decode settings
 # there, so every comparison is within one process on one card.
 # STEP1_S and STEP2_S override the two steps' time limits (330 and 250 s); STEPS=1 or STEPS=2 runs one of them;
-# STEPS=q a quick one (about 3 minutes): batch 64, eager prefill, both decode settings and their profiles.
+# STEPS=q a quick one (about 3 minutes): batch 64, eager prefill, both decode settings and their profiles;
+# STEPS=f the headline figures first (about 4 minutes, for a session with little device time left): batch 64,
+# compiled prefill, eager then compiled decode layers then kept prompt prefixes, no breakdown or profile.
+# Steps run in the order f, q, 1, 2 whatever order STEPS names them in.
 # ARCH=tiny runs the same steps on the tiny random model (a CPU smoke test: ARCH=tiny bash ... /tmp/g).
 # Wheels: where transformers is missing and a .whl/ folder of the project's wheels is here (the device has no
 # package index), they are installed first.
@@ -29,6 +32,11 @@ P="python3 benchmarks/bench_hf_planner.py $size --decode graph --padding right -
 R="python3 benchmarks/bench_hf_rollout.py $size --driver $driver --padding right --lora-rollout-dtype merged"
 quiet() { grep -v -i -e warn -e '^ *warnings' -e '^USDT' ; }
 steps=${STEPS:-12}
+if [[ $steps == *f* ]]; then
+echo "== f. batch 64, compiled prefill: eager then compiled decode layers, then kept prompt prefixes (no profiles)"
+timeout ${STEPF_S:-280} $P --batches 64 --compile-blocks --then-compile-decode --then-prefix-cache 8 \
+  --skip static_compiled,grpo_step,prefill,forced_prefix,group --json "$out/planner_b64_fast.json" 2>&1 | quiet | tail -10
+fi
 if [[ $steps == *q* ]]; then
 echo "== q. batch 64, eager prefill: eager then compiled decode layers (one process), decode-step profiles"
 timeout ${STEPQ_S:-200} $P --batches 64 --profile-decode --then-compile-decode \

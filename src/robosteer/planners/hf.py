@@ -755,7 +755,8 @@ class HFPlanner(TeacherForced, Planner):
                          past: tuple[list[Tensor], list[Tensor], list[int]] | None = None) -> tuple[Any, Tensor]:
         """One forward over tokens ``lo[i]:hi[i]`` of each encoded prompt (right-padded, width rounded up to 64),
         with the images whose tokens lie there; ``past`` = (per-layer keys and values ``[U, kv_heads, P, d]``,
-        each row's valid past length): each row attends to its own first ``len`` past slots. Returns the cache
+        each row's valid past length): each row attends to its own first ``len`` past slots. The lists of
+        ``past`` are emptied (set to None) as the cache copies them, so the padded past is not held twice. Returns the cache
         (past slots then this segment's) and the ``[U, P + S]`` mask of its valid slots (``P = 0`` without past)."""
         from transformers import DynamicCache
 
@@ -775,12 +776,15 @@ class HFPlanner(TeacherForced, Planner):
                     keys.append(fkeys[j]), patches.append(pix[j]), grids.append(grid[j])
         dev = self.device
         p, plen, kw = 0, [0] * u, {}
-        if past is not None:
+        if past is not None:  # consumed: each layer's padded past is released once the cache holds its copy
             pk, pv, plen = past
+            p, kw = pk[0].shape[2], {}
             cache = DynamicCache()
-            for layer, (k, v) in enumerate(zip(pk, pv)):
+            for layer in range(len(pk)):
+                k, v, pk[layer], pv[layer] = pk[layer], pv[layer], None, None
                 cache.update(k, v, layer)
-            p, kw = pk[0].shape[2], {self._cache_kwarg: cache}
+                del k, v
+            kw[self._cache_kwarg] = cache
         mask = torch.zeros((u, p + s), dtype=torch.long)
         for i in range(u):
             mask[i, : plen[i]] = 1
