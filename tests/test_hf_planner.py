@@ -739,3 +739,25 @@ def test_prefix_end_and_key_rules():
     assert k == prefix_key(list(ids[:29]), ["a"], [(1, 4, 4)]) and len(k) == 20
     assert k != prefix_key(ids[:29], ["b"], [(1, 4, 4)]) != prefix_key(ids[:29], ["a"], [(1, 2, 8)])
     assert prefix_key(ids[:28] + [4], ["a"], [(1, 4, 4)]) != k and prefix_key(ids[:29], [None], [(1, 4, 4)]) is None
+
+
+def test_kv_layers_merge_puts_each_part_in_its_rows_and_masks_the_slack():
+    """A mixed call's two prefills (prompts whole; remainders over kept prefixes) become one cache: each
+    part's slots at the start of its own rows, zeros after, the mask saying which slots hold tokens; the
+    parts' layers are released as they are copied."""
+    from robosteer.planners.hf_prefix import KVLayers
+
+    def part(rows, w, fill):
+        kv = [(torch.full((len(rows), 2, w, 3), fill + layer), torch.full((len(rows), 2, w, 3), -fill - layer))
+              for layer in range(2)]
+        mask = torch.ones((len(rows), w), dtype=torch.long)
+        mask[0, w - 1] = 0  # a pad inside the part stays masked
+        return rows, kv, mask
+
+    a, b = part([0, 3], 4, 10.0), part([1, 2, 4], 6, 20.0)
+    cache, mask = KVLayers.merged([a, b], 5)
+    assert mask.shape == (5, 6) and cache.layers[1].keys.shape == (5, 2, 6, 3)
+    assert mask.tolist() == [[1, 1, 1, 0, 0, 0], [1, 1, 1, 1, 1, 0], [1] * 6, [1, 1, 1, 1, 0, 0], [1] * 6]
+    k, v = cache.layers[1].keys, cache.layers[1].values
+    assert (k[[0, 3], :, :4] == 11).all() and (k[[0, 3], :, 4:] == 0).all() and (k[[1, 2, 4]] == 21).all()
+    assert (v[[1, 2, 4]] == -21).all() and a[1] == [None, None] and b[1] == [None, None]

@@ -798,16 +798,17 @@ class HFPlanner(TeacherForced, Planner):
             out = self.model(input_ids=ids_in.to(dev), attention_mask=None if past is None else mask.to(dev),
                              mm_token_type_ids=(ids_in == self.image_token_id).long().to(dev),
                              position_ids=torch.from_numpy(pos).to(dev), use_cache=True, logits_to_keep=1, **kw)
-        return getattr(out, "cache", None) or getattr(out, "past_key_values", None), mask
+        return getattr(out, "cache", None) or getattr(out, "past_key_values", None), mask.to(dev)
 
     def _prefill_cached(self, reqs: list[PlannerRequest], rows: list[np.ndarray]) -> tuple[dict[str, Tensor], Any, Tensor]:
         """:meth:`_prefill` (right layout) with kept prompt prefixes (``cfg.prefix_cache_gib``), given the
-        prompts' M-RoPE positions: the prefixes no earlier call kept are prefilled first (each distinct one
-        once) and kept; then every prompt's remainder is prefilled on top of its prefix. Returns the inputs
-        (each prompt's last token), the cache and its mask: the longest prefix's slots (shorter ones followed
-        by masked slack), then the remainders, right-padded."""
+        prompts' M-RoPE positions. A prompt whose prefix an earlier call kept prefills only its remainder, on
+        top of that prefix; every other prompt prefills whole, as without the cache, and its prefix (its first
+        slots: right padding starts every prompt at slot 0) is kept for later calls. So a call of new prompts
+        costs one forward as before, a call of kept ones one shorter forward, and a mixed call one of each.
+        Returns the inputs (each prompt's last token), the cache and its mask ``[U, W]`` of valid slots."""
         from robosteer.planners.hf_decode import _layer_kv
-        from robosteer.planners.hf_prefix import prefix_end, prefix_key
+        from robosteer.planners.hf_prefix import KVLayers, prefix_end, prefix_key
 
         store = self._prefix_store()
         n_layers = len(self._decode_loop().layers)
@@ -821,7 +822,7 @@ class HFPlanner(TeacherForced, Planner):
             cut.append(b if k is not None else 0)
             keys.append(k)
         got: dict[bytes, tuple] = {}
-        todo: dict[bytes, int] = {}
+        todo: dict[bytes, int] = {}  # prefixes to keep after this call: key -> the first row that has it
         for i, k in enumerate(keys):
             if k is None or k in got or k in todo:
                 continue
@@ -831,37 +832,41 @@ class HFPlanner(TeacherForced, Planner):
                 store.hits += 1
             else:
                 todo[k] = i
-        if todo:  # the prefixes not kept yet: prefilled once each, sliced out of the batch's cache
-            idx = list(todo.values())
-            cache, _ = self._segment_forward([enc[i] for i in idx], [rows[i] for i in idx], [0] * len(idx),
-                                             [cut[i] for i in idx])
+        store.misses += len(todo)
+        kept = [i for i, k in enumerate(keys) if k in got]
+        whole = [i for i in range(len(reqs)) if i not in set(kept)]
+        store.tokens_reused += sum(cut[i] for i in kept)
+        parts = []
+        if whole:  # the prompts with no kept prefix: whole, in one forward with no past (plain right padding)
+            cache, mask = self._segment_forward([enc[i] for i in whole], [rows[i] for i in whole], [0] * len(whole),
+                                                [n[i] for i in whole])
             kv = [_layer_kv(cache, layer) for layer in range(n_layers)]
-            for j, i in enumerate(idx):
-                entry = ([k[j, :, : cut[i]].clone() for k, _ in kv], [v[j, :, : cut[i]].clone() for _, v in kv])
-                store.put(keys[i], *entry)
-                got[keys[i]] = entry + (0,)
-            store.misses += len(idx)
-            del cache, kv
-        store.tokens_reused += sum(c for c, k in zip(cut, keys) if k is not None and k not in todo)
-        past = None
-        if max(cut) > 0:
-            p = -(-max(cut) // 64) * 64
-            first = next(got[k] for k in keys if k is not None)
-            u = len(reqs)
+            for k, i in todo.items():
+                j = whole.index(i)
+                store.put(k, [t[j, :, : cut[i]].clone() for t, _ in kv], [t[j, :, : cut[i]].clone() for _, t in kv])
+            parts.append((whole, kv, mask))
+            del cache
+        if kept:  # the rest on top of their kept prefixes: the longest first, shorter ones then masked slack
+            p = -(-max(cut[i] for i in kept) // 64) * 64
+            ref = got[keys[kept[0]]][0][0]
             pk, pv = [], []
             for layer in range(n_layers):
-                ref = first[0][layer]
-                k_l = ref.new_zeros((u, ref.shape[0], p, ref.shape[2]))
-                v_l = ref.new_zeros((u, ref.shape[0], p, ref.shape[2]))
-                for i, k in enumerate(keys):
-                    if k is not None:
-                        k_l[i, :, : cut[i]] = got[k][0][layer]
-                        v_l[i, :, : cut[i]] = got[k][1][layer]
+                k_l = ref.new_zeros((len(kept), ref.shape[0], p, ref.shape[2]))
+                v_l = ref.new_zeros((len(kept), ref.shape[0], p, ref.shape[2]))
+                for j, i in enumerate(kept):
+                    k_l[j, :, : cut[i]] = got[keys[i]][0][layer]
+                    v_l[j, :, : cut[i]] = got[keys[i]][1][layer]
                 pk.append(k_l), pv.append(v_l)
-            past = (pk, pv, cut)
-        cache, mask = self._segment_forward(enc, rows, cut, n, past)  # no prefix anywhere: plain right padding
+            cache, mask = self._segment_forward([enc[i] for i in kept], [rows[i] for i in kept],
+                                                [cut[i] for i in kept], [n[i] for i in kept],
+                                                (pk, pv, [cut[i] for i in kept]))
+            parts.append((kept, [_layer_kv(cache, layer) for layer in range(n_layers)], mask))
+            del cache
         last_ids = torch.tensor([[e[0][-1]] for e in enc], dtype=torch.long, device=self.device)
-        return {"input_ids": last_ids}, cache, mask
+        if len(parts) == 1 and parts[0][0] == list(range(len(reqs))):
+            _, kv, mask = parts[0]
+            return {"input_ids": last_ids}, KVLayers(kv), mask
+        return {"input_ids": last_ids}, *KVLayers.merged(parts, len(reqs))
 
     @contextlib.contextmanager
     def _compiled_blocks(self):

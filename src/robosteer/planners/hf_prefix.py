@@ -11,9 +11,10 @@ call prefills only the rest of its prompt on top of the kept prefix:
 * :class:`PrefixStore`: the kept prefixes, least recently used dropped first beyond a byte budget, and
   dropped all at once when the weights they were computed with change (:meth:`PrefixStore.check`).
 
-The planner's ``_prefill_cached`` (``planners/hf.py``) runs the two passes: the prefixes no call has kept yet,
-then every prompt's remainder with the kept prefixes as its past (a padding mask hides the slack between a
-short prefix and the longest one). The decode loop reads the combined cache as it reads any other.
+The planner's ``_prefill_cached`` (``planners/hf.py``) prefills the prompts with no kept prefix whole (their
+prefixes are then sliced out and kept) and the others' remainders with their kept prefixes as the past (a
+padding mask hides the slack between a short prefix and the longest one); :class:`KVLayers` joins the two
+into one cache, which the decode loop reads as it reads any other.
 """
 
 from __future__ import annotations
@@ -61,6 +62,44 @@ def weights_ident(model: Any) -> tuple:
             any(getattr(m, "disable_adapters", False) for m in lora))
 
 
+class KVLayers:
+    """A prefilled cache as the decode loop reads it (``layers[i].keys`` / ``.values``, ``[U, kv_heads, W, d]``),
+    without transformers' ``DynamicCache`` (whose first ``update`` copies what it is given)."""
+
+    class _Layer:
+        __slots__ = ("keys", "values")
+
+        def __init__(self, keys: Tensor, values: Tensor):
+            self.keys, self.values = keys, values
+
+    def __init__(self, kv: list[tuple[Tensor, Tensor]]):
+        self.layers = [KVLayers._Layer(k, v) for k, v in kv]
+
+    @staticmethod
+    def merged(parts: list[tuple[list[int], list[tuple[Tensor, Tensor]], Tensor]], u: int) -> tuple["KVLayers", Tensor]:
+        """One cache of ``u`` rows from parts ``(rows, per-layer (keys, values), mask [len(rows), W_part])``, each
+        part's slots at the start of its rows and zeros (masked) after; returns it and its ``[u, W]`` mask. Each
+        part's layer is released once copied, so the parts and the whole are not all held at once."""
+        w = max(m.shape[1] for _, _, m in parts)
+        mask = torch.zeros((u, w), dtype=torch.long, device=parts[0][2].device)
+        for rows, _, m in parts:
+            mask[torch.tensor(rows, device=mask.device), : m.shape[1]] = m.to(mask.device)
+        out = []
+        for layer in range(len(parts[0][1])):
+            k0 = parts[0][1][layer][0]
+            k = k0.new_zeros((u, k0.shape[1], w, k0.shape[3]))
+            v = torch.zeros_like(k)
+            for rows, kv, m in parts:
+                idx = torch.tensor(rows, device=k.device)
+                pk, pv = kv[layer]
+                kv[layer] = None
+                k[idx, :, : m.shape[1]] = pk
+                v[idx, :, : m.shape[1]] = pv
+                del pk, pv
+            out.append((k, v))
+        return KVLayers(out), mask
+
+
 class PrefixStore:
     """Kept prompt prefixes: ``key -> (keys, values)``, each a list over layers of ``[kv_heads, n, head_dim]``
     tensors; least recently used dropped first beyond ``max_bytes``; all dropped when :meth:`check` sees a
@@ -102,4 +141,4 @@ class PrefixStore:
         return sum(e[2] for e in self.entries.values())
 
 
-__all__ = ["MIN_PREFIX", "PrefixStore", "prefix_end", "prefix_key", "weights_ident"]
+__all__ = ["MIN_PREFIX", "KVLayers", "PrefixStore", "prefix_end", "prefix_key", "weights_ident"]
