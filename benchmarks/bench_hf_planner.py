@@ -120,6 +120,23 @@ def with_new_frame(r, k: int):
     return replace(r, window=r.window[:-1] + [new], decision=r.decision + 1)
 
 
+def with_new_keyframe(r, k: int):
+    """``r`` with its keyframe buffer moved on by one, as when the planner keeps a new keyframe: the oldest
+    dropped, a frame never shown before appended (a changed copy of its oldest recent frame, so the tower runs
+    for it too: slightly pessimistic, a real new keyframe was seen in the window before). Its prompt prefix
+    is new, so a prefix cache misses."""
+    from dataclasses import replace
+
+    first = r.window[0]
+    img = first.image.copy()
+    img[:, k % 256, :] ^= 1
+    new = replace(first, image=img)
+    for attr in ("_hf_patches", "_small"):
+        if hasattr(new, attr):
+            delattr(new, attr)
+    return replace(r, keyframes=list(r.keyframes[1:]) + [new])
+
+
 def sync(device: str) -> None:
     if device.startswith("cuda"):
         torch.cuda.synchronize()
@@ -357,6 +374,19 @@ def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, col
         out.update({"rollout_s": t_r, "rollout_decisions_per_s": b / t_r})
         store = getattr(planner, "_prefixes", None)
         if store is not None and planner.cfg.prefix_cache_gib > 0:
+            # a rollout call in which one decision in 8 has just kept a new keyframe: its prefix is computed
+            # (prefilled whole), the other 7 reuse theirs; a mixed call (two forwards)
+            def mixed(off):
+                return [with_new_keyframe(with_new_frame(r, k + off), k + off) if k % 8 == 0
+                        else with_new_frame(r, k + off) for k, r in enumerate(reqs)]
+
+            robosteer_generate(planner, mixed(700))
+            sync(device)
+            t0 = time.perf_counter()
+            robosteer_generate(planner, mixed(800))
+            sync(device)
+            t_m = time.perf_counter() - t0
+            out.update({"rollout_new_keyframe_1_in_8_s": t_m, "rollout_new_keyframe_1_in_8_decisions_per_s": b / t_m})
             out["prefix_store"] = {"hits": store.hits, "misses": store.misses, "tokens_reused": store.tokens_reused,
                                    "gib": store.bytes / 2**30}
     if parts:
@@ -610,7 +640,8 @@ def main() -> None:
             r = res["decode_modes"][mode]
             print(f"compile_decode={mode} b={len(reqs)}: cold {r['cold_decisions_per_s']:.2f}/s, rollout "
                   f"{r.get('rollout_decisions_per_s', float('nan')):.2f}/s"
-                  + (f", kept prefixes {json.dumps(r['prefix_store'])}" if "prefix_store" in r else ""), flush=True)
+                  + (f", rollout with 1 in 8 new keyframes {r['rollout_new_keyframe_1_in_8_decisions_per_s']:.2f}/s, "
+                     f"kept prefixes {json.dumps(r['prefix_store'])}" if "prefix_store" in r else ""), flush=True)
             for k in ("breakdown_cold", "breakdown_rollout", "decode_step"):
                 if k in r:
                     print(f"  {k}", json.dumps(r[k]), flush=True)

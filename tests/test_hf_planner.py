@@ -761,3 +761,29 @@ def test_kv_layers_merge_puts_each_part_in_its_rows_and_masks_the_slack():
     k, v = cache.layers[1].keys, cache.layers[1].values
     assert (k[[0, 3], :, :4] == 11).all() and (k[[0, 3], :, 4:] == 0).all() and (k[[1, 2, 4]] == 21).all()
     assert (v[[1, 2, 4]] == -21).all() and a[1] == [None, None] and b[1] == [None, None]
+
+
+def test_benchmark_rollout_requests_keep_or_move_the_keyframes_as_named(models):
+    """The GPU benchmark's rollout requests (the session-11 bug swapped window and keyframes): a new frame
+    keeps every prompt prefix (all hits), a new keyframe makes each one new (all misses); both decode the same
+    as the planner without kept prefixes."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_hf_planner import with_new_frame, with_new_keyframe
+
+    ref = _planner(models["qwen2.5-vl"], decode="graph", padding="right")
+    got = _planner(models["qwen2.5-vl"], decode="graph", padding="right", prefix_cache_gib=1.0)
+    reqs = _requests(4, seed=7)[1:]  # recent frames and keyframes: 3 and 2, 1 and 1, 8 and 3
+    got.generate(reqs)
+    store, n = got._prefixes, len(reqs)
+    assert store.misses == n and store.hits == 0
+    frame = [with_new_frame(r, k) for k, r in enumerate(reqs)]
+    assert all(f.keyframes == r.keyframes and f.window[-1] is not r.window[-1] for f, r in zip(frame, reqs))
+    assert [c.token_ids for c in got.generate(frame)] == [c.token_ids for c in ref.generate(frame)]
+    assert store.hits == n and store.misses == n
+    moved = [with_new_keyframe(f, k) for k, f in enumerate(frame)]
+    assert all(len(m.keyframes) == len(f.keyframes) and m.keyframes[:-1] == f.keyframes[1:] for m, f in zip(moved, frame))
+    assert [c.token_ids for c in got.generate(moved)] == [c.token_ids for c in ref.generate(moved)]
+    assert store.hits == n and store.misses == 2 * n
