@@ -346,12 +346,19 @@ def profile_decode(planner, device: str, table_path: Path, reps: int = 20) -> di
     return out
 
 
-def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, cold_table: Path | None = None) -> dict:
+def prefix_stats(out: dict, store) -> None:
+    out["prefix_store"] = {"hits": store.hits, "misses": store.misses, "tokens_reused": store.tokens_reused,
+                           "gib": store.bytes / 2**30}
+
+
+def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, cold_table: Path | None = None,
+                out: dict | None = None, save=lambda: None) -> dict:
     """One batch of distinct prompts under the planner's current ``compile_decode``: cold (every frame through
     the tower) and rollout (one new frame a decision), each timed after an untimed call of its shape (which
     captures, and compiles where asked); with ``parts`` where each spends its time; with ``table`` one decode
     step's profile; with ``cold_table`` a profiler table of one whole cold call (tower, compiled prefill, KV
-    copy; the decode graph's replays appear as graph launches)."""
+    copy; the decode graph's replays appear as graph launches). Results go into ``out`` (returned), and
+    ``save()`` is called after each timing, so a run cut off by its time limit keeps the ones done."""
     from bench_hf_rollout import breakdown
 
     b = len(reqs)
@@ -362,8 +369,10 @@ def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, col
         return robosteer_generate(planner, reqs)
 
     t_c, _ = timed(cold, device, 1)
-    out: dict = {"batch": b, "prefix_cache_gib": planner.cfg.prefix_cache_gib, "cold_s": t_c,
-                 "cold_decisions_per_s": b / t_c}
+    out = {} if out is None else out
+    out.update({"batch": b, "prefix_cache_gib": planner.cfg.prefix_cache_gib, "cold_s": t_c,
+                "cold_decisions_per_s": b / t_c})
+    save()
     if planner.vision_cache is not None:  # the cache holds every frame of reqs after cold()
         robosteer_generate(planner, [with_new_frame(r, k + 400) for k, r in enumerate(reqs)])
         sync(device)
@@ -374,6 +383,8 @@ def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, col
         out.update({"rollout_s": t_r, "rollout_decisions_per_s": b / t_r})
         store = getattr(planner, "_prefixes", None)
         if store is not None and planner.cfg.prefix_cache_gib > 0:
+            prefix_stats(out, store)
+            save()
             # a rollout call in which one decision in 8 has just kept a new keyframe: its prefix is computed
             # (prefilled whole), the other 7 reuse theirs; a mixed call (two forwards)
             def mixed(off):
@@ -387,8 +398,8 @@ def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, col
             sync(device)
             t_m = time.perf_counter() - t0
             out.update({"rollout_new_keyframe_1_in_8_s": t_m, "rollout_new_keyframe_1_in_8_decisions_per_s": b / t_m})
-            out["prefix_store"] = {"hits": store.hits, "misses": store.misses, "tokens_reused": store.tokens_reused,
-                                   "gib": store.bytes / 2**30}
+            prefix_stats(out, store)
+            save()
     if parts:
         out["breakdown_cold"] = breakdown(planner, [reqs], 1.0, device)
         if planner.vision_cache is not None:
@@ -633,7 +644,8 @@ def main() -> None:
             table = a.json.with_suffix(f".decode_profile_{mode}.txt") if a.profile_decode else None
             cold_table = a.json.with_suffix(".cold_profile.txt") if a.profile_decode and j == 0 else None
             try:
-                res["decode_modes"][mode] = decode_mode(planner, reqs, device, table, a.breakdown, cold_table)
+                decode_mode(planner, reqs, device, table, a.breakdown, cold_table,
+                            res["decode_modes"].setdefault(mode, {}), save)
             except Exception as e:  # report, do not hide
                 failed(f"decode_mode_{mode}", len(reqs), e)
                 continue
