@@ -104,20 +104,28 @@ def memer_requests(n: int, seed: int = 0):
     return out
 
 
-def with_new_frame(r, k: int):
-    """``r`` with its newest window frame replaced by a frame never shown before (a slightly changed copy),
-    its keyframes kept (until session 11 the copy swapped window and keyframes, which the frame cache does
-    not see but a prefix cache does)."""
+def fresh_copy(frame, k: int, axis: int = 0):
+    """A frame never shown before: ``frame`` with one image row (``axis=0``) or column (``axis=1``) changed,
+    as a new object without the planner's cached patches."""
     from dataclasses import replace
 
-    last = r.window[-1]
-    img = last.image.copy()
-    img[k % 256, :, :] ^= 1  # a different frame object and content
-    new = replace(last, image=img)
+    img = frame.image.copy()
+    line = img[k % 256, :, :] if axis == 0 else img[:, k % 256, :]
+    line ^= 1
+    new = replace(frame, image=img)
     for attr in ("_hf_patches", "_small"):
         if hasattr(new, attr):
             delattr(new, attr)
-    return replace(r, window=r.window[:-1] + [new], decision=r.decision + 1)
+    return new
+
+
+def with_new_frame(r, k: int):
+    """``r`` with its newest window frame replaced by a frame never shown before, its keyframes kept (until
+    session 11 the copy swapped window and keyframes, which the frame cache does not see but a prefix cache
+    does)."""
+    from dataclasses import replace
+
+    return replace(r, window=r.window[:-1] + [fresh_copy(r.window[-1], k)], decision=r.decision + 1)
 
 
 def with_new_keyframe(r, k: int):
@@ -127,14 +135,7 @@ def with_new_keyframe(r, k: int):
     is new, so a prefix cache misses."""
     from dataclasses import replace
 
-    first = r.window[0]
-    img = first.image.copy()
-    img[:, k % 256, :] ^= 1
-    new = replace(first, image=img)
-    for attr in ("_hf_patches", "_small"):
-        if hasattr(new, attr):
-            delattr(new, attr)
-    return replace(r, keyframes=list(r.keyframes[1:]) + [new])
+    return replace(r, keyframes=list(r.keyframes[1:]) + [fresh_copy(r.window[0], k, axis=1)])
 
 
 def sync(device: str) -> None:

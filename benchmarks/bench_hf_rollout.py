@@ -171,7 +171,7 @@ def breakdown(planner, calls, temperature: float, device: str, cold: bool = True
 
 
 def main() -> None:
-    from bench_hf_planner import add_hf_settings, apply_hf_settings, build_planner, plain_generate, sync
+    from bench_hf_planner import add_hf_settings, apply_hf_settings, build_planner, plain_generate, prefix_stats, sync
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--driver", default="ckpt:runs/sft/checkpoints/001000",
@@ -270,9 +270,9 @@ def main() -> None:
                             "decode_cache_gib": planner.cfg.decode_cache_gib}
     store = getattr(planner, "_prefixes", None)
     if store is not None and planner.cfg.prefix_cache_gib > 0:  # the first pass's kept-prefix use
-        out["prefix_store"] = {"hits": store.hits, "misses": store.misses, "tokens_reused": store.tokens_reused,
-                               "prompt_tokens": int(sum(r["prompt_tokens_mean"] * r["distinct_prompts"]
-                                                        for r in out["calls"]))}
+        prefix_stats(out, store)
+        out["prefix_store"]["prompt_tokens"] = int(sum(r["prompt_tokens_mean"] * r["distinct_prompts"]
+                                                       for r in out["calls"]))
         print("kept prefixes", json.dumps(out["prefix_store"]), flush=True)
     def later_passes(count: int, key: str) -> None:
         for k in range(count):  # the same calls again, as the next GRPO step would make them: compiled kernels

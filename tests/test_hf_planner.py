@@ -784,6 +784,7 @@ def test_benchmark_rollout_requests_keep_or_move_the_keyframes_as_named(models):
     assert [c.token_ids for c in got.generate(frame)] == [c.token_ids for c in ref.generate(frame)]
     assert store.hits == n and store.misses == n
     moved = [with_new_keyframe(f, k) for k, f in enumerate(frame)]
-    assert all(len(m.keyframes) == len(f.keyframes) and m.keyframes[:-1] == f.keyframes[1:] for m, f in zip(moved, frame))
+    assert all(len(m.keyframes) == len(f.keyframes) and m.keyframes[:-1] == f.keyframes[1:]
+               for m, f in zip(moved, frame))
     assert [c.token_ids for c in got.generate(moved)] == [c.token_ids for c in ref.generate(moved)]
     assert store.hits == n and store.misses == 2 * n

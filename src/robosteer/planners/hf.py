@@ -756,8 +756,9 @@ class HFPlanner(TeacherForced, Planner):
         """One forward over tokens ``lo[i]:hi[i]`` of each encoded prompt (right-padded, width rounded up to 64),
         with the images whose tokens lie there; ``past`` = (per-layer keys and values ``[U, kv_heads, P, d]``,
         each row's valid past length): each row attends to its own first ``len`` past slots. The lists of
-        ``past`` are emptied (set to None) as the cache copies them, so the padded past is not held twice. Returns the cache
-        (past slots then this segment's) and the ``[U, P + S]`` mask of its valid slots (``P = 0`` without past)."""
+        ``past`` are emptied (set to None) as the cache copies them, so the padded past is not held twice.
+        Returns the cache (past slots then this segment's) and the ``[U, P + S]`` mask of its valid slots
+        (``P = 0`` without past), on the planner's device."""
         from transformers import DynamicCache
 
         u = len(enc)
@@ -778,7 +779,7 @@ class HFPlanner(TeacherForced, Planner):
         p, plen, kw = 0, [0] * u, {}
         if past is not None:  # consumed: each layer's padded past is released once the cache holds its copy
             pk, pv, plen = past
-            p, kw = pk[0].shape[2], {}
+            p = pk[0].shape[2]
             cache = DynamicCache()
             for layer in range(len(pk)):
                 k, v, pk[layer], pv[layer] = pk[layer], pv[layer], None, None
@@ -789,16 +790,17 @@ class HFPlanner(TeacherForced, Planner):
         for i in range(u):
             mask[i, : plen[i]] = 1
             mask[i, p : p + hi[i] - lo[i]] = 1
+        mask = mask.to(dev)
         if grids:  # a segment without images (a prefix of text only) passes none
             kw.update(self._vision_inputs(keys, patches, grids))
         elif self.vision_cache is not None:
             self.vision_cache.expect(None)
         with torch.no_grad(), self._compiled_blocks():
             # without a past no mask at all: right padding under causal attention (see _prefill)
-            out = self.model(input_ids=ids_in.to(dev), attention_mask=None if past is None else mask.to(dev),
+            out = self.model(input_ids=ids_in.to(dev), attention_mask=None if past is None else mask,
                              mm_token_type_ids=(ids_in == self.image_token_id).long().to(dev),
                              position_ids=torch.from_numpy(pos).to(dev), use_cache=True, logits_to_keep=1, **kw)
-        return getattr(out, "cache", None) or getattr(out, "past_key_values", None), mask.to(dev)
+        return getattr(out, "cache", None) or getattr(out, "past_key_values", None), mask
 
     def _prefill_cached(self, reqs: list[PlannerRequest], rows: list[np.ndarray]) -> tuple[dict[str, Tensor], Any, Tensor]:
         """:meth:`_prefill` (right layout) with kept prompt prefixes (``cfg.prefix_cache_gib``), given the
@@ -834,15 +836,16 @@ class HFPlanner(TeacherForced, Planner):
                 todo[k] = i
         store.misses += len(todo)
         kept = [i for i, k in enumerate(keys) if k in got]
-        whole = [i for i in range(len(reqs)) if i not in set(kept)]
+        whole = [i for i, k in enumerate(keys) if k not in got]
         store.tokens_reused += sum(cut[i] for i in kept)
         parts = []
         if whole:  # the prompts with no kept prefix: whole, in one forward with no past (plain right padding)
             cache, mask = self._segment_forward([enc[i] for i in whole], [rows[i] for i in whole], [0] * len(whole),
                                                 [n[i] for i in whole])
             kv = [_layer_kv(cache, layer) for layer in range(n_layers)]
+            at = {i: j for j, i in enumerate(whole)}
             for k, i in todo.items():
-                j = whole.index(i)
+                j = at[i]
                 store.put(k, [t[j, :, : cut[i]].clone() for t, _ in kv], [t[j, :, : cut[i]].clone() for _, t in kv])
             parts.append((whole, kv, mask))
             del cache
@@ -863,7 +866,7 @@ class HFPlanner(TeacherForced, Planner):
             parts.append((kept, [_layer_kv(cache, layer) for layer in range(n_layers)], mask))
             del cache
         last_ids = torch.tensor([[e[0][-1]] for e in enc], dtype=torch.long, device=self.device)
-        if len(parts) == 1 and parts[0][0] == list(range(len(reqs))):
+        if len(parts) == 1:  # one part holds every row, in order
             _, kv, mask = parts[0]
             return {"input_ids": last_ids}, KVLayers(kv), mask
         return {"input_ids": last_ids}, *KVLayers.merged(parts, len(reqs))

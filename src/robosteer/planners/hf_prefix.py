@@ -81,16 +81,17 @@ class KVLayers:
         part's slots at the start of its rows and zeros (masked) after; returns it and its ``[u, W]`` mask. Each
         part's layer is released once copied, so the parts and the whole are not all held at once."""
         w = max(m.shape[1] for _, _, m in parts)
-        mask = torch.zeros((u, w), dtype=torch.long, device=parts[0][2].device)
-        for rows, _, m in parts:
-            mask[torch.tensor(rows, device=mask.device), : m.shape[1]] = m.to(mask.device)
+        device = parts[0][2].device
+        index = [torch.tensor(rows, device=device) for rows, _, _ in parts]  # once, not per layer
+        mask = torch.zeros((u, w), dtype=torch.long, device=device)
+        for idx, (_, _, m) in zip(index, parts):
+            mask[idx, : m.shape[1]] = m
         out = []
         for layer in range(len(parts[0][1])):
             k0 = parts[0][1][layer][0]
             k = k0.new_zeros((u, k0.shape[1], w, k0.shape[3]))
             v = torch.zeros_like(k)
-            for rows, kv, m in parts:
-                idx = torch.tensor(rows, device=k.device)
+            for idx, (_, kv, m) in zip(index, parts):
                 pk, pv = kv[layer]
                 kv[layer] = None
                 k[idx, :, : m.shape[1]] = pk
