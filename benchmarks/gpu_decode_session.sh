@@ -11,7 +11,9 @@
 # STEPS=q a quick one (about 3 minutes): batch 64, eager prefill, both decode settings and their profiles;
 # STEPS=f the headline figures first (about 4 minutes, for a session with little device time left): batch 64,
 # compiled prefill, eager then compiled decode layers then kept prompt prefixes, no breakdown or profile.
-# Steps run in the order f, q, 1, 2 whatever order STEPS names them in.
+# STEPS=r the real GRPO step's calls with compiled prefill and kept prompt prefixes (8 GiB), eager then compiled
+# decode layers, plain HF on the same calls in the same process (about 4 minutes; timeout STEPR_S, default 260).
+# Steps run in the order f, r, q, 1, 2 whatever order STEPS names them in.
 # ARCH=tiny runs the same steps on the tiny random model (a CPU smoke test: ARCH=tiny bash ... /tmp/g).
 # Wheels: where transformers is missing and a .whl/ folder of the project's wheels is here (the device has no
 # package index), they are installed first.
@@ -36,6 +38,11 @@ if [[ $steps == *f* ]]; then
 echo "== f. batch 64, compiled prefill: eager then compiled decode layers, then kept prompt prefixes (no profiles)"
 timeout ${STEPF_S:-280} $P --batches 64 --compile-blocks --then-compile-decode --then-prefix-cache 8 \
   --skip static_compiled,grpo_step,prefill,forced_prefix,group --json "$out/planner_b64_fast.json" 2>&1 | quiet | tail -10
+fi
+if [[ $steps == *r* ]]; then
+echo "== r. a real GRPO step's calls, compiled prefill, kept prompt prefixes: eager then compiled decode layers"
+timeout ${STEPR_S:-260} $R --passes 2 --compile-blocks --prefix-cache-gib 8 --then-compile-decode \
+  --json "$out/rollout_prefix.json" 2>&1 | quiet | tail -10
 fi
 if [[ $steps == *q* ]]; then
 echo "== q. batch 64, eager prefill: eager then compiled decode layers (one process), decode-step profiles"
