@@ -501,6 +501,8 @@ def main() -> None:
                          "compiled with --compile-prefill")
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/hf_planner.json"))
     a = ap.parse_args()
+    if a.then_prefix_cache > 0 and not a.then_compile_decode:
+        ap.error("--then-prefix-cache needs --then-compile-decode (it is the step after the compiled decode layers)")
     device = "cuda" if torch.cuda.is_available() else "cpu"
     skip = set(filter(None, a.skip.split(",")))
     planner, build_s = build_planner(a.arch, device, a.image_size, a.new_tokens, a.grad_checkpointing, a.dtype)
@@ -549,14 +551,19 @@ def main() -> None:
             if "robosteer" not in skip:
                 planner.cfg.max_new_tokens = a.new_tokens
 
-                def cold():
-                    if planner.vision_cache is not None:
-                        planner.vision_cache.clear()
+                def cold():  # no frame and no prompt prefix kept: the untimed call of timed() kept both
+                    planner.clear_caches(graphs=False)
                     return robosteer_generate(planner, reqs)
 
+                store = getattr(planner, "_prefixes", None)  # made by the first generate
+                reused0 = store.tokens_reused if store is not None else 0
                 t2, mine = timed(cold, device, reps)
                 same = sum(m == o[: len(m)] for m, o in zip(mine, base_out))
                 res["robosteer"][b] = {"s_per_batch": t2, "decisions_per_s": b / t2, "same_tokens_as_plain": f"{same}/{b}"}
+                store = getattr(planner, "_prefixes", None)
+                if store is not None and planner.cfg.prefix_cache_gib > 0:
+                    # a cold call reuses no kept prefix (session 13's first run on a GPU timed one that did)
+                    res["robosteer"][b]["cold_prefix_tokens_reused"] = store.tokens_reused - reused0
                 print(f"robosteer (cold)  b={b:3d} {t2:7.3f}s/batch {b / t2:7.2f} decisions/s same {same}/{b}", flush=True)
                 # as in a rollout: each decision brings one new frame, its other 15 were seen by earlier calls
                 fresh = [with_new_frame(r, k) for k, r in enumerate(reqs)]

@@ -788,3 +788,27 @@ def test_benchmark_rollout_requests_keep_or_move_the_keyframes_as_named(models):
                for m, f in zip(moved, frame))
     assert [c.token_ids for c in got.generate(moved)] == [c.token_ids for c in ref.generate(moved)]
     assert store.hits == n and store.misses == 2 * n
+
+
+def test_benchmark_cold_timing_keeps_no_prompt_prefix_and_matches_plain_hf(tmp_path):
+    """The GPU benchmark's cold batch with kept prefixes on starts from none kept (session 13's first GPU run
+    timed a call that reused the untimed call's prefixes, and compiled the new shapes inside the timing); its
+    float32 tokens are plain HF greedy's."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "b.json"
+    cmd = [sys.executable, str(root / "benchmarks" / "bench_hf_planner.py"), "--arch", "tiny", "--new-tokens", "4",
+           "--decode", "graph", "--padding", "right", "--batches", "4", "--prefix-cache-gib", "1",
+           "--skip", "static_compiled,grpo_step,prefill,forced_prefix,group", "--json", str(out)]
+    subprocess.run(cmd, check=True, capture_output=True, cwd=root, timeout=300)
+    got = json.loads(out.read_text())["results"]["robosteer"]["4"]
+    assert got["cold_prefix_tokens_reused"] == 0
+    assert got["same_tokens_as_plain"] == "4/4"
+    assert got["rollout_frames_encoded"] == "4/32"  # kept prefixes: only the 8 recent frames are looked up
+    bad = subprocess.run(cmd[:-2] + ["--then-prefix-cache", "1", "--json", str(out)], capture_output=True,
+                         text=True, cwd=root, timeout=120)
+    assert bad.returncode == 2 and "--then-prefix-cache needs --then-compile-decode" in bad.stderr
