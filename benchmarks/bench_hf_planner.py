@@ -143,6 +143,15 @@ def sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
+def once(fn, device: str) -> float:
+    """Seconds for one call of ``fn`` (no warm-up: the caller ran one of its shape)."""
+    sync(device)
+    t0 = time.perf_counter()
+    fn()
+    sync(device)
+    return time.perf_counter() - t0
+
+
 def timed(fn, device: str, reps: int = 1) -> tuple[float, object]:
     out = fn()  # warm-up (allocations, compilation)
     sync(device)
@@ -376,11 +385,8 @@ def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, col
     save()
     if planner.vision_cache is not None:  # the cache holds every frame of reqs after cold()
         robosteer_generate(planner, [with_new_frame(r, k + 400) for k, r in enumerate(reqs)])
-        sync(device)
-        t0 = time.perf_counter()
-        robosteer_generate(planner, [with_new_frame(r, k + 500) for k, r in enumerate(reqs)])
-        sync(device)
-        t_r = time.perf_counter() - t0
+        t_r = once(lambda: robosteer_generate(planner, [with_new_frame(r, k + 500) for k, r in enumerate(reqs)]),
+                   device)
         out.update({"rollout_s": t_r, "rollout_decisions_per_s": b / t_r})
         store = getattr(planner, "_prefixes", None)
         if store is not None and planner.cfg.prefix_cache_gib > 0:
@@ -393,11 +399,7 @@ def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, col
                         else with_new_frame(r, k + off) for k, r in enumerate(reqs)]
 
             robosteer_generate(planner, mixed(700))
-            sync(device)
-            t0 = time.perf_counter()
-            robosteer_generate(planner, mixed(800))
-            sync(device)
-            t_m = time.perf_counter() - t0
+            t_m = once(lambda: robosteer_generate(planner, mixed(800)), device)
             out.update({"rollout_new_keyframe_1_in_8_s": t_m, "rollout_new_keyframe_1_in_8_decisions_per_s": b / t_m})
             prefix_stats(out, store)
             save()
@@ -555,8 +557,7 @@ def main() -> None:
                     planner.clear_caches(graphs=False)
                     return robosteer_generate(planner, reqs)
 
-                store = getattr(planner, "_prefixes", None)  # made by the first generate
-                reused0 = store.tokens_reused if store is not None else 0
+                reused0 = getattr(getattr(planner, "_prefixes", None), "tokens_reused", 0)  # made by a generate
                 t2, mine = timed(cold, device, reps)
                 same = sum(m == o[: len(m)] for m, o in zip(mine, base_out))
                 res["robosteer"][b] = {"s_per_batch": t2, "decisions_per_s": b / t2, "same_tokens_as_plain": f"{same}/{b}"}
@@ -576,11 +577,7 @@ def main() -> None:
                     if planner.cfg.compile_blocks != "none":  # compile this shape first (one new frame each)
                         robosteer_generate(planner, [with_new_frame(r, k + 100) for k, r in enumerate(reqs)])
                     h0, m0 = planner.vision_cache.hits, planner.vision_cache.misses
-                    sync(device)
-                    t0 = time.perf_counter()
-                    robosteer_generate(planner, fresh)
-                    sync(device)
-                    t_w = time.perf_counter() - t0
+                    t_w = once(lambda: robosteer_generate(planner, fresh), device)
                     hits, misses = planner.vision_cache.hits - h0, planner.vision_cache.misses - m0
                     res["robosteer"][b].update({"rollout_s_per_batch": t_w, "rollout_decisions_per_s": b / t_w,
                                                 "rollout_frames_encoded": f"{misses}/{hits + misses}"})
@@ -592,11 +589,7 @@ def main() -> None:
                         planner.prefix_ids = planner._forced_prefix()
                         planner.prefix_text = planner.tokenizer.decode(planner.prefix_ids)
                         fresh2 = [with_new_frame(r, k + 7) for k, r in enumerate(reqs)]
-                        sync(device)
-                        t0 = time.perf_counter()
-                        robosteer_generate(planner, fresh2)
-                        sync(device)
-                        t_f = time.perf_counter() - t0
+                        t_f = once(lambda: robosteer_generate(planner, fresh2), device)
                         planner.prefix_ids, planner.prefix_text = [], ""
                         res["robosteer"][b].update({"rollout_forced_prefix_s_per_batch": t_f,
                                                     "rollout_forced_prefix_decisions_per_s": b / t_f,
