@@ -193,6 +193,61 @@ def robosteer_generate(planner, reqs):
     return [c.token_ids for c in planner.generate(reqs)]
 
 
+def plain_with_logprobs(planner, reqs, new_tokens: int) -> tuple[list[list[int]], list[list[float]]]:
+    """Plain HF greedy ``generate`` (as :func:`plain_generate`) and each chosen token's log-probability under
+    the model's raw logits (before the min-length processor), normalised as robosteer normalises its own: over
+    the vocabulary less the vision placeholder tokens, which robosteer never emits."""
+    from robosteer.planners.hf import _ban
+    from robosteer.planners.hf_vision import original_vision_attention
+
+    inputs, p = planner._batch(reqs, pack=False)
+    if planner.vision_cache is not None:
+        planner.vision_cache.expect(None)
+    with torch.no_grad(), original_vision_attention(planner.model.base_model.model.model.visual):
+        out = planner.model.generate(**inputs, max_new_tokens=new_tokens, min_new_tokens=new_tokens,
+                                     do_sample=False, output_logits=True, return_dict_in_generate=True)
+    ids = out.sequences[:, p:]
+    lp = torch.stack([torch.log_softmax(_ban(x.float(), planner.banned), -1) for x in out.logits], 1)
+    return ids.tolist(), lp.gather(-1, ids[..., None])[..., 0].tolist()
+
+
+def agreement(planner, reqs, new_tokens: int, device: str, save=lambda: None, out: dict | None = None) -> dict:
+    """robosteer's greedy decode against plain HF greedy on the same inputs, with the planner's settings as
+    given (compiled prefill and decode layers, kept prompt prefixes): a cold call (nothing kept), a rollout
+    call (one new frame each, keyframes as before: kept prefixes are reused) and a call in which one decision
+    in 8 has a new keyframe (its prefix computed, the others reused). Per call: decisions whose tokens equal
+    plain HF's (robosteer may stop earlier, at an end token), the largest log-probability difference over the
+    tokens both chose alike, and the prompt tokens that kept prefixes supplied."""
+    out = {} if out is None else out
+    store = lambda: getattr(planner, "_prefixes", None)  # noqa: E731 (made by the first generate)
+
+    def check(name: str, batch) -> None:
+        t0 = time.perf_counter()
+        ids, lps = plain_with_logprobs(planner, batch, new_tokens)
+        reused0 = store().tokens_reused if store() is not None else 0
+        mine = planner.generate(batch)
+        sync(device)
+        same, worst, tokens = 0, 0.0, 0
+        for c, o, lp in zip(mine, ids, lps):
+            n = next((i for i, (x, y) in enumerate(zip(c.token_ids, o)) if x != y), len(c.token_ids))
+            same += n == len(c.token_ids)
+            tokens += n
+            worst = max([worst] + [abs(x - y) for x, y in zip(c.logprobs[:n], lp[:n])])
+        out[name] = {"same_tokens_as_plain": f"{same}/{len(batch)}", "max_abs_logprob_diff": worst,
+                     "tokens_compared": tokens, "prefix_tokens_reused": (store().tokens_reused - reused0)
+                     if store() is not None else 0, "s": time.perf_counter() - t0}
+        print(f"agreement {name:9s} same tokens {same}/{len(batch)}, max |logprob diff| {worst:.2e} over {tokens} "
+              f"tokens, prefix tokens reused {out[name]['prefix_tokens_reused']}", flush=True)
+        save()
+
+    planner.clear_caches()
+    check("cold", reqs)
+    check("rollout", [with_new_frame(r, k + 900) for k, r in enumerate(reqs)])
+    check("new_keyframe_1_in_8", [with_new_keyframe(with_new_frame(r, k + 950), k + 950) if k % 8 == 0
+                                   else with_new_frame(r, k + 950) for k, r in enumerate(reqs)])
+    return out
+
+
 def flops_per_decision(cfg, prompt_tokens: float, visual_patches: float) -> float:
     """Forward FLOPs of one prompt: 2 x params x tokens for the language model and the vision tower, plus
     attention scores (causal: half the square)."""
@@ -501,6 +556,10 @@ def main() -> None:
     ap.add_argument("--prefill-variants", action="store_true",
                     help="time the planner's own prefill (tower included) in each layout x adapter dtype, and "
                          "compiled with --compile-prefill")
+    ap.add_argument("--agreement", action="store_true",
+                    help="only check robosteer's greedy decode (the settings given) against plain HF greedy on the "
+                         "first of --batches: a cold call, a rollout call, one with 1 in 8 new keyframes; no "
+                         "timings (use --dtype float32 on random weights)")
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/hf_planner.json"))
     a = ap.parse_args()
     if a.then_prefix_cache > 0 and not a.then_compile_decode:
@@ -543,6 +602,13 @@ def main() -> None:
     def save() -> None:  # after every measurement: a run cut off by a time limit keeps what it measured
         a.json.write_text(json.dumps(out, indent=2) + "\n")
 
+    if a.agreement:
+        planner.cfg.max_new_tokens = a.new_tokens
+        res["agreement"] = {"batch": batches[0]}
+        agreement(planner, reqs_all[: batches[0]], a.new_tokens, device, save, res["agreement"])
+        save()
+        print(f"wrote {a.json}")
+        return
     for b in batches:
         reqs = reqs_all[:b]
         reps = 3 if b == 1 else 1

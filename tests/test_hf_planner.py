@@ -812,3 +812,27 @@ def test_benchmark_cold_timing_keeps_no_prompt_prefix_and_matches_plain_hf(tmp_p
     bad = subprocess.run(cmd[:-2] + ["--then-prefix-cache", "1", "--json", str(out)], capture_output=True,
                          text=True, cwd=root, timeout=120)
     assert bad.returncode == 2 and "--then-prefix-cache needs --then-compile-decode" in bad.stderr
+
+
+def test_benchmark_agreement_check_compares_each_fast_path_with_plain_hf(tmp_path):
+    """The GPU agreement check (``bench_hf_planner.py --agreement``) on the tiny model in float32: compiled
+    decode layers and kept prompt prefixes give plain HF greedy's tokens and log-probabilities on a cold call,
+    a rollout call (prefixes reused) and a call with one new keyframe in 8 (one prefix computed)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "a.json"
+    cmd = [sys.executable, str(root / "benchmarks" / "bench_hf_planner.py"), "--arch", "tiny", "--new-tokens", "6",
+           "--decode", "graph", "--padding", "right", "--lora-rollout-dtype", "merged", "--batches", "8",
+           "--compile-decode", "--prefix-cache-gib", "1", "--agreement", "--json", str(out)]
+    subprocess.run(cmd, check=True, capture_output=True, cwd=root, timeout=300)
+    got = json.loads(out.read_text())["results"]["agreement"]
+    for name in ("cold", "rollout", "new_keyframe_1_in_8"):
+        assert got[name]["same_tokens_as_plain"] == "8/8", (name, got[name])
+        assert got[name]["tokens_compared"] == 48
+        assert got[name]["max_abs_logprob_diff"] < 1e-4, (name, got[name])
+    assert got["cold"]["prefix_tokens_reused"] == 0
+    assert got["rollout"]["prefix_tokens_reused"] > got["new_keyframe_1_in_8"]["prefix_tokens_reused"] > 0
