@@ -217,7 +217,8 @@ def agreement(planner, reqs, new_tokens: int, device: str, save=lambda: None, ou
     call (one new frame each, keyframes as before: kept prefixes are reused) and a call in which one decision
     in 8 has a new keyframe (its prefix computed, the others reused). Per call: decisions whose tokens equal
     plain HF's (robosteer may stop earlier, at an end token), the largest log-probability difference over the
-    tokens both chose alike, and the prompt tokens that kept prefixes supplied."""
+    tokens both chose alike, the prompt tokens that kept prefixes supplied, and the wall time of both calls
+    (compilation included: not a speed figure)."""
     out = {} if out is None else out
     store = lambda: getattr(planner, "_prefixes", None)  # noqa: E731 (made by the first generate)
 
@@ -235,7 +236,7 @@ def agreement(planner, reqs, new_tokens: int, device: str, save=lambda: None, ou
             worst = max([worst] + [abs(x - y) for x, y in zip(c.logprobs[:n], lp[:n])])
         out[name] = {"same_tokens_as_plain": f"{same}/{len(batch)}", "max_abs_logprob_diff": worst,
                      "tokens_compared": tokens, "prefix_tokens_reused": (store().tokens_reused - reused0)
-                     if store() is not None else 0, "s": time.perf_counter() - t0}
+                     if store() is not None else 0, "check_wall_s": time.perf_counter() - t0}
         print(f"agreement {name:9s} same tokens {same}/{len(batch)}, max |logprob diff| {worst:.2e} over {tokens} "
               f"tokens, prefix tokens reused {out[name]['prefix_tokens_reused']}", flush=True)
         save()
