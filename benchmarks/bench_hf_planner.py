@@ -177,38 +177,44 @@ def profiler_table(fn, device: str, path: Path, rows: int = 30) -> str:
     return table
 
 
-def plain_generate(planner, reqs, new_tokens: int, **kw):
+def plain_generate(planner, reqs, new_tokens: int, logprobs: bool = False, **kw):
+    """Plain HF greedy ``generate`` (every image through the tower, HF's own vision attention): the new token
+    ids of each request; with ``logprobs`` also each chosen token's log-probability under the raw logits
+    (before the min-length processor), normalised as robosteer normalises its own: over the vocabulary less the
+    vision placeholder tokens, which robosteer never emits."""
+    from robosteer.planners.hf import _ban
     from robosteer.planners.hf_vision import original_vision_attention
 
     inputs, p = planner._batch(reqs, pack=False)
     if planner.vision_cache is not None:
         planner.vision_cache.expect(None)  # plain: every image through the tower
+    if logprobs:
+        kw.update(output_logits=True, return_dict_in_generate=True)
     with torch.no_grad(), original_vision_attention(planner.model.base_model.model.model.visual):
-        seq = planner.model.generate(**inputs, max_new_tokens=new_tokens, min_new_tokens=new_tokens,
+        out = planner.model.generate(**inputs, max_new_tokens=new_tokens, min_new_tokens=new_tokens,
                                      do_sample=False, **kw)
-    return seq[:, p:].tolist()
+    if not logprobs:
+        return out[:, p:].tolist()
+    ids = out.sequences[:, p:]
+    lp = torch.stack([torch.log_softmax(_ban(x.float(), planner.banned), -1) for x in out.logits], 1)
+    return ids.tolist(), lp.gather(-1, ids[..., None])[..., 0].tolist()
 
 
 def robosteer_generate(planner, reqs):
     return [c.token_ids for c in planner.generate(reqs)]
 
 
-def plain_with_logprobs(planner, reqs, new_tokens: int) -> tuple[list[list[int]], list[list[float]]]:
-    """Plain HF greedy ``generate`` (as :func:`plain_generate`) and each chosen token's log-probability under
-    the model's raw logits (before the min-length processor), normalised as robosteer normalises its own: over
-    the vocabulary less the vision placeholder tokens, which robosteer never emits."""
-    from robosteer.planners.hf import _ban
-    from robosteer.planners.hf_vision import original_vision_attention
+def prefix_tokens_reused(planner) -> int:
+    """Prompt tokens that kept prefixes have supplied so far (0 before the first generate makes the store)."""
+    store = getattr(planner, "_prefixes", None)
+    return store.tokens_reused if store is not None else 0
 
-    inputs, p = planner._batch(reqs, pack=False)
-    if planner.vision_cache is not None:
-        planner.vision_cache.expect(None)
-    with torch.no_grad(), original_vision_attention(planner.model.base_model.model.model.visual):
-        out = planner.model.generate(**inputs, max_new_tokens=new_tokens, min_new_tokens=new_tokens,
-                                     do_sample=False, output_logits=True, return_dict_in_generate=True)
-    ids = out.sequences[:, p:]
-    lp = torch.stack([torch.log_softmax(_ban(x.float(), planner.banned), -1) for x in out.logits], 1)
-    return ids.tolist(), lp.gather(-1, ids[..., None])[..., 0].tolist()
+
+def with_new_keyframes_1_in_8(reqs, off: int):
+    """A rollout call in which one decision in 8 has just kept a new keyframe (its prompt prefix is new), the
+    others only a new frame: a kept-prefix call that mixes whole prompts and remainders."""
+    return [with_new_keyframe(with_new_frame(r, k + off), k + off) if k % 8 == 0 else with_new_frame(r, k + off)
+            for k, r in enumerate(reqs)]
 
 
 def agreement(planner, reqs, new_tokens: int, device: str, save=lambda: None, out: dict | None = None) -> dict:
@@ -220,12 +226,11 @@ def agreement(planner, reqs, new_tokens: int, device: str, save=lambda: None, ou
     tokens both chose alike, the prompt tokens that kept prefixes supplied, and the wall time of both calls
     (compilation included: not a speed figure)."""
     out = {} if out is None else out
-    store = lambda: getattr(planner, "_prefixes", None)  # noqa: E731 (made by the first generate)
 
     def check(name: str, batch) -> None:
         t0 = time.perf_counter()
-        ids, lps = plain_with_logprobs(planner, batch, new_tokens)
-        reused0 = store().tokens_reused if store() is not None else 0
+        ids, lps = plain_generate(planner, batch, new_tokens, logprobs=True)
+        reused0 = prefix_tokens_reused(planner)
         mine = planner.generate(batch)
         sync(device)
         same, worst, tokens = 0, 0.0, 0
@@ -235,8 +240,8 @@ def agreement(planner, reqs, new_tokens: int, device: str, save=lambda: None, ou
             tokens += n
             worst = max([worst] + [abs(x - y) for x, y in zip(c.logprobs[:n], lp[:n])])
         out[name] = {"same_tokens_as_plain": f"{same}/{len(batch)}", "max_abs_logprob_diff": worst,
-                     "tokens_compared": tokens, "prefix_tokens_reused": (store().tokens_reused - reused0)
-                     if store() is not None else 0, "check_wall_s": time.perf_counter() - t0}
+                     "tokens_compared": tokens, "prefix_tokens_reused": prefix_tokens_reused(planner) - reused0,
+                     "check_wall_s": time.perf_counter() - t0}
         print(f"agreement {name:9s} same tokens {same}/{len(batch)}, max |logprob diff| {worst:.2e} over {tokens} "
               f"tokens, prefix tokens reused {out[name]['prefix_tokens_reused']}", flush=True)
         save()
@@ -244,8 +249,7 @@ def agreement(planner, reqs, new_tokens: int, device: str, save=lambda: None, ou
     planner.clear_caches()
     check("cold", reqs)
     check("rollout", [with_new_frame(r, k + 900) for k, r in enumerate(reqs)])
-    check("new_keyframe_1_in_8", [with_new_keyframe(with_new_frame(r, k + 950), k + 950) if k % 8 == 0
-                                   else with_new_frame(r, k + 950) for k, r in enumerate(reqs)])
+    check("new_keyframe_1_in_8", with_new_keyframes_1_in_8(reqs, 950))
     return out
 
 
@@ -448,14 +452,10 @@ def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, col
         if store is not None and planner.cfg.prefix_cache_gib > 0:
             prefix_stats(out, store)
             save()
-            # a rollout call in which one decision in 8 has just kept a new keyframe: its prefix is computed
-            # (prefilled whole), the other 7 reuse theirs; a mixed call (two forwards)
-            def mixed(off):
-                return [with_new_keyframe(with_new_frame(r, k + off), k + off) if k % 8 == 0
-                        else with_new_frame(r, k + off) for k, r in enumerate(reqs)]
-
-            robosteer_generate(planner, mixed(700))
-            t_m = once(lambda: robosteer_generate(planner, mixed(800)), device)
+            # one decision in 8 with a new keyframe: its prefix is computed (prefilled whole), the other 7 reuse
+            # theirs; a mixed call (two forwards)
+            robosteer_generate(planner, with_new_keyframes_1_in_8(reqs, 700))
+            t_m = once(lambda: robosteer_generate(planner, with_new_keyframes_1_in_8(reqs, 800)), device)
             out.update({"rollout_new_keyframe_1_in_8_s": t_m, "rollout_new_keyframe_1_in_8_decisions_per_s": b / t_m})
             prefix_stats(out, store)
             save()
@@ -607,7 +607,6 @@ def main() -> None:
         planner.cfg.max_new_tokens = a.new_tokens
         res["agreement"] = {"batch": batches[0]}
         agreement(planner, reqs_all[: batches[0]], a.new_tokens, device, save, res["agreement"])
-        save()
         print(f"wrote {a.json}")
         return
     for b in batches:
@@ -624,14 +623,14 @@ def main() -> None:
                     planner.clear_caches(graphs=False)
                     return robosteer_generate(planner, reqs)
 
-                reused0 = getattr(getattr(planner, "_prefixes", None), "tokens_reused", 0)  # made by a generate
+                reused0 = prefix_tokens_reused(planner)
                 t2, mine = timed(cold, device, reps)
                 same = sum(m == o[: len(m)] for m, o in zip(mine, base_out))
                 res["robosteer"][b] = {"s_per_batch": t2, "decisions_per_s": b / t2, "same_tokens_as_plain": f"{same}/{b}"}
                 store = getattr(planner, "_prefixes", None)
                 if store is not None and planner.cfg.prefix_cache_gib > 0:
                     # a cold call reuses no kept prefix (session 13's first run on a GPU timed one that did)
-                    res["robosteer"][b]["cold_prefix_tokens_reused"] = store.tokens_reused - reused0
+                    res["robosteer"][b]["cold_prefix_tokens_reused"] = prefix_tokens_reused(planner) - reused0
                 print(f"robosteer (cold)  b={b:3d} {t2:7.3f}s/batch {b / t2:7.2f} decisions/s same {same}/{b}", flush=True)
                 # as in a rollout: each decision brings one new frame, its other 15 were seen by earlier calls
                 fresh = [with_new_frame(r, k) for k, r in enumerate(reqs)]

@@ -19,7 +19,10 @@
 # Steps run in the order a, f, r, q, 1, 2 whatever order STEPS names them in.
 # ARCH=tiny runs the same steps on the tiny random model (a CPU smoke test: ARCH=tiny bash ... /tmp/g).
 # Wheels: where robosteer's hf planner does not import and a .whl/ folder of the project's wheels is here (the
-# device has no package index), they are installed first.
+# device has no package index), they are installed first. The device image lacks only gymnasium; make the folder
+# with `python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp
+# --platform manylinux2014_x86_64 -d .whl gymnasium==1.2.2 farama-notifications==0.0.4` (list .whl/ in
+# .git/info/exclude) and carry it.
 set -u
 out=${1:?usage: gpu_decode_session.sh OUT_DIR [DRIVER]}
 driver=${2:-ckpt:runs/demo-lite/sft/checkpoints/001250}
