@@ -97,3 +97,25 @@ def test_conditions_in_worker_processes_equal_the_one_process_run(tmp_path):
         r1, r2 = ([json.loads(x)["rewards"] for x in (tmp_path / d / name / "metrics.jsonl").read_text().splitlines()]
                   for d in ("one", "two"))
         assert r1 == r2, name
+
+
+def test_determinism_check_gives_the_same_fingerprint_twice(tmp_path):
+    """``benchmarks/check_determinism.py`` (used to tell a code change from a CPU's float arithmetic) gives the
+    same dataset digest and SFT loss in two fresh processes on one thread."""
+    import json
+    import math
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    got = []
+    for name in ("a", "b"):
+        cmd = [sys.executable, str(root / "benchmarks" / "check_determinism.py"), "--out", str(tmp_path / name),
+               "--episodes", "8", "--sft-steps", "2"]
+        subprocess.run(cmd, check=True, capture_output=True, cwd=root, timeout=300)
+        got.append(json.loads((tmp_path / name / "determinism.json").read_text()))
+    assert got[0] == got[1]
+    assert len(got[0]["data_sha256_16"]) == 16 and got[0]["sft"]["step"] == 2
+    assert math.isfinite(got[0]["sft"]["train/loss"]) and got[0]["sft"]["train/loss"] > 0
+    assert "grpo" not in got[0]  # no warm start given: SFT only
