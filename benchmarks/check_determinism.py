@@ -15,7 +15,10 @@ import argparse
 import hashlib
 import json
 import shutil
+import sys
 from pathlib import Path
+
+MARK = ".check_determinism"
 
 
 def _digest(folder: Path) -> str:
@@ -34,23 +37,40 @@ def _metrics(run: Path, keys: tuple[str, ...]) -> list[dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, required=True, help="scratch folder (emptied first)")
+    ap.add_argument("--out", type=Path, required=True,
+                    help="scratch folder: new, empty, or an earlier run of this check (emptied first)")
     ap.add_argument("--episodes", type=int, default=1000, help="oracle episodes per task (the demo's 1,000)")
     ap.add_argument("--sft-steps", type=int, default=30)
     ap.add_argument("--init", default="", help="warm start for the GRPO steps (ckpt:PATH); none: SFT only")
     ap.add_argument("--rl-steps", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
+    from robosteer.errors import RobosteerError
 
+    try:
+        _check(a)
+    except RobosteerError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _check(a: argparse.Namespace) -> None:
     import torch
 
     from robosteer.envs.memtable.tasks import resolve_tasks
+    from robosteer.errors import RobosteerError
+    from robosteer.planners.base import load_planner
     from robosteer.sft.dataset import build_dataset
     from robosteer.sft.trainer import preset, train_sft
 
+    if a.out.exists() and any(a.out.iterdir()) and not (a.out / MARK).exists():
+        raise RobosteerError(f"--out {a.out} holds other files; give a new folder (this check empties it)")
+    if a.init:
+        load_planner(a.init)  # a missing or bad warm start fails now, not after the SFT steps
     torch.set_num_threads(a.threads)
     shutil.rmtree(a.out, ignore_errors=True)
     a.out.mkdir(parents=True)
+    (a.out / MARK).touch()  # this folder is this check's to empty next time, even if this run stops early
     data = a.out / "sft-data"
     build_dataset(data, tuple(resolve_tasks("suite:permanence")), a.episodes, 16, swap_free=0.5)
     result: dict = {"threads": a.threads, "episodes": a.episodes, "data_sha256_16": _digest(data)}

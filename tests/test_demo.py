@@ -119,3 +119,25 @@ def test_determinism_check_gives_the_same_fingerprint_twice(tmp_path):
     assert len(got[0]["data_sha256_16"]) == 16 and got[0]["sft"]["step"] == 2
     assert math.isfinite(got[0]["sft"]["train/loss"]) and got[0]["sft"]["train/loss"] > 0
     assert "grpo" not in got[0]  # no warm start given: SFT only
+
+
+def test_determinism_check_refuses_bad_input_in_one_line_and_keeps_files(tmp_path):
+    """A missing warm start fails before any work; a folder of other files is refused and left as it was."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "check_determinism.py"
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=120)
+
+    r = run("--out", str(tmp_path / "new"), "--init", f"ckpt:{tmp_path / 'nope'}")
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0
+    assert r.stderr.startswith("error: checkpoint not found:") and not (tmp_path / "new").exists()
+    keep = tmp_path / "keep"
+    keep.mkdir()
+    (keep / "results.json").write_text("{}")
+    r = run("--out", str(keep))
+    assert r.returncode == 2 and "holds other files" in r.stderr and r.stderr.strip().count("\n") == 0
+    assert [p.name for p in keep.iterdir()] == ["results.json"]
