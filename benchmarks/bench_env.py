@@ -172,7 +172,7 @@ def main() -> int:
     args = ap.parse_args()
     cpu = pin_one_core()
     from robosteer import __version__
-    from robosteer.envs.memtable.tasks import TASKS
+    from robosteer.envs.registry import TASKS
 
     try:
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
@@ -182,7 +182,7 @@ def main() -> int:
     main_task = "ButtonUnmaskSwap"
     vec = measure_memtable(main_task, args.episodes, args.seconds)
     single = measure_memtable(main_task, 1, args.seconds)
-    from robosteer.envs.memtable.tasks import get_task
+    from robosteer.envs.registry import get_task
 
     per_task = {t: measure_memtable(t, args.episodes, max(1.0, args.seconds / 2)) for t in TASKS
                 if get_task(t).simulator == "memtable"}

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+from robosteer.planners.hf.workload import memer_requests, plain_generate  # noqa: E402
 
 
 def main() -> None:
@@ -35,9 +35,8 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     from transformers import Qwen3VLForConditionalGeneration
 
-    from bench_hf_planner import memer_requests, plain_generate
     from robosteer.planners.hf import HFConfig, HFPlanner
-    from robosteer.planners.hf_tiny import SPECIALS, build_tokenizer, preprocessor_config, tiny_config
+    from robosteer.planners.hf.tiny import SPECIALS, build_tokenizer, preprocessor_config, tiny_config
 
     device = "cuda" if torch.cuda.is_available() else "cpu"
     tok = build_tokenizer()
@@ -67,7 +66,7 @@ def main() -> None:
             return plain_generate(pl, reqs, n)
 
     def decode_loop(n):
-        from robosteer.planners.hf import _Pick
+        from robosteer.planners.hf.sampling import _Pick
 
         pick = _Pick(False, 1.0, None, pl._gen, pl.banned)
         with torch.no_grad():

@@ -13,8 +13,6 @@ Measured, each path on the same requests:
   token for token against ``plain_hf``;
 * ``group_first_call``: a GRPO step's first decisions (groups of 8 identical prompts), sampled by the
   planner with the shared prefill, beside plain ``generate`` on the same batch;
-* ``static_compiled``: ``generate`` with a static KV cache (transformers compiles the decode step), checked
-  against ``plain_hf`` the same way;
 * ``prefill``: one forward over the prompts (vision tower + language model), TFLOP/s from an analytic FLOP
   count and % of the card's dense bf16 peak;
 * ``grpo_step``: K=8 x B=4 sampled decisions, then log-probabilities with gradient, the clipped policy loss and
@@ -33,133 +31,15 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+from robosteer.planners.hf.workload import (add_hf_settings, apply_hf_settings, breakdown, build_planner,  # noqa: E402
+                                            flops_per_decision, memer_requests, once, plain_generate,
+                                            policy_backward, prefix_stats, prefix_tokens_reused, sync, timed,
+                                            with_new_frame, with_new_keyframes_1_in_8)
 
 PEAK_BF16 = {"H100": 989e12, "H200": 989e12}  # dense bf16 tensor-core peak (SXM)
-
-
-def qwen3_vl_4b_config(special_ids: dict[str, int]):
-    from transformers import Qwen3VLConfig
-
-    text = dict(vocab_size=151936, hidden_size=2560, intermediate_size=9728, num_hidden_layers=36,
-                num_attention_heads=32, num_key_value_heads=8, head_dim=128, max_position_embeddings=262144,
-                rms_norm_eps=1e-6, tie_word_embeddings=True, bos_token_id=None,
-                eos_token_id=special_ids["<|im_end|>"], pad_token_id=special_ids["<|endoftext|>"],
-                rope_parameters={"rope_type": "default", "mrope_section": [24, 20, 20], "mrope_interleaved": True,
-                                 "rope_theta": 5e6})
-    vision = dict(depth=24, hidden_size=1024, intermediate_size=4096, num_heads=16, out_hidden_size=2560,
-                  patch_size=16, spatial_merge_size=2, temporal_patch_size=2, num_position_embeddings=2304,
-                  deepstack_visual_indexes=[5, 11, 17], hidden_act="gelu_pytorch_tanh")
-    return Qwen3VLConfig(text_config=text, vision_config=vision, tie_word_embeddings=True, bos_token_id=None,
-                         image_token_id=special_ids["<|image_pad|>"], video_token_id=special_ids["<|video_pad|>"],
-                         vision_start_token_id=special_ids["<|vision_start|>"],
-                         vision_end_token_id=special_ids["<|vision_end|>"])
-
-
-def build_planner(arch: str, device: str, image_size: int, new_tokens: int, ckpt: bool = False,
-                  dtype_name: str = "auto"):
-    from transformers import Qwen3VLForConditionalGeneration
-
-    from robosteer.planners.hf import HFConfig, HFPlanner
-    from robosteer.planners.hf_tiny import SPECIALS, build_tokenizer, preprocessor_config, tiny_config
-
-    tok = build_tokenizer()
-    ids = {s: tok.convert_tokens_to_ids(s) for s in SPECIALS}
-    cfg = qwen3_vl_4b_config(ids) if arch == "qwen3-vl-4b" else tiny_config("qwen3-vl", len(tok), ids)
-    dtype = torch.bfloat16 if device.startswith("cuda") else torch.float32
-    if dtype_name != "auto":
-        dtype = getattr(torch, dtype_name)
-    torch.manual_seed(0)
-    t0 = time.perf_counter()
-    with torch.device(device):
-        model = Qwen3VLForConditionalGeneration._from_config(cfg, dtype=dtype, attn_implementation="sdpa")
-    model.eval()
-    build_s = time.perf_counter() - t0
-    hcfg = HFConfig(model=f"(random {arch})", image_size=image_size, max_new_tokens=new_tokens,
-                    dtype="bfloat16" if dtype == torch.bfloat16 else "float32", grad_checkpointing=ckpt)
-    planner = HFPlanner.from_parts(model, tok, preprocessor_config("qwen3-vl"), hcfg)
-    planner.model.to(device)  # the fresh LoRA weights too
-    planner.device = torch.device(device)
-    return planner, build_s
-
-
-def memer_requests(n: int, seed: int = 0):
-    """``n`` distinct decisions, each 8 keyframes + 8 recent frames of real MemTable renders."""
-    from robosteer.planners import make_planner
-    from robosteer.planners.base import PlannerRequest
-    from robosteer.rollout.driver import rollout
-
-    res = rollout("ButtonUnmaskSwap", [20260601 + seed], make_planner("oracle"), keep_frames=True, record_every=1)[0]
-    frames = list(res.video)
-    rng = np.random.default_rng(seed)
-    out = []
-    for j in range(n):
-        pick = sorted(rng.choice(len(frames), size=16, replace=False).tolist())
-        kf, win = [frames[k] for k in pick[:8]], [frames[k] for k in pick[8:]]
-        out.append(PlannerRequest("ButtonUnmaskSwap", f"pick up the red cube, then the blue cube (episode {j})",
-                                  window=win, keyframes=kf, seed=20260601, decision=0))
-    return out
-
-
-def fresh_copy(frame, k: int, axis: int = 0):
-    """A frame never shown before: ``frame`` with one image row (``axis=0``) or column (``axis=1``) changed,
-    as a new object without the planner's cached patches."""
-    from dataclasses import replace
-
-    img = frame.image.copy()
-    line = img[k % 256, :, :] if axis == 0 else img[:, k % 256, :]
-    line ^= 1
-    new = replace(frame, image=img)
-    for attr in ("_hf_patches", "_small"):
-        if hasattr(new, attr):
-            delattr(new, attr)
-    return new
-
-
-def with_new_frame(r, k: int):
-    """``r`` with its newest window frame replaced by a frame never shown before, its keyframes kept (until
-    session 11 the copy swapped window and keyframes, which the frame cache does not see but a prefix cache
-    does)."""
-    from dataclasses import replace
-
-    return replace(r, window=r.window[:-1] + [fresh_copy(r.window[-1], k)], decision=r.decision + 1)
-
-
-def with_new_keyframe(r, k: int):
-    """``r`` with its keyframe buffer moved on by one, as when the planner keeps a new keyframe: the oldest
-    dropped, a frame never shown before appended (a changed copy of its oldest recent frame, so the tower runs
-    for it too: slightly pessimistic, a real new keyframe was seen in the window before). Its prompt prefix
-    is new, so a prefix cache misses."""
-    from dataclasses import replace
-
-    return replace(r, keyframes=list(r.keyframes[1:]) + [fresh_copy(r.window[0], k, axis=1)])
-
-
-def sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
-def once(fn, device: str) -> float:
-    """Seconds for one call of ``fn`` (no warm-up: the caller ran one of its shape)."""
-    sync(device)
-    t0 = time.perf_counter()
-    fn()
-    sync(device)
-    return time.perf_counter() - t0
-
-
-def timed(fn, device: str, reps: int = 1) -> tuple[float, object]:
-    out = fn()  # warm-up (allocations, compilation)
-    sync(device)
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        out = fn()
-    sync(device)
-    return (time.perf_counter() - t0) / reps, out
 
 
 def profiler_table(fn, device: str, path: Path, rows: int = 30) -> str:
@@ -177,44 +57,8 @@ def profiler_table(fn, device: str, path: Path, rows: int = 30) -> str:
     return table
 
 
-def plain_generate(planner, reqs, new_tokens: int, logprobs: bool = False, **kw):
-    """Plain HF greedy ``generate`` (every image through the tower, HF's own vision attention): the new token
-    ids of each request; with ``logprobs`` also each chosen token's log-probability under the raw logits
-    (before the min-length processor), normalised as robosteer normalises its own: over the vocabulary less the
-    vision placeholder tokens, which robosteer never emits."""
-    from robosteer.planners.hf import _ban
-    from robosteer.planners.hf_vision import original_vision_attention
-
-    inputs, p = planner._batch(reqs, pack=False)
-    if planner.vision_cache is not None:
-        planner.vision_cache.expect(None)  # plain: every image through the tower
-    if logprobs:
-        kw.update(output_logits=True, return_dict_in_generate=True)
-    with torch.no_grad(), original_vision_attention(planner.model.base_model.model.model.visual):
-        out = planner.model.generate(**inputs, max_new_tokens=new_tokens, min_new_tokens=new_tokens,
-                                     do_sample=False, **kw)
-    if not logprobs:
-        return out[:, p:].tolist()
-    ids = out.sequences[:, p:]
-    lp = torch.stack([torch.log_softmax(_ban(x.float(), planner.banned), -1) for x in out.logits], 1)
-    return ids.tolist(), lp.gather(-1, ids[..., None])[..., 0].tolist()
-
-
 def robosteer_generate(planner, reqs):
     return [c.token_ids for c in planner.generate(reqs)]
-
-
-def prefix_tokens_reused(planner) -> int:
-    """Prompt tokens that kept prefixes have supplied so far (0 before the first generate makes the store)."""
-    store = getattr(planner, "_prefixes", None)
-    return store.tokens_reused if store is not None else 0
-
-
-def with_new_keyframes_1_in_8(reqs, off: int):
-    """A rollout call in which one decision in 8 has just kept a new keyframe (its prompt prefix is new), the
-    others only a new frame: a kept-prefix call that mixes whole prompts and remainders."""
-    return [with_new_keyframe(with_new_frame(r, k + off), k + off) if k % 8 == 0 else with_new_frame(r, k + off)
-            for k, r in enumerate(reqs)]
 
 
 def agreement(planner, reqs, new_tokens: int, device: str, save=lambda: None, out: dict | None = None) -> dict:
@@ -251,75 +95,6 @@ def agreement(planner, reqs, new_tokens: int, device: str, save=lambda: None, ou
     check("rollout", [with_new_frame(r, k + 900) for k, r in enumerate(reqs)])
     check("new_keyframe_1_in_8", with_new_keyframes_1_in_8(reqs, 950))
     return out
-
-
-def flops_per_decision(cfg, prompt_tokens: float, visual_patches: float) -> float:
-    """Forward FLOPs of one prompt: 2 x params x tokens for the language model and the vision tower, plus
-    attention scores (causal: half the square)."""
-    t = cfg.text_config
-    v = cfg.vision_config
-    d, L, f = t.hidden_size, t.num_hidden_layers, t.intermediate_size
-    kv = t.num_key_value_heads * t.head_dim
-    q = t.num_attention_heads * t.head_dim
-    lm = L * (d * q * 2 + d * kv * 2 + 3 * d * f)  # q, o, k, v, gate/up/down
-    attn = L * 2 * 2 * q * prompt_tokens * prompt_tokens / 2  # QK^T and PV, causal
-    vis = v.depth * (4 * v.hidden_size ** 2 + 2 * v.hidden_size * v.intermediate_size)
-    vis_attn = v.depth * 2 * 2 * v.hidden_size * 256 * visual_patches  # attention within each frame (256 patches)
-    return 2 * lm * prompt_tokens + attn + 2 * vis * visual_patches + vis_attn
-
-
-def add_hf_settings(ap: argparse.ArgumentParser) -> None:
-    """The planner settings both hf benchmarks set on robosteer's paths."""
-    ap.add_argument("--padding", default="left", choices=["left", "right"],
-                    help="robosteer's paths: HFConfig.padding (right: no padding mask, causal kernel)")
-    ap.add_argument("--lora-rollout-dtype", default="float32", choices=["float32", "model", "merged"],
-                    help="robosteer's paths: HFConfig.lora_rollout_dtype (model: a bf16 copy of the adapter; "
-                         "merged: W + s*B@A copies, no adapter branch)")
-    ap.add_argument("--decode-cache-gib", type=float, default=16.0,
-                    help="robosteer's paths: HFConfig.decode_cache_gib (earlier calls' decode graphs kept; 0: none)")
-    ap.add_argument("--compile-decode", action="store_true",
-                    help="robosteer's paths: HFConfig.compile_decode=inductor (the decode step's layers compiled, "
-                         "then captured in the CUDA graph)")
-    ap.add_argument("--compile-blocks", action="store_true",
-                    help="robosteer's paths prefill with HFConfig.compile_blocks=inductor (decode=graph)")
-    ap.add_argument("--prefix-cache-gib", type=float, default=0.0,
-                    help="robosteer's paths: HFConfig.prefix_cache_gib (prompt prefixes' KV kept across calls; "
-                         "needs --padding right; 0: off)")
-
-
-def apply_hf_settings(planner, a: argparse.Namespace) -> None:
-    """Set the flags on ``planner.cfg``, checked as any HFConfig is (a bad value: one RobosteerError line)."""
-    from dataclasses import asdict
-
-    from robosteer.planners.hf import HFConfig
-
-    planner.cfg.padding = a.padding
-    planner.cfg.lora_rollout_dtype = a.lora_rollout_dtype
-    planner.cfg.compile_blocks = "inductor" if a.compile_blocks else "none"
-    planner.cfg.decode_cache_gib = a.decode_cache_gib
-    planner.cfg.compile_decode = "inductor" if a.compile_decode else "none"
-    planner.cfg.prefix_cache_gib = a.prefix_cache_gib
-    HFConfig.from_dict(asdict(planner.cfg))
-
-
-def policy_backward(planner, reqs, comps, adv: torch.Tensor, minibatch: int) -> None:
-    """The learner's pass of a GRPO step: log-probabilities with gradient of ``comps`` (the sampled
-    completions), the clipped loss against their recorded log-probabilities with advantages ``adv`` [N]
-    (Dr.GRPO constant normalisation), LoRA backward, in minibatches. Gradients accumulate."""
-    from robosteer.rl.losses import clipped_pg_loss
-
-    norm = float(len(reqs) * planner.cfg.max_new_tokens)
-    for lo in range(0, len(reqs), minibatch):
-        sl = slice(lo, lo + minibatch)
-        logp = planner.logprobs(reqs[sl], comps[sl])
-        mask = torch.zeros_like(logp)
-        old = torch.zeros_like(logp)
-        for i, c in enumerate(comps[sl]):
-            mask[i, : len(c.token_ids)] = 1.0
-            old[i, : len(c.logprobs)] = torch.tensor(c.logprobs, device=logp.device)
-        loss, _ = clipped_pg_loss(logp, old, adv[sl].to(logp.device), mask, 0.2, 0.28, norm)
-        loss.backward()
-        del logp, loss
 
 
 def grpo_step(planner, reqs, minibatch: int, device: str) -> dict:
@@ -416,11 +191,6 @@ def profile_decode(planner, device: str, table_path: Path, reps: int = 20) -> di
     return out
 
 
-def prefix_stats(out: dict, store) -> None:
-    out["prefix_store"] = {"hits": store.hits, "misses": store.misses, "tokens_reused": store.tokens_reused,
-                           "gib": store.bytes / 2**30}
-
-
 def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, cold_table: Path | None = None,
                 out: dict | None = None, save=lambda: None) -> dict:
     """One batch of distinct prompts under the planner's current ``compile_decode``: cold (every frame through
@@ -429,7 +199,6 @@ def decode_mode(planner, reqs, device: str, table: Path | None, parts: bool, col
     step's profile; with ``cold_table`` a profiler table of one whole cold call (tower, compiled prefill, KV
     copy; the decode graph's replays appear as graph launches). Results go into ``out`` (returned), and
     ``save()`` is called after each timing, so a run cut off by its time limit keeps the ones done."""
-    from bench_hf_rollout import breakdown
 
     b = len(reqs)
     planner.clear_caches()  # the last setting's graphs and buffers: memory this one needs
@@ -522,10 +291,7 @@ def main() -> None:
     ap.add_argument("--minibatch", type=int, default=8)
     ap.add_argument("--prefill-batch", type=int, default=8)
     ap.add_argument("--grad-checkpointing", action="store_true", help="the GRPO step recomputes layer activations")
-    ap.add_argument("--skip", default="", help="comma list of paths to skip: static_compiled,grpo_step,robosteer,"
-                    "group,forced_prefix,prefill")
-    ap.add_argument("--cache", default="dynamic", choices=["dynamic", "static"],
-                    help="the robosteer paths' KV cache (static: transformers compiles the decode step)")
+    ap.add_argument("--skip", default="", help="comma list of paths to skip: grpo_step,robosteer,group,prefill")
     ap.add_argument("--decode", default="graph", choices=["hf", "graph"],
                     help="the robosteer paths' decode loop (graph: robosteer's static-cache loop, CUDA-graph captured)")
     ap.add_argument("--dtype", default="auto", choices=["auto", "bfloat16", "float32"],
@@ -568,7 +334,6 @@ def main() -> None:
     device = "cuda" if torch.cuda.is_available() else "cpu"
     skip = set(filter(None, a.skip.split(",")))
     planner, build_s = build_planner(a.arch, device, a.image_size, a.new_tokens, a.grad_checkpointing, a.dtype)
-    planner.cfg.cache = a.cache
     planner.cfg.decode = a.decode
     apply_hf_settings(planner, a)
     cfg = planner.model.base_model.model.config
@@ -578,7 +343,7 @@ def main() -> None:
     prompt_tokens = int(inputs["attention_mask"].sum())
     vis_tokens = int((inputs["input_ids"] == planner.image_token_id).sum())
     card = torch.cuda.get_device_name() if device == "cuda" else platform.processor() or "cpu"
-    out: dict = {"card": card, "arch": a.arch, "robosteer_cache": a.cache, "robosteer_decode": a.decode,
+    out: dict = {"card": card, "arch": a.arch, "robosteer_decode": a.decode,
                  "robosteer_compile_blocks": planner.cfg.compile_blocks,
                  "robosteer_compile_decode": planner.cfg.compile_decode,
                  "robosteer_padding": a.padding, "robosteer_lora_rollout_dtype": a.lora_rollout_dtype,
@@ -589,7 +354,7 @@ def main() -> None:
 
     out["transformers"] = transformers.__version__
     print(json.dumps({k: out[k] for k in ("card", "prompt_tokens", "visual_tokens", "params")}), flush=True)
-    res: dict = {"plain_hf": {}, "robosteer": {}, "static_compiled": {}}
+    res: dict = {"plain_hf": {}, "robosteer": {}}
     out["results"] = res
     a.json.parent.mkdir(parents=True, exist_ok=True)
 
@@ -649,19 +414,6 @@ def main() -> None:
                                                 "rollout_frames_encoded": f"{misses}/{hits + misses}"})
                     print(f"robosteer (rollout) b={b:3d} {t_w:7.3f}s/batch {b / t_w:7.2f} decisions/s "
                           f"frames encoded {misses}/{hits + misses}", flush=True)
-                    if "forced_prefix" not in skip:
-                        # forced-token jumping (changes what an untrained model emits): the output's fixed opening
-                        # is prefilled with the prompt; measured on its own, on the same warm-cache decisions
-                        planner.prefix_ids = planner._forced_prefix()
-                        planner.prefix_text = planner.tokenizer.decode(planner.prefix_ids)
-                        fresh2 = [with_new_frame(r, k + 7) for k, r in enumerate(reqs)]
-                        t_f = once(lambda: robosteer_generate(planner, fresh2), device)
-                        planner.prefix_ids, planner.prefix_text = [], ""
-                        res["robosteer"][b].update({"rollout_forced_prefix_s_per_batch": t_f,
-                                                    "rollout_forced_prefix_decisions_per_s": b / t_f,
-                                                    "forced_prefix_tokens": len(planner._forced_prefix())})
-                        print(f"robosteer (rollout, forced prefix of {len(planner._forced_prefix())} tokens) b={b:3d} "
-                              f"{t_f:7.3f}s/batch {b / t_f:7.2f} decisions/s", flush=True)
         except Exception as e:  # report it and go on: one failing path must not lose the others
             failed("robosteer", b, e)
         try:
@@ -683,18 +435,6 @@ def main() -> None:
                       f"{b / t5:7.2f}/s", flush=True)
         except Exception as e:  # report it and go on: one failing path must not lose the others
             failed("group_first_call", b, e)
-        if "static_compiled" not in skip and b in (8, 64):
-            try:
-                t3, st_out = timed(lambda: plain_generate(planner, reqs, a.new_tokens, cache_implementation="static"),
-                                   device, 1)
-                same = sum(m == o for m, o in zip(st_out, base_out))
-                res["static_compiled"][b] = {"s_per_batch": t3, "decisions_per_s": b / t3,
-                                             "same_tokens_as_plain": f"{same}/{b}"}
-                print(f"static            b={b:3d} {t3:7.3f}s/batch {b / t3:7.2f} decisions/s same {same}/{b}",
-                      flush=True)
-            except Exception as e:  # report, do not hide
-                res["static_compiled"][b] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
-                print("static failed:", res["static_compiled"][b]["error"], flush=True)
         save()
     if (a.then_compile_decode or a.breakdown or a.profile_decode) and "robosteer" not in skip:
         # the largest batch once more per decode setting: the one given, then (--then-compile-decode) compiled

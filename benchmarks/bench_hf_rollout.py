@@ -36,14 +36,15 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from robosteer.planners.hf.workload import (add_hf_settings, answer_all, apply_hf_settings, breakdown,  # noqa: E402
+                                            build_planner, plain_generate, policy_backward, prefix_stats, sync)
 
 
 def record_step(driver_spec: str, task: str, groups: int, k: int, temperature: float, seed: int):
     """The planner calls of one GRPO step's rollouts: a list of calls, each the list of that round's requests."""
-    from robosteer.envs.memtable.tasks import SPLITS
+    from robosteer.envs.registry import SPLITS
     from robosteer.planners.base import load_planner
-    from robosteer.rollout.driver import RolloutConfig, RolloutStats, rollout
+    from robosteer.rollout import RolloutConfig, RolloutStats, rollout
 
     driver = load_planner(driver_spec)
     rng = np.random.default_rng(seed)
@@ -81,7 +82,6 @@ def learn_step(planner, calls, episodes, comps, progress, k: int, minibatch: int
     hf planner's own sampled completions, the clipped loss with group-centred advantages from the driver's
     episode rewards, LoRA backward in minibatches, one AdamW step (lr 0: the weights stay as they were, so
     variants compare on the same model). Time and peak memory."""
-    from bench_hf_planner import policy_backward, sync
 
     reqs = [r for batch in calls for r in batch]
     outs = [c for batch in comps for c in batch]
@@ -106,72 +106,7 @@ def learn_step(planner, calls, episodes, comps, progress, k: int, minibatch: int
             "peak_mem_gib": peak}
 
 
-def answer_all(planner, calls, temperature: float) -> list:
-    """The hf planner's completions of every recorded call, as the driver batched them (sampled, seeds 0..)."""
-    return [planner.generate(batch, sample=True, temperature=temperature, seeds=list(range(len(batch))))
-            for batch in calls]
-
-
-def breakdown(planner, calls, temperature: float, device: str, cold: bool = True) -> dict:
-    """Where one pass over ``calls`` spends its time (seconds per part, summed over the calls). The vision
-    tower's share is timed inside the prefill forward and reported on its own row as well (``of which``).
-    ``cold=False`` keeps the frames and prompt prefixes already held (as in a rollout's later calls)."""
-    from bench_hf_planner import sync
-
-    parts: dict[str, float] = {}
-
-    def wrap(obj, name, label):
-        fn = getattr(obj, name)
-
-        def timed_fn(*args, **kw):
-            sync(device)
-            t0 = time.perf_counter()
-            r = fn(*args, **kw)
-            sync(device)
-            parts[label] = parts.get(label, 0.0) + time.perf_counter() - t0
-            return r
-
-        setattr(obj, name, timed_fn)
-        return fn
-
-    loop = planner._decode_loop()
-    saved = [(planner, "_batch", wrap(planner, "_batch", "inputs (tokens, patches, host->device)")),
-             (planner.model, "forward", wrap(planner.model, "forward", "prefill forward (tower + LM)")),
-             (planner, "_positions", wrap(planner, "_positions", "M-RoPE positions (cached per layout)")),
-             (loop, "prepare", wrap(loop, "prepare", "KV copy into the static cache")),
-             (loop, "decode", wrap(loop, "decode", "decode loop")),
-             (loop, "_capture", wrap(loop, "_capture", "decode graph capture"))]
-    tower_label = "of which: vision tower (frames not cached)"
-    vc = planner.vision_cache
-    tower_owner = vc if vc is not None else planner.model.base_model.model.model
-    saved.append((tower_owner, "original" if vc is not None else "get_image_features",
-                  wrap(tower_owner, "original" if vc is not None else "get_image_features", tower_label)))
-    loop.release()  # as after a learner's pass: every shape's graph is captured again, once
-    if cold:
-        planner.clear_caches(graphs=False)  # no frame and no prompt prefix kept either
-    c0 = loop.captures
-    try:
-        sync(device)
-        t0 = time.perf_counter()
-        answer_all(planner, calls, temperature)
-        sync(device)
-        parts["total"] = time.perf_counter() - t0
-    finally:
-        for obj, name, fn in saved:
-            if obj is vc:  # the vision cache keeps the tower's function as a plain attribute
-                setattr(obj, name, fn)
-            else:
-                obj.__dict__.pop(name, None)
-    # capture runs inside decode: the decode row is replays and token choice only
-    parts["decode loop"] = parts.get("decode loop", 0.0) - parts.get("decode graph capture", 0.0)
-    parts["other (python, sampling, outputs)"] = parts["total"] - sum(v for k, v in parts.items()
-                                                                      if k not in ("total", tower_label))
-    parts["graphs captured"] = loop.captures - c0
-    return parts
-
-
 def main() -> None:
-    from bench_hf_planner import add_hf_settings, apply_hf_settings, build_planner, plain_generate, prefix_stats, sync
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--driver", default="ckpt:runs/sft/checkpoints/001000",

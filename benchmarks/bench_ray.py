@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 def timed_rollout(task: str, seeds: list[int], workers: int) -> dict:
     from robosteer.planners import make_planner
-    from robosteer.rollout.driver import RolloutConfig, RolloutStats, rollout
+    from robosteer.rollout import RolloutConfig, RolloutStats, rollout
 
     cfg = RolloutConfig(workers=workers)
     rollout(task, seeds[:2], make_planner("oracle"), cfg)  # warm-up: workers, scenes, imports

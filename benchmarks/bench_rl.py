@@ -120,7 +120,7 @@ def grpo_steps(init: str, groups: int, k: int, steps: int, task: str, out: Path,
 
 def driver_comparison(init: str, n: int, task: str) -> dict:
     from robosteer.planners.base import load_planner
-    from robosteer.rollout.driver import RolloutConfig, RolloutStats, rollout
+    from robosteer.rollout import RolloutConfig, RolloutStats, rollout
 
     planner = load_planner(init)
     cfg = RolloutConfig(sample=True)

@@ -57,7 +57,7 @@ def main() -> None:
 def _check(a: argparse.Namespace) -> None:
     import torch
 
-    from robosteer.envs.memtable.tasks import resolve_tasks
+    from robosteer.envs.registry import resolve_tasks
     from robosteer.errors import RobosteerError
     from robosteer.planners.base import load_planner
     from robosteer.sft.dataset import build_dataset

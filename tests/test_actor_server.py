@@ -11,7 +11,7 @@ from robosteer.actors.server import ActorServer, ActorSession  # noqa: E402
 from robosteer.actors.wire import packb, unpackb  # noqa: E402
 from robosteer.errors import RobosteerError  # noqa: E402
 from robosteer.planners import make_planner  # noqa: E402
-from robosteer.rollout.driver import RolloutConfig, rollout  # noqa: E402
+from robosteer.rollout import RolloutConfig, rollout  # noqa: E402
 
 
 @pytest.fixture(scope="module")

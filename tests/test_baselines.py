@@ -3,7 +3,7 @@
 import pytest
 
 from robosteer.coords import Subgoal, parse_subgoal
-from robosteer.envs.memtable.tasks import split_seeds
+from robosteer.envs.registry import split_seeds
 from robosteer.planners import Completion, make_planner
 from robosteer.planners.base import Planner
 from robosteer.planners.contract import format_output

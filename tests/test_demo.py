@@ -2,9 +2,9 @@
 
 import json
 
-from robosteer.demo import DemoPreset, eval_seed_sets, run_demo
+from robosteer.study import StudyPreset, eval_seed_sets, run_study
 
-MICRO = DemoPreset("micro", sft_episodes=6, sft_preset="quick", sft_steps=12, rl_steps=1, group_size=2, groups=1,
+MICRO = StudyPreset("micro", sft_episodes=6, sft_preset="quick", sft_steps=12, rl_steps=1, group_size=2, groups=1,
                    eval_sets=2, eval_episodes=2, videos=1, suite_episodes=2,
                    rl_init_step=12, rl_temperature=0.7, rl_freeze="memory")  # as the study preset, in miniature
 
@@ -18,7 +18,7 @@ def test_eval_seed_sets_are_disjoint_test_seeds():
 def test_demo_runs_every_stage_and_resumes(tmp_path):
     out = tmp_path / "demo"
     logs = []
-    study = run_demo(MICRO, out, log=logs.append)
+    study = run_study(MICRO, out, log=logs.append)
     names = [c["name"] for c in study["conditions"]]
     assert names == ["oracle", "memoryless", "none", "sft", "grpo", "grpo-reset", "grpo-no-fifo"]
     for c in study["conditions"]:
@@ -39,7 +39,7 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     assert metrics[-1]["step"] == 1 and "rewards" in metrics[-1]
     # a rerun finds every stage done and recomputes nothing but the report
     logs.clear()
-    again = run_demo(MICRO, out, log=logs.append, workers=2)  # the parallel path finds them done too
+    again = run_study(MICRO, out, log=logs.append, workers=2)  # the parallel path finds them done too
     assert [c["pooled_success"] for c in again["conditions"]] == [c["pooled_success"] for c in study["conditions"]]
     assert again["stage_seconds"]["sft"] < 5 and again["stage_seconds"]["train grpo"] < 5
     # ... and the report still tells what the stages cost, summed over both runs
@@ -54,7 +54,7 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     kept = d.pop("outcomes")
     old.write_text(json.dumps(d))
     logs.clear()
-    third = run_demo(MICRO, out, log=logs.append)
+    third = run_study(MICRO, out, log=logs.append)
     assert any("timings.json is unreadable" in m for m in logs) and third["invocations"] == 1
     assert [c["pooled_success"] for c in third["conditions"]] == [c["pooled_success"] for c in study["conditions"]]
     assert json.loads(old.read_text())["outcomes"] == kept
@@ -65,17 +65,17 @@ def test_rl_from_an_sft_checkpoint_that_is_never_saved_is_refused_before_any_wor
 
     import pytest
 
-    from robosteer.demo import PRESETS
+    from robosteer.study import STUDY_PRESETS as PRESETS
     from robosteer.errors import RobosteerError
 
     bad = dataclasses.replace(MICRO, rl_init_step=7)  # the quick SFT preset saves every 60 steps and at 12
     with pytest.raises(RobosteerError, match="rl_init_step 7"):
-        run_demo(bad, tmp_path / "demo")
+        run_study(bad, tmp_path / "demo")
     assert not (tmp_path / "demo").exists()
     with pytest.raises(RobosteerError, match="--workers must be >= 1"):
-        run_demo(MICRO, tmp_path / "demo", workers=0)
+        run_study(MICRO, tmp_path / "demo", workers=0)
     assert not (tmp_path / "demo").exists()
-    study = PRESETS["study"]  # the preset that reproduces the README's GRPO-above-SFT runs
+    study = PRESETS["study"]  # the preset in which GRPO beats its warm start (docs/results/grpo.md)
     assert study.rl_init_step == 1000 and study.groups == 16 and study.rl_freeze == "memory"
 
 
@@ -86,8 +86,8 @@ def test_conditions_in_worker_processes_equal_the_one_process_run(tmp_path):
 
     saved = torch.get_num_threads()
     try:
-        one = run_demo(MICRO, tmp_path / "one", log=lambda m: None, threads=1)
-        two = run_demo(MICRO, tmp_path / "two", log=lambda m: None, threads=1, workers=2)
+        one = run_study(MICRO, tmp_path / "one", log=lambda m: None, threads=1)
+        two = run_study(MICRO, tmp_path / "two", log=lambda m: None, threads=1, workers=2)
     finally:
         torch.set_num_threads(saved)
     assert "conditions in parallel (wall)" in two["stage_seconds"]

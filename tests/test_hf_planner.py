@@ -16,7 +16,7 @@ from robosteer.errors import RobosteerError  # noqa: E402
 from robosteer.planners.base import PlannerRequest, load_planner, make_planner  # noqa: E402
 from robosteer.planners.contract import INVALID_KINDS  # noqa: E402
 from robosteer.planners.hf import FrameProcessor, HFConfig, HFPlanner  # noqa: E402
-from robosteer.planners.hf_tiny import build_tiny_model, preprocessor_config  # noqa: E402
+from robosteer.planners.hf.tiny import build_tiny_model, preprocessor_config  # noqa: E402
 
 ARCHS = ("qwen2.5-vl", "qwen3-vl")
 
@@ -120,187 +120,15 @@ def test_vision_cache_gives_the_embeddings_a_fresh_pass_computes(models, arch):
     assert _planner(models[arch], freeze_vision=False).vision_cache is None
 
 
-@pytest.mark.parametrize("arch", ARCHS)
-def test_static_cache_decodes_what_the_dynamic_cache_does(models, arch):
-    dyn, stat = _planner(models[arch]), _planner(models[arch], cache="static")
-    _perturb(dyn), _perturb(stat)
-    reqs = _requests(4, seed=2)
-    for sample in (False, True):
-        a = dyn.generate(reqs, sample=sample, seeds=[5, 6, 7, 8])
-        b = stat.generate(reqs, sample=sample, seeds=[5, 6, 7, 8])
-        assert [c.token_ids for c in a] == [c.token_ids for c in b]
-        np.testing.assert_allclose(np.concatenate([c.logprobs for c in a]),
-                                   np.concatenate([c.logprobs for c in b]), atol=1e-4)
-    with pytest.raises(RobosteerError, match="hf cache"):
-        HFConfig.from_dict({"model": "x", "cache": "paged"})
-
-
-@pytest.mark.parametrize("arch", ARCHS)
-def test_forced_prefix_is_prompt_not_policy(models, arch):
-    from robosteer.planners.contract import format_output, parse_output
-
-    pl = _planner(models[arch], forced_prefix=True, max_new_tokens=8)
-    _perturb(pl)
-    target = format_output("pick container at <551, 539>", [3])
-    full = pl.tokenizer(target, add_special_tokens=False)["input_ids"]
-    k = len(pl.prefix_ids)
-    assert k >= 3 and full[:k] == pl.prefix_ids and target.startswith(pl.prefix_text)
-    assert pl.completion_ids(target) == full[k:] + [pl.end_id]  # SFT targets: the part the model decodes
-    reqs = _requests(3, seed=3)
-    out = pl.generate(reqs, sample=True, seeds=[1, 2, 3])
-    assert all(c.text.startswith(pl.prefix_text) for c in out)
-    assert all(pl.prefix_ids != c.token_ids[:k] for c in out)  # the prefix is not in the decoded tokens
-    lp = pl.logprobs(reqs, out).detach()
-    for i, c in enumerate(out):  # recomputation sees the prefix in the prompt too
-        np.testing.assert_allclose(lp[i, : len(c.token_ids)].numpy(), c.logprobs, atol=1e-4)
-    # a trained-looking completion parses through the prefix
-    from robosteer.planners.base import Completion
-
-    rest = pl.tokenizer.decode(full[k:])
-    assert parse_output(pl.prefix_text + rest, 3).valid and Completion(pl.prefix_text + rest, full[k:], [0.0]).text == target
-
-
-def test_gradient_checkpointing_gives_the_same_gradients(models):
-    reqs = _requests(3, seed=8)
-    grads = []
-    for ckpt in (False, True):
-        pl = _planner(models["qwen3-vl"], grad_checkpointing=ckpt)
-        _perturb(pl)
-        comps = pl.generate(reqs, sample=True, seeds=[1, 2, 3])
-        pl.model.train()
-        (-pl.logprobs(reqs, comps).sum()).backward()
-        grads.append(torch.cat([q.grad.flatten() for q in pl.trainable_parameters()]))
-    assert float(grads[0].abs().sum()) > 0
-    torch.testing.assert_close(grads[1], grads[0], atol=1e-5, rtol=1e-4)
-
-
-def test_greedy_decodes_identical_decisions_once(models):
-    pl = _planner(models["qwen2.5-vl"])
-    _perturb(pl)
-    reqs = _requests(2, seed=6)
-    batch = [reqs[0], reqs[1], reqs[0], reqs[0]]
-    out = pl.generate(batch)
-    assert pl.vision_cache.misses == sum(len(r.keyframes) + len(r.window) for r in reqs)  # each frame once
-    alone = [pl.generate([r])[0] for r in reqs]
-    assert [c.token_ids for c in out] == [alone[0].token_ids, alone[1].token_ids] + [alone[0].token_ids] * 2
-    assert out[0] is not out[2] and out[0].token_ids is not out[2].token_ids
-
-
-def test_rollout_generate_parse_actor_on_memtable(models):
-    from robosteer.rollout.driver import RolloutConfig, rollout
-
-    pl = make_planner("hf", model=str(models["qwen3-vl"]), image_size=64, max_new_tokens=24)
-    record: list = []
-    res = rollout("ButtonUnmaskSwap", [20260601, 20260602], pl, RolloutConfig(sample=True, temperature=1.0),
-                  record=record, sample_seeds=[1, 2])
-    assert len(res) == 2 and all(r.status for r in res)
-    calls = [c for r in res for c in r.calls if c.driver == "planner"]
-    assert calls and all(c.valid or c.kind in INVALID_KINDS for c in calls)
-    assert sum(len(rc) for rc in record) == len(calls)
-    # the oracle's press reaches the env through the actor; the planner's outputs are parsed and counted
-    assert all(r.steps > 0 for r in res)
-    assert sum(r.invalid_kinds.total() for r in res) == sum(not c.valid for c in calls)
-
-
-def test_lora_only_trainable_and_counts(models):
-    pl = _planner(models["qwen2.5-vl"])
-    names = [n for n, p in pl.model.named_parameters() if p.requires_grad]
-    assert names and all("lora_" in n and "language_model" in n for n in names)
-    c = pl.parameter_counts()
-    # rank 16 on q, k, v, o of 2 layers (width 64, 2 KV heads of 16): A 16x64 + B (64|32|32|64)x16
-    assert c["trainable"] == 2 * (4 * 16 * 64 + 16 * (64 + 32 + 32 + 64))
-    assert c["frozen"] > 0 and c["total"] == c["trainable"] + c["frozen"]
-    vis = _planner(models["qwen2.5-vl"], freeze_vision=False)
-    assert any(".visual." in n for n, p in vis.model.named_parameters() if p.requires_grad)
-
-
-def test_save_load_adapter_reproduces_outputs(models, tmp_path):
-    pl = _planner(models["qwen3-vl"], lora_rank=4)
-    _perturb(pl, seed=3)
-    reqs = _requests(3, seed=1)
-    before = pl.generate(reqs)
-    pl.save(tmp_path / "ckpt")
-    files = {p.name for p in (tmp_path / "ckpt" / "adapter").iterdir()}
-    assert "adapter_model.safetensors" in files and not any("model.safetensors" == f for f in files)
-    size = (tmp_path / "ckpt" / "adapter" / "adapter_model.safetensors").stat().st_size
-    assert size < 200_000  # the adapter only, not the base weights
-    back = load_planner(f"ckpt:{tmp_path / 'ckpt'}")
-    assert isinstance(back, HFPlanner) and back.cfg.lora_rank == 4
-    after = back.generate(reqs)
-    assert [c.token_ids for c in after] == [c.token_ids for c in before]
-    np.testing.assert_allclose(sum((c.logprobs for c in after), []), sum((c.logprobs for c in before), []), atol=1e-5)
-
-
-def test_reference_is_the_init_adapter_without_a_second_model(models, tmp_path):
-    pl = _planner(models["qwen2.5-vl"])
-    _perturb(pl, seed=5)
-    pl.save(tmp_path / "init")
-    reqs = _requests(2, seed=2)
-    comps = pl.generate(reqs, sample=True, seeds=[1, 2])
-    init_lp = pl.logprobs(reqs, comps).detach()
-    trained = load_planner(str(tmp_path / "init"))
-    ref = trained.reference_for(f"ckpt:{tmp_path / 'init'}")
-    _perturb(trained, seed=9, std=0.2)  # training moves the policy
-    assert not torch.allclose(trained.logprobs(reqs, comps).detach(), init_lp, atol=1e-3)
-    np.testing.assert_allclose(ref.logprobs(reqs, comps).numpy(), init_lp.numpy(), atol=1e-5)
-    # switching adapters left the trainable set as it was: the default adapter only
-    assert all(".default" in n for n, p in trained.model.named_parameters() if p.requires_grad)
-    base = HFPlanner(HFConfig(model=str(models["qwen2.5-vl"]), image_size=64, max_new_tokens=16))
-    np.testing.assert_allclose(trained.reference_for(None).logprobs(reqs, comps).detach().numpy(),
-                               base.logprobs(reqs, comps).detach().numpy(), atol=1e-5)
-
-
-def test_sft_lowers_the_loss(models, tmp_path):
-    from robosteer.sft.dataset import build_dataset
-    from robosteer.sft.trainer import preset, train_sft
-
-    build_dataset(tmp_path / "data", ("ButtonUnmask",), episodes_per_task=6, val_episodes_per_task=2)
-    cfg = preset("quick", data=str(tmp_path / "data"), steps=30, batch_size=4, lr=3e-2, warmup=1, eval_every=30,
-                 save_every=30, eval_rows=4, device="cpu", planner="hf",
-                 hf={"model": str(models["qwen2.5-vl"]), "image_size": 64, "max_new_tokens": 8})
-    res = train_sft(cfg, tmp_path / "run")
-    losses = [json.loads(ln)["train/loss"] for ln in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    assert len(losses) == 30 and np.mean(losses[-3:]) < 0.8 * np.mean(losses[:3])
-    assert res["step"] == 30 and "eval/valid_rate" in res
-    back = load_planner(str(tmp_path / "run" / "last"))
-    assert isinstance(back, HFPlanner)
-
-
-def test_grpo_step_changes_only_lora_parameters(models):
-    from robosteer.rl.trainer import RLConfig, collect_groups, rl_step
-
-    pl = _planner(models["qwen3-vl"], max_new_tokens=12)
-    cfg = RLConfig(task="ButtonUnmask", group_size=2, groups_per_step=1, max_groups_drawn=1, dynamic_sampling=False,
-                   lr=1e-2, beta_kl=0.1)
-    groups, info = collect_groups(pl, cfg, 0)
-    assert info["planner_calls"] > 0
-    groups[0].rewards = [0.0, 1.0]  # a group with reward variance, whatever the random model did
-    before = {n: p.detach().clone() for n, p in pl.model.named_parameters()}
-    opt = torch.optim.AdamW(pl.trainable_parameters(), lr=cfg.lr, weight_decay=0.0)
-    pl.model.train()
-    upd = rl_step(pl, pl.reference_for(None), None, opt, None, groups, cfg)
-    assert upd["optimizer_stepped"] == 1 and upd["grad_norm"] > 0
-    changed = [n for n, p in pl.model.named_parameters() if not torch.equal(p.detach(), before[n])]
-    lora = [n for n, p in pl.model.named_parameters() if p.requires_grad]
-    assert changed and set(changed) <= set(lora) and all("lora_" in n for n in changed)
-    assert len(lora) == 2 * 4 * 2  # A and B of q, k, v, o in 2 layers
-    assert upd["kl"] >= 0.0
-
-
-def test_train_cli_from_a_base_model_and_errors(models, tmp_path):
-    from robosteer.rl.trainer import RLConfig, train_rl
-
-    cfg = RLConfig(task="ButtonUnmask", steps=1, group_size=2, groups_per_step=1, max_groups_drawn=1,
-                   eval_every=0, save_every=1, device="cpu", beta_kl=0.05,
-                   hf={"model": str(models["qwen2.5-vl"]), "image_size": 64, "max_new_tokens": 8})
-    res = train_rl(cfg, tmp_path / "rl")
-    assert res["step"] == 1 and (tmp_path / "rl" / "last" / "adapter").is_dir()
-    with pytest.raises(RobosteerError, match="no such checkpoint"):
-        HFPlanner(HFConfig(model=str(tmp_path / "missing")))
-    with pytest.raises(RobosteerError, match="lora_rank"):
-        HFConfig.from_dict({"model": "x", "lora_rnk": 4})
-    with pytest.raises(RobosteerError, match="not available"):
-        _planner(models["qwen2.5-vl"]).freeze("memory")
+def test_retired_settings_load_at_their_old_defaults_and_are_refused_otherwise():
+    """``cache`` and ``forced_prefix`` lost to the decode loop in measurements and are gone: checkpoints that
+    saved them at their defaults still load; asking for the old behaviour is one clear error."""
+    cfg = HFConfig.from_dict({"model": "x", "cache": "dynamic", "forced_prefix": False})
+    assert not hasattr(cfg, "cache") and not hasattr(cfg, "forced_prefix")
+    with pytest.raises(RobosteerError, match="'cache' no longer exists"):
+        HFConfig.from_dict({"model": "x", "cache": "static"})
+    with pytest.raises(RobosteerError, match="'forced_prefix' no longer exists"):
+        HFConfig.from_dict({"model": "x", "forced_prefix": True})
 
 
 @pytest.mark.parametrize("arch", ARCHS)
@@ -377,7 +205,7 @@ def test_graph_decode_loop_decodes_what_generate_does(models, arch):
     one = loop.generate(reqs[2:3])
     assert one[0].token_ids == hf.generate(reqs[2:3])[0].token_ids
     # batches pad to a bucket (6 -> 8 above, 3 -> 4 here): the padding rows never reach the outputs
-    from robosteer.planners.hf_decode import batch_bucket
+    from robosteer.planners.hf.decode import batch_bucket
 
     assert [batch_bucket(n) for n in (1, 3, 5, 9, 57, 64, 65)] == [1, 4, 8, 16, 64, 64, 128]
     three = loop.generate(reqs[1:4], sample=True, seeds=[7, 8, 9])
@@ -449,7 +277,7 @@ def test_grouped_query_decode_attention_equals_repeated_kv():
     """One query position: query heads laid out as their KV group's rows == transformers' repeat_kv + SDPA."""
     from transformers.modeling_utils import ALL_ATTENTION_FUNCTIONS
 
-    from robosteer.planners.hf_decode import gqa_decode_attention
+    from robosteer.planners.hf.decode import gqa_decode_attention
 
     g = torch.Generator().manual_seed(0)
     q, k, v = (torch.randn(3, 8, 1, 16, generator=g), torch.randn(3, 2, 10, 16, generator=g),
@@ -482,7 +310,7 @@ def test_batched_vision_attention_equals_the_per_frame_loop(models, arch):
 
 
 def test_original_vision_attention_is_restorable(models):
-    from robosteer.planners.hf_vision import original_vision_attention
+    from robosteer.planners.hf.vision import original_vision_attention
 
     pl = _planner(models["qwen3-vl"])
     visual = pl.model.base_model.model.model.visual
@@ -726,7 +554,7 @@ def test_prefix_end_and_key_rules():
     """The cacheable prefix ends at the first recent frame's vision-start token; none without a recent frame,
     when it is shorter than MIN_PREFIX or would cover every token to prefill; keys need every frame keyed and
     see token ids, frames and grids."""
-    from robosteer.planners.hf_prefix import MIN_PREFIX, prefix_end, prefix_key
+    from robosteer.planners.hf.prefill import MIN_PREFIX, prefix_end, prefix_key
 
     vs = 7
     ids = [1] * 20 + [vs, 9, 9, 8] + [2] * 5 + [vs, 9, 9, 8] + [3] * 4  # text, keyframe, text, recent frame, text
@@ -745,7 +573,7 @@ def test_kv_layers_merge_puts_each_part_in_its_rows_and_masks_the_slack():
     """A mixed call's two prefills (prompts whole; remainders over kept prefixes) become one cache: each
     part's slots at the start of its own rows, zeros after, the mask saying which slots hold tokens; the
     parts' layers are released as they are copied."""
-    from robosteer.planners.hf_prefix import KVLayers
+    from robosteer.planners.hf.prefill import KVLayers
 
     def part(rows, w, fill):
         kv = [(torch.full((len(rows), 2, w, 3), fill + layer), torch.full((len(rows), 2, w, 3), -fill - layer))
@@ -764,14 +592,10 @@ def test_kv_layers_merge_puts_each_part_in_its_rows_and_masks_the_slack():
 
 
 def test_benchmark_rollout_requests_keep_or_move_the_keyframes_as_named(models):
-    """The GPU benchmark's rollout requests (the session-11 bug swapped window and keyframes): a new frame
-    keeps every prompt prefix (all hits), a new keyframe makes each one new (all misses); both decode the same
-    as the planner without kept prefixes."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    from bench_hf_planner import with_new_frame, with_new_keyframe
+    """The GPU benchmark's rollout requests keep the window and keyframes in their places: a new frame keeps
+    every prompt prefix (all hits), a new keyframe makes each one new (all misses); both decode the same as the
+    planner without kept prefixes."""
+    from robosteer.planners.hf.workload import with_new_frame, with_new_keyframe
 
     ref = _planner(models["qwen2.5-vl"], decode="graph", padding="right")
     got = _planner(models["qwen2.5-vl"], decode="graph", padding="right", prefix_cache_gib=1.0)
@@ -791,9 +615,9 @@ def test_benchmark_rollout_requests_keep_or_move_the_keyframes_as_named(models):
 
 
 def test_benchmark_cold_timing_keeps_no_prompt_prefix_and_matches_plain_hf(tmp_path):
-    """The GPU benchmark's cold batch with kept prefixes on starts from none kept (session 13's first GPU run
-    timed a call that reused the untimed call's prefixes, and compiled the new shapes inside the timing); its
-    float32 tokens are plain HF greedy's."""
+    """The GPU benchmark's cold batch with kept prefixes on starts from none kept (a cold timing that reused
+    the untimed call's prefixes would also compile the new shapes inside the timing); its float32 tokens are
+    plain HF greedy's."""
     import json
     import subprocess
     import sys
@@ -803,7 +627,7 @@ def test_benchmark_cold_timing_keeps_no_prompt_prefix_and_matches_plain_hf(tmp_p
     out = tmp_path / "b.json"
     cmd = [sys.executable, str(root / "benchmarks" / "bench_hf_planner.py"), "--arch", "tiny", "--new-tokens", "4",
            "--decode", "graph", "--padding", "right", "--batches", "4", "--prefix-cache-gib", "1",
-           "--skip", "static_compiled,grpo_step,prefill,forced_prefix,group", "--json", str(out)]
+           "--skip", "grpo_step,prefill,group", "--json", str(out)]
     subprocess.run(cmd, check=True, capture_output=True, cwd=root, timeout=300)
     got = json.loads(out.read_text())["results"]["robosteer"]["4"]
     assert got["cold_prefix_tokens_reused"] == 0

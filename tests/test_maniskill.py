@@ -8,9 +8,9 @@ pytestmark = pytest.mark.sim
 
 from robosteer.envs.maniskill.vec_env import BUTTON_H, ManiSkillVecEnv  # noqa: E402
 from robosteer.envs.memtable.spec import CONTAINER  # noqa: E402
-from robosteer.envs.memtable.tasks import get_task, resolve_tasks  # noqa: E402
+from robosteer.envs.registry import get_task, resolve_tasks  # noqa: E402
 from robosteer.planners import make_planner  # noqa: E402
-from robosteer.rollout.driver import RolloutConfig, rollout  # noqa: E402
+from robosteer.rollout import RolloutConfig, rollout  # noqa: E402
 
 
 def test_registered_beside_memtable_but_not_in_its_suites():

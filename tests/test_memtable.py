@@ -8,7 +8,7 @@ import robosteer  # noqa: F401  (registers the gym ids)
 from robosteer.envs.memtable import MemTableVecEnv
 from robosteer.envs.memtable.render import render
 from robosteer.envs.memtable.spec import CONTAINER
-from robosteer.envs.memtable.tasks import SPLITS, TASKS, get_task, parse_seed_range, resolve_tasks, split_seeds
+from robosteer.envs.registry import SPLITS, TASKS, get_task, parse_seed_range, resolve_tasks, split_seeds
 from robosteer.errors import RobosteerError
 from robosteer.planners import make_planner
 from robosteer.rollout import rollout

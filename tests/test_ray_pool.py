@@ -8,7 +8,7 @@ pytest.importorskip("ray")
 
 from robosteer.planners import make_planner  # noqa: E402
 from robosteer.planners.tiny import TinyPlanner  # noqa: E402
-from robosteer.rollout.driver import RolloutConfig, RolloutStats, rollout  # noqa: E402
+from robosteer.rollout import RolloutConfig, RolloutStats, rollout  # noqa: E402
 
 
 def _summary(results, record):

@@ -212,7 +212,7 @@ def test_rl_config_errors(warm, tmp_path):
 
 def test_batched_rollout_equals_sequential_with_per_episode_sample_seeds(warm):
     from robosteer.planners.base import load_planner
-    from robosteer.rollout.driver import RolloutConfig, rollout
+    from robosteer.rollout import RolloutConfig, rollout
 
     planner = load_planner(str(warm))
     cfg = RolloutConfig(sample=True, temperature=1.0)

@@ -110,7 +110,7 @@ def test_resume_with_a_different_config_is_refused(data, tmp_path):
 def test_without_swaps_keeps_the_timing_and_leaves_the_containers_in_place():
     from robosteer.envs.memtable import MemTableVecEnv
     from robosteer.envs.memtable.spec import without_swaps
-    from robosteer.envs.memtable.tasks import get_task
+    from robosteer.envs.registry import get_task
 
     spec = get_task("ButtonUnmaskSwap").spec(3, "medium")
     still = without_swaps(spec)
@@ -144,7 +144,7 @@ def test_swap_free_curriculum_marks_train_rows_of_swap_tasks_only(tmp_path):
 
 
 def test_device_names_are_checked():
-    from robosteer.sft.trainer import resolve_device
+    from robosteer.runs import resolve_device
 
     assert resolve_device("cpu").type == "cpu"
     assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")

@@ -6,10 +6,10 @@ from dataclasses import replace
 import pytest
 
 from robosteer.envs.memtable import MemTableVecEnv
-from robosteer.envs.memtable.tasks import SUITES, get_task, resolve_tasks, split_seeds
+from robosteer.envs.registry import SUITES, get_task, resolve_tasks, split_seeds
 from robosteer.errors import RobosteerError
 from robosteer.planners import make_planner
-from robosteer.rollout.driver import RolloutConfig, rollout
+from robosteer.rollout import RolloutConfig, rollout
 
 COUNTING = ["PickXtimes", "SwingXtimes", "BinFill"]
 CUED = ["PickHighlight", "VideoRepick", "VideoPlaceButton", "VideoPlaceOrder", "MoveCube", "InsertPeg",

@@ -55,7 +55,7 @@ def _out_path(path: Optional[Path], suffix: str | None = None, flag: str = "--js
 @app.command()
 def tasks() -> None:
     """List tasks with their suite and difficulties."""
-    from robosteer.envs.memtable.tasks import TASKS, get_task
+    from robosteer.envs.registry import TASKS, get_task
 
     table = Table(title="MemTable tasks")
     for col in ("task", "suite", "difficulties", "default", "stages (default difficulty)"):
@@ -92,10 +92,10 @@ def eval_cmd(
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the full result here."),
 ) -> None:
     """Evaluate a planner on held-out seeds; prints a table and writes JSON."""
-    from robosteer.envs.memtable.tasks import get_task, parse_seed_range, resolve_tasks, split_seeds
+    from robosteer.envs.registry import get_task, parse_seed_range, resolve_tasks, split_seeds
     from robosteer.eval.evaluator import EvalSpec, evaluate, suite_summary, write_json
     from robosteer.memory.window import MemoryMode
-    from robosteer.rollout.driver import RolloutConfig
+    from robosteer.rollout import RolloutConfig
 
     tasks = resolve_tasks(task)
     diffs = {t: get_task(t).check_difficulty(difficulty) for t in tasks}
@@ -202,10 +202,10 @@ def render(
     fps: int = typer.Option(20, "--fps", min=1, max=60),
 ) -> None:
     """Write an episode video: the frame, the current subgoal, the recent window and the keyframe buffer."""
-    from robosteer.envs.memtable.tasks import get_task
+    from robosteer.envs.registry import get_task
     from robosteer.eval.video import write_gif
     from robosteer.memory.window import MemoryMode
-    from robosteer.rollout.driver import RolloutConfig, rollout
+    from robosteer.rollout import RolloutConfig, rollout
 
     t = get_task(task)
     diff = t.check_difficulty(difficulty)
@@ -220,8 +220,8 @@ def render(
 @app.command()
 def demo(
     preset: str = typer.Option("default", "--preset",
-                               help="quick (about 3 min, CI) | default (at most 20 min) | study (GRPO at 16 "
-                                    "groups a step from SFT step 1,000: hours)"),
+                               help="quick (about 3 min, CI) | default (at most 20 min) | lite (all SFT data, "
+                                    "about 23 min) | study (GRPO at 16 groups a step from SFT step 1,000: hours)"),
     out: Path = typer.Option(Path("runs/demo"), "--out", help="Study folder (a rerun resumes it)."),
     threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: torch's default)."),
     workers: int = typer.Option(0, "--workers", min=0,
@@ -231,13 +231,14 @@ def demo(
     """The main job on the embedded default: baselines, SFT warm start, streaming GRPO and the buffer
     ablations trained the same way, each evaluated on held-out test seeds over 5 seed sets; writes
     report.md, report.html, PNG plots, videos and study.json. A rerun continues where it stopped."""
-    from rich.table import Table
-
-    from robosteer.demo import run_demo
-
     import os
 
-    study = run_demo(preset, out, log=lambda m: console.print(m, markup=False, highlight=False), threads=threads,
+    from rich.table import Table
+
+    from robosteer.study import run_study
+    from robosteer.study.report import wall_text
+
+    study = run_study(preset, out, log=lambda m: console.print(m, markup=False, highlight=False), threads=threads,
                      workers=workers or max(1, min(4, os.cpu_count() or 1)))
     table = Table(title=f"{study['task']}: held-out test seeds, {len(study['eval_seed_sets'])} seed sets")
     for col in ("condition", "memory", "success (mean ± std)", "pooled 95% CI", "valid/episodes", "progress"):
@@ -247,8 +248,6 @@ def demo(
         table.add_row(r["name"], r["memory"], f"{r['success_mean']:.3f} ± {r['success_std']:.3f}",
                       f"[{lo:.3f}, {hi:.3f}]", f"{r['valid_episodes']}/{r['episodes']}", f"{r['mean_progress']:.3f}")
     console.print(table)
-    from robosteer.eval.study_report import wall_text
-
     console.print(f"wrote {out / 'report.md'}, {out / 'report.html'}, {out / 'study.json'} in {wall_text(study)}")
 
 
@@ -270,7 +269,7 @@ def sft_build(
     """Run the oracle on train seeds and write a versioned SFT dataset (rows.jsonl + frames.npz + manifest)."""
     from robosteer.sft.dataset import build_dataset
 
-    from robosteer.envs.memtable.tasks import resolve_tasks
+    from robosteer.envs.registry import resolve_tasks
 
     names = resolve_tasks(tasks_)
     if image_size not in (32, 64, 128, 256):
@@ -510,11 +509,11 @@ def probe(
     json_path: Optional[Path] = typer.Option(None, "--json"),
 ) -> None:
     """Planner vs oracle ceiling vs shifted-coordinate control on the same held-out seeds (seed 000, table 7)."""
-    from robosteer.envs.memtable.tasks import get_task, parse_seed_range, split_seeds
+    from robosteer.envs.registry import get_task, parse_seed_range, split_seeds
     from robosteer.eval.evaluator import write_json
     from robosteer.eval.probe import probe as run_probe
     from robosteer.memory.window import MemoryMode
-    from robosteer.rollout.driver import RolloutConfig
+    from robosteer.rollout import RolloutConfig
 
     diff = get_task(task).check_difficulty(difficulty)
     if shift < 0:
@@ -597,7 +596,7 @@ def hf_tiny_model(
     layers: int = typer.Option(2, "--layers", min=1),
 ) -> None:
     """Write a random-weight Qwen-VL checkpoint with a locally trained tokenizer (tests, first contact)."""
-    from robosteer.planners.hf_tiny import build_tiny_model
+    from robosteer.planners.hf.tiny import build_tiny_model
 
     if hidden % 16:
         raise RobosteerError(f"--hidden must be a multiple of 16, got {hidden}")

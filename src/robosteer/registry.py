@@ -18,9 +18,18 @@ def did_you_mean(name: str, choices: list[str]) -> str:
 
 
 class Registry(Generic[T]):
-    def __init__(self, kind: str):
+    """Names to objects. ``loader`` (optional) imports the modules that register the built-in entries; it runs
+    once, on the first lookup, so importing the registry itself stays cheap."""
+
+    def __init__(self, kind: str, loader: Callable[[], None] | None = None):
         self.kind = kind
         self._items: dict[str, T] = {}
+        self._loader = loader
+
+    def _load(self) -> None:
+        if self._loader is not None:
+            loader, self._loader = self._loader, None  # entries registered while loading do not recurse
+            loader()
 
     def register(self, name: str) -> Callable[[T], T]:
         def deco(obj: T) -> T:
@@ -32,16 +41,20 @@ class Registry(Generic[T]):
         return deco
 
     def get(self, name: str) -> T:
+        self._load()
         try:
             return self._items[name]
         except KeyError:
             raise RobosteerError(f"unknown {self.kind} {name!r}{did_you_mean(name, list(self._items))}") from None
 
     def names(self) -> list[str]:
+        self._load()
         return list(self._items)
 
     def __contains__(self, name: str) -> bool:
+        self._load()
         return name in self._items
 
     def __iter__(self) -> Iterator[str]:
+        self._load()
         return iter(self._items)

@@ -4,7 +4,7 @@ import gymnasium as gym
 
 
 def register_gym_envs() -> None:
-    from robosteer.envs.memtable.tasks import TASKS
+    from robosteer.envs.registry import TASKS
 
     for name in TASKS:
         if "/" in name:  # maniskill/<Task>: ManiSkill's own gym registry serves those

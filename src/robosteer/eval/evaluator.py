@@ -11,10 +11,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from robosteer.envs.memtable.tasks import get_task, split_of
+from robosteer.envs.registry import get_task, split_of
 from robosteer.eval.stats import wilson
 from robosteer.planners.base import Planner
-from robosteer.rollout.driver import RolloutConfig, RolloutStats, oracle_stages_for, rollout
+from robosteer.rollout import RolloutConfig, RolloutStats, oracle_stages_for, rollout
 from robosteer.rollout.episode import EpisodeResult
 
 

@@ -16,7 +16,7 @@ from robosteer.eval.evaluator import EvalSpec, evaluate
 from robosteer.planners.base import Completion, Planner, PlannerRequest
 from robosteer.planners.contract import format_output, parse_output
 from robosteer.planners.scripted import OraclePlanner
-from robosteer.rollout.driver import RolloutConfig
+from robosteer.rollout import RolloutConfig
 
 
 class ShiftedPlanner(Planner):

@@ -82,9 +82,12 @@ def episode_frames(result: EpisodeResult, instruction: str = "") -> list[Image.I
 
 
 def write_gif(result: EpisodeResult, path: str | Path, fps: int = 20, hold_end: int = 20) -> Path:
+    """An animated episode; the format follows the suffix: ``.gif``, or ``.webp`` (lossy, a tenth of the size,
+    what the study reports use)."""
     pics = episode_frames(result)
     pics += [pics[-1]] * hold_end
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    pics[0].save(path, save_all=True, append_images=pics[1:], duration=int(1000 / fps), loop=0, optimize=False)
+    extra = {"quality": 60, "method": 4} if path.suffix.lower() == ".webp" else {"optimize": False}
+    pics[0].save(path, save_all=True, append_images=pics[1:], duration=int(1000 / fps), loop=0, **extra)
     return path

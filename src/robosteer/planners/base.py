@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 from robosteer.registry import Registry
 
@@ -48,6 +48,54 @@ class Planner:
     def check_sampling(sample: bool, temperature: float) -> None:
         if sample and temperature <= 0:
             raise ValueError(f"temperature must be > 0 when sampling, got {temperature}")
+
+
+@runtime_checkable
+class TrainablePlanner(Protocol):
+    """What SFT and RL need from a planner beyond ``generate``; the model backends (``tiny``, ``hf``) implement
+    it through :class:`robosteer.planners.scoring.TeacherForced`. Shapes: B requests, T completion tokens, V the
+    vocabulary, D ``feature_dim``."""
+
+    model: Any  # the torch module: train() for the learner's pass, eval() for rollouts
+    feature_dim: int  # width of ``features`` (PPO's value head reads it)
+
+    def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0,
+                 seeds: list[int] | None = None) -> list[Completion]: ...
+
+    def completion_ids(self, text: str) -> list[int]: ...  # token ids of a target text (SFT)
+
+    def token_stats(self, requests: list[PlannerRequest], seqs: list[list[int]]) -> dict[str, Any]:
+        ...  # teacher-forced logits [B, T, V], targets [B, T] (-1 padded), mask [B, T], with gradient
+
+    def logprobs(self, requests: list[PlannerRequest], completions: list[Any], temperature: float = 1.0) -> Any:
+        ...  # [B, T] log-probabilities of the completions' tokens, with gradient
+
+    def features(self, requests: list[PlannerRequest]) -> Any: ...  # [B, D] pooled state at the last prompt token
+
+    def trainable_parameters(self) -> list[Any]: ...
+
+    def freeze(self, part: str) -> "TrainablePlanner": ...  # stop training a named part (none | encoder | ...)
+
+    def reference_for(self, source: str, device: Any = None) -> Any:
+        ...  # the frozen KL reference of the checkpoint ``source`` (an object with ``logprobs``)
+
+    def sampler_state(self) -> Any: ...  # the unseeded sampler's generator state (saved in checkpoints)
+
+    def set_sampler_state(self, state: Any) -> None: ...
+
+    def to(self, device: Any) -> "TrainablePlanner": ...
+
+    def save(self, directory: Any) -> Any: ...
+
+
+def require_trainable(planner: Any, source: str) -> TrainablePlanner:
+    """``planner`` as a :class:`TrainablePlanner`, or one clear error naming ``source``."""
+    if not isinstance(planner, TrainablePlanner):
+        from robosteer.errors import RobosteerError
+
+        raise RobosteerError(f"planner from {source or 'the base model'} ({type(planner).__name__}) has no trainable "
+                             f"policy; training needs a model backend (tiny or hf)")
+    return planner
 
 
 PLANNERS: Registry[type[Planner]] = Registry("planner")

@@ -18,8 +18,23 @@ def pad_targets(seqs: list[list[int]], t: int) -> Tensor:
 
 
 class TeacherForced:
-    """``logprobs`` and ``token_stats`` from a backend's ``_teacher_forced(requests, seqs) -> (logits [B, T, V],
-    mask [B, T])``; ``trainable_parameters`` and ``parameter_counts`` over its torch module ``self.model``."""
+    """The shared half of :class:`~robosteer.planners.base.TrainablePlanner`: ``logprobs`` and ``token_stats``
+    from a backend's ``_teacher_forced(requests, seqs) -> (logits [B, T, V], mask [B, T])``;
+    ``trainable_parameters`` and ``parameter_counts`` over its torch module ``self.model``; the unseeded
+    sampler's state (``self._gen``); the KL reference as a frozen copy of the source checkpoint (backends that
+    share weights with their reference override :meth:`reference_for`)."""
+
+    def sampler_state(self) -> Tensor:
+        return self._gen.get_state()
+
+    def set_sampler_state(self, state: Tensor) -> None:
+        self._gen.set_state(state)
+
+    def reference_for(self, source: str, device=None):  # noqa: ANN001, ANN201
+        from robosteer.planners.base import load_planner
+
+        ref = load_planner(source)
+        return (ref.to(device) if device is not None else ref).reference()
 
     def trainable_parameters(self) -> list[torch.nn.Parameter]:
         return [p for p in self.model.parameters() if p.requires_grad]

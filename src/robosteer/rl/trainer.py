@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -31,11 +31,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from robosteer.envs.memtable.tasks import SPLITS, get_task, resolve_tasks, split_seeds
+from robosteer.envs.registry import SPLITS, get_task, resolve_tasks, split_seeds
 from robosteer.errors import RobosteerError
 from robosteer.eval.diagnostics import coordinate_spread
 from robosteer.memory.window import MemoryMode
-from robosteer.planners.base import load_planner
+from robosteer.planners.base import load_planner, require_trainable
 from robosteer.planners.contract import parse_output
 from robosteer.rl.advantages import (
     grpo_advantages,
@@ -45,8 +45,9 @@ from robosteer.rl.advantages import (
     zero_variance,
 )
 from robosteer.rl.losses import clipped_pg_loss, kl_k3, token_entropy, value_loss
-from robosteer.rollout.driver import RolloutConfig, RolloutStats, rollout
-from robosteer.sft.trainer import _Logger, open_run, resolve_device, save_checkpoint, truncate_metrics
+from robosteer.rollout import RolloutConfig, RolloutStats, rollout
+from robosteer.runs import (MetricsLogger, check_resume, load_train_state, open_run, read_config, resolve_device,
+                            save_checkpoint, truncate_metrics, write_config)
 
 ALGOS = ("grpo", "rloo", "ppo")
 CREDITS = ("episode", "stage")
@@ -324,16 +325,6 @@ def evaluate_planner(planner: Any, cfg: RLConfig, episodes: int, split: str = "v
             "valid_episodes": s["valid_episodes"]}
 
 
-def _check_resume(run: Path, cfg: RLConfig) -> None:
-    saved = asdict(RLConfig(**json.loads((run / "config.json").read_text())))
-    now = asdict(cfg)
-    for k in ("steps", "threads", "device", "workers"):  # where it runs is not what it computes
-        saved.pop(k), now.pop(k)
-    diff = [k for k in saved if saved[k] != now[k]]
-    if diff:
-        raise RobosteerError(f"cannot resume {run}: config differs from the saved run in {', '.join(diff)}")
-
-
 def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
              progress: Callable[[int, dict], None] | None = None, stop_after: int | None = None) -> dict[str, Any]:
     """Train (or resume) a planner with GRPO / RLOO / PPO. ``stop_after``: return after this many steps of
@@ -347,7 +338,7 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
     open_run(run, resume, cfg.threads)
     init = cfg.init
     if resume:
-        _check_resume(run, cfg)
+        check_resume(run, RLConfig(**read_config(run)), cfg)
         ckpt = (run / "last").resolve()
         planner = load_planner(str(ckpt))
     elif init:
@@ -356,17 +347,11 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
         from robosteer.planners.hf import HFConfig, HFPlanner
 
         planner = HFPlanner(HFConfig.from_dict(cfg.hf))
-    if not hasattr(planner, "token_stats"):
-        raise RobosteerError(f"planner from {init} has no trainable policy (token_stats); RL needs a model backend")
+    planner = require_trainable(planner, init)
     if cfg.freeze != "none":
-        if not hasattr(planner, "freeze"):
-            raise RobosteerError(f"planner from {init} cannot freeze parts (--freeze {cfg.freeze})")
         planner.freeze(cfg.freeze)
     planner.to(device)
-    ref = None
-    if cfg.kl_weight > 0:  # backends that share weights with their reference switch adapters instead of copying
-        ref = (planner.reference_for(init) if getattr(planner, "shares_reference", False)
-               else load_planner(init).to(device).reference())
+    ref = planner.reference_for(init, device) if cfg.kl_weight > 0 else None
     opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     value = vopt = None
     if cfg.algo == "ppo":
@@ -374,10 +359,10 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
         vopt = torch.optim.Adam(value.parameters(), lr=cfg.value_lr)
     start = 0
     if resume:
-        state = torch.load((run / "last").resolve() / "train_state.pt", weights_only=True, map_location="cpu")
+        state = load_train_state(run)
         opt.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["torch_rng"])
-        planner._gen.set_state(state["sampler"])
+        planner.set_sampler_state(state["sampler"])
         if value is not None:
             value.load_state_dict(state["value"])
             vopt.load_state_dict(state["value_opt"])
@@ -385,8 +370,8 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
         truncate_metrics(run, start)
     else:
         run.mkdir(parents=True, exist_ok=True)
-    (run / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
-    logger = _Logger(run)
+    write_config(run, cfg)
+    logger = MetricsLogger(run)
     t_start = time.perf_counter()
     last: dict[str, Any] = {}
     steps_here = 0
@@ -415,7 +400,7 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
                 last.update({f"eval/{k}": v for k, v in ev.items()})
             logger.log(done, last)
             if done % cfg.save_every == 0 or done == cfg.steps:
-                extra = {"sampler": planner._gen.get_state()}
+                extra = {"sampler": planner.sampler_state()}
                 if value is not None:
                     extra.update(value=value.state_dict(), value_opt=vopt.state_dict())
                 save_checkpoint(run, planner, opt, done, extra)

@@ -19,7 +19,7 @@ from typing import Any, Callable
 
 from robosteer.errors import RobosteerError
 from robosteer.planners.base import Planner, PlannerRequest
-from robosteer.rollout.driver import EpisodeGroup, RolloutConfig, RolloutStats, answer_round
+from robosteer.rollout.group import EpisodeGroup, RolloutConfig, RolloutStats, answer_round
 from robosteer.rollout.episode import EpisodeResult
 
 

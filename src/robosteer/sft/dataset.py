@@ -27,14 +27,14 @@ import numpy as np
 
 from robosteer import __version__
 from robosteer.envs.memtable.spec import without_swaps
-from robosteer.envs.memtable.tasks import SPLITS, get_task
+from robosteer.envs.registry import SPLITS, get_task
 from robosteer.envs.memtable.world import episode_rng
 from robosteer.errors import RobosteerError
 from robosteer.planners.base import PlannerRequest
 from robosteer.planners.contract import parse_output
 from robosteer.planners.prompt import downsample
 from robosteer.planners.scripted import OraclePlanner
-from robosteer.rollout.driver import RolloutConfig, rollout
+from robosteer.rollout import RolloutConfig, rollout
 
 DATASET_VERSION = 1
 PERMANENCE = ("ButtonUnmask", "VideoUnmask", "ButtonUnmaskSwap", "VideoUnmaskSwap")

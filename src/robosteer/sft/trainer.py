@@ -1,12 +1,7 @@
 """Supervised fine-tuning of a planner on oracle rows, resumable.
 
-Run folder (conventions: LeRobot / openpi)::
-
-    runs/NAME/config.json                 the SFTConfig (a resumed run must match it)
-    runs/NAME/metrics.jsonl               train/ and eval/ metrics, one JSON per line
-    runs/NAME/tb/                         TensorBoard events
-    runs/NAME/checkpoints/000500/         model.safetensors + config.json (a loadable planner) + train_state.pt
-    runs/NAME/last -> checkpoints/000500  the newest checkpoint (``--planner ckpt:runs/NAME/last``)
+The run folder is :mod:`robosteer.runs`'s (``config.json`` holds the SFTConfig; ``metrics.jsonl`` the
+``train/`` and ``eval/`` metrics).
 
 Batch order is a pure function of ``(seed, step)`` and the model has no dropout, so a killed run resumed from
 its last checkpoint continues exactly as if it had not stopped.
@@ -14,10 +9,7 @@ its last checkpoint continues exactly as if it had not stopped.
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,6 +23,8 @@ from robosteer.errors import RobosteerError
 from robosteer.eval.diagnostics import coord_error, coordinate_spread, jaccard
 from robosteer.planners.contract import parse_output
 from robosteer.planners.tiny import TinyConfig, TinyPlanner
+from robosteer.runs import (MetricsLogger, check_resume, load_train_state, open_run, read_config, resolve_device,
+                            save_checkpoint, truncate_metrics, write_config)
 from robosteer.sft.dataset import SFTSplit, load_dataset
 
 
@@ -94,19 +88,6 @@ def new_planner(cfg: SFTConfig) -> Any:
 
         return HFPlanner(HFConfig.from_dict(cfg.hf))
     return TinyPlanner(cfg.tiny)
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto`` -> cuda when available, else cpu; anything else must name a usable torch device."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(name)
-    except RuntimeError:
-        raise RobosteerError(f"unknown device {name!r} (use auto, cpu, cuda or cuda:N)") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise RobosteerError(f"device {name!r} asked for but torch sees no CUDA device")
-    return dev
 
 
 def _lr(cfg: SFTConfig, step: int) -> float:
@@ -185,82 +166,6 @@ def evaluate_rows(planner: Any, split: SFTSplit, n: int, batch: int = 64) -> dic
     }
 
 
-class _Logger:
-    def __init__(self, run: Path):
-        self.path = run / "metrics.jsonl"
-        self.tb = None
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(run / "tb"))
-        except Exception:  # tensorboard not installed: JSONL only
-            self.tb = None
-
-    def log(self, step: int, metrics: dict[str, Any]) -> None:
-        with open(self.path, "a") as fh:
-            fh.write(json.dumps({"step": step, **metrics}) + "\n")
-        if self.tb is not None:
-            for k, v in metrics.items():
-                if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
-                    self.tb.add_scalar(k, v, step)
-
-    def close(self) -> None:
-        if self.tb is not None:
-            self.tb.close()
-
-
-def save_checkpoint(run: Path, planner: Any, opt: torch.optim.Optimizer, step: int,
-                    extra: dict[str, Any] | None = None) -> Path:
-    """``run/checkpoints/NNNNNN`` (a loadable planner + train_state.pt), written to a temp folder and renamed;
-    then ``run/last`` is repointed atomically."""
-    ckpt = run / "checkpoints" / f"{step:06d}"
-    tmp = ckpt.with_name(ckpt.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    planner.save(tmp)
-    torch.save({"optimizer": opt.state_dict(), "step": step, "torch_rng": torch.get_rng_state(), **(extra or {})},
-               tmp / "train_state.pt")
-    if ckpt.exists():
-        shutil.rmtree(ckpt)
-    os.replace(tmp, ckpt)
-    link = run / "last"
-    tmp_link = run / "last.tmp"
-    if tmp_link.is_symlink() or tmp_link.exists():
-        tmp_link.unlink()
-    tmp_link.symlink_to(Path("checkpoints") / ckpt.name)
-    os.replace(tmp_link, link)
-    return ckpt
-
-
-def _check_resume(run: Path, cfg: SFTConfig) -> None:
-    saved = SFTConfig.from_dict(json.loads((run / "config.json").read_text()))
-    a, b = asdict(saved), asdict(cfg)
-    a.pop("steps"), b.pop("steps")  # extending a run is allowed
-    for k in ("threads", "device"):  # where it runs is not what it computes
-        a.pop(k), b.pop(k)
-    diff = [k for k in a if a[k] != b[k]]
-    if diff:
-        raise RobosteerError(f"cannot resume {run}: config differs from the saved run in {', '.join(diff)}")
-
-
-def open_run(run: Path, resume: bool, threads: int = 0) -> None:
-    """The checks every trainer makes before touching a run folder (one clear line on misuse)."""
-    if threads:
-        torch.set_num_threads(threads)
-    if not resume and (run / "last").exists():
-        raise RobosteerError(f"{run} already holds a run; pass --resume to continue it or choose a new --out")
-    if resume and not (run / "last").exists():
-        raise RobosteerError(f"nothing to resume in {run} (no {run / 'last'})")
-
-
-def truncate_metrics(run: Path, step: int) -> None:
-    """Drop metrics logged after the checkpoint being resumed (the killed tail is recomputed identically)."""
-    mpath = run / "metrics.jsonl"
-    if mpath.exists():
-        keep = [ln for ln in mpath.read_text().splitlines() if ln and json.loads(ln)["step"] <= step]
-        mpath.write_text("".join(ln + "\n" for ln in keep))
-
-
 def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
               progress: Callable[[int, dict], None] | None = None, stop_after: int | None = None) -> dict[str, Any]:
     """Train (or resume) a tiny or hf planner. ``stop_after``: return after this many steps of this call (tests)."""
@@ -279,25 +184,22 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
     task_of_row = np.array([r.task for r in train.rows])
     start = 0
     if resume:
-        _check_resume(run, cfg)
+        check_resume(run, SFTConfig.from_dict(read_config(run)), cfg)
         ckpt = (run / "last").resolve()
         from robosteer.planners.base import load_planner
 
         planner = load_planner(str(ckpt)).to(device)
         opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        state = torch.load(ckpt / "train_state.pt", weights_only=True, map_location="cpu")
+        state = load_train_state(run)
         opt.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["torch_rng"])
         start = int(state["step"])
         truncate_metrics(run, start)
     else:
         if cfg.init:
-            from robosteer.planners.base import load_planner
+            from robosteer.planners.base import load_planner, require_trainable
 
-            planner = load_planner(cfg.init)
-            if not hasattr(planner, "token_stats"):
-                raise RobosteerError(f"--init {cfg.init}: {type(planner).__name__} has no trainable policy")
-            planner.to(device)
+            planner = require_trainable(load_planner(cfg.init), cfg.init).to(device)
             if isinstance(planner, TinyPlanner):
                 cfg.planner, cfg.tiny = "tiny", planner.cfg
             else:
@@ -306,8 +208,8 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
             planner = new_planner(cfg).to(device)
         run.mkdir(parents=True, exist_ok=True)
         opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    (run / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
-    logger = _Logger(run)
+    write_config(run, cfg)
+    logger = MetricsLogger(run)
     planner.model.train()
     t0 = time.perf_counter()
     last: dict[str, Any] = {}

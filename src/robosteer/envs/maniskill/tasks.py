@@ -7,7 +7,7 @@ embedded tasks). Importing this module does not import ManiSkill.
 
 from __future__ import annotations
 
-from robosteer.envs.memtable.tasks.base import TASKS
+from robosteer.envs.registry import TASKS
 from robosteer.envs.memtable.tasks.permanence import ButtonUnmask, ButtonUnmaskSwap, VideoUnmask, VideoUnmaskSwap
 
 PREFIX = "maniskill/"

@@ -189,7 +189,7 @@ class ManiSkillVecEnv:
 
     def __init__(self, task: str, difficulty: str | None = None, frame_subsample: int = 5,
                  record_every: int | None = None, actor: Any = None, spec_transform: Callable | None = None):
-        from robosteer.envs.memtable.tasks import get_task
+        from robosteer.envs.registry import get_task
 
         if actor is not None:
             raise RobosteerError("maniskill tasks run their own grounded actor (no --actor server yet)")

@@ -20,7 +20,7 @@ from robosteer.actors.grounded import GroundedActor
 from robosteer.coords import CoordError, Subgoal, format_subgoal, parse_subgoal
 from robosteer.envs.memtable.render import SIZE, render
 from robosteer.envs.memtable.spec import EpisodeSpec
-from robosteer.envs.memtable.tasks import get_task
+from robosteer.envs.registry import get_task
 from robosteer.envs.memtable.world import STATUS_NAMES, SUCCESS, World
 
 SUBGOAL_TIMEOUT = 100  # control steps one subgoal may take

@@ -1,20 +1,6 @@
-from robosteer.envs.memtable.tasks import counting, imitation, permanence, referential  # noqa: F401  (registers)
-from robosteer.envs.maniskill import tasks as _maniskill_tasks  # noqa: F401,E402  (maniskill/<Task>, lazy sim)
-from robosteer.envs.memtable.tasks.base import (
-    DIFFICULTIES,
-    SPLITS,
-    SUITES,
-    TASKS,
-    MemTableTask,
-    get_task,
-    parse_seed_range,
-    register_task,
-    resolve_tasks,
-    split_of,
-    split_seeds,
-)
+"""MemTable's sixteen tasks in RoboMME's four suites; importing a module registers its tasks."""
 
-__all__ = [
-    "DIFFICULTIES", "SPLITS", "SUITES", "TASKS", "MemTableTask", "get_task", "parse_seed_range",
-    "register_task", "resolve_tasks", "split_of", "split_seeds",
-]
+from robosteer.envs.memtable.tasks import counting, imitation, permanence, referential  # noqa: F401  (registers)
+from robosteer.envs.memtable.tasks.base import MemTableTask, spaced_points
+
+__all__ = ["MemTableTask", "counting", "imitation", "permanence", "referential", "spaced_points"]

@@ -9,7 +9,8 @@ ended) answers. Tasks are strict: pressing the button too early or picking once 
 from __future__ import annotations
 
 from robosteer.envs.memtable.spec import BIN, BUTTON, COLOR_NAMES, CUBE, PAD, EpisodeSpec, ObjectSpec, Stage
-from robosteer.envs.memtable.tasks.base import MemTableTask, register_task, spaced_points
+from robosteer.envs.memtable.tasks.base import MemTableTask, spaced_points
+from robosteer.envs.registry import register_task
 from robosteer.envs.memtable.world import episode_rng
 
 BLOCK_HALF = 12.0  # counting cubes are blocks: a grasp that must succeed several times in a row

@@ -6,7 +6,8 @@ buttons are done but never which comes next: only the demonstration, remembered,
 from __future__ import annotations
 
 from robosteer.envs.memtable.spec import BIN, BUTTON, COLOR_NAMES, CUBE, PAD, WALL, EpisodeSpec, Event, ObjectSpec, Stage
-from robosteer.envs.memtable.tasks.base import MemTableTask, register_task, spaced_points
+from robosteer.envs.memtable.tasks.base import MemTableTask, spaced_points
+from robosteer.envs.registry import register_task
 from robosteer.envs.memtable.tasks.counting import BLOCK_HALF, PAD_HALF, _gripper
 from robosteer.envs.memtable.world import NEAR_PX, episode_rng
 

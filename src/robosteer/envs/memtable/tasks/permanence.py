@@ -19,7 +19,8 @@ from robosteer.envs.memtable.spec import (
     ObjectSpec,
     Stage,
 )
-from robosteer.envs.memtable.tasks.base import MemTableTask, register_task, spaced_points
+from robosteer.envs.memtable.tasks.base import MemTableTask, spaced_points
+from robosteer.envs.registry import register_task
 from robosteer.envs.memtable.world import episode_rng
 
 CONTAINER_HALF = 14.0

@@ -6,7 +6,8 @@ the instruction says "the cube that lit up", and only a memory of the cue ground
 from __future__ import annotations
 
 from robosteer.envs.memtable.spec import BIN, BUTTON, CUBE, PAD, EpisodeSpec, Event, ObjectSpec, Stage
-from robosteer.envs.memtable.tasks.base import MemTableTask, register_task, spaced_points
+from robosteer.envs.memtable.tasks.base import MemTableTask, spaced_points
+from robosteer.envs.registry import register_task
 from robosteer.envs.memtable.tasks.counting import BIN_HALF, BLOCK_HALF, BUTTON_HALF, PAD_HALF, _gripper
 from robosteer.envs.memtable.world import episode_rng
 

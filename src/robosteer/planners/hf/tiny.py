@@ -32,7 +32,7 @@ def _corpus() -> list[str]:
     """Text the planner reads and writes: the prompt pieces, every task's instructions, contract outputs."""
     import numpy as np
 
-    from robosteer.envs.memtable.tasks import TASKS, get_task
+    from robosteer.envs.registry import TASKS, get_task
     from robosteer.planners.contract import format_output
     from robosteer.planners.prompt import KEYFRAME_HEADER, SYSTEM, WINDOW_HEADER
 

@@ -1,7 +1,7 @@
 """robosteer's own decode loop for the ``hf`` backend (``HFConfig.decode="graph"``).
 
 transformers' ``generate`` spends most of a decode step on the host: about 60-75 ms a token for a 4B Qwen-VL
-model on an H100, against about 5 ms of GPU work (see the README's hf section). This loop removes that cost:
+model on an H100, against about 5 ms of GPU work (docs/hf-backend.md). This loop removes that cost:
 
 * the prompt but its last token is prefilled by the model's own ``forward`` (vision tower, M-RoPE, DeepStack
   and the vision cache all as before), and its KV cache is copied into a **static** buffer of fixed shape
@@ -16,7 +16,7 @@ model on an H100, against about 5 ms of GPU work (see the README's hf section). 
 Positions follow the Qwen-VL rule: the last prompt token is text, so its three M-RoPE components are equal
 (taken from the model's ``get_rope_index``, see :func:`rope_positions`) and every generated token adds one. Step 0 feeds that last prompt
 token; step t feeds the token chosen at step t-1. Token choice (greedy / seeded sampling / log-probabilities)
-is the same :class:`~robosteer.planners.hf._Pick` the ``generate`` path uses, outside the graph.
+is the same :class:`~robosteer.planners.hf.sampling._Pick` the ``generate`` path uses, outside the graph.
 
 The graph reads the parameters by address, so optimizer steps (in place) are seen by later replays; it is
 recaptured when the batch shape or the adapter state changes. Tests compare tokens and log-probabilities with
@@ -35,6 +35,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from robosteer.errors import RobosteerError
+from robosteer.planners.base import PlannerRequest
+from robosteer.planners.hf.compile import _compile_forwards, _swapped_forwards
 
 
 class StaticKV:
@@ -318,4 +320,43 @@ def rope_positions(inner: Any, ids: list[int], image_token_id: int, grids: list[
     return pos[:, 0].cpu().numpy().astype("int64")
 
 
-__all__ = ["DecodeLoop", "StaticKV", "batch_bucket", "gqa_decode_attention", "rope_positions"]
+class DecodeMixin:
+    """The decode-loop half of :class:`~robosteer.planners.hf.planner.HFPlanner` (``decode=graph``)."""
+
+    @contextlib.contextmanager
+    def _compiled_decode(self):
+        """Within (``cfg.compile_decode``): the language model's decoder layers run ``torch.compile``d forwards
+        of their own (static shapes: one compilation per decode batch bucket and cache length), so the decode
+        step's CUDA graph captures fused kernels instead of each layer's dozens of small ones."""
+        if self.cfg.compile_decode == "none":
+            yield
+            return
+        if getattr(self, "_decode_pairs", None) is None:
+            layers = list(self.model.base_model.model.model.language_model.layers)
+            self._decode_pairs = _compile_forwards(layers, self.cfg.compile_decode, False)
+        with _swapped_forwards(self._decode_pairs):
+            yield
+
+    def _decode_loop(self) -> Any:
+        """The CUDA-graph decode loop (built on first use)."""
+        loop = getattr(self, "_loop", None)
+        if loop is None:
+            outer = self.model.base_model.model
+            loop = self._loop = DecodeLoop(self.model, outer.model.language_model, outer.lm_head, use_graph=True)
+            loop.step_context = self._compiled_decode
+        return loop
+
+    def _generate_graph(self, requests: list[PlannerRequest], sample: bool, pick: Any) -> None:
+        index = self._distinct(requests, share=self.cfg.share_prefix and sample)
+        inputs, cache, prefix, last = self._prefill(requests, index, self.cfg.padding)
+        sel = torch.tensor(index, device=self.device)
+        positions = last.to(self.device)[sel]
+        loop = self._decode_loop()
+        loop.keep_bytes = int(self.cfg.decode_cache_gib * 2**30)
+        loop.variant = (self.cfg.compile_decode,)  # a graph captured under one setting is not replayed under another
+        loop.prepare(inputs["input_ids"][sel, -1], prefix[sel], cache, sel, positions, self.cfg.max_new_tokens)
+        del cache
+        loop.decode(pick.choose, self.eos_ids)
+
+
+__all__ = ["DecodeLoop", "DecodeMixin", "StaticKV", "batch_bucket", "gqa_decode_attention", "rope_positions"]

@@ -1,0 +1,97 @@
+"""The task registry (MemTable's embedded tasks and their ManiSkill3 versions), suites and the fixed seed splits.
+
+Tasks register with ``@register_task(name, suite)``; the built-in task modules are imported on the first lookup.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+from robosteer.errors import RobosteerError
+from robosteer.registry import Registry, did_you_mean
+
+
+def _load_builtin() -> None:
+    from robosteer.envs.memtable.tasks import counting, imitation, permanence, referential  # noqa: F401
+    from robosteer.envs.maniskill import tasks as _maniskill  # noqa: F401  (maniskill/<Task>; no simulator import)
+
+
+TASKS: Registry[type] = Registry("task", loader=_load_builtin)
+SUITES = ("counting", "permanence", "referential", "imitation")
+DIFFICULTIES = ("easy", "medium", "hard")
+
+# Disjoint, fixed seed ranges [lo, hi); held-out test seeds start at 20260601.
+SPLITS: dict[str, tuple[int, int]] = {
+    "train": (0, 10_000_000),
+    "val": (10_000_000, 10_100_000),
+    "test": (20_260_601, 20_360_601),
+}
+
+
+def register_task(name: str, suite: str):
+    if suite not in SUITES:
+        raise ValueError(f"suite {suite!r} not in {SUITES}")
+
+    def deco(cls: type) -> type:
+        cls.name, cls.suite = name, suite
+        return TASKS.register(name)(cls)
+
+    return deco
+
+
+def get_task(name: str) -> Any:
+    return TASKS.get(name)()
+
+
+def resolve_tasks(name: str) -> list[str]:
+    """``suite:all`` / ``suite:<suite>`` -> that suite's task names (suite order, then registration order);
+    ``A,B`` -> those tasks; a task name -> ``[name]``. Unknown names get one clear error."""
+    if "," in name:
+        out = [t for part in name.split(",") if part.strip() for t in resolve_tasks(part.strip())]
+        return list(dict.fromkeys(out))
+    if not name.startswith("suite:"):
+        get_task(name)
+        return [name]
+    suite = name[len("suite:"):]
+    if suite != "all" and suite not in SUITES:
+        raise RobosteerError(f"unknown suite {suite!r}{did_you_mean(suite, ['all', *SUITES])}")
+    names = TASKS.names()
+    return [n for s in SUITES for n in names
+            if get_task(n).suite == s and suite in ("all", s) and get_task(n).simulator == "memtable"]
+
+
+def split_of(seed: int) -> str:
+    for name, (lo, hi) in SPLITS.items():
+        if lo <= seed < hi:
+            return name
+    return "none"
+
+
+def split_seeds(split: str, n: int) -> list[int]:
+    if split not in SPLITS:
+        raise RobosteerError(f"unknown split {split!r}{did_you_mean(split, list(SPLITS))}")
+    lo, hi = SPLITS[split]
+    if n < 1 or n > hi - lo:
+        raise RobosteerError(f"--episodes must be in 1..{hi - lo} for split {split!r}, got {n}")
+    return list(range(lo, lo + n))
+
+
+def parse_seed_range(text: str) -> list[int]:
+    """``"A-B"`` (inclusive) or ``"A"`` -> seeds; one clear error otherwise."""
+    m = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", text or "")
+    if m is None:
+        raise RobosteerError(f"bad seed range {text!r}: expected A-B with 0 <= A <= B, e.g. 20260601-20260800")
+    a = int(m[1])
+    b = int(m[2]) if m[2] is not None else a
+    if b < a:
+        raise RobosteerError(f"bad seed range {text!r}: end {b} is below start {a}")
+    if b - a + 1 > 1_000_000:
+        raise RobosteerError(f"seed range {text!r} has {b - a + 1} seeds; at most 1,000,000")
+    return list(range(a, b + 1))
+
+
+
+
+__all__ = ["DIFFICULTIES", "SPLITS", "SUITES", "TASKS", "get_task", "parse_seed_range", "register_task",
+           "resolve_tasks", "split_of", "split_seeds"]

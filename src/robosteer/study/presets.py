@@ -1,0 +1,86 @@
+"""Named presets of the memory-planner study (``robosteer demo --preset NAME``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from robosteer.envs.registry import SPLITS
+from robosteer.errors import RobosteerError
+
+
+@dataclass(frozen=True)
+class StudyPreset:
+    """What the memory-planner study runs: the SFT warm start, the GRPO conditions and their evaluation."""
+
+    name: str
+    sft_episodes: int  # oracle episodes per Permanence task for the SFT dataset
+    sft_preset: str  # robosteer.sft.trainer preset
+    sft_steps: int
+    rl_steps: int
+    group_size: int  # K episodes per seed
+    groups: int  # B groups kept per step
+    eval_sets: int  # disjoint test-seed sets every condition is evaluated on
+    eval_episodes: int  # per set
+    swap_free: float = 0.5  # SFT curriculum (see sft.dataset.build_dataset)
+    rl_lr: float = 1e-4
+    rl_epochs: int = 1
+    task: str = "ButtonUnmaskSwap"
+    ablations: tuple[str, ...] = ("reset", "no_fifo")  # buffer ablations, trained the same way as standard
+    videos: int = 2  # episodes rendered per planner for the report
+    suite_episodes: int = 50  # oracle and memoryless on every MemTable task (the report's per-task section)
+    rl_init_step: int = 0  # RL starts from this SFT checkpoint (0: the last); the SFT row evaluates the same one
+    rl_temperature: float = 1.0
+    rl_freeze: str = "none"  # none | encoder | memory (RL trains the decoder only)
+    rl_max_groups_drawn: int = 0  # DAPO budget per step (0: 3 x groups)
+
+
+STUDY_PRESETS: dict[str, StudyPreset] = {
+    # CI and first contact: every stage in a few minutes on two cores; the numbers are not meaningful
+    "quick": StudyPreset("quick", sft_episodes=24, sft_preset="quick", sft_steps=120, rl_steps=2, group_size=4,
+                         groups=1, eval_sets=5, eval_episodes=4, videos=1, suite_episodes=4),
+    # the main job: at most about 20 minutes on a 2-core CPU
+    "default": StudyPreset("default", sft_episodes=1000, sft_preset="default", sft_steps=1250, rl_steps=20,
+                           group_size=8, groups=4, eval_sets=5, eval_episodes=100, rl_lr=1e-4, rl_epochs=1),
+    # all SFT data and the study's RL settings at the default preset's RL size (about 23 minutes); its SFT
+    # checkpoints drive the hf rollout benchmark (benchmarks/bench_hf_rollout.py)
+    "lite": StudyPreset("lite", sft_episodes=2000, sft_preset="default", sft_steps=1250, rl_steps=20,
+                        group_size=8, groups=8, eval_sets=5, eval_episodes=100, rl_init_step=1000,
+                        rl_temperature=0.7, rl_freeze="memory", rl_max_groups_drawn=24),
+    # the configuration in which GRPO beats its warm start: all SFT data, RL from SFT step 1,000 (room left
+    # below the final checkpoint), 16 groups a step, temperature 0.7, the frame memory frozen, 160 steps per
+    # condition, 5 x 200 test episodes. Hours on a 2-core CPU.
+    "study": StudyPreset("study", sft_episodes=2000, sft_preset="default", sft_steps=1250, rl_steps=160,
+                         group_size=8, groups=16, eval_sets=5, eval_episodes=200, rl_lr=1e-4, rl_init_step=1000,
+                         rl_temperature=0.7, rl_freeze="memory", rl_max_groups_drawn=48),
+}
+
+BASELINES = ("oracle", "memoryless", "none")
+LABELS = {"standard": "standard buffer", "reset": "buffer reset", "no_fifo": "no FIFO window"}
+MEMORY_SEES = {"standard": "recent window + persistent keyframe buffer",
+               "reset": "recent window; buffer cleared at every decision",
+               "no_fifo": "keyframe buffer + current frame only"}
+
+
+def get_preset(preset: str | StudyPreset) -> StudyPreset:
+    if isinstance(preset, StudyPreset):
+        return preset
+    if preset not in STUDY_PRESETS:
+        from robosteer.registry import did_you_mean
+
+        raise RobosteerError(f"unknown preset {preset!r}{did_you_mean(preset, list(STUDY_PRESETS))}")
+    return STUDY_PRESETS[preset]
+
+
+def eval_seed_sets(n_sets: int, per_set: int) -> list[list[int]]:
+    """Disjoint consecutive blocks of the test split's first ``n_sets * per_set`` seeds."""
+    lo = SPLITS["test"][0]
+    return [list(range(lo + j * per_set, lo + (j + 1) * per_set)) for j in range(n_sets)]
+
+
+def condition_name(memory: str) -> str:
+    """The study's name for the GRPO condition trained with buffer condition ``memory``."""
+    return "grpo" if memory == "standard" else f"grpo-{memory.replace('_', '-')}"
+
+
+__all__ = ["BASELINES", "LABELS", "MEMORY_SEES", "STUDY_PRESETS", "StudyPreset", "condition_name",
+           "eval_seed_sets", "get_preset"]
