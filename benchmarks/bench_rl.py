@@ -102,7 +102,8 @@ def downsample_comparison(n: int = 500) -> dict:
 
 
 def grpo_steps(init: str, groups: int, k: int, steps: int, task: str, out: Path, **kw) -> dict:
-    from robosteer.rl.trainer import RLConfig, train_rl
+    from robosteer.rl.config import RLConfig
+    from robosteer.rl.trainer import train_rl
 
     cfg = RLConfig(algo="grpo", init=f"ckpt:{init}", task=task, steps=steps, group_size=k, groups_per_step=groups,
                    max_groups_drawn=groups, eval_every=0, save_every=steps, device="cpu", **kw)

@@ -61,7 +61,8 @@ def _check(a: argparse.Namespace) -> None:
     from robosteer.errors import RobosteerError
     from robosteer.planners.base import load_planner
     from robosteer.sft.dataset import build_dataset
-    from robosteer.sft.trainer import preset, train_sft
+    from robosteer.sft.config import preset
+    from robosteer.sft.trainer import train_sft
 
     if a.out.exists() and any(a.out.iterdir()) and not (a.out / MARK).exists():
         raise RobosteerError(f"--out {a.out} holds other files; give a new folder (this check empties it)")
@@ -78,7 +79,8 @@ def _check(a: argparse.Namespace) -> None:
               stop_after=a.sft_steps)
     result["sft"] = _metrics(a.out / "sft", ("train/loss", "train/grad_norm"))[-1]
     if a.init:
-        from robosteer.rl.trainer import RLConfig, train_rl
+        from robosteer.rl.config import RLConfig
+        from robosteer.rl.trainer import train_rl
 
         cfg = RLConfig(algo="grpo", init=a.init, task="ButtonUnmaskSwap", memory="standard", steps=20,
                        group_size=8, groups_per_step=4, max_groups_drawn=12, temperature=1.0, freeze="none",

@@ -67,9 +67,11 @@ def test_a_wrong_container_fails_the_episode():
 
 
 def test_tiny_sft_and_grpo_run_on_maniskill(tmp_path):
-    from robosteer.rl.trainer import RLConfig, train_rl
+    from robosteer.rl.config import RLConfig
+    from robosteer.rl.trainer import train_rl
     from robosteer.sft.dataset import build_dataset, load_dataset
-    from robosteer.sft.trainer import preset, train_sft
+    from robosteer.sft.config import preset
+    from robosteer.sft.trainer import train_sft
 
     build_dataset(tmp_path / "data", ("maniskill/ButtonUnmask",), episodes_per_task=2, val_episodes_per_task=1)
     ds = load_dataset(tmp_path / "data")

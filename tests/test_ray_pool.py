@@ -36,7 +36,8 @@ def test_ray_workers_give_the_local_episodes_for_the_same_seeds():
 def test_rl_steps_the_same_with_ray_workers(tmp_path):
     import json
 
-    from robosteer.rl.trainer import RLConfig, train_rl
+    from robosteer.rl.config import RLConfig
+    from robosteer.rl.trainer import train_rl
 
     init = tmp_path / "init"
     # grammar-constrained (every output well-formed); PPO, whose value baseline gives every call an advantage

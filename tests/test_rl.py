@@ -118,7 +118,7 @@ def warm(tmp_path_factory):
 
 
 def _cfg(warm, **kw):
-    from robosteer.rl.trainer import RLConfig
+    from robosteer.rl.config import RLConfig
 
     base = dict(init=f"ckpt:{warm}", task="ButtonUnmaskSwap", steps=2, group_size=2, groups_per_step=2,
                 max_groups_drawn=3, eval_every=0, save_every=1, device="cpu", lr=1e-3)
@@ -300,7 +300,7 @@ def test_module_names_for_the_breakdown():
 
 def test_freeze_choices_match_the_tiny_planner():
     from robosteer.planners.tiny import TinyPlanner
-    from robosteer.rl.trainer import FREEZE
+    from robosteer.rl.config import FREEZE
 
     assert FREEZE == TinyPlanner.FREEZE_PARTS
 

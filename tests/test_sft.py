@@ -7,7 +7,8 @@ import torch
 from robosteer.coords import parse_subgoal
 from robosteer.errors import RobosteerError
 from robosteer.sft.dataset import build_dataset, load_dataset
-from robosteer.sft.trainer import preset, train_sft
+from robosteer.sft.config import preset
+from robosteer.sft.trainer import train_sft
 
 
 @pytest.fixture(scope="module")

@@ -171,7 +171,8 @@ def test_suite_sft_rows_and_suite_rl(tmp_path):
     from robosteer.planners.contract import parse_output
     from robosteer.planners.grammar import OBJECTS, VERBS
     from robosteer.planners.tiny import TinyConfig, TinyPlanner
-    from robosteer.rl.trainer import RLConfig, train_rl
+    from robosteer.rl.config import RLConfig
+    from robosteer.rl.trainer import train_rl
     from robosteer.sft.dataset import build_dataset, load_dataset
 
     tasks = resolve_tasks("suite:all")

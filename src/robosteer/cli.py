@@ -12,7 +12,10 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from robosteer.config import config_options
 from robosteer.errors import RobosteerError
+from robosteer.rl.config import RLConfig
+from robosteer.sft.config import SFTConfig
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Train the small things that steer a frozen robot policy, and measure whether they help.")
@@ -302,48 +305,35 @@ def _train_with_progress(label: str, total: int, info: Callable[[dict], str], ru
 
 
 @sft_app.command("train")
+@config_options(SFTConfig, skip=("threads", "eval_rows", "warmup", "weight_decay", "grad_clip"))
 def sft_train(
     out: Path = typer.Option(..., "--out", help="Run folder, e.g. runs/sft."),
-    data: Path = typer.Option(Path("runs/sft-data"), "--data", help="Dataset folder from `sft build`."),
-    preset_: str = typer.Option("default", "--preset", help="quick | default"),
-    steps: Optional[int] = typer.Option(None, "--steps", min=1),
-    batch_size: Optional[int] = typer.Option(None, "--batch-size", min=1),
-    lr: Optional[float] = typer.Option(None, "--lr"),
-    max_rows: Optional[int] = typer.Option(None, "--max-rows", min=0, help="Use only the first N rows."),
-    balance_tasks: bool = typer.Option(False, "--balance-tasks",
-                                       help="Draw every task's rows equally often (suites with uneven rows)."),
-    init: Optional[str] = typer.Option(None, "--init", help="Start from this checkpoint (ckpt:runs/sft/last)."),
-    save_every: Optional[int] = typer.Option(None, "--save-every", min=1),
-    eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1),
-    seed: Optional[int] = typer.Option(None, "--seed"),
+    preset_: str = typer.Option("default", "--preset", help="quick | default (robosteer.sft.config.SFT_PRESETS)"),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
     tiny: Optional[list[str]] = typer.Option(None, "--tiny", help="Model setting KEY=VALUE (TinyConfig), repeatable."),
-    planner: str = typer.Option("tiny", "--planner", help="tiny | hf (a Qwen-VL checkpoint + LoRA, with --model)."),
     model: Optional[str] = typer.Option(None, "--model", help="With --planner hf: a local Qwen2.5-VL / Qwen3-VL folder."),
     hf: Optional[list[str]] = typer.Option(None, "--hf", help="With --planner hf: a setting KEY=VALUE (HFConfig: "
                                                                  "lora_rank, image_size, ...), repeatable."),
-    device: Optional[str] = typer.Option(None, "--device", help="auto (cuda when available) | cpu | cuda[:N]."),
+    overrides: dict = None,
 ) -> None:
     """Train a planner (tiny, or hf + LoRA) on oracle rows; checkpoints, metrics.jsonl, TensorBoard; --resume
-    continues."""
-    import json
+    continues. Every SFTConfig field is an option; given ones override the preset."""
+    from robosteer.config import apply, parse_overrides
+    from robosteer.planners.tiny_config import TinyConfig
+    from robosteer.runs import read_config
+    from robosteer.sft.config import preset
+    from robosteer.sft.trainer import train_sft
 
-    from robosteer.sft.trainer import SFTConfig, preset, train_sft
-
+    over = dict(overrides or {})
+    if over.get("lr") is not None and over["lr"] <= 0:
+        raise RobosteerError(f"--lr must be > 0, got {over['lr']}")
+    planner = over.get("planner", "tiny")
     if resume and (out / "config.json").exists():
-        cfg = SFTConfig.from_dict(json.loads((out / "config.json").read_text()))
-        if steps:
-            cfg.steps = steps
-        if device:
-            cfg.device = device
+        cfg = apply(SFTConfig.from_dict(read_config(out)), {k: v for k, v in over.items() if k in ("steps", "device")})
     else:
-        cfg = preset(preset_, data=str(data), steps=steps, batch_size=batch_size, lr=lr, max_rows=max_rows,
-                     balance_tasks=balance_tasks or None, init=init,
-                     save_every=save_every, eval_every=eval_every, seed=seed, device=device,
-                     tiny=_tiny_overrides(tiny or []), planner=planner,
+        cfg = preset(preset_, **over, tiny=parse_overrides(TinyConfig, tiny, "--tiny"),
                      hf=_hf_settings(planner, model, hf) if planner == "hf" else None)
-    if lr is not None and lr <= 0:
-        raise RobosteerError(f"--lr must be > 0, got {lr}")
+
     def info(m: dict) -> str:
         text = f"loss {m['train/loss']:.3f} acc {m['train/token_acc']:.3f}"
         if "eval/coord_err_px" in m:
@@ -354,40 +344,10 @@ def sft_train(
     console.print(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; checkpoint {out / 'last'}")
 
 
-def _tiny_overrides(items: list[str]) -> dict:
-    """``["d_model=96", "temporal_attention=true"]`` -> typed TinyConfig overrides; one clear error otherwise."""
-    from dataclasses import fields
-
-    from robosteer.planners.tiny import TinyConfig
-    from robosteer.registry import did_you_mean
-
-    types = {f.name: f.type for f in fields(TinyConfig)}
-    out: dict = {}
-    for item in items:
-        key, sep, val = item.partition("=")
-        if not sep:
-            raise RobosteerError(f"--tiny {item!r}: expected KEY=VALUE")
-        if key not in types:
-            raise RobosteerError(f"unknown TinyConfig field {key!r}{did_you_mean(key, list(types))}")
-        kind = str(types[key])
-        try:
-            if kind == "bool":
-                if val.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError
-                out[key] = val.lower() in ("true", "1")
-            else:
-                out[key] = int(val) if kind == "int" else float(val)
-        except ValueError:
-            raise RobosteerError(f"--tiny {key}={val!r}: expected a {kind}") from None
-    return out
-
-
 def _hf_settings(planner: str, model: Optional[str], items: Optional[list[str]]) -> dict:
     """HFConfig fields from ``--model`` and ``--hf KEY=VALUE`` (types from the dataclass; lists comma-separated)."""
-    from dataclasses import MISSING, fields
-
-    from robosteer.planners.hf import HFConfig
-    from robosteer.registry import did_you_mean
+    from robosteer.config import parse_overrides
+    from robosteer.planners.hf.config import HFConfig
 
     if planner != "hf":
         if model or items:
@@ -396,26 +356,7 @@ def _hf_settings(planner: str, model: Optional[str], items: Optional[list[str]])
     if not model:
         raise RobosteerError("--planner hf needs --model PATH (a local Qwen2.5-VL / Qwen3-VL folder; "
                              "`robosteer hf tiny-model --out DIR` writes a small random one)")
-    defaults = {f.name: (f.default if f.default is not MISSING else f.default_factory()) for f in fields(HFConfig)}
-    out: dict = {"model": model}
-    for item in items or []:
-        key, sep, val = item.partition("=")
-        if not sep:
-            raise RobosteerError(f"--hf {item!r}: expected KEY=VALUE")
-        if key not in defaults or key == "model":
-            raise RobosteerError(f"unknown hf setting {key!r}{did_you_mean(key, [k for k in defaults if k != 'model'])}")
-        kind = type(defaults[key])
-        try:
-            if kind is bool:
-                if val.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError
-                out[key] = val.lower() in ("true", "1")
-            elif kind is list:
-                out[key] = [v for v in val.split(",") if v]
-            else:
-                out[key] = kind(val)
-        except ValueError:
-            raise RobosteerError(f"--hf {key}={val!r}: expected a {kind.__name__}") from None
+    out = {"model": model, **parse_overrides(HFConfig, items, "--hf", exclude=("model",))}
     HFConfig.from_dict(out)  # range checks, one line
     return out
 
@@ -428,59 +369,45 @@ def _make_planner(name: str, model: Optional[str], items: Optional[list[str]]) -
 
 
 @app.command()
+@config_options(RLConfig, skip=("init", "task"),
+                flags={"group_size": ("--group-size", "-k"), "groups_per_step": ("--groups",),
+                       "workers": ("--ray-workers",)})
 def train(
     out: Path = typer.Option(..., "--out", help="Run folder, e.g. runs/grpo."),
-    algo: str = typer.Option("grpo", "--algo", help="grpo | rloo | ppo"),
     init: str = typer.Option("", "--init", help="Warm start, e.g. ckpt:runs/sft/last (also the KL reference)."),
+    task: str = typer.Option("ButtonUnmaskSwap", "--task", help="A task, suite:NAME or a comma list (a task per group)."),
+    preset_: str = typer.Option("default", "--preset", help="default | study (robosteer.rl.config.RL_PRESETS)"),
     planner: str = typer.Option("", "--planner", help="Without --init: hf (start from --model with a fresh LoRA)."),
     model: Optional[str] = typer.Option(None, "--model", help="With --planner hf: a local Qwen2.5-VL / Qwen3-VL folder."),
     hf: Optional[list[str]] = typer.Option(None, "--hf", help="With --planner hf: a setting KEY=VALUE (HFConfig: "
                                                                  "lora_rank, image_size, ...), repeatable."),
-    task: str = typer.Option("ButtonUnmaskSwap", "--task"),
-    difficulty: Optional[str] = typer.Option(None, "--difficulty"),
-    steps: int = typer.Option(30, "--steps", min=1, help="Optimizer steps (total, counting resumed ones)."),
-    memory: str = typer.Option("standard", "--memory", help="standard | reset | no-fifo"),
-    group_size: int = typer.Option(8, "--group-size", "-k", help="K episodes per seed."),
-    groups: int = typer.Option(4, "--groups", help="Groups kept per step (B)."),
-    max_groups_drawn: Optional[int] = typer.Option(None, "--max-groups-drawn", help="DAPO budget (default 3B)."),
-    reward: str = typer.Option("progress", "--reward", help="progress (dense) | binary"),
-    lr: float = typer.Option(1e-4, "--lr"),
-    epochs: int = typer.Option(1, "--epochs", min=1, help="Passes over each batch."),
-    beta_kl: float = typer.Option(-1.0, "--beta-kl", help="KL weight to the warm start (< 0: PPO 0.1, else 0)."),
-    temperature: float = typer.Option(1.0, "--temperature"),
-    credit: str = typer.Option("episode", "--credit",
-                               help="episode | stage (a call is compared with the group members that reached "
-                                    "its stage; GRPO / RLOO)"),
-    freeze: str = typer.Option("none", "--freeze", help="none | encoder | memory (train the decoder only)"),
-    eval_every: int = typer.Option(10, "--eval-every", min=0, help="Greedy val evaluation every N steps (0: off)."),
-    eval_episodes: int = typer.Option(64, "--eval-episodes", min=1),
-    save_every: int = typer.Option(10, "--save-every", min=1),
-    seed: int = typer.Option(0, "--seed"),
-    device: str = typer.Option("auto", "--device", help="auto | cpu | cuda[:N]"),
-    ray_workers: int = typer.Option(0, "--ray-workers", min=0, help="Run the envs in N Ray workers (0: here)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
+    overrides: dict = None,
 ) -> None:
     """Streaming GRPO / RLOO / PPO on simulator reward from an SFT warm start; metrics.jsonl, TensorBoard,
-    checkpoints; --resume continues a killed run exactly."""
-    import json
+    checkpoints; --resume continues a killed run exactly. Every RLConfig field is an option; given ones
+    override the preset."""
+    from robosteer.config import apply
+    from robosteer.rl.config import rl_preset
+    from robosteer.rl.trainer import train_rl
+    from robosteer.runs import PLACEMENT_FIELDS, read_config
 
-    from robosteer.rl.trainer import RLConfig, train_rl
-
-    if resume and (out / "config.json").exists():
-        cfg = RLConfig(**json.loads((out / "config.json").read_text()))
-        cfg.steps, cfg.device, cfg.workers = steps, device, ray_workers
+    over = dict(overrides or {})
+    if "memory" in over:
+        over["memory"] = over["memory"].replace("-", "_")
+    if resume and (out / "config.json").exists():  # where it runs may change; anything else must match
+        cfg = apply(RLConfig(**read_config(out)), {k: v for k, v in over.items() if k in PLACEMENT_FIELDS})
     else:
-        cfg = RLConfig(algo=algo, init=init, task=task, difficulty=difficulty, memory=memory.replace("-", "_"),
-                       steps=steps, group_size=group_size, groups_per_step=groups,
-                       max_groups_drawn=max_groups_drawn or 3 * groups, reward=reward, lr=lr, epochs=epochs,
-                       beta_kl=beta_kl, temperature=temperature, credit=credit, freeze=freeze,
-                       eval_every=eval_every,
-                       eval_episodes=eval_episodes, save_every=save_every, seed=seed, device=device,
-                       hf=_hf_settings(planner, model, hf) if planner else {}, workers=ray_workers)
         if planner and planner != "hf":
             raise RobosteerError(f"--planner {planner!r}: train takes --init ckpt:PATH, or --planner hf --model PATH")
         if planner and init:
             raise RobosteerError("give --init (a checkpoint) or --planner hf --model PATH, not both")
+        base = rl_preset(preset_)
+        if "groups_per_step" in over and "max_groups_drawn" not in over:
+            over["max_groups_drawn"] = 3 * over["groups_per_step"]
+        cfg = apply(base, {**over, "init": init, "task": task,
+                           "hf": _hf_settings(planner, model, hf) if planner else {}})
+
     def info(m: dict) -> str:
         text = (f"reward {m['reward_mean']:.3f}±{m['reward_std']:.3f} success {m['success']:.2f} "
                 f"kept {m['groups_kept']}/{m['groups_drawn']} stepped {m['cum_optimizer_steps']}")

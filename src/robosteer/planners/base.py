@@ -110,7 +110,7 @@ def register_planner(name: str):
 
 
 # Backends whose module imports heavy dependencies (torch, transformers) register on first use.
-LAZY_BACKENDS = {"tiny": "robosteer.planners.tiny", "hf": "robosteer.planners.hf"}
+LAZY_BACKENDS = {"tiny": "robosteer.planners.tiny", "hf": "robosteer.planners.hf.planner"}
 
 
 def _import_backend(name: str) -> None:

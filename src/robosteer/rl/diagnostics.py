@@ -24,7 +24,8 @@ import numpy as np
 import torch
 
 from robosteer.errors import RobosteerError
-from robosteer.rl.trainer import RLConfig, collect_groups, rl_step
+from robosteer.rl.config import RLConfig
+from robosteer.rl.trainer import collect_groups, rl_step
 
 
 def _flat_grad(params: list[torch.nn.Parameter]) -> torch.Tensor:

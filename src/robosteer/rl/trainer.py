@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -31,12 +31,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from robosteer.envs.registry import SPLITS, get_task, resolve_tasks, split_seeds
+from robosteer.envs.registry import SPLITS, resolve_tasks, split_seeds
 from robosteer.errors import RobosteerError
 from robosteer.eval.diagnostics import coordinate_spread
 from robosteer.memory.window import MemoryMode
 from robosteer.planners.base import load_planner, require_trainable
 from robosteer.planners.contract import parse_output
+from robosteer.rl.config import RLConfig
 from robosteer.rl.advantages import (
     grpo_advantages,
     ppo_bandit_advantages,
@@ -48,79 +49,6 @@ from robosteer.rl.losses import clipped_pg_loss, kl_k3, token_entropy, value_los
 from robosteer.rollout import RolloutConfig, RolloutStats, rollout
 from robosteer.runs import (MetricsLogger, check_resume, load_train_state, open_run, read_config, resolve_device,
                             save_checkpoint, truncate_metrics, write_config)
-
-ALGOS = ("grpo", "rloo", "ppo")
-CREDITS = ("episode", "stage")
-FREEZE = ("none", "encoder", "memory")  # TinyPlanner.FREEZE_PARTS (checked here before any folder is made)
-REWARDS = ("progress", "binary")
-
-
-@dataclass
-class RLConfig:
-    algo: str = "grpo"
-    init: str = ""  # warm-start checkpoint folder (runs/SFT/last); also the KL reference
-    hf: dict[str, Any] = field(default_factory=dict)  # no init: start the hf planner (HFConfig fields, model=PATH)
-    task: str = "ButtonUnmaskSwap"  # a task, or a suite (suite:all, suite:permanence, A,B): a task per group
-    difficulty: str | None = None
-    memory: str = "standard"  # standard | reset | no_fifo (buffer ablations trained the same way)
-    steps: int = 30
-    group_size: int = 8  # K episodes per seed
-    groups_per_step: int = 4  # B groups kept per optimizer step
-    max_groups_drawn: int = 12  # DAPO budget: groups sampled per step, dropped ones included
-    dynamic_sampling: bool = True  # drop zero-variance groups (GRPO / RLOO)
-    reward: str = "progress"  # progress (dense, default) | binary
-    temperature: float = 1.0  # sampling temperature of the rollouts (and of the log-probabilities)
-    lr: float = 1e-4
-    weight_decay: float = 0.0
-    grad_clip: float = 1.0
-    epochs: int = 1  # passes over each batch (ratios leave 1 after the first)
-    eps_low: float = 0.2
-    eps_high: float = 0.28
-    beta_kl: float = -1.0  # KL weight to the reference; < 0: algorithm default (PPO 0.1, GRPO / RLOO 0)
-    scale_std: bool = False  # GRPO: divide advantages by the group std
-    credit: str = "episode"  # episode (one advantage per episode) | stage (stage-level baseline, GRPO / RLOO)
-    value_lr: float = 1e-3  # PPO value head
-    freeze: str = "none"  # none | encoder | memory (train the decoder only); see TinyPlanner.freeze
-    minibatch: int = 64  # sequences per forward/backward chunk (gradients accumulate)
-    eval_every: int = 10  # steps between greedy evaluations on val seeds (0: never)
-    eval_episodes: int = 64
-    save_every: int = 10
-    seed: int = 0
-    device: str = "auto"
-    threads: int = 0
-    workers: int = 0  # envs in this many Ray workers (0: in this process); the planner stays here
-
-    @property
-    def kl_weight(self) -> float:
-        return self.beta_kl if self.beta_kl >= 0 else (0.1 if self.algo == "ppo" else 0.0)
-
-    def check(self) -> None:
-        from robosteer.registry import did_you_mean
-
-        if self.algo not in ALGOS:
-            raise RobosteerError(f"unknown algorithm {self.algo!r}{did_you_mean(self.algo, list(ALGOS))}")
-        if self.reward not in REWARDS:
-            raise RobosteerError(f"unknown reward {self.reward!r}{did_you_mean(self.reward, list(REWARDS))}")
-        if self.freeze not in FREEZE:
-            raise RobosteerError(f"unknown --freeze {self.freeze!r}{did_you_mean(self.freeze, list(FREEZE))}")
-        if self.credit not in CREDITS:
-            raise RobosteerError(f"unknown credit {self.credit!r}{did_you_mean(self.credit, list(CREDITS))}")
-        if self.credit == "stage" and self.algo == "ppo":
-            raise RobosteerError("--credit stage is for grpo and rloo (PPO's value head is already per call)")
-        for t in resolve_tasks(self.task):
-            get_task(t).check_difficulty(self.difficulty)
-        if MemoryMode.parse(self.memory) is MemoryMode.none:
-            raise RobosteerError("--memory none has no buffer to train; use standard, reset or no-fifo")
-        if self.group_size < (2 if self.algo != "ppo" else 1):
-            raise RobosteerError(f"--group-size must be >= 2 for {self.algo}, got {self.group_size}")
-        for name in ("steps", "groups_per_step", "max_groups_drawn", "epochs", "minibatch"):
-            if getattr(self, name) < 1:
-                raise RobosteerError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if self.max_groups_drawn < self.groups_per_step:
-            raise RobosteerError("--max-groups-drawn must be >= --groups")
-        if self.lr <= 0 or self.temperature <= 0:
-            raise RobosteerError("--lr and --temperature must be > 0")
-
 
 class ValueHead(nn.Module):
     """Scalar value of a planner call from the planner's pooled features (read detached: the value loss does
@@ -415,4 +343,4 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
             "device": str(device), **{k: v for k, v in last.items() if k != "rewards"}}
 
 
-__all__ = ["ALGOS", "RLConfig", "ValueHead", "collect_groups", "evaluate_planner", "rl_step", "train_rl"]
+__all__ = ["ValueHead", "collect_groups", "evaluate_planner", "rl_step", "train_rl"]

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
@@ -22,63 +22,11 @@ import torch.nn.functional as F
 from robosteer.errors import RobosteerError
 from robosteer.eval.diagnostics import coord_error, coordinate_spread, jaccard
 from robosteer.planners.contract import parse_output
-from robosteer.planners.tiny import TinyConfig, TinyPlanner
+from robosteer.planners.tiny import TinyPlanner
 from robosteer.runs import (MetricsLogger, check_resume, load_train_state, open_run, read_config, resolve_device,
                             save_checkpoint, truncate_metrics, write_config)
+from robosteer.sft.config import SFTConfig
 from robosteer.sft.dataset import SFTSplit, load_dataset
-
-
-@dataclass
-class SFTConfig:
-    data: str = "runs/sft-data"  # dataset folder from `robosteer sft build`
-    steps: int = 1250  # optimizer steps (the default preset: ~9.5 min on a 2-core CPU)
-    batch_size: int = 32  # rows per step
-    lr: float = 2e-3  # peak learning rate (AdamW)
-    weight_decay: float = 0.01
-    warmup: int = 100  # linear warm-up steps, then cosine decay to 10%
-    grad_clip: float = 1.0
-    eval_every: int = 250  # steps between validation passes (greedy decode on val rows)
-    eval_rows: int = 192  # validation rows decoded per pass
-    save_every: int = 500  # steps between checkpoints (and at the end)
-    max_rows: int = 0  # use only the first N training rows (0: all), for the rows-vs-success curve
-    balance_tasks: bool = False  # each epoch draws every task's rows equally often (a suite with uneven rows)
-    init: str = ""  # start from this checkpoint's weights (its model config wins over ``tiny``), e.g. a curriculum
-    seed: int = 0  # batch order
-    threads: int = 0  # torch threads (0: torch's default)
-    device: str = "auto"  # "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
-    planner: str = "tiny"  # backend trained from scratch: tiny | hf (a Qwen-VL checkpoint + LoRA)
-    tiny: TinyConfig = field(default_factory=TinyConfig)
-    hf: dict[str, Any] = field(default_factory=dict)  # HFConfig fields (model, lora_rank, ...) for planner=hf
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "SFTConfig":
-        d = dict(d)
-        saved_tiny = dict(d.pop("tiny", {}))
-        saved_tiny.setdefault("text_conditioning", False)  # runs from before the conditioner existed
-        saved_tiny.setdefault("temporal_attention", False)
-        tiny = TinyConfig.from_dict(saved_tiny)
-        return cls(**d, tiny=tiny)
-
-
-PRESETS: dict[str, dict[str, Any]] = {
-    "quick": dict(steps=120, batch_size=16, warmup=20, eval_every=60, eval_rows=48, save_every=60,
-                  tiny=dict(d_model=64, n_layers=2)),
-    "default": {},
-}
-
-
-def preset(name: str, **overrides: Any) -> SFTConfig:
-    from robosteer.registry import did_you_mean
-
-    if name not in PRESETS:
-        raise RobosteerError(f"unknown preset {name!r}{did_you_mean(name, list(PRESETS))}")
-    base = dict(PRESETS[name])
-    tiny = dict(base.pop("tiny", {}))
-    base.update({k: v for k, v in overrides.items() if v is not None and k not in ("tiny", "hf")})
-    tiny.update(overrides.get("tiny") or {})
-    if base.get("planner", "tiny") not in ("tiny", "hf"):
-        raise RobosteerError(f"sft trains the tiny or the hf planner, not {base['planner']!r}")
-    return SFTConfig(**base, tiny=TinyConfig(**tiny), hf=dict(overrides.get("hf") or {}))
 
 
 def new_planner(cfg: SFTConfig) -> Any:

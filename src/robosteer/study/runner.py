@@ -43,10 +43,10 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
     from robosteer.envs.registry import resolve_tasks, split_seeds
     from robosteer.eval.evaluator import EvalSpec, write_json
     from robosteer.planners import make_planner
-    from robosteer.rl.trainer import RLConfig
+    from robosteer.rl.config import RLConfig
     from robosteer.rollout import RolloutConfig
     from robosteer.sft.dataset import build_dataset
-    from robosteer.sft.trainer import preset as sft_preset
+    from robosteer.sft.config import preset as sft_preset
     from robosteer.sft.trainer import train_sft
     from robosteer.study.report import write_report
 
@@ -142,7 +142,8 @@ def condition_job(job: dict[str, Any], threads: int = 0,
     the evaluated condition and the wall time of each part."""
     import torch
 
-    from robosteer.rl.trainer import RLConfig, train_rl
+    from robosteer.rl.config import RLConfig
+    from robosteer.rl.trainer import train_rl
 
     if threads:
         torch.set_num_threads(threads)

@@ -1,0 +1,69 @@
+"""Settings of the SFT trainer (``robosteer sft train``) and its named presets."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from robosteer.errors import RobosteerError
+from robosteer.planners.tiny_config import TinyConfig
+
+
+@dataclass
+class SFTConfig:
+    data: str = "runs/sft-data"  # dataset folder from `robosteer sft build`
+    steps: int = 1250  # optimizer steps (the default preset: ~9.5 min on a 2-core CPU)
+    batch_size: int = 32  # rows per step
+    lr: float = 2e-3  # peak learning rate (AdamW)
+    weight_decay: float = 0.01  # AdamW weight decay
+    warmup: int = 100  # linear warm-up steps, then cosine decay to 10%
+    grad_clip: float = 1.0  # gradient-norm clip
+    eval_every: int = 250  # steps between validation passes (greedy decode on val rows)
+    eval_rows: int = 192  # validation rows decoded per pass
+    save_every: int = 500  # steps between checkpoints (and at the end)
+    max_rows: int = 0  # use only the first N training rows (0: all), for the rows-vs-success curve
+    balance_tasks: bool = False  # each epoch draws every task's rows equally often (a suite with uneven rows)
+    init: str = ""  # start from this checkpoint's weights (its model config wins over ``tiny``), e.g. a curriculum
+    seed: int = 0  # batch order
+    threads: int = 0  # torch threads (0: torch's default)
+    device: str = "auto"  # "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
+    planner: str = "tiny"  # backend trained from scratch: tiny | hf (a Qwen-VL checkpoint + LoRA)
+    tiny: TinyConfig = field(default_factory=TinyConfig)  # the tiny model (--tiny KEY=VALUE)
+    hf: dict[str, Any] = field(default_factory=dict)  # HFConfig fields (model, lora_rank, ...) for planner=hf
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SFTConfig":
+        d = dict(d)
+        saved_tiny = dict(d.pop("tiny", {}))
+        saved_tiny.setdefault("text_conditioning", False)  # runs from before the conditioner existed
+        saved_tiny.setdefault("temporal_attention", False)
+        tiny = TinyConfig.from_dict(saved_tiny)
+        return cls(**d, tiny=tiny)
+
+
+SFT_PRESETS: dict[str, SFTConfig] = {
+    # CI and first contact: a smaller model through the same code path, in seconds
+    "quick": SFTConfig(steps=120, batch_size=16, warmup=20, eval_every=60, eval_rows=48, save_every=60,
+                       tiny=TinyConfig(d_model=64, n_layers=2)),
+    # the recipe of docs/results/sft.md: about 10 minutes on a 2-core CPU
+    "default": SFTConfig(),
+}
+
+
+def preset(name: str, **overrides: Any) -> SFTConfig:
+    """The named preset with ``overrides`` (fields of SFTConfig; None values are ignored; ``tiny`` is a dict of
+    TinyConfig fields merged into the preset's, ``hf`` a dict of HFConfig fields)."""
+    from robosteer.config import apply
+    from robosteer.registry import did_you_mean
+
+    if name not in SFT_PRESETS:
+        raise RobosteerError(f"unknown preset {name!r}{did_you_mean(name, list(SFT_PRESETS))}")
+    given = {k: v for k, v in overrides.items() if v is not None and k not in ("tiny", "hf")}
+    cfg = apply(SFT_PRESETS[name], {**given, "tiny": dict(overrides.get("tiny") or {}),
+                                    "hf": dict(overrides.get("hf") or {})})
+    if cfg.planner not in ("tiny", "hf"):
+        raise RobosteerError(f"sft trains the tiny or the hf planner, not {cfg.planner!r}")
+    return cfg
+
+
+__all__ = ["SFTConfig", "SFT_PRESETS", "preset"]
