@@ -146,3 +146,20 @@ def test_compare_refuses_evaluations_on_different_seeds(tmp_path):
     run("eval", "--task", "ButtonUnmask", "--planner", "oracle", "--seeds", "200-204", "--json", str(b))
     p = run("compare", str(a), str(b), check=False)
     assert p.returncode != 0 and "share no (task, seed) episodes" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_bench_env_runs_from_the_installed_package_outside_a_checkout(tmp_path):
+    """``robosteer bench env`` needs no source checkout: the program ships in ``robosteer.bench``; the JSON
+    holds MemTable's vectorized and single-episode rates and every task's."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "env.json"
+    r = subprocess.run([sys.executable, "-m", "robosteer", "bench", "env", "--seconds", "0.2", "--episodes", "8",
+                        "--no-simulators", "--json", str(out)], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    got = json.loads(out.read_text())
+    assert got["vectorized"]["env_steps_per_s"] > 0 and got["single"]["episodes"] > 0
+    assert got["suite"]["tasks"] == 16 and got["simulators"] == {} and "skipped" in got["maniskill"]

@@ -466,13 +466,6 @@ def probe(
         console.print(f"wrote {out}")
 
 
-def _benchmarks_dir() -> Path:
-    d = Path(__file__).resolve().parents[2] / "benchmarks"
-    if not (d / "bench_env.py").exists():
-        raise RobosteerError("benchmarks/ not found: run `robosteer bench` from a source checkout (pip install -e .)")
-    return d
-
-
 mw_app = typer.Typer(no_args_is_help=True, help="MetaWorld v3 (needs the sims extra).")
 app.add_typer(mw_app, name="metaworld")
 
@@ -559,13 +552,18 @@ def serve_actor(
 def bench_env(
     json_path: Path = typer.Option(Path("benchmarks/results/env.json"), "--json"),
     episodes: int = typer.Option(64, "--episodes", min=1),
-    seconds: float = typer.Option(5.0, "--seconds", min=0.5, help="Time budget per measurement."),
+    seconds: float = typer.Option(5.0, "--seconds", min=0.1, help="Time budget per measurement."),
     maniskill: bool = typer.Option(True, "--maniskill/--no-maniskill", help="Also time ManiSkill3 if installed."),
+    simulators: bool = typer.Option(True, "--simulators/--no-simulators",
+                                    help="Also time ManiSkill3, MetaWorld and LIBERO where installed."),
 ) -> None:
-    """MemTable stepping throughput (64 vectorized episodes, 1 core, rendering the planner's frames)."""
+    """Env-steps/s of MemTable (64 vectorized episodes and one, every task; one pinned core, the planner's
+    frames rendered) beside the real simulators, in one run; JSON out."""
     out = _out_path(json_path)
-    cmd = [sys.executable, str(_benchmarks_dir() / "bench_env.py"), "--json", str(out), "--episodes",
-           str(episodes), "--seconds", str(seconds)] + ([] if maniskill else ["--no-maniskill"])
+    # its own process: it pins one core and sets the BLAS thread counts before numpy loads
+    cmd = [sys.executable, "-m", "robosteer.bench.env", "--json", str(out), "--episodes", str(episodes),
+           "--seconds", str(seconds)] + ([] if maniskill else ["--no-maniskill"]) + \
+        ([] if simulators else ["--no-simulators"])
     raise typer.Exit(subprocess.call(cmd))
 
 
