@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-from robosteer.planners.hf.workload import memer_requests, plain_generate  # noqa: E402
+from robosteer.bench.hf_workload import memer_requests, plain_generate  # noqa: E402
 
 
 def main() -> None:

@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-from robosteer.planners.hf.workload import (add_hf_settings, apply_hf_settings, breakdown, build_planner,  # noqa: E402
+from robosteer.bench.hf_workload import (add_hf_settings, apply_hf_settings, breakdown, build_planner,  # noqa: E402
                                             flops_per_decision, memer_requests, once, plain_generate,
                                             policy_backward, prefix_stats, prefix_tokens_reused, sync, timed,
                                             with_new_frame, with_new_keyframes_1_in_8)
@@ -394,7 +394,7 @@ def main() -> None:
                 res["robosteer"][b] = {"s_per_batch": t2, "decisions_per_s": b / t2, "same_tokens_as_plain": f"{same}/{b}"}
                 store = getattr(planner, "_prefixes", None)
                 if store is not None and planner.cfg.prefix_cache_gib > 0:
-                    # a cold call reuses no kept prefix (session 13's first run on a GPU timed one that did)
+                    # a cold call reuses no kept prefix (else it would time the warm-up's prefixes and compile inside)
                     res["robosteer"][b]["cold_prefix_tokens_reused"] = prefix_tokens_reused(planner) - reused0
                 print(f"robosteer (cold)  b={b:3d} {t2:7.3f}s/batch {b / t2:7.2f} decisions/s same {same}/{b}", flush=True)
                 # as in a rollout: each decision brings one new frame, its other 15 were seen by earlier calls

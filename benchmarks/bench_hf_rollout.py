@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-from robosteer.planners.hf.workload import (add_hf_settings, answer_all, apply_hf_settings, breakdown,  # noqa: E402
+from robosteer.bench.hf_workload import (add_hf_settings, answer_all, apply_hf_settings, breakdown,  # noqa: E402
                                             build_planner, plain_generate, policy_backward, prefix_stats, sync)
 
 

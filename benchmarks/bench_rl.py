@@ -168,8 +168,7 @@ def main() -> None:
     res = {"benchmark": "rl", "planner": a.planner or "fresh tiny (constrained)", "task": a.task,
            "grpo_step": step, "shared_memory": shared, "frame_cache": cache, "downsample": pool, "driver": drv, "torch_threads": torch.get_num_threads(),
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                       "torch": torch.__version__},
-           "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+                       "torch": torch.__version__}}
     print(f"GRPO step (K={a.group_size}, B={a.groups}): {step['time_step_s']:.1f}s = env {step['time_env_s']:.1f}s"
           f" + generate {step['time_generate_s']:.1f}s + learn {step['time_learn_s']:.1f}s")
     pr = shared["per_request"]

@@ -7,7 +7,7 @@ import pytest
 pytest.importorskip("websockets")
 pytest.importorskip("msgpack")
 
-from robosteer.actors.server import ActorServer, ActorSession  # noqa: E402
+from robosteer.actors.server import ActorServer, ActorConnection  # noqa: E402
 from robosteer.actors.wire import packb, unpackb  # noqa: E402
 from robosteer.errors import RobosteerError  # noqa: E402
 from robosteer.planners import make_planner  # noqa: E402
@@ -46,8 +46,8 @@ def test_wire_round_trip_and_refusals():
         unpackb(b"\xc1garbage")
 
 
-def test_session_errors_are_values_not_crashes():
-    s = ActorSession()
+def test_connection_errors_are_values_not_crashes():
+    s = ActorConnection()
     for bad in ([], {"type": "act"}, {"type": "dance"}, {"type": "reset", "seeds": []}):
         with pytest.raises(ValueError):
             s.handle(bad)
@@ -55,7 +55,7 @@ def test_session_errors_are_values_not_crashes():
     with pytest.raises(ValueError, match="shape"):
         s.handle({"type": "act", "state": {"gpos": np.zeros((3, 2))}})
     with pytest.raises(RobosteerError, match="unknown actor"):
-        ActorSession("grounder")
+        ActorConnection("grounder")
 
 
 def test_real_openpi_client_talks_to_the_server_and_errors_keep_it_serving(server):

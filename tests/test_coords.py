@@ -12,7 +12,7 @@ def test_to_qwen_swaps_axes_and_rescales():
     assert to_qwen_xy(128, 64) == (250, 500)
     assert to_qwen_xy(0, 0) == (0, 0)
     assert to_qwen_xy(256, 256) == (1000, 1000)
-    assert to_qwen_xy(141.056, 138.0) == (539, 551)  # the seed's "<551, 539>" example read back
+    assert to_qwen_xy(141.056, 138.0) == (539, 551)  # the memory-planner paper's "<551, 539>" example read back
 
 
 def test_from_qwen_is_inverse():

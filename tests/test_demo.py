@@ -35,6 +35,13 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     assert all(len(c["outcomes"]) == 4 for c in study["conditions"])
     assert sum(by["grpo"]["outcomes"].values()) == round(by["grpo"]["pooled_success_all"] * 4)
     assert "Paired on the same seeds" in md and "grpo vs sft" in md
+    page = (out / "report.html").read_text()  # a light page: figures are files beside it, each one there
+    import re
+
+    srcs = re.findall(r'<img src="([^"]+)"', page)
+    assert "data:" not in page and len(page) < 200_000 and len(srcs) >= 16 + 3
+    assert all((out / s).stat().st_size > 0 for s in srcs)
+    assert page.index("success.png") < page.index("Buffer ablation")  # each plot beside the table it shows
     metrics = [json.loads(x) for x in (out / "grpo" / "metrics.jsonl").read_text().splitlines()]
     assert metrics[-1]["step"] == 1 and "rewards" in metrics[-1]
     # a rerun finds every stage done and recomputes nothing but the report

@@ -595,7 +595,7 @@ def test_benchmark_rollout_requests_keep_or_move_the_keyframes_as_named(models):
     """The GPU benchmark's rollout requests keep the window and keyframes in their places: a new frame keeps
     every prompt prefix (all hits), a new keyframe makes each one new (all misses); both decode the same as the
     planner without kept prefixes."""
-    from robosteer.planners.hf.workload import with_new_frame, with_new_keyframe
+    from robosteer.bench.hf_workload import with_new_frame, with_new_keyframe
 
     ref = _planner(models["qwen2.5-vl"], decode="graph", padding="right")
     got = _planner(models["qwen2.5-vl"], decode="graph", padding="right", prefix_cache_gib=1.0)

@@ -435,7 +435,7 @@ def probe(
     memory: str = typer.Option("standard", "--memory"),
     json_path: Optional[Path] = typer.Option(None, "--json"),
 ) -> None:
-    """Planner vs oracle ceiling vs shifted-coordinate control on the same held-out seeds (seed 000, table 7)."""
+    """Planner vs oracle ceiling vs shifted-coordinate control on the same held-out seeds (the memory-planner paper's table 7)."""
     from robosteer.envs.registry import get_task, parse_seed_range, split_seeds
     from robosteer.eval.evaluator import write_json
     from robosteer.eval.probe import probe as run_probe
@@ -479,7 +479,7 @@ def metaworld_grid(
     render: bool = typer.Option(True, "--render/--no-render", help="Render every step (as a planner would see)."),
     json_path: Optional[Path] = typer.Option(None, "--json"),
 ) -> None:
-    """The scripted experts over tasks x cameras x seeds (seed 001's evaluation grid): success per task."""
+    """The scripted experts over tasks x cameras x seeds (the grid of Lightweight Adaptation of Pretrained Robot Manipulation Systems): success per task."""
     from robosteer.envs.metaworld import evaluate_grid
     from robosteer.eval.evaluator import write_json
 

@@ -1,6 +1,6 @@
 """Coordinates and subgoal text.
 
-Two spaces, two crossings (seed 000, section 3.4):
+Two spaces, two crossings ("Memory-Augmented VLM Planners for Long-Horizon VLA Control via RL", section 3.4):
 
 * actor-facing (GroundSG): ``"<verb> <object> at <y, x>"`` -- pixel row, column on the 256x256 front image;
 * planner-facing (Qwen-VL native grounding): ``<x, y>`` normalised to 0..1000.

@@ -2,10 +2,12 @@
 
 ``pick/place/press/move/push <object> at <y, x>`` becomes a motion program (approach at bounded speed, then
 close, hold or open; ``move`` approaches carrying what is held and waits a moment; ``push`` closes low where
-it is, which grips a cube beside it for sliding, approaches, and opens). Execution noise mirrors a real grounded VLA: the target is jittered by a Gaussian of
-``jitter_px`` per subgoal (drawn from the episode's own generator), and the world makes an off-centre grasp
-slip now and then (:data:`robosteer.envs.memtable.world.SLIP_GAIN`). Together they put the oracle planner at
-~90-95% on the Permanence tasks, as GroundSG + oracle is in seed 000.
+it is, which grips a cube beside it for sliding, approaches, and opens). Execution noise mirrors a real
+grounded VLA: the target is jittered by a Gaussian of ``jitter_px`` per subgoal (drawn from the episode's own
+generator), and the world makes an off-centre grasp slip now and then
+(:data:`robosteer.envs.memtable.world.SLIP_GAIN`). Together they put the oracle planner at ~90-95% on the
+Permanence tasks, as GroundSG + oracle is in "Memory-Augmented VLM Planners for Long-Horizon VLA Control via
+RL".
 
 Given no grounded subgoal (the ``none`` planner), the actor reaches for a random visible object of a kind the
 instruction names, with ``ungrounded_jitter_px`` of noise: a language-only policy that has to guess.

@@ -78,7 +78,7 @@ class WorldView:
             setattr(self, name, arr.astype(getattr(self, name).dtype))
 
 
-class ActorSession:
+class ActorConnection:
     """One client's episodes: the actor and its view of the world. Pure request -> reply (testable alone)."""
 
     def __init__(self, actor: str = "grounded"):
@@ -130,11 +130,11 @@ class ActorSession:
 
 
 class ActorServer:
-    """A websocket server of one actor kind; each connection gets its own :class:`ActorSession`."""
+    """A websocket server of one actor kind; each connection gets its own :class:`ActorConnection`."""
 
     def __init__(self, actor: str = "grounded", host: str = "127.0.0.1", port: int = 8000,
                  api_key: str | None = None, max_message_bytes: int = 16 << 20):
-        ActorSession(actor)  # check the name now, with one clear error
+        ActorConnection(actor)  # check the name now, with one clear error
         self.actor, self.host, self.port = actor, host, port
         self.api_key, self.max_message_bytes = api_key, max_message_bytes
         self._server = None
@@ -153,7 +153,7 @@ class ActorServer:
     def _serve_connection(self, ws) -> None:
         from websockets.exceptions import ConnectionClosed
 
-        session = ActorSession(self.actor)
+        conn = ActorConnection(self.actor)
         ws.send(packb(self.metadata))
         while True:
             try:
@@ -163,7 +163,7 @@ class ActorServer:
             try:
                 if isinstance(msg, str):
                     raise ValueError("text frames are not requests (send msgpack bytes)")
-                reply = packb(session.handle(unpackb(msg, self.max_message_bytes)))
+                reply = packb(conn.handle(unpackb(msg, self.max_message_bytes)))
             except Exception as e:  # a bad request gets an error frame; the server keeps serving
                 try:
                     ws.send(f"error: {type(e).__name__}: {e}")
@@ -202,4 +202,4 @@ class ActorServer:
             self._server = None
 
 
-__all__ = ["ACTORS", "ActorServer", "ActorSession", "WorldView"]
+__all__ = ["ACTORS", "ActorServer", "ActorConnection", "WorldView"]

@@ -1,1 +1,2 @@
-"""Benchmark programs that ship with the package (``robosteer bench env``); the others live in ``benchmarks/``."""
+"""Benchmark code that ships with the package: ``robosteer bench env`` (:mod:`.env`), and the workloads and timing
+helpers the hf benchmarks in ``benchmarks/`` and their tests share (:mod:`.hf_workload`)."""

@@ -1,4 +1,4 @@
-"""MetaWorld v3 at the control level, as seed 001 evaluates it (its video planner conditions on a camera frame
+"""MetaWorld v3 at the control level, as "Lightweight Adaptation of Pretrained Robot Manipulation Systems" evaluates it (its video planner conditions on a camera frame
 and a goal frame; success within the step budget).
 
 ``MetaWorldEnv(task, camera, image_size)`` wraps ``gymnasium.make("Meta-World/MT1", ...)``:
@@ -190,7 +190,7 @@ def run_episode(env: MetaWorldEnv, seed: int, policy: Callable[[dict[str, Any]],
 def evaluate_grid(task_names: list[str], cameras: tuple[str, ...] = CAMERAS, seeds: list[int] | None = None,
                   image_size: int = 128, render: bool = True, max_steps: int = MAX_STEPS,
                   progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """The expert over tasks x cameras x seeds (seed 001's grid: 3 cameras x 25 seeds); per-task success with
+    """The expert over tasks x cameras x seeds (that paper's grid: 3 cameras x 25 seeds); per-task success with
     Wilson 95% intervals and every episode's outcome."""
     from robosteer.eval.stats import wilson
 

@@ -1,4 +1,4 @@
-"""Diagnostics for the seed's silent failures (seed 000, sections 3.4 and 6.3; tables 1 and 2)."""
+"""Diagnostics for the silent failures of "Memory-Augmented VLM Planners for Long-Horizon VLA Control via RL" (sections 3.4 and 6.3; tables 1 and 2)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Iterable
 def coordinate_spread(coords: Iterable[tuple[float, float]], collapse_std: float = 15.0) -> dict:
     """Spread of predicted Qwen coordinates across diverse inputs.
 
-    A planner that collapsed to a near-constant output (the seed's ``<101, 101>``) has a tiny spread even
+    A planner that collapsed to a near-constant output (the paper's ``<101, 101>``) has a tiny spread even
     though its JSON parses and its SFT loss looks healthy. ``collapsed`` flags a std below ``collapse_std``
     Qwen units on both axes.
     """

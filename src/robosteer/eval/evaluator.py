@@ -46,7 +46,7 @@ def summarize(results: list[EpisodeResult]) -> dict[str, Any]:
     return {
         "episodes": n,
         "valid_episodes": len(valid),
-        "success_rate": k_valid / len(valid) if valid else 0.0,  # over valid episodes, as the seed reports
+        "success_rate": k_valid / len(valid) if valid else 0.0,  # over valid episodes, as the memory-planner paper reports
         "success_ci95": list(wilson(k_valid, len(valid))),
         "success_rate_all": k_all / n if n else 0.0,
         "success_ci95_all": list(wilson(k_all, n)),

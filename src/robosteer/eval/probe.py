@@ -1,4 +1,4 @@
-"""The pre-RL quality gate (seed 000, table 7): planner vs oracle ceiling vs a shifted-coordinate control.
+"""The pre-RL quality gate ("Memory-Augmented VLM Planners for Long-Horizon VLA Control via RL", table 7): planner vs oracle ceiling vs a shifted-coordinate control.
 
 The control perturbs every coordinate the planner emits by ``shift`` pixels (a seeded random direction per
 episode and decision) before the actor sees it. If the actor ignored coordinates, the control would match the

@@ -2,7 +2,7 @@
 
 At every planner call the planner nominates frames of the recent window (1-indexed positions, converted to
 episode frame indices by the caller). All nominations of the episode, duplicates included, are kept. To read
-the buffer (seed 000 section 3.1; MemER):
+the buffer (MemER, as "Memory-Augmented VLM Planners for Long-Horizon VLA Control via RL" section 3.1 uses it):
 
 1. sort every nominated index;
 2. start a new cluster wherever the gap to the previous index exceeds ``merge_distance``;

@@ -9,7 +9,7 @@ from robosteer.memory.keyframes import KeyframeBuffer
 
 
 class MemoryMode(str, Enum):
-    """Buffer ablations of seed 000 table 8."""
+    """Buffer ablations of "Memory-Augmented VLM Planners for Long-Horizon VLA Control via RL", table 8."""
 
     standard = "standard"  # window + persistent buffer
     reset = "reset"  # buffer cleared at every decision point (no cross-pick persistence)

@@ -1,4 +1,4 @@
-"""Advantage estimators for episode-level rewards (seed 000, section 3.3). Pure functions on tensors.
+"""Advantage estimators for episode-level rewards ("Memory-Augmented VLM Planners for Long-Horizon VLA Control via RL", section 3.3). Pure functions on tensors.
 
 Every planner call of an episode shares the episode's advantage (streaming: one reward per episode), so these
 work on one scalar per episode.

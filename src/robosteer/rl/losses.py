@@ -1,4 +1,4 @@
-"""Policy-gradient losses on per-token log-probabilities (seed 000 section 3.3; DAPO; Dr.GRPO).
+"""Policy-gradient losses on per-token log-probabilities ("Memory-Augmented VLM Planners for Long-Horizon VLA Control via RL", section 3.3; DAPO; Dr.GRPO).
 
 Shapes: N sequences (one per planner call), T tokens. ``mask`` [N, T] is 1 on completion tokens, 0 on padding.
 """

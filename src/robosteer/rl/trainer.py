@@ -1,4 +1,4 @@
-"""Streaming GRPO / RLOO / PPO for a planner on simulator reward (seed 000 sections 3.2-3.3).
+"""Streaming GRPO / RLOO / PPO for a planner on simulator reward ("Memory-Augmented VLM Planners for Long-Horizon VLA Control via RL", sections 3.2-3.3).
 
 One optimizer step:
 

@@ -1,4 +1,4 @@
-"""A streaming episode as a generator (seed 000, section 3.2).
+"""A streaming episode as a generator ("Memory-Augmented VLM Planners for Long-Horizon VLA Control via RL", section 3.2).
 
 The generator yields a :class:`PlannerRequest` at each planner-driven decision point and receives the
 :class:`Completion` through ``send()``; it yields a :class:`SubgoalCommand` whenever the actor must execute a
@@ -18,7 +18,7 @@ from robosteer.memory.window import MemoryState
 from robosteer.planners.base import Completion, PlannerRequest
 from robosteer.planners.contract import parse_output
 
-DEFAULT_ORACLE_STAGES = frozenset({"press", "place"})  # the seed's evaluator: oracle presses and puts down
+DEFAULT_ORACLE_STAGES = frozenset({"press", "place"})  # the paper's evaluator: the oracle presses and puts down
 
 
 @dataclass

@@ -1,8 +1,8 @@
 """Oracle SFT data: the oracle planner on train seeds, one row per planner-driven decision.
 
 A row holds the instruction, the keyframe-buffer and recent-window frames exactly as the planner would see
-them, the target output with Qwen-space coordinates (``to_qwen_xy`` applied at build time, seed 000 section
-3.4) and the oracle's keyframe positions (the window frames that carry facts a later decision needs: the
+them, the target output with Qwen-space coordinates (``to_qwen_xy`` applied at build time, section 3.4 of
+"Memory-Augmented VLM Planners for Long-Horizon VLA Control via RL") and the oracle's keyframe positions (the window frames that carry facts a later decision needs: the
 reveal, the swap). Multi-pick episodes give several rows; later rows see the buffer the oracle built.
 
 On disk (a versioned folder)::

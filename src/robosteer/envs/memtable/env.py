@@ -16,7 +16,6 @@ from typing import Any, Callable
 import gymnasium as gym
 import numpy as np
 
-from robosteer.actors.grounded import GroundedActor
 from robosteer.coords import CoordError, Subgoal, format_subgoal, parse_subgoal
 from robosteer.envs.memtable.render import SIZE, render
 from robosteer.envs.memtable.spec import EpisodeSpec
@@ -58,7 +57,7 @@ class MemTableVecEnv:
         difficulty: str | None = None,
         frame_subsample: int = 5,
         record_every: int | None = None,
-        actor: GroundedActor | None = None,
+        actor: Any | None = None,  # an actor (reset / begin / act); None: the grounded actor in-process
         spec_transform: Callable[[EpisodeSpec], EpisodeSpec] | None = None,
     ):
         if frame_subsample < 1:
@@ -67,7 +66,11 @@ class MemTableVecEnv:
         self.difficulty = self.task.check_difficulty(difficulty)
         self.frame_subsample = frame_subsample
         self.record_every = record_every  # None: no per-step video
-        self.actor = actor or GroundedActor()
+        if actor is None:  # imported here: the actor reads the world this module's package defines
+            from robosteer.actors.grounded import GroundedActor
+
+            actor = GroundedActor()
+        self.actor = actor
         self.spec_transform = spec_transform  # e.g. a training curriculum (spec.without_swaps)
         self.env_steps = 0
         self.frames_rendered = 0
