@@ -19,8 +19,12 @@ from robosteer.sft.config import SFTConfig
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Train the small things that steer a frozen robot policy, and measure whether they help.")
-bench_app = typer.Typer(no_args_is_help=True, help="Throughput benchmarks (programs in benchmarks/, JSON out).")
-app.add_typer(bench_app, name="bench")
+sft_app = typer.Typer(no_args_is_help=True, help="Oracle SFT: build a dataset, train a planner.")
+mw_app = typer.Typer(no_args_is_help=True, help="MetaWorld v3 (needs the sims extra).")
+hf_app = typer.Typer(no_args_is_help=True, help="The hf (Qwen-VL + LoRA) planner backend.")
+bench_app = typer.Typer(no_args_is_help=True, help="Throughput benchmarks (JSON out; more programs in benchmarks/).")
+for _sub, _name in ((sft_app, "sft"), (mw_app, "metaworld"), (hf_app, "hf"), (bench_app, "bench")):
+    app.add_typer(_sub, name=_name)
 console = Console(width=None if sys.stdout.isatty() else 160)
 
 
@@ -254,8 +258,6 @@ def demo(
     console.print(f"wrote {out / 'report.md'}, {out / 'report.html'}, {out / 'study.json'} in {wall_text(study)}")
 
 
-sft_app = typer.Typer(no_args_is_help=True, help="Oracle SFT: build a dataset, train a planner.")
-app.add_typer(sft_app, name="sft")
 
 
 @sft_app.command("build")
@@ -466,8 +468,6 @@ def probe(
         console.print(f"wrote {out}")
 
 
-mw_app = typer.Typer(no_args_is_help=True, help="MetaWorld v3 (needs the sims extra).")
-app.add_typer(mw_app, name="metaworld")
 
 
 @mw_app.command("grid")
@@ -503,8 +503,6 @@ def metaworld_grid(
         console.print(f"wrote {out}")
 
 
-hf_app = typer.Typer(no_args_is_help=True, help="The hf (Qwen-VL + LoRA) planner backend.")
-app.add_typer(hf_app, name="hf")
 
 
 @hf_app.command("tiny-model")

@@ -142,6 +142,18 @@ def truncate_metrics(run: Path, step: int) -> None:
         mpath.write_text("".join(ln + "\n" for ln in keep))
 
 
+def step_range(start: int, total: int, stop_after: int | None = None) -> range:
+    """The steps one call of a trainer runs: from the resumed ``start`` to ``total``, at most ``stop_after``
+    of them (tests stop a run part-way to resume it)."""
+    return range(start, total if stop_after is None else min(total, start + stop_after))
+
+
+def due(done: int, every: int, total: int) -> bool:
+    """Whether a periodic action (evaluation, checkpoint) falls after step ``done``: every ``every`` steps and
+    at the last one; never when ``every`` is 0."""
+    return bool(every) and (done % every == 0 or done == total)
+
+
 def train_or_resume(fn: Callable[..., Any], cfg: Any, run: Path, steps: int) -> Any:
     """Train ``run`` to ``steps`` with ``fn(cfg, run, resume=...)``: fresh, resumed from its last checkpoint, or
     skipped when already done. A folder that was started but never checkpointed is started again."""
@@ -154,6 +166,6 @@ def train_or_resume(fn: Callable[..., Any], cfg: Any, run: Path, steps: int) -> 
     return fn(cfg, run)
 
 
-__all__ = ["MetricsLogger", "PLACEMENT_FIELDS", "check_resume", "last_step", "load_train_state", "open_run",
-           "read_config", "resolve_device", "save_checkpoint", "train_or_resume", "truncate_metrics",
+__all__ = ["MetricsLogger", "PLACEMENT_FIELDS", "check_resume", "due", "last_step", "load_train_state", "open_run",
+           "read_config", "resolve_device", "save_checkpoint", "step_range", "train_or_resume", "truncate_metrics",
            "write_config"]

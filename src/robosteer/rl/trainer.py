@@ -47,8 +47,8 @@ from robosteer.rl.advantages import (
 )
 from robosteer.rl.losses import clipped_pg_loss, kl_k3, token_entropy, value_loss
 from robosteer.rollout import RolloutConfig, RolloutStats, rollout
-from robosteer.runs import (MetricsLogger, check_resume, load_train_state, open_run, read_config, resolve_device,
-                            save_checkpoint, truncate_metrics, write_config)
+from robosteer.runs import (MetricsLogger, check_resume, due, load_train_state, open_run, read_config,
+                            resolve_device, save_checkpoint, step_range, truncate_metrics, write_config)
 
 class ValueHead(nn.Module):
     """Scalar value of a planner call from the planner's pooled features (read detached: the value loss does
@@ -302,7 +302,6 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
     logger = MetricsLogger(run)
     t_start = time.perf_counter()
     last: dict[str, Any] = {}
-    steps_here = 0
     cum_stepped = 0
     if resume and (run / "metrics.jsonl").exists():
         cum_stepped = sum(json.loads(ln).get("optimizer_stepped", 0)
@@ -311,7 +310,7 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
         ev = evaluate_planner(planner, cfg, cfg.eval_episodes)
         logger.log(0, {f"eval/{k}": v for k, v in ev.items()})
     try:
-        for step in range(start, cfg.steps):
+        for step in step_range(start, cfg.steps, stop_after):
             t0 = time.perf_counter()
             planner.model.eval()  # no dropout anywhere; eval mode for rollouts, train for the update
             groups, info = collect_groups(planner, cfg, step)
@@ -323,23 +322,21 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
             cum_stepped += upd["optimizer_stepped"]
             last = {**info, **upd, "cum_optimizer_steps": cum_stepped, "time_learn_s": t2 - t1,
                     "time_step_s": t2 - t0}
-            if cfg.eval_every and (done % cfg.eval_every == 0 or done == cfg.steps):
+            if due(done, cfg.eval_every, cfg.steps):
                 ev = evaluate_planner(planner, cfg, cfg.eval_episodes)
                 last.update({f"eval/{k}": v for k, v in ev.items()})
             logger.log(done, last)
-            if done % cfg.save_every == 0 or done == cfg.steps:
+            if due(done, cfg.save_every, cfg.steps):
                 extra = {"sampler": planner.sampler_state()}
                 if value is not None:
                     extra.update(value=value.state_dict(), value_opt=vopt.state_dict())
                 save_checkpoint(run, planner, opt, done, extra)
             if progress:
                 progress(done, last)
-            steps_here += 1
-            if stop_after is not None and steps_here >= stop_after:
-                break
     finally:
         logger.close()
-    return {"run": str(run), "step": start + steps_here, "wall_s": time.perf_counter() - t_start,
+    done = start + len(step_range(start, cfg.steps, stop_after))
+    return {"run": str(run), "step": done, "wall_s": time.perf_counter() - t_start,
             "device": str(device), **{k: v for k, v in last.items() if k != "rewards"}}
 
 

@@ -23,8 +23,8 @@ from robosteer.errors import RobosteerError
 from robosteer.eval.diagnostics import coord_error, coordinate_spread, jaccard
 from robosteer.planners.contract import parse_output
 from robosteer.planners.tiny import TinyPlanner
-from robosteer.runs import (MetricsLogger, check_resume, load_train_state, open_run, read_config, resolve_device,
-                            save_checkpoint, truncate_metrics, write_config)
+from robosteer.runs import (MetricsLogger, check_resume, due, load_train_state, open_run, read_config,
+                            resolve_device, save_checkpoint, step_range, truncate_metrics, write_config)
 from robosteer.sft.config import SFTConfig
 from robosteer.sft.dataset import SFTSplit, load_dataset
 
@@ -161,9 +161,8 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
     planner.model.train()
     t0 = time.perf_counter()
     last: dict[str, Any] = {}
-    steps_here = 0
     try:
-        for step in range(start, cfg.steps):
+        for step in step_range(start, cfg.steps, stop_after):
             for g in opt.param_groups:
                 g["lr"] = _lr(cfg, step)
             idx = (balanced_indices(task_of_row, cfg.batch_size, cfg.seed, step) if cfg.balance_tasks
@@ -177,19 +176,16 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
             last = {"train/loss": m["loss"], "train/token_acc": m["token_acc"], "train/grad_norm": float(gn),
                     "train/lr": _lr(cfg, step), "train/rows_per_s": cfg.batch_size * (done - start)
                     / max(1e-9, time.perf_counter() - t0)}
-            if done % cfg.eval_every == 0 or done == cfg.steps:
+            if due(done, cfg.eval_every, cfg.steps):
                 ev = evaluate_rows(planner, ds.val, cfg.eval_rows)
                 planner.model.train()
                 last.update({f"eval/{k}": v for k, v in ev.items()})
             logger.log(done, last)
-            if done % cfg.save_every == 0 or done == cfg.steps:
+            if due(done, cfg.save_every, cfg.steps):
                 save_checkpoint(run, planner, opt, done)
             if progress:
                 progress(done, last)
-            steps_here += 1
-            if stop_after is not None and steps_here >= stop_after:
-                break
     finally:
         logger.close()
-    return {"run": str(run), "step": start + steps_here, "wall_s": time.perf_counter() - t0,
-            "device": str(device), **last}
+    done = start + len(step_range(start, cfg.steps, stop_after))
+    return {"run": str(run), "step": done, "wall_s": time.perf_counter() - t0, "device": str(device), **last}

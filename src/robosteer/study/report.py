@@ -40,28 +40,31 @@ def _p(p: float) -> str:
     return f"{p:.3f}" if p >= 0.001 else f"{p:.1e}"
 
 
-def conditions_table_md(rows: list[dict[str, Any]]) -> str:
-    out = ["| condition | planner | memory | success (mean ± std over seed sets) | pooled 95% CI (Wilson) | "
-           "success over all episodes | valid / episodes | mean progress |",
-           "|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lo, hi = r["pooled_ci95"]
-        out.append(f"| {r['name']} | {r['planner']} | {r['memory']} | {_fmt(r['success_mean'], r['success_std'])} | "
-                   f"[{lo:.3f}, {hi:.3f}] | {_fmt(r['success_all_mean'], r['success_all_std'])} | "
-                   f"{r['valid_episodes']} / {r['episodes']} | {r['mean_progress']:.3f} |")
+def _ci(ci: list[float]) -> str:
+    return f"[{ci[0]:.3f}, {ci[1]:.3f}]"
+
+
+def md_table(header: list[str], rows: list[list[Any]]) -> str:
+    """A markdown table (what every table of a report is made with)."""
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     return "\n".join(out) + "\n"
+
+
+def conditions_table_md(rows: list[dict[str, Any]]) -> str:
+    return md_table(["condition", "planner", "memory", "success (mean ± std over seed sets)", "pooled 95% CI (Wilson)",
+                     "success over all episodes", "valid / episodes", "mean progress"],
+                    [[r["name"], r["planner"], r["memory"], _fmt(r["success_mean"], r["success_std"]),
+                      _ci(r["pooled_ci95"]), _fmt(r["success_all_mean"], r["success_all_std"]),
+                      f"{r['valid_episodes']} / {r['episodes']}", f"{r['mean_progress']:.3f}"] for r in rows])
 
 
 def ablation_table_md(rows: list[dict[str, Any]]) -> str:
     """Buffer condition against success, for the RL-trained planners."""
-    out = ["| buffer condition | success (mean ± std) | pooled 95% CI | what the planner sees |", "|---|---|---|---|"]
-    for r in rows:
-        if not r["name"].startswith("grpo"):
-            continue
-        lo, hi = r["pooled_ci95"]
-        out.append(f"| {LABELS.get(r['memory'], r['memory'])} | {_fmt(r['success_mean'], r['success_std'])} | "
-                   f"[{lo:.3f}, {hi:.3f}] | {MEMORY_SEES.get(r['memory'], '')} |")
-    return "\n".join(out) + "\n"
+    return md_table(["buffer condition", "success (mean ± std)", "pooled 95% CI", "what the planner sees"],
+                    [[LABELS.get(r["memory"], r["memory"]), _fmt(r["success_mean"], r["success_std"]),
+                      _ci(r["pooled_ci95"]), MEMORY_SEES.get(r["memory"], "")]
+                     for r in rows if r["name"].startswith("grpo")])
 
 
 MEMORY_PAIRS = (("grpo", "sft", "does RL improve on its warm start?"),
@@ -76,25 +79,23 @@ def paired_md(rows: list[dict[str, Any]], pairs: tuple[tuple[str, str, str], ...
     from robosteer.eval.stats import paired
 
     by = {r["name"]: r for r in rows}
-    out = ["| comparison (A vs B) | question | seeds | A only | B only | A - B | exact McNemar p |",
-           "|---|---|---|---|---|---|---|"]
+    body = []
     for a, b, q in pairs:
         if a not in by or b not in by or not by[a].get("outcomes") or not by[b].get("outcomes"):
             continue
         r = paired(by[a]["outcomes"], by[b]["outcomes"])
-        out.append(f"| {a} vs {b} | {q} | {r['n']} | {r['only_a']} | {r['only_b']} | {r['difference']:+.3f} | "
-                   f"{_p(r['p_mcnemar'])} |")
-    return "\n".join(out) + "\n" if len(out) > 2 else ""
+        body.append([f"{a} vs {b}", q, r["n"], r["only_a"], r["only_b"], f"{r['difference']:+.3f}",
+                     _p(r["p_mcnemar"])])
+    return md_table(["comparison (A vs B)", "question", "seeds", "A only", "B only", "A - B", "exact McNemar p"],
+                    body) if body else ""
 
 
 def funnel_md(rows: list[dict[str, Any]]) -> str:
-    out = ["| condition | " + " | ".join(f"stage {f['stage']}: {f['verb']} ({f['driver']})"
-                                         for f in rows[0]["stage_funnel"]) + " |",
-           "|---|" + "---|" * len(rows[0]["stage_funnel"])]
-    for r in rows:
-        cells = [f"{f['passed']}/{f['reached']}" for f in r["stage_funnel"]]
-        out.append(f"| {r['name']} | " + " | ".join(cells) + " |")
-    return "\n".join(out) + "\n"
+    """Stages passed / reached per condition; a stage no episode of a condition reached reads ``-``."""
+    stages = max((r["stage_funnel"] for r in rows), key=len)
+    cells = [{f["stage"]: f"{f['passed']}/{f['reached']}" for f in r["stage_funnel"]} for r in rows]
+    return md_table(["condition"] + [f"stage {f['stage']}: {f['verb']} ({f['driver']})" for f in stages],
+                    [[r["name"]] + [c.get(f["stage"], "-") for f in stages] for r, c in zip(rows, cells)])
 
 
 def _metrics(run: Path) -> list[dict[str, Any]]:
@@ -105,33 +106,30 @@ def _metrics(run: Path) -> list[dict[str, Any]]:
 
 
 def rl_table_md(runs: dict[str, Path]) -> str:
-    out = ["| run | steps | optimizer steps | groups kept / drawn | reward first → last step | "
-           "zero-variance groups | invalid outputs | mean KL | mean entropy | step time (env / generate / learn) |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+    body = []
     for name, run in runs.items():
         ms = _metrics(run)
         if not ms:
             continue
-        kept = sum(m["groups_kept"] for m in ms)
-        drawn = sum(m["groups_drawn"] for m in ms)
-        t = [np.mean([m[k] for m in ms]) for k in ("time_env_s", "time_generate_s", "time_learn_s")]
-        out.append(f"| {name} | {len(ms)} | {ms[-1]['cum_optimizer_steps']} | {kept} / {drawn} | "
-                   f"{ms[0]['reward_mean']:.3f} → {ms[-1]['reward_mean']:.3f} | "
-                   f"{np.mean([m['zero_variance_frac'] for m in ms]):.2f} | "
-                   f"{np.mean([m['invalid_rate'] for m in ms]):.3f} | {np.mean([m['kl'] for m in ms]):.4f} | "
-                   f"{np.mean([m['entropy'] for m in ms]):.3f} | {t[0]:.1f}s / {t[1]:.1f}s / {t[2]:.1f}s |")
-    return "\n".join(out) + "\n"
+        mean = {k: np.mean([m[k] for m in ms]) for k in ("zero_variance_frac", "invalid_rate", "kl", "entropy",
+                                                           "time_env_s", "time_generate_s", "time_learn_s")}
+        body.append([name, len(ms), ms[-1]["cum_optimizer_steps"],
+                     f"{sum(m['groups_kept'] for m in ms)} / {sum(m['groups_drawn'] for m in ms)}",
+                     f"{ms[0]['reward_mean']:.3f} → {ms[-1]['reward_mean']:.3f}", f"{mean['zero_variance_frac']:.2f}",
+                     f"{mean['invalid_rate']:.3f}", f"{mean['kl']:.4f}", f"{mean['entropy']:.3f}",
+                     f"{mean['time_env_s']:.1f}s / {mean['time_generate_s']:.1f}s / {mean['time_learn_s']:.1f}s"])
+    return md_table(["run", "steps", "optimizer steps", "groups kept / drawn", "reward first → last step",
+                     "zero-variance groups", "invalid outputs", "mean KL", "mean entropy",
+                     "step time (env / generate / learn)"], body)
 
 
 def suite_table_md(rows: list[dict[str, Any]]) -> str:
     """Oracle and memoryless success on every task (held-out test seeds), with the gap memory has to close."""
-    lines = ["| suite | task | oracle | memoryless | gap | planner drives |", "|---|---|---|---|---|---|"]
-    for r in rows:
-        o, m = r["oracle"], r["memoryless"]
-        lines.append(f"| {r['suite']} | {r['task']} | {o['success']:.3f} [{o['ci95'][0]:.3f}, {o['ci95'][1]:.3f}] | "
-                     f"{m['success']:.3f} [{m['ci95'][0]:.3f}, {m['ci95'][1]:.3f}] | "
-                     f"{o['success'] - m['success']:+.3f} | {', '.join(o['planner_stages'])} |")
-    return "\n".join(lines) + "\n"
+    return md_table(["suite", "task", "oracle", "memoryless", "gap", "planner drives"],
+                    [[r["suite"], r["task"], f"{r['oracle']['success']:.3f} {_ci(r['oracle']['ci95'])}",
+                      f"{r['memoryless']['success']:.3f} {_ci(r['memoryless']['ci95'])}",
+                      f"{r['oracle']['success'] - r['memoryless']['success']:+.3f}",
+                      ", ".join(r["oracle"]["planner_stages"])] for r in rows])
 
 
 def wall_text(study: dict[str, Any]) -> str:
@@ -145,14 +143,13 @@ def timings_section(study: dict[str, Any]) -> Section:
     """Seconds per stage; a resumed study also gets the sum over every run that worked on it (what the stage
     cost), beside this run's (near 0 for a stage it found done)."""
     if study.get("invocations", 1) <= 1:
-        rows = ["| stage | seconds |", "|---|---|"] + [f"| {k} | {v:.0f} |" for k, v in study["stage_seconds"].items()]
-        return Section("Stage timings", table="\n".join(rows) + "\n")
-    total = study["stage_seconds_total"]
+        return Section("Stage timings", table=md_table(["stage", "seconds"], [[k, f"{v:.0f}"] for k, v in
+                                                                              study["stage_seconds"].items()]))
     text = [f"Resumed: {study['invocations']} runs worked on this study. Time a killed run spent in a stage it did "
             f"not finish is not counted; a stage done outside `robosteer demo` (a copied folder) counts as 0."]
-    rows = ["| stage | seconds, all runs | seconds, this run |", "|---|---|---|"]
-    rows += [f"| {k} | {v:.0f} | {study['stage_seconds'].get(k, 0.0):.0f} |" for k, v in total.items()]
-    return Section("Stage timings", text, "\n".join(rows) + "\n")
+    return Section("Stage timings", text, md_table(
+        ["stage", "seconds, all runs", "seconds, this run"],
+        [[k, f"{v:.0f}", f"{study['stage_seconds'].get(k, 0.0):.0f}"] for k, v in study["stage_seconds_total"].items()]))
 
 
 # ---------------------------------------------------------------- plots and videos
@@ -333,5 +330,5 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
     write_page(out, "robosteer demo: streaming GRPO for a memory-augmented planner", intro, sections)
 
 
-__all__ = ["Section", "ablation_table_md", "conditions_table_md", "funnel_md", "paired_md", "plot_success",
+__all__ = ["Section", "ablation_table_md", "md_table", "conditions_table_md", "funnel_md", "paired_md", "plot_success",
            "plot_training", "rl_table_md", "suite_table_md", "wall_text", "write_page", "write_report"]
