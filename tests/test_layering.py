@@ -15,7 +15,7 @@ LAYERS = [
     {"planners"},
     {"rollout"},
     {"eval"},
-    {"rl", "sft"},
+    {"rl", "sft", "vla"},
     {"study"},
     {"cli", "__main__", "bench"},
 ]
