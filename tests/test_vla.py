@@ -120,8 +120,11 @@ def test_soft_prompt_finds_bos_under_left_padding_and_skips_decode_steps():
         left = model(input_ids=padded, attention_mask=mask).logits[0, -1]
         torch.testing.assert_close(left, alone, atol=1e-5, rtol=1e-5)
         # a decode step with the cache: one token, no BOS, nothing added; equals the full-sequence pass
+        import inspect
+
+        name = "cache" if "cache" in inspect.signature(model.forward).parameters else "past_key_values"
         out = model(input_ids=ids[:, :-1], use_cache=True)
-        step = model(input_ids=ids[:, -1:], past_key_values=out.past_key_values).logits[0, -1]
+        step = model(input_ids=ids[:, -1:], **{name: getattr(out, name, None) or out.past_key_values}).logits[0, -1]
         torch.testing.assert_close(step, alone, atol=1e-5, rtol=1e-5)
 
 
@@ -154,17 +157,20 @@ def _sample_with_cache(model, ids, steps: int, seed: int = 0):
     """Tokens sampled one at a time through the KV cache, with each one's log-probability."""
     import torch
 
+    import inspect
+
     g = torch.Generator().manual_seed(seed)
+    name = "cache" if "cache" in inspect.signature(model.forward).parameters else "past_key_values"  # 5.17 / 5.2x
     out = model(input_ids=ids, use_cache=True)
-    past, logits = out.past_key_values, out.logits[:, -1]
+    past, logits = getattr(out, name, None) or out.past_key_values, out.logits[:, -1]
     toks, lps = [], []
     for _ in range(steps):
         logp = torch.log_softmax(logits, -1)
         t = torch.multinomial(logp.exp(), 1, generator=g)
         toks.append(t)
         lps.append(logp.gather(1, t))
-        out = model(input_ids=t, past_key_values=past, use_cache=True)
-        past, logits = out.past_key_values, out.logits[:, -1]
+        out = model(input_ids=t, use_cache=True, **{name: past})
+        past, logits = getattr(out, name, None) or out.past_key_values, out.logits[:, -1]
     return torch.cat(toks, 1), torch.cat(lps, 1)
 
 
