@@ -245,3 +245,43 @@ def test_prefix_refuses_another_model_size_and_eager_attention():
                                          num_attention_heads=4, num_key_value_heads=2, attn_implementation="eager"))
     with pytest.raises(RobosteerError, match="attn_implementation='sdpa'"):
         AttentionPrefix.for_model(eager, n_prefix=4).attach(eager)
+
+
+# ---------------------------------------------------------------- the initial-state variance diagnostic
+
+
+def test_variance_split_on_hand_computed_cases():
+    from robosteer.vla.diagnostic import variance_split
+
+    # states that decide everything: all of the variance is the state's
+    v = variance_split({"a": [1, 1, 1, 1], "b": [0, 0, 0, 0]})
+    assert v["mean"] == 0.5 and v["explained"] == pytest.approx(1.0) and v["icc"] == pytest.approx(1.0)
+    # identical states: none of it; the ANOVA estimator goes negative (MSB 0, MSW 1/3: -1/3)
+    v = variance_split({"a": [1, 0, 1, 0], "b": [1, 0, 1, 0]})
+    assert v["explained"] == 0.0 and v["icc"] == pytest.approx(-1 / 3)
+    # 0.75 and 0.25: Var(p) / (pbar (1 - pbar)) = 0.0625 / 0.25; MSB 0.5, MSW 0.25: ICC 0.25 / 1.25
+    v = variance_split({"a": [1, 1, 1, 0], "b": [1, 0, 0, 0]})
+    assert v["explained"] == pytest.approx(0.25) and v["icc"] == pytest.approx(0.2)
+
+
+def test_per_state_rows_are_sorted_with_wilson_intervals():
+    from robosteer.eval.stats import wilson
+    from robosteer.vla.diagnostic import per_state
+
+    rows = per_state({7: [True] * 8 + [False] * 2, 3: [False] * 10, 11: [True] * 5 + [False] * 5})
+    assert [r["state"] for r in rows] == [3, 11, 7] and [r["rate"] for r in rows] == [0.0, 0.5, 0.8]
+    assert rows[2]["ci95"] == list(wilson(8, 10)) and rows[0]["trials"] == 10
+
+
+def test_batch_spread_by_chance_alone():
+    from robosteer.vla.diagnostic import batch_spread
+
+    # one rollout on a state that always fails or always succeeds: the batch rate is 0 or 1, std 0.5
+    got = batch_spread([0.0, 1.0], n_rollouts=1)
+    assert got["std"] == pytest.approx(0.5) and got["p05"] == 0.0 and got["p95"] == 1.0
+    # per-state rates spread 0-0.8 as in the paper's task 3: 8 rollouts swing by tens of points
+    rates = list(np.linspace(0.0, 0.8, 50))
+    got = batch_spread(rates, n_rollouts=8, draws=40_000)
+    exact = np.sqrt((np.mean([p * (1 - p) for p in rates]) + np.var(rates)) / 8)
+    assert got["std"] == pytest.approx(exact) and got["range90"] >= 0.5
+    assert got["simulated_std"] == pytest.approx(exact, rel=0.03)  # the simulation agrees with the formula
