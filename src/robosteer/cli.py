@@ -334,7 +334,7 @@ def sft_train(
         cfg = apply(SFTConfig.from_dict(read_config(out)), {k: v for k, v in over.items() if k in ("steps", "device")})
     else:
         cfg = preset(preset_, **over, tiny=parse_overrides(TinyConfig, tiny, "--tiny"),
-                     hf=_hf_settings(planner, model, hf) if planner == "hf" else None)
+                     hf=_hf_settings(planner, model, hf))
 
     def info(m: dict) -> str:
         text = f"loss {m['train/loss']:.3f} acc {m['train/token_acc']:.3f}"
@@ -405,8 +405,6 @@ def train(
         if planner and init:
             raise RobosteerError("give --init (a checkpoint) or --planner hf --model PATH, not both")
         base = rl_preset(preset_)
-        if "groups_per_step" in over and "max_groups_drawn" not in over:
-            over["max_groups_drawn"] = 3 * over["groups_per_step"]
         cfg = apply(base, {**over, "init": init, "task": task,
                            "hf": _hf_settings(planner, model, hf) if planner else {}})
 

@@ -143,7 +143,7 @@ def config_options(cls: type, skip: tuple[str, ...] = (), flags: dict[str, tuple
                 decls = tuple(f"{d}/--no-{d[2:]}" for d in decls[:1])
             help_ = docs.get(name, "")
             shown = defaults[name]
-            help_ = f"{help_} (preset default: {shown})" if help_ else f"(preset default: {shown})"
+            help_ = f"{help_} (default preset: {shown})" if help_ else f"(default preset: {shown})"
             extra.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=Optional[base],
                                            default=typer.Option(None, *decls, help=help_, show_default=False)))
         names = {p.name for p in extra}

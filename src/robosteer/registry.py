@@ -26,6 +26,10 @@ class Registry(Generic[T]):
         self._items: dict[str, T] = {}
         self._loader = loader
 
+    def load_with(self, loader: Callable[[], None]) -> None:
+        """Install the loader that imports the built-in entries (run once, on the first lookup)."""
+        self._loader = loader
+
     def _load(self) -> None:
         if self._loader is not None:
             loader, self._loader = self._loader, None  # entries registered while loading do not recurse

@@ -2,10 +2,18 @@
 
 import gymnasium as gym
 
+from robosteer.envs.registry import TASKS
+
+
+def _load_builtin_tasks() -> None:
+    from robosteer.envs.maniskill import tasks as _maniskill  # noqa: F401  (maniskill/<Task>; no simulator import)
+    from robosteer.envs.memtable.tasks import counting, imitation, permanence, referential  # noqa: F401
+
+
+TASKS.load_with(_load_builtin_tasks)
+
 
 def register_gym_envs() -> None:
-    from robosteer.envs.registry import TASKS
-
     for name in TASKS:
         if "/" in name:  # maniskill/<Task>: ManiSkill's own gym registry serves those
             continue

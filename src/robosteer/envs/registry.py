@@ -1,6 +1,7 @@
 """The task registry (MemTable's embedded tasks and their ManiSkill3 versions), suites and the fixed seed splits.
 
-Tasks register with ``@register_task(name, suite)``; the built-in task modules are imported on the first lookup.
+Tasks register with ``@register_task(name, suite)``. The built-in task modules are imported on the first lookup,
+by the loader the ``robosteer.envs`` package installs (so this module imports no task module itself).
 """
 
 from __future__ import annotations
@@ -12,12 +13,7 @@ from robosteer.errors import RobosteerError
 from robosteer.registry import Registry, did_you_mean
 
 
-def _load_builtin() -> None:
-    from robosteer.envs.memtable.tasks import counting, imitation, permanence, referential  # noqa: F401
-    from robosteer.envs.maniskill import tasks as _maniskill  # noqa: F401  (maniskill/<Task>; no simulator import)
-
-
-TASKS: Registry[type] = Registry("task", loader=_load_builtin)
+TASKS: Registry[type] = Registry("task")
 SUITES = ("counting", "permanence", "referential", "imitation")
 DIFFICULTIES = ("easy", "medium", "hard")
 

@@ -26,8 +26,8 @@ class RLConfig:
     steps: int = 30  # optimizer steps in all (a resumed run counts the ones done)
     group_size: int = 8  # K episodes per seed
     groups_per_step: int = 4  # B groups kept per optimizer step
-    max_groups_drawn: int = 12  # DAPO budget: groups sampled per step, dropped ones included (the CLI: 3 x
-    # groups_per_step unless given)
+    max_groups_drawn: int = 0  # DAPO budget: groups sampled per step, dropped ones included (0: 3 x
+    # groups_per_step)
     dynamic_sampling: bool = True  # drop zero-variance groups (GRPO / RLOO)
     reward: str = "progress"  # progress (dense, default) | binary
     temperature: float = 1.0  # sampling temperature of the rollouts (and of the log-probabilities)
@@ -52,6 +52,11 @@ class RLConfig:
     workers: int = 0  # envs in this many Ray workers (0: in this process); the planner stays here
 
     @property
+    def groups_budget(self) -> int:
+        """Groups drawn at most per step: ``max_groups_drawn``, or 3 x ``groups_per_step`` when it is 0."""
+        return self.max_groups_drawn or 3 * self.groups_per_step
+
+    @property
     def kl_weight(self) -> float:
         return self.beta_kl if self.beta_kl >= 0 else (0.1 if self.algo == "ppo" else 0.0)
 
@@ -74,10 +79,13 @@ class RLConfig:
             raise RobosteerError("--memory none has no buffer to train; use standard, reset or no-fifo")
         if self.group_size < (2 if self.algo != "ppo" else 1):
             raise RobosteerError(f"--group-size must be >= 2 for {self.algo}, got {self.group_size}")
-        for name in ("steps", "groups_per_step", "max_groups_drawn", "epochs", "minibatch"):
+        if self.max_groups_drawn < 0:
+            raise RobosteerError(f"--max-groups-drawn must be >= 0 (0: 3 x --groups), got {self.max_groups_drawn}")
+        for name in ("steps", "groups_per_step", "epochs", "minibatch"):
             if getattr(self, name) < 1:
-                raise RobosteerError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if self.max_groups_drawn < self.groups_per_step:
+                flag = "--groups" if name == "groups_per_step" else f"--{name.replace('_', '-')}"
+                raise RobosteerError(f"{flag} must be >= 1, got {getattr(self, name)}")
+        if self.groups_budget < self.groups_per_step:
             raise RobosteerError("--max-groups-drawn must be >= --groups")
         if self.lr <= 0 or self.temperature <= 0:
             raise RobosteerError("--lr and --temperature must be > 0")

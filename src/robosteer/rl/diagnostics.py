@@ -180,7 +180,7 @@ def _main() -> None:
     ap.add_argument("--by-module", action="store_true", help="also: the RL cosines of each module's gradient")
     a = ap.parse_args()
     cfg = RLConfig(init=a.planner, task=a.task, group_size=a.group_size, groups_per_step=a.groups,
-                   max_groups_drawn=3 * a.groups, temperature=a.temperature)
+                   temperature=a.temperature)
     sizes = [x.strip() for x in a.sft_rows.split(",") if x.strip()] if a.sft_data else []
     if not all(x.isdigit() and int(x) > 0 for x in sizes):
         raise RobosteerError(f"--sft-rows {a.sft_rows!r}: a comma list of positive integers, e.g. 32,8")

@@ -91,9 +91,9 @@ def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group]
     t0 = time.perf_counter()
     dropping = cfg.dynamic_sampling and cfg.algo in ("grpo", "rloo")
     tasks = resolve_tasks(cfg.task)
-    while len(kept) < cfg.groups_per_step and len(drawn) < cfg.max_groups_drawn:
+    while len(kept) < cfg.groups_per_step and len(drawn) < cfg.groups_budget:
         n_new = cfg.groups_per_step - len(kept) if not drawn else min(
-            cfg.groups_per_step - len(kept), cfg.max_groups_drawn - len(drawn))
+            cfg.groups_per_step - len(kept), cfg.groups_budget - len(drawn))
         seeds = [_train_seed(rng) for _ in range(n_new)]
         sample_seeds = [int(x) for x in rng.integers(2**62, size=n_new * cfg.group_size)]
         # a suite: one task per group (drawn after the seeds, so a one-task run's stream is unchanged)

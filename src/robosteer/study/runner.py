@@ -111,6 +111,7 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
     for memory in ("standard",) + tuple(p.ablations):
         name = condition_name(memory)
         run = out / name
+        # the budget written out (not 0): each condition's saved config names the number it ran with
         cfg = RLConfig(algo="grpo", init=f"ckpt:{warm}", task=p.task, memory=memory, steps=p.rl_steps,
                        group_size=p.group_size, groups_per_step=p.groups,
                        max_groups_drawn=p.rl_max_groups_drawn or 3 * p.groups, temperature=p.rl_temperature,
