@@ -16,6 +16,7 @@ from robosteer.config import config_options
 from robosteer.errors import RobosteerError
 from robosteer.rl.config import RLConfig
 from robosteer.sft.config import SFTConfig
+from robosteer.vla.config import BCConfig
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Train the small things that steer a frozen robot policy, and measure whether they help.")
@@ -23,7 +24,9 @@ sft_app = typer.Typer(no_args_is_help=True, help="Oracle SFT: build a dataset, t
 mw_app = typer.Typer(no_args_is_help=True, help="MetaWorld v3 (needs the sims extra).")
 hf_app = typer.Typer(no_args_is_help=True, help="The hf (Qwen-VL + LoRA) planner backend.")
 bench_app = typer.Typer(no_args_is_help=True, help="Throughput benchmarks (JSON out; more programs in benchmarks/).")
-for _sub, _name in ((sft_app, "sft"), (mw_app, "metaworld"), (hf_app, "hf"), (bench_app, "bench")):
+vla_app = typer.Typer(no_args_is_help=True, help="The frozen token-action VLA on MemTable-Goal: build, clone, "
+                                                  "evaluate, diagnose.")
+for _sub, _name in ((sft_app, "sft"), (mw_app, "metaworld"), (hf_app, "hf"), (bench_app, "bench"), (vla_app, "vla")):
     app.add_typer(_sub, name=_name)
 console = Console(width=None if sys.stdout.isatty() else 160)
 
@@ -521,6 +524,142 @@ def hf_tiny_model(
     path = build_tiny_model(out, arch, seed, hidden, layers)
     console.print(f"{arch} (random weights) written to {path}; try: robosteer eval --planner hf --model {path} "
                   f"--hf image_size=64 --task ButtonUnmask --episodes 4")
+
+
+def _goal_tasks(text: str) -> list[int]:
+    from robosteer.envs.memtable.goal import GOAL_TASKS, task_id
+
+    if text.strip().lower() == "all":
+        return list(range(len(GOAL_TASKS)))
+    return [task_id(t.strip()) for t in text.split(",") if t.strip()]
+
+
+def _goal_states(text: str) -> list[int]:
+    from robosteer.envs.memtable.goal import check_state
+    from robosteer.envs.registry import parse_seed_range
+
+    return [check_state(s) for part in text.split(",") for s in parse_seed_range(part)]
+
+
+def _print_vla_eval(res: dict) -> None:
+    table = Table(title=f"{res.get('policy', 'policy')}: {res['episodes']} episodes")
+    for col in ("id", "task", "SR", "95% CI", "episodes"):
+        table.add_column(col)
+    for r in sorted(res["tasks"], key=lambda r: -r["rate"]):
+        table.add_row(str(r["id"]), r["instruction"], f"{r['rate']:.0%}", f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]",
+                      str(r["episodes"]))
+    table.add_row("", "overall", f"{res['rate']:.1%}", f"[{res['ci95'][0]:.3f}, {res['ci95'][1]:.3f}]",
+                  str(res["episodes"]))
+    console.print(table)
+
+
+def _load_policy(policy: Path, soft_prompt: Optional[Path], prefix: Optional[Path], trust_remote_code: bool) -> Any:
+    from robosteer.vla.policy import VLAPolicy
+
+    if soft_prompt is not None and prefix is not None:
+        raise RobosteerError("give --soft-prompt or --prefix, not both")
+    pol = VLAPolicy.load(policy, trust_remote_code=trust_remote_code)
+    if soft_prompt is not None or prefix is not None:
+        from robosteer.vla.modules import load_module
+
+        load_module(soft_prompt or prefix, pol)
+    return pol
+
+
+@vla_app.command("tiny")
+def vla_tiny(
+    out: Path = typer.Option(..., "--out", help="Folder to write (a random-weight policy; `vla bc` trains one)."),
+    hidden: int = typer.Option(64, "--hidden", min=8),
+    layers: int = typer.Option(2, "--layers", min=1),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """Write the embedded VLA with random weights: Llama + patch encoder, tokenizer, action statistics."""
+    from robosteer.envs.memtable.goal import GOAL_TASKS
+    from robosteer.vla.action_tokenizer import ActionStats
+    from robosteer.vla.policy import TinyVLASpec, VLAPolicy, build_tiny_vla
+
+    if (out / "config.json").exists():
+        raise RobosteerError(f"{out} already holds a policy; choose a new --out")
+    model, tok = build_tiny_vla([t.instruction for t in GOAL_TASKS], TinyVLASpec(hidden=hidden, layers=layers), seed)
+    VLAPolicy(model, tok, ActionStats([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0], [True, True, False])).save(out)
+    console.print(f"tiny VLA (random weights, {sum(p.numel() for p in model.parameters()):,} parameters) written to "
+                  f"{out}")
+
+
+@vla_app.command("bc")
+@config_options(BCConfig)
+def vla_bc(
+    out: Path = typer.Option(..., "--out", help="Policy folder to write (Hugging Face layout)."),
+    overrides: dict = None,
+) -> None:
+    """Behaviour-clone the tiny VLA on expert demonstrations of MemTable-Goal (training states), save it
+    frozen, and write its per-task table on the 50 evaluation states (tasks.md, eval.json)."""
+    from robosteer.vla.bc import train_bc
+
+    cfg = BCConfig(**{k: v for k, v in (overrides or {}).items() if v is not None})
+    info = train_bc(cfg, out, progress=console.is_terminal)
+    console.print(f"{out}: {info['demos']} demonstrations, loss {info['final_loss']:.3f}, "
+                  f"{info['train_seconds']:.0f}s")
+    if "eval" in info:
+        console.print((out / "tasks.md").read_text())
+
+
+@vla_app.command("eval")
+def vla_eval(
+    policy: Path = typer.Option(..., "--policy", help="Policy folder (`vla bc` or a local OpenVLA-style checkpoint)."),
+    soft_prompt: Optional[Path] = typer.Option(None, "--soft-prompt", help="A trained soft prompt to attach."),
+    prefix: Optional[Path] = typer.Option(None, "--prefix", help="A trained attention prefix to attach."),
+    tasks_: str = typer.Option("all", "--tasks", help="Goal tasks: all, or ids / names, comma-separated."),
+    states: str = typer.Option("0-49", "--states", help="Initial states (0-49 are the evaluation states)."),
+    trials: int = typer.Option(1, "--trials", min=1, help="Trials per state (each its own seed)."),
+    temperature: float = typer.Option(1.0, "--temperature", min=0.0, help="Sampling temperature (0: greedy)."),
+    trust_remote_code: bool = typer.Option(False, "--trust-remote-code", help="Run a checkpoint's own modeling code."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write per-episode outcomes (for `robosteer compare`)."),
+) -> None:
+    """Success per task with Wilson intervals over tasks x states x trials; --json pairs with `robosteer compare`."""
+    from robosteer.vla.evaluate import evaluate_policy, write_eval
+
+    out = _out_path(json_path, ".json")
+    task_ids, state_ids = _goal_tasks(tasks_), _goal_states(states)
+    pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code)
+    res = evaluate_policy(pol, task_ids, state_ids, trials, sample=temperature > 0, temperature=temperature,
+                          progress=console.is_terminal)
+    res["policy"] = str(policy) + (f" + {soft_prompt or prefix}" if (soft_prompt or prefix) else "")
+    res["planner"] = res["policy"]
+    _print_vla_eval(res)
+    if out is not None:
+        write_eval(res, out)
+        console.print(f"wrote {out}")
+
+
+@vla_app.command("states")
+def vla_states(
+    policy: Path = typer.Option(..., "--policy", help="Policy folder."),
+    task: str = typer.Option(..., "--task", help="One goal task (id or name)."),
+    states: int = typer.Option(50, "--states", min=1, max=50, help="Evaluation states 0..N-1."),
+    trials: int = typer.Option(10, "--trials", min=2, help="Trials per state."),
+    batch_rollouts: int = typer.Option(8, "--batch", min=1, help="Rollouts per GRPO batch, for the chance spread."),
+    temperature: float = typer.Option(1.0, "--temperature", min=0.0),
+    soft_prompt: Optional[Path] = typer.Option(None, "--soft-prompt"),
+    prefix: Optional[Path] = typer.Option(None, "--prefix"),
+    trust_remote_code: bool = typer.Option(False, "--trust-remote-code"),
+    out: Path = typer.Option(Path("runs/states"), "--out", help="Folder for states.json and the bar plot."),
+) -> None:
+    """The initial-state variance diagnostic: per-state success (Wilson), the share of reward variance the
+    state explains (ICC), and how far an N-rollout batch's success moves by which states it drew."""
+    from robosteer.vla.states import write_state_diagnostic
+
+    t = _goal_tasks(task)
+    if len(t) != 1:
+        raise RobosteerError("--task takes one goal task")
+    pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code)
+    res = write_state_diagnostic(pol, t[0], list(range(states)), trials, batch_rollouts, temperature, out,
+                                 progress=console.is_terminal)
+    v, s = res["variance"], res["batch_spread"]
+    console.print(f"{res['task']}: SR {res['rate']:.1%} over {res['episodes']} episodes; per-state SR "
+                  f"{res['state_min']:.0%}..{res['state_max']:.0%}; ICC {v['icc']:.2f}; a batch of "
+                  f"{batch_rollouts} rollouts moves {s['p05']:.0%}..{s['p95']:.0%} by the states drawn alone")
+    console.print(f"wrote {out / 'states.json'} and {out / 'states.png'}")
 
 
 @app.command("serve-actor")

@@ -35,11 +35,20 @@ _ORIGINAL_SDPA = F.scaled_dot_product_attention
 _ATTACHED: list["AttentionPrefix"] = []
 
 
+def _text_config(model: Any) -> Any:
+    """The language model's config: ``config.text_config`` (an object or, in some VLAs, a dict) or ``config``."""
+    cfg = getattr(model, "config", None)
+    text = getattr(cfg, "text_config", None) or cfg
+    if isinstance(text, dict):
+        from types import SimpleNamespace
+
+        text = SimpleNamespace(**text)
+    return text
+
+
 def _decoder_layers(model: Any) -> nn.ModuleList:
     """The language model's decoder layers: the ``ModuleList`` named ``layers`` with one entry per hidden layer."""
-    cfg = getattr(model, "config", None)
-    cfg = getattr(cfg, "text_config", None) or cfg
-    n = getattr(cfg, "num_hidden_layers", None)
+    n = getattr(_text_config(model), "num_hidden_layers", None)
     for name, m in model.named_modules():
         if isinstance(m, nn.ModuleList) and name.split(".")[-1] == "layers" and (n is None or len(m) == n):
             return m
@@ -48,7 +57,7 @@ def _decoder_layers(model: Any) -> nn.ModuleList:
 
 def _shapes(model: Any) -> tuple[int, int, int]:
     """(layers, key/value heads, head dim) from a Hugging Face config."""
-    cfg = getattr(model.config, "text_config", None) or model.config
+    cfg = _text_config(model)
     heads = cfg.num_attention_heads
     n_kv = getattr(cfg, "num_key_value_heads", None) or heads
     d_h = getattr(cfg, "head_dim", None) or cfg.hidden_size // heads

@@ -7,9 +7,10 @@ positions (RoPE) are untouched. The vectors reach the model through a forward ho
 included (it embeds the text, then inserts the image patches after BOS, so "the first K language tokens" are
 the K tokens after BOS in ``input_ids``).
 
-The hook finds each row's BOS in the ``input_ids`` it embeds and adds phi to the K tokens after it; a call
+The hook finds each row's BOS in the ``input_ids`` it embeds and adds phi to the K tokens after it, skipping
+padding (``pad_id``), so left-padded batches and batches padded between BOS and the text both work; a call
 whose rows hold no BOS (a decode step with a KV cache) is left alone, so the prompt is steered once, at
-prefill, and left-padded batches work.
+prefill.
 
 ``mode="prepend"`` is the other way (peft's prompt tuning): K extra embeddings inserted after BOS, which shifts
 every later position; :meth:`SoftPromptModule.prepend` applies it to embeddings and their attention mask, so a
@@ -41,8 +42,9 @@ class SoftPromptModule(nn.Module):
         self.phi = nn.Parameter(torch.zeros(self.k, self.dim))
         self._handle: Any = None
         self.bos_id: int | None = None
+        self.pad_id: int | None = None
 
-    def attach(self, model: Any, bos_id: int) -> "SoftPromptModule":
+    def attach(self, model: Any, bos_id: int, pad_id: int | None = None) -> "SoftPromptModule":
         """Hook the model's input embedding layer (``mode="add"``); every base weight is frozen."""
         emb = model.get_input_embeddings()
         if emb.embedding_dim != self.dim:
@@ -52,6 +54,7 @@ class SoftPromptModule(nn.Module):
             p.requires_grad_(False)
         self.detach()
         self.bos_id = int(bos_id)
+        self.pad_id = None if pad_id is None else int(pad_id)
         if self.mode == "add":
             self._handle = emb.register_forward_hook(self._add)
         return self
@@ -71,16 +74,17 @@ class SoftPromptModule(nn.Module):
         ids = inputs[0]
         if ids.dim() != 2:
             return out
-        starts = self._starts(ids)
-        rows = torch.nonzero(starts >= 0)[:, 0]
-        if rows.numel() == 0:  # a decode step: nothing to steer
+        is_bos = ids == self.bos_id
+        if not bool(is_bos.any()):  # a decode step: nothing to steer
             return out
-        t = out.shape[1]
-        cols = starts[rows, None] + torch.arange(self.k, device=out.device)[None]  # [R, K]
-        keep = cols < t  # a prompt shorter than K tokens after BOS takes the first vectors only
+        after = (is_bos.int().cumsum(1) > 0) & ~(is_bos & (is_bos.int().cumsum(1) == 1))  # after the first BOS
+        if self.pad_id is not None:
+            after &= ids != self.pad_id
+        rank = after.int().cumsum(1) - 1  # 0 for the first text token after BOS
+        sel = after & (rank < self.k)  # a prompt shorter than K tokens takes the first vectors only
+        r, c = torch.nonzero(sel, as_tuple=True)
         delta = torch.zeros_like(out)
-        r = rows[:, None].expand_as(cols)[keep]
-        delta[r, cols[keep]] = self.phi.to(out.dtype)[None].expand(len(rows), -1, -1)[keep]
+        delta[r, c] = self.phi.to(out.dtype)[rank[r, c]]
         return out + delta
 
     def prepend(self, embeds: Tensor, attention_mask: Tensor, input_ids: Tensor) -> tuple[Tensor, Tensor]:

@@ -1,0 +1,118 @@
+"""Evaluation of a token-action policy on MemTable-Goal: tasks x initial states x trials.
+
+Every (task, state, trial) episode has its own seed (:func:`trial_seed`), so two policies evaluated on the
+same triples meet the same chance events and their outcomes pair up for an exact McNemar test
+(``robosteer compare``). Results carry Wilson intervals per task and overall, and every episode's outcome.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robosteer.envs.memtable.goal import GOAL_TASKS, GoalEnv, state_seed
+from robosteer.eval.stats import wilson
+from robosteer.vla.rollout import run_policy
+
+
+def trial_seed(task: int, state: int, trial: int) -> int:
+    return state_seed(task, state) * 1000 + int(trial)
+
+
+def episode_key(task: int, state: int, trial: int) -> str:
+    return f"{GOAL_TASKS[task].name}/{state}/{trial}"
+
+
+def evaluate_policy(policy: Any, tasks: list[int], states: list[int], trials: int = 1, sample: bool = True,
+                    temperature: float = 1.0, batch: int = 256, progress: bool = False) -> dict[str, Any]:
+    """Outcomes of ``tasks x states x trials`` episodes, in batches of ``batch`` episodes stepped together."""
+    triples = [(t, s, k) for t in tasks for s in states for k in range(trials)]
+    outcomes: dict[str, bool] = {}
+    steps: dict[str, int] = {}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(triples), desc="vla eval", unit="ep", leave=False)
+    for lo in range(0, len(triples), batch):
+        chunk = triples[lo: lo + batch]
+        seeds = [trial_seed(*c) for c in chunk]
+        env = GoalEnv([c[0] for c in chunk], [c[1] for c in chunk], noise_seeds=seeds)
+        ep = run_policy(env, policy, seeds, sample=sample, temperature=temperature)
+        for c, ok, n in zip(chunk, ep.success.tolist(), ep.steps.tolist()):
+            outcomes[episode_key(*c)] = bool(ok)
+            steps[episode_key(*c)] = int(n)
+        if bar is not None:
+            bar.update(len(chunk))
+    if bar is not None:
+        bar.close()
+    return summarize(outcomes, {"task_ids": tasks, "states": states, "trials": trials, "sample": sample,
+                                "temperature": temperature}, steps)
+
+
+def summarize(outcomes: dict[str, bool], meta: dict[str, Any], steps: dict[str, int] | None = None) -> dict[str, Any]:
+    """Per-task rows (Wilson intervals, outcomes keyed ``state/trial``) and the overall rate, in the layout
+    ``robosteer compare`` reads (``tasks``: rows with ``task`` and ``outcomes``)."""
+    steps = steps or {}
+    names = [t.name for t in GOAL_TASKS]
+    per_task: dict[str, dict[str, bool]] = {}
+    for key, ok in outcomes.items():
+        name, rest = key.split("/", 1)
+        per_task.setdefault(name, {})[rest] = bool(ok)
+    rows = []
+    for name, oks in per_task.items():
+        k, n = sum(oks.values()), len(oks)
+        lo, hi = wilson(k, n)
+        rows.append({"task": name, "id": names.index(name) if name in names else -1, "instruction": _instruction(name),
+                     "successes": k, "episodes": n, "rate": k / n, "ci95": [lo, hi], "outcomes": oks,
+                     "steps": {r: steps[f"{name}/{r}"] for r in oks if f"{name}/{r}" in steps}})
+    k, n = sum(outcomes.values()), len(outcomes)
+    lo, hi = wilson(k, n)
+    return {**meta, "successes": k, "episodes": n, "rate": k / max(n, 1), "ci95": [lo, hi], "tasks": rows}
+
+
+def _instruction(name: str) -> str:
+    for t in GOAL_TASKS:
+        if t.name == name:
+            return t.instruction
+    return ""
+
+
+def task_table(result: dict[str, Any]) -> str:
+    """Markdown: the per-task table, sorted by success rate (the layout of table 5 of "Lightweight Adaptation
+    of Pretrained Robot Manipulation Systems")."""
+    lines = ["| task id | task | SR | 95% Wilson CI | episodes |", "|---|---|---|---|---|"]
+    for r in sorted(result["tasks"], key=lambda r: -r["rate"]):
+        lines.append(f"| {r['id']} | {r['instruction']} | {r['rate']:.0%} | [{r['ci95'][0]:.1%}, {r['ci95'][1]:.1%}] "
+                     f"| {r['episodes']} |")
+    lines.append(f"| | **overall** | **{result['rate']:.1%}** | [{result['ci95'][0]:.1%}, {result['ci95'][1]:.1%}] "
+                 f"| {result['episodes']} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_eval(result: dict[str, Any], path: str | Path) -> Path:
+    """``path`` (JSON) in the layout ``robosteer compare`` reads (``outcomes``: key -> bool)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=1) + "\n")
+    return path
+
+
+def per_state_outcomes(result: dict[str, Any], task: str | None = None) -> dict[int, list[bool]]:
+    """state -> its trials' outcomes, for ``task`` (default: the first task evaluated)."""
+    row = next(r for r in result["tasks"] if task is None or r["task"] == task)
+    out: dict[int, list[bool]] = {}
+    for key, ok in row["outcomes"].items():
+        out.setdefault(int(key.split("/")[0]), []).append(bool(ok))
+    return dict(sorted(out.items()))
+
+
+def rates(result: dict[str, Any]) -> np.ndarray:
+    return np.array([np.mean(v) for v in per_state_outcomes(result).values()])
+
+
+__all__ = ["episode_key", "evaluate_policy", "per_state_outcomes", "rates", "summarize", "task_table", "trial_seed",
+           "write_eval"]

@@ -1,0 +1,352 @@
+"""The frozen token-action policy: OpenVLA's shape, built from the parts the field uses, and its interface.
+
+:class:`TinyVLAForActionPrediction` is the embedded default ("vla tiny"): a small patch encoder and projector
+whose tokens sit after BOS, and transformers' ``LlamaForCausalLM`` as the language model, as in OpenVLA
+("OpenVLA: An Open-Source Vision-Language-Action Model", section 3): the sequence is ``[BOS, image patches,
+prompt text, action tokens]``, the prompt ``In: What action should the robot take to {instruction}?\\nOut:``
+and each action dimension one token among the vocabulary's last 256 ids. It is a ``PreTrainedModel``, so a
+folder holds ``config.json`` + ``model.safetensors`` beside the tokenizer and ``action_stats.json``.
+
+:class:`VLAPolicy` is what the trainers and the evaluator use, for the tiny model and a real checkpoint alike:
+
+* ``encode(frames, instructions)``: token ids ``[BOS, pad..., text]`` (padding sits between BOS and the text,
+  so every row's last token is its last prompt token), the attention mask and pixel values;
+* ``act(batch, sample, temperature, rngs)``: ``D`` action tokens by KV-cached decoding, the raw actions they
+  decode to (bin centres, un-normalised with the saved q01 / q99, gripper binarised) and their log-probs;
+* ``logprobs(batch, tokens)``: the same log-probs teacher-forced, with gradient through an attached steering
+  module only (every model weight is frozen).
+
+Decoding is restricted to the 256 action ids (a token outside them decodes to no action), and sampling draws
+Gumbel noise from each episode's own generator, so an episode samples the same tokens alone or in any batch.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from robosteer.errors import RobosteerError
+from robosteer.vla.action_tokenizer import N_BINS, ActionStats, ActionTokenizer, binarize_gripper
+
+PROMPT = "In: What action should the robot take to {instruction}?\nOut:"
+SPECIALS = ("<pad>", "<s>", "</s>", "<unk>")
+MODEL_TYPE = "robosteer-tiny-vla"
+
+
+def prompt_text(instruction: str) -> str:
+    return PROMPT.format(instruction=instruction.strip().lower().rstrip("."))
+
+
+def _words(instructions: list[str]) -> list[str]:
+    import re
+
+    out: list[str] = []
+    texts = [PROMPT.replace("{instruction}", "")] + [s.lower() for s in instructions]
+    for text in texts:
+        for w in re.findall(r"\w+|[^\w\s]", text):
+            if w not in out:
+                out.append(w)
+    return out
+
+
+def build_tokenizer(instructions: list[str]):
+    """A word-level tokenizer over the prompt and ``instructions`` (unknown words map to ``<unk>``), with
+    ``<pad> <s> </s> <unk>`` first and 256 action tokens as the last ids, as OpenVLA keeps them."""
+    from tokenizers import Tokenizer, models, pre_tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    words = [w for w in _words(instructions) if w not in SPECIALS]
+    vocab = {t: i for i, t in enumerate(list(SPECIALS) + words + [f"<a{j:03d}>" for j in range(N_BINS)])}
+    tok = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))
+    tok.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.Whitespace()])
+    return PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", bos_token="<s>", eos_token="</s>",
+                                   unk_token="<unk>")
+
+
+# ---------------------------------------------------------------------------------------------------- the model
+def _config_classes():
+    from transformers import LlamaConfig, PretrainedConfig
+
+    class TinyVLAConfig(PretrainedConfig):
+        model_type = MODEL_TYPE
+
+        def __init__(self, text_config: dict | None = None, image_size: int = 128, patch_size: int = 16,
+                     vision_width: int = 64, action_dim: int = 3, n_action_bins: int = N_BINS, **kw: Any):
+            self.text_config = dict(text_config or {})
+            self.image_size, self.patch_size, self.vision_width = int(image_size), int(patch_size), int(vision_width)
+            self.action_dim, self.n_action_bins = int(action_dim), int(n_action_bins)
+            super().__init__(**kw)
+
+        @property
+        def llama(self) -> "LlamaConfig":
+            return LlamaConfig(**self.text_config)
+
+    return TinyVLAConfig
+
+
+_CLASSES: dict[str, Any] = {}
+
+
+def tiny_classes() -> tuple[Any, Any]:
+    """(TinyVLAConfig, TinyVLAForActionPrediction), built on first use so importing this module needs no
+    transformers."""
+    if _CLASSES:
+        return _CLASSES["config"], _CLASSES["model"]
+    from transformers import LlamaForCausalLM, PreTrainedModel
+
+    TinyVLAConfig = _config_classes()
+
+    class PatchEncoder(nn.Module):
+        """A convolutional stem (stride 2), then non-overlapping patches embedded linearly, a learned position
+        embedding, LayerNorm: ``[B, 3, S, S]`` -> ``[B, (S / patch)^2, width]``."""
+
+        def __init__(self, cfg: Any):
+            super().__init__()
+            g = cfg.image_size // cfg.patch_size
+            self.stem = nn.Sequential(nn.Conv2d(3, 32, 4, 2, 1), nn.GELU())
+            self.patch_embed = nn.Conv2d(32, cfg.vision_width, cfg.patch_size // 2, cfg.patch_size // 2)
+            self.pos_embed = nn.Parameter(torch.randn(1, g * g, cfg.vision_width) * 0.02)
+            self.norm = nn.LayerNorm(cfg.vision_width)
+
+        def forward(self, pixel_values: Tensor) -> Tensor:
+            x = self.patch_embed(self.stem(pixel_values)).flatten(2).transpose(1, 2)
+            return self.norm(x + self.pos_embed)
+
+    class TinyVLAForActionPrediction(PreTrainedModel):
+        config_class = TinyVLAConfig
+        base_model_prefix = "tiny_vla"
+        _supports_sdpa = True
+        main_input_name = "input_ids"
+
+        def __init__(self, config: Any):
+            super().__init__(config)
+            llama = config.llama
+            llama._attn_implementation = "sdpa"
+            self.vision_backbone = PatchEncoder(config)
+            self.projector = nn.Sequential(nn.Linear(config.vision_width, llama.hidden_size), nn.GELU(),
+                                           nn.Linear(llama.hidden_size, llama.hidden_size))
+            self.language_model = LlamaForCausalLM(llama)
+            self.post_init()
+
+        @property
+        def num_patches(self) -> int:
+            return (self.config.image_size // self.config.patch_size) ** 2
+
+        def get_input_embeddings(self) -> nn.Module:
+            return self.language_model.get_input_embeddings()
+
+        def forward(self, input_ids: Tensor, attention_mask: Tensor | None = None, pixel_values: Tensor | None = None,
+                    cache: Any = None, use_cache: bool | None = None, logits_to_keep: int = 0, **kw: Any) -> Any:
+            """Prefill (with ``pixel_values``): ``[BOS, patches, input_ids[:, 1:]]``; a decode step: the ids
+            alone, ``attention_mask`` covering the cache and them. Positions count only unmasked tokens."""
+            past = kw.pop("past_key_values", None)  # transformers hands a cache to custom models by this name
+            cache = cache if cache is not None else past
+            if attention_mask is None:
+                attention_mask = torch.ones_like(input_ids)
+            embeds = self.get_input_embeddings()(input_ids)
+            if pixel_values is not None:
+                patches = self.projector(self.vision_backbone(pixel_values.to(embeds.dtype)))
+                embeds = torch.cat([embeds[:, :1], patches, embeds[:, 1:]], 1)
+                ones = attention_mask.new_ones(attention_mask.shape[0], patches.shape[1])
+                attention_mask = torch.cat([attention_mask[:, :1], ones, attention_mask[:, 1:]], 1)
+            position_ids = (attention_mask.long().cumsum(-1) - 1).clamp(min=0)[:, -embeds.shape[1]:]
+            return self.language_model(inputs_embeds=embeds, attention_mask=attention_mask,
+                                       position_ids=position_ids, cache=cache, use_cache=use_cache,
+                                       logits_to_keep=logits_to_keep, **kw)
+
+    TinyVLAForActionPrediction.__module__ = __name__
+    _CLASSES.update(config=TinyVLAConfig, model=TinyVLAForActionPrediction)
+    return TinyVLAConfig, TinyVLAForActionPrediction
+
+
+@dataclass(frozen=True)
+class TinyVLASpec:
+    """Sizes of the embedded VLA (defaults: 2 Llama layers of width 64, 4 heads, 8 x 8 patches of 16 px)."""
+
+    hidden: int = 64
+    layers: int = 2
+    heads: int = 4
+    image_size: int = 128
+    patch_size: int = 16
+    vision_width: int = 64
+    action_dim: int = 3
+
+
+def build_tiny_vla(instructions: list[str], spec: TinyVLASpec = TinyVLASpec(), seed: int = 0) -> tuple[Any, Any]:
+    """(model, tokenizer): a random-weight tiny VLA whose vocabulary covers ``instructions``."""
+    cfg_cls, model_cls = tiny_classes()
+    tok = build_tokenizer(instructions)
+    text = dict(vocab_size=len(tok), hidden_size=spec.hidden, intermediate_size=4 * spec.hidden,
+                num_hidden_layers=spec.layers, num_attention_heads=spec.heads, num_key_value_heads=spec.heads,
+                max_position_embeddings=512, rms_norm_eps=1e-5, tie_word_embeddings=False,
+                bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id, pad_token_id=tok.pad_token_id)
+    cfg = cfg_cls(text_config=text, image_size=spec.image_size, patch_size=spec.patch_size,
+                  vision_width=spec.vision_width, action_dim=spec.action_dim)
+    torch.manual_seed(seed)
+    return model_cls(cfg).eval(), tok
+
+
+# ---------------------------------------------------------------------------------------------------- the interface
+@dataclass
+class Batch:
+    input_ids: Tensor  # [B, T] BOS, padding, prompt text
+    attention_mask: Tensor  # [B, T]
+    pixel_values: Tensor  # [B, 3, H, W]
+
+    def rows(self, idx: Tensor) -> "Batch":
+        return Batch(self.input_ids[idx], self.attention_mask[idx], self.pixel_values[idx])
+
+
+class VLAPolicy:
+    """A frozen token-action VLA with its tokenizer and action statistics (see the module docstring)."""
+
+    def __init__(self, model: Any, tokenizer: Any, stats: ActionStats, device: str | torch.device = "cpu"):
+        self.model = model.to(device).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        self.tokenizer = tokenizer
+        self.stats = stats
+        self.device = torch.device(device)
+        cfg = model.config
+        self.action_dim = int(getattr(cfg, "action_dim", stats.dim))
+        if stats.dim != self.action_dim:
+            raise RobosteerError(f"action statistics of {stats.dim} dimensions for a policy acting in {self.action_dim}")
+        vocab = getattr(cfg, "text_config", None)
+        vocab = vocab["vocab_size"] if isinstance(vocab, dict) else model.get_input_embeddings().num_embeddings
+        self.actions = ActionTokenizer(int(vocab))
+        self.bos_id, self.pad_id = int(tokenizer.bos_token_id), int(tokenizer.pad_token_id)
+        self.image_size = int(getattr(cfg, "image_size", 224))
+        self._ids: dict[str, list[int]] = {}
+
+    # ------------------------------------------------------------ save / load
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        self.model.save_pretrained(path)
+        self.tokenizer.save_pretrained(path)
+        self.stats.save(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "cpu", trust_remote_code: bool = False) -> "VLAPolicy":
+        """A policy folder: the tiny VLA, or (``trust_remote_code``) a checkpoint shipping its own modeling code."""
+        path = Path(path)
+        if not (path / "config.json").is_file():
+            raise RobosteerError(f"{path} is not a policy folder (no config.json); make one with `robosteer vla bc`")
+        stats = ActionStats.load(path)
+        model_type = json.loads((path / "config.json").read_text()).get("model_type")
+        from transformers import AutoTokenizer
+        from transformers.utils import logging as hf_logging
+
+        hf_logging.set_verbosity_error()
+        if model_type == MODEL_TYPE:
+            _, model_cls = tiny_classes()
+            model = model_cls.from_pretrained(path)
+        else:
+            from robosteer.vla.remote import load_remote_model
+
+            model = load_remote_model(path, trust_remote_code)
+        tok = AutoTokenizer.from_pretrained(path)
+        return cls(model, tok, stats, device)
+
+    # ------------------------------------------------------------ inputs
+    def prompt_ids(self, instruction: str) -> list[int]:
+        """``[BOS, text...]`` of the OpenVLA prompt for ``instruction`` (cached per instruction)."""
+        ids = self._ids.get(instruction)
+        if ids is None:
+            ids = self.tokenizer(prompt_text(instruction), add_special_tokens=False)["input_ids"]
+            ids = self._ids[instruction] = [self.bos_id] + list(ids)
+        return ids
+
+    def pixels(self, frames: np.ndarray) -> Tensor:
+        """uint8 ``[B, H, W, 3]`` -> float ``[B, 3, S, S]`` in [-1, 1], area-averaged to the model's size ``S``
+        (``H`` a multiple of it)."""
+        x = torch.from_numpy(np.ascontiguousarray(frames)).to(self.device).permute(0, 3, 1, 2).float()
+        if x.shape[2] != self.image_size:
+            if x.shape[2] % self.image_size:
+                raise RobosteerError(f"frames of {x.shape[2]} px for a policy that reads {self.image_size} px")
+            x = torch.nn.functional.avg_pool2d(x, x.shape[2] // self.image_size)
+        return x.div_(127.5).sub_(1.0)
+
+    def encode(self, frames: np.ndarray, instructions: list[str]) -> Batch:
+        seqs = [self.prompt_ids(s) for s in instructions]
+        t = max(len(s) for s in seqs)
+        ids = torch.full((len(seqs), t), self.pad_id, dtype=torch.long)
+        mask = torch.zeros((len(seqs), t), dtype=torch.long)
+        for i, s in enumerate(seqs):
+            ids[i, 0], ids[i, t - len(s) + 1:] = s[0], torch.tensor(s[1:])
+            mask[i, 0], mask[i, t - len(s) + 1:] = 1, 1
+        return Batch(ids.to(self.device), mask.to(self.device), self.pixels(frames))
+
+    def _action_logp(self, logits: Tensor, temperature: float) -> Tensor:
+        """log-probs over the 256 action ids (ordered by id) at ``temperature`` (1 when 0: greedy)."""
+        lo = self.actions.first_id
+        z = logits[..., lo: lo + N_BINS].float()
+        return torch.log_softmax(z / (temperature if temperature > 0 else 1.0), -1)
+
+    # ------------------------------------------------------------ acting
+    @torch.no_grad()
+    def act(self, batch: Batch, sample: bool = True, temperature: float = 1.0,
+            rngs: list[np.random.Generator] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(raw actions [B, D], tokens [B, D], log-probs [B, D]) for one control step."""
+        b = batch.input_ids.shape[0]
+        if sample and (rngs is None or len(rngs) != b):
+            raise RobosteerError("sampling needs one generator per row")
+        out = self.model(input_ids=batch.input_ids, attention_mask=batch.attention_mask,
+                         pixel_values=batch.pixel_values, use_cache=True, logits_to_keep=1)
+        mask = torch.cat([batch.attention_mask[:, :1], batch.attention_mask.new_ones(b, self._n_patches()),
+                          batch.attention_mask[:, 1:]], 1)
+        tokens = np.zeros((b, self.action_dim), np.int64)
+        logps = np.zeros((b, self.action_dim))
+        logits, past = out.logits[:, -1], out.cache
+        for d in range(self.action_dim):
+            lp = self._action_logp(logits, temperature)
+            if sample:
+                g = torch.from_numpy(np.stack([r.gumbel(size=N_BINS) for r in rngs])).to(lp)
+                choice = (lp + g).argmax(-1)
+            else:
+                choice = lp.argmax(-1)
+            logps[:, d] = lp.gather(1, choice[:, None])[:, 0].double().cpu().numpy()
+            tok = choice + self.actions.first_id
+            tokens[:, d] = tok.cpu().numpy()
+            if d + 1 < self.action_dim:
+                mask = torch.cat([mask, mask.new_ones(b, 1)], 1)
+                out = self.model(input_ids=tok[:, None], attention_mask=mask, past_key_values=past, use_cache=True)
+                logits, past = out.logits[:, -1], out.cache
+        return self.decode(tokens), tokens, logps
+
+    def _n_patches(self) -> int:
+        n = getattr(self.model, "num_patches", None)
+        if n is None:
+            raise RobosteerError(f"{type(self.model).__name__} does not say how many image patches it inserts")
+        return int(n)
+
+    def decode(self, tokens: np.ndarray) -> np.ndarray:
+        """Action tokens [B, D] -> raw simulator actions: bin centres, un-normalised, gripper binarised."""
+        a = self.stats.unnormalize(self.actions.decode(tokens))
+        return binarize_gripper(a)
+
+    def logprobs(self, batch: Batch, tokens: Tensor, temperature: float = 1.0) -> Tensor:
+        """Teacher-forced ``[B, D]`` log-probs of ``tokens`` [B, D] (gradient through steering modules only)."""
+        ids = torch.cat([batch.input_ids, tokens[:, :-1].to(batch.input_ids)], 1)
+        mask = torch.cat([batch.attention_mask, batch.attention_mask.new_ones(tokens.shape[0], tokens.shape[1] - 1)], 1)
+        out = self.model(input_ids=ids, attention_mask=mask, pixel_values=batch.pixel_values,
+                         logits_to_keep=self.action_dim)
+        lp = self._action_logp(out.logits[:, -self.action_dim:], temperature)
+        return lp.gather(2, (tokens - self.actions.first_id).clamp(0, N_BINS - 1).to(lp.device)[..., None])[..., 0]
+
+    def action_tokens(self, actions: np.ndarray) -> np.ndarray:
+        """Raw expert actions [B, D] (gripper in {-1, 1}) -> the tokens that decode to them (for BC)."""
+        a = np.array(actions, dtype=np.float64, copy=True)
+        a[..., -1] = (a[..., -1] > 0).astype(np.float64)  # gripper: OpenVLA's [0, 1] (1 closes)
+        return self.actions.encode(self.stats.normalize(a))
+
+
+__all__ = ["Batch", "MODEL_TYPE", "PROMPT", "TinyVLASpec", "VLAPolicy", "build_tiny_vla", "build_tokenizer",
+           "prompt_text", "tiny_classes"]

@@ -1,0 +1,248 @@
+"""MemTable-Goal, the embedded token-action VLA, its episodes, behaviour cloning and evaluation."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from robosteer.envs.memtable.goal import (GOAL_TASKS, N_EVAL_STATES, TRAIN_STATES_START, GoalEnv, GoalExpert,
+                                          check_state, goal_spec, state_seed, task_id)
+from robosteer.envs.registry import SPLITS
+from robosteer.errors import RobosteerError
+from robosteer.vla.action_tokenizer import ActionStats
+from robosteer.vla.rollout import run_expert, run_policy
+
+STATS = ActionStats([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0], [True, True, False])
+
+
+# ---------------------------------------------------------------------------------------------- the goal suite
+def test_goal_suite_has_ten_memory_free_tasks_in_one_scene():
+    assert len(GOAL_TASKS) == 10 and len({t.instruction for t in GOAL_TASKS}) == 10
+    a, b = goal_spec(0, 3), goal_spec(5, 3)
+    assert [o.kind for o in a.objects] == [o.kind for o in b.objects]  # one scene, the instruction differs
+
+
+def test_evaluation_and_training_states_come_from_disjoint_seed_ranges():
+    ev = {state_seed(t, s) for t in range(10) for s in range(N_EVAL_STATES)}
+    tr = {state_seed(t, s) for t in range(10) for s in range(TRAIN_STATES_START, TRAIN_STATES_START + 2000)}
+    assert not ev & tr and len(ev) == 500 and len(tr) == 20_000
+    assert all(SPLITS["test"][0] <= s < SPLITS["test"][1] for s in ev)
+    assert all(SPLITS["train"][0] <= s < SPLITS["train"][1] for s in tr)
+
+
+def test_scripted_expert_solves_every_task_on_held_out_states():
+    for t in range(10):
+        env = GoalEnv([t] * 20, list(range(20)))
+        ep = run_expert(env, GoalExpert(env), record=False)
+        assert ep.success.mean() >= 0.8, (GOAL_TASKS[t].name, ep.success.mean())
+
+
+def test_an_episode_is_identical_alone_and_inside_a_batch():
+    states = [TRAIN_STATES_START + i for i in range(6)]
+    env = GoalEnv([i % 10 for i in range(6)], states, noise_seeds=[7, 8, 9, 10, 11, 12])
+    ep = run_expert(env, GoalExpert(env))
+    alone = GoalEnv([3], [states[3]], noise_seeds=[10])
+    ep1 = run_expert(alone, GoalExpert(alone))
+    mine = [k for k, e in enumerate(ep.row_episode) if e == 3]
+    assert ep1.success[0] == ep.success[3] and ep1.steps[0] == ep.steps[3]
+    np.testing.assert_array_equal(np.stack(ep1.actions), np.stack([ep.actions[k] for k in mine]))
+    np.testing.assert_array_equal(np.stack(ep1.frames), np.stack([ep.frames[k] for k in mine]))
+
+
+def test_frames_are_rendered_only_for_the_episodes_asked_for():
+    env = GoalEnv([0, 1, 2], [0, 1, 2])
+    assert env.observe([1]).shape == (1, 128, 128, 3)
+    assert env.observe().shape == (3, 128, 128, 3)
+
+
+def test_bad_task_state_and_action_shape_are_one_line_errors():
+    with pytest.raises(RobosteerError, match="tasks are 0..9"):
+        task_id(10)
+    with pytest.raises(RobosteerError, match="did you mean"):
+        task_id("red_in_bim")
+    with pytest.raises(RobosteerError, match="evaluation states are 0..49"):
+        check_state(50)
+    env = GoalEnv([0], [0])
+    with pytest.raises(RobosteerError, match=r"actions \[N=1, 3\]"):
+        env.step(np.zeros((2, 3)))
+
+
+# ---------------------------------------------------------------------------------------------- the policy
+@pytest.fixture(scope="module")
+def policy():
+    from robosteer.vla.policy import TinyVLASpec, VLAPolicy, build_tiny_vla
+
+    model, tok = build_tiny_vla([t.instruction for t in GOAL_TASKS], TinyVLASpec(hidden=32, layers=2, heads=4))
+    return VLAPolicy(model, tok, STATS)
+
+
+def test_prompt_is_openvlas_and_action_tokens_are_the_last_256_ids(policy):
+    from robosteer.vla.policy import prompt_text
+
+    assert prompt_text("Put the red cube in the bin.") == \
+        "In: What action should the robot take to put the red cube in the bin?\nOut:"
+    ids = policy.prompt_ids(GOAL_TASKS[1].instruction)
+    assert ids[0] == policy.bos_id and policy.tokenizer.unk_token_id not in ids
+    vocab = len(policy.tokenizer)
+    assert policy.actions.first_id == vocab - 256
+    assert policy.tokenizer.convert_ids_to_tokens(vocab - 1) == "<a255>"
+
+
+def test_sampled_logprobs_equal_teacher_forced_ones(policy):
+    env = GoalEnv(list(range(10)), list(range(10)))
+    b = policy.encode(env.observe(), env.instructions)
+    rngs = [np.random.default_rng(i) for i in range(10)]
+    _, toks, lp = policy.act(b, True, 1.3, rngs)
+    tf = policy.logprobs(b, torch.from_numpy(toks), temperature=1.3)
+    np.testing.assert_allclose(lp, tf.double().numpy(), atol=1e-4)
+    assert policy.actions.is_action(toks).all()
+
+
+def test_batched_acting_equals_one_episode_at_a_time(policy):
+    env = GoalEnv(list(range(10)), list(range(10)))
+    frames = env.observe()
+    b = policy.encode(frames, env.instructions)
+    _, toks, lp = policy.act(b, True, 1.0, [np.random.default_rng(i) for i in range(10)])
+    for i in (0, 4, 9):
+        bi = policy.encode(frames[i:i + 1], env.instructions[i:i + 1])
+        _, ti, li = policy.act(bi, True, 1.0, [np.random.default_rng(i)])
+        np.testing.assert_array_equal(ti[0], toks[i])
+        np.testing.assert_allclose(li[0], lp[i], atol=1e-5)
+
+
+def test_policy_round_trips_through_its_folder(policy, tmp_path):
+    from robosteer.vla.policy import VLAPolicy
+
+    policy.save(tmp_path / "p")
+    assert {"config.json", "model.safetensors", "action_stats.json", "tokenizer.json"} <= \
+        {p.name for p in (tmp_path / "p").iterdir()}
+    back = VLAPolicy.load(tmp_path / "p")
+    env = GoalEnv([2, 3], [0, 1])
+    b = policy.encode(env.observe(), env.instructions)
+    a1, t1, _ = policy.act(b, False)
+    a2, t2, _ = back.act(back.encode(env.observe(), env.instructions), False)
+    np.testing.assert_array_equal(t1, t2)
+    (tmp_path / "p" / "action_stats.json").unlink()
+    with pytest.raises(RobosteerError, match="action statistics"):
+        VLAPolicy.load(tmp_path / "p")
+
+
+def test_decoded_actions_are_simulator_commands(policy):
+    toks = policy.action_tokens(np.array([[1.0, -1.0, 1.0], [0.0, 0.5, -1.0]]))
+    a = policy.decode(toks)
+    np.testing.assert_allclose(a[:, :2], [[1.0, -1.0], [0.0, 0.5]], atol=1 / 255 + 1e-9)
+    np.testing.assert_array_equal(a[:, 2], [1.0, -1.0])
+
+
+def test_policy_episodes_are_reproducible_by_seed(policy):
+    def run(states, seeds):
+        env = GoalEnv([1] * len(states), states, noise_seeds=seeds)
+        return run_policy(env, policy, seeds, record=True)
+
+    a = run([0, 1, 2], [5, 6, 7])
+    b = run([1], [6])
+    assert a.steps[1] == b.steps[0]
+    mine = [k for k, e in enumerate(a.row_episode) if e == 1]
+    np.testing.assert_array_equal(np.stack(b.tokens), np.stack([a.tokens[k] for k in mine]))
+
+
+# ---------------------------------------------------------------------------------------------- steering modules
+def test_soft_prompt_is_bit_identical_at_init_and_prefix_transparent_on_the_vla(policy):
+    from robosteer.vla.modules import make_module
+
+    env = GoalEnv(list(range(4)), list(range(4)))
+    b = policy.encode(env.observe(), env.instructions)
+    toks = torch.from_numpy(policy.act(b, False)[1])
+    base = policy.logprobs(b, toks)
+    for kind in ("soft_prompt", "prefix"):
+        mod = make_module(kind, policy, k=4)
+        try:
+            lp = policy.logprobs(b, toks)
+            if kind == "soft_prompt":
+                assert torch.equal(lp, base)
+            else:
+                assert (lp - base).abs().max() < 1e-6
+            lp.sum().backward()
+            assert all(p.grad is not None for p in mod.parameters() if p.requires_grad)
+            assert all(p.grad is None for p in policy.model.parameters())
+        finally:
+            mod.detach()
+
+
+def test_soft_prompt_skips_the_padding_between_bos_and_text(policy):
+    from robosteer.vla.soft_prompt import SoftPromptModule
+
+    dim = policy.model.get_input_embeddings().embedding_dim
+    sp = SoftPromptModule(3, dim).attach(policy.model, policy.bos_id, policy.pad_id)
+    try:
+        with torch.no_grad():
+            sp.phi.normal_()
+        short, long_ = GOAL_TASKS[6].instruction, GOAL_TASKS[0].instruction  # padded and unpadded rows
+        frames = GoalEnv([6, 0], [0, 0]).observe()
+        both = policy.encode(frames, [short, long_])
+        alone = policy.encode(frames[:1], [short])
+        toks = torch.full((2, 3), policy.actions.first_id + 100)
+        np.testing.assert_allclose(policy.logprobs(both, toks)[0].detach().numpy(),
+                                   policy.logprobs(alone, toks[:1])[0].detach().numpy(), atol=1e-5)
+    finally:
+        sp.detach()
+
+
+def test_module_checkpoint_round_trip_and_wrong_size_error(policy, tmp_path):
+    from robosteer.vla.modules import load_module, make_module, save_module
+    from robosteer.vla.policy import TinyVLASpec, VLAPolicy, build_tiny_vla
+
+    mod = make_module("prefix", policy, k=4)
+    with torch.no_grad():
+        mod.v.normal_()
+    save_module(mod, tmp_path / "m")
+    mod.detach()
+    back = load_module(tmp_path / "m", policy)
+    assert torch.equal(back.v, mod.v)
+    back.detach()
+    other, tok = build_tiny_vla([t.instruction for t in GOAL_TASKS], TinyVLASpec(hidden=16, layers=1, heads=2))
+    with pytest.raises(RobosteerError, match="another model size"):
+        load_module(tmp_path / "m", VLAPolicy(other, tok, STATS))
+
+
+# ---------------------------------------------------------------------------------------------- BC and evaluation
+def test_bc_writes_a_loadable_policy_with_its_table(tmp_path):
+    from robosteer.vla.bc import train_bc
+    from robosteer.vla.config import BCConfig
+    from robosteer.vla.policy import VLAPolicy
+
+    cfg = BCConfig(demos_per_task=2, steps=3, batch=8, hidden=16, layers=1, heads=2, eval_trials=0)
+    info = train_bc(cfg, tmp_path / "bc", progress=False)
+    assert info["demos"] >= 15 and np.isfinite(info["final_loss"])
+    pol = VLAPolicy.load(tmp_path / "bc")
+    stats = json.loads((tmp_path / "bc" / "action_stats.json").read_text())
+    assert stats["mask"] == [True, True, False]
+    assert pol.action_dim == 3
+    with pytest.raises(RobosteerError, match="already holds a policy"):
+        train_bc(cfg, tmp_path / "bc", progress=False)
+
+
+def test_evaluation_pairs_with_robosteer_compare(policy, tmp_path):
+    from robosteer.eval.compare import compare_files
+    from robosteer.vla.evaluate import evaluate_policy, task_table, write_eval
+
+    res = evaluate_policy(policy, [1, 6], [0, 1, 2], trials=2)
+    assert res["episodes"] == 12 and {r["task"] for r in res["tasks"]} == {"red_in_bin", "press_button"}
+    assert set(res["tasks"][0]["outcomes"]) == {f"{s}/{k}" for s in range(3) for k in range(2)}
+    again = evaluate_policy(policy, [1, 6], [0, 1, 2], trials=2)
+    assert again["tasks"] == res["tasks"]  # every (state, trial) is seeded
+    write_eval(res, tmp_path / "a.json")
+    write_eval(again, tmp_path / "b.json")
+    r = compare_files(tmp_path / "a.json", tmp_path / "b.json")
+    assert r["n"] == 12 and r["only_a"] == r["only_b"] == 0
+    assert "| **overall** |" in task_table(res)
+
+
+def test_state_diagnostic_writes_json_and_plot(policy, tmp_path):
+    from robosteer.vla.states import write_state_diagnostic
+
+    res = write_state_diagnostic(policy, 6, [0, 1, 2, 3], 3, 8, 1.0, tmp_path)
+    assert len(res["states"]) == 4 and res["episodes"] == 12
+    assert (tmp_path / "states.png").stat().st_size > 1000
+    assert -1.0 <= res["variance"]["icc"] <= 1.0
