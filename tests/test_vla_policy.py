@@ -246,3 +246,45 @@ def test_state_diagnostic_writes_json_and_plot(policy, tmp_path):
     assert len(res["states"]) == 4 and res["episodes"] == 12
     assert (tmp_path / "states.png").stat().st_size > 1000
     assert -1.0 <= res["variance"]["icc"] <= 1.0
+
+
+# ---------------------------------------------------------------------------------------------- remote code
+REMOTE_MODELING = '''
+from robosteer.vla.policy import tiny_classes
+
+_Config, _Model = tiny_classes()
+
+
+class RemoteVLAConfig(_Config):
+    model_type = "remote-test-vla"
+
+
+class RemoteVLAForActionPrediction(_Model):
+    config_class = RemoteVLAConfig
+'''
+
+
+def test_a_checkpoint_with_its_own_modeling_code_needs_trust_remote_code(policy, tmp_path):
+    from robosteer.vla.policy import VLAPolicy
+
+    folder = tmp_path / "remote"
+    policy.save(folder)
+    (folder / "modeling_remote.py").write_text(REMOTE_MODELING)
+    cfg = json.loads((folder / "config.json").read_text())
+    cfg.update(model_type="remote-test-vla", architectures=["RemoteVLAForActionPrediction"],
+               auto_map={"AutoConfig": "modeling_remote.RemoteVLAConfig",
+                         "AutoModelForVision2Seq": "modeling_remote.RemoteVLAForActionPrediction"})
+    (folder / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(RobosteerError, match="--trust-remote-code"):
+        VLAPolicy.load(folder)
+    remote = VLAPolicy.load(folder, trust_remote_code=True)
+    assert type(remote.model).__name__ == "RemoteVLAForActionPrediction"
+    assert remote.model.config._attn_implementation == "sdpa"
+    env = GoalEnv([1, 2], [0, 0])
+    b = policy.encode(env.observe(), env.instructions)
+    np.testing.assert_array_equal(policy.act(b, False)[1], remote.act(b, False)[1])
+    from robosteer.vla.modules import make_module
+
+    mod = make_module("prefix", remote, k=2)  # the prefix reaches the remote model's SDPA
+    assert mod.k.abs().sum() > 0
+    mod.detach()

@@ -103,19 +103,24 @@ def tiny_classes() -> tuple[Any, Any]:
     TinyVLAConfig = _config_classes()
 
     class PatchEncoder(nn.Module):
-        """A convolutional stem (stride 2), then non-overlapping patches embedded linearly, a learned position
-        embedding, LayerNorm: ``[B, 3, S, S]`` -> ``[B, (S / patch)^2, width]``."""
+        """A convolutional stem (stride 2) over the image and two coordinate channels (CoordConv: "An intriguing
+        failing of convolutional neural networks and the CoordConv solution"), then non-overlapping patches
+        embedded linearly, a learned position embedding, LayerNorm: ``[B, 3, S, S]`` -> ``[B, (S / patch)^2,
+        width]``."""
 
         def __init__(self, cfg: Any):
             super().__init__()
             g = cfg.image_size // cfg.patch_size
-            self.stem = nn.Sequential(nn.Conv2d(3, 32, 4, 2, 1), nn.GELU())
+            lin = torch.linspace(-1.0, 1.0, cfg.image_size)
+            self.register_buffer("coords", torch.stack(torch.meshgrid(lin, lin, indexing="ij"))[None], persistent=False)
+            self.stem = nn.Sequential(nn.Conv2d(5, 32, 4, 2, 1), nn.GELU())
             self.patch_embed = nn.Conv2d(32, cfg.vision_width, cfg.patch_size // 2, cfg.patch_size // 2)
             self.pos_embed = nn.Parameter(torch.randn(1, g * g, cfg.vision_width) * 0.02)
             self.norm = nn.LayerNorm(cfg.vision_width)
 
         def forward(self, pixel_values: Tensor) -> Tensor:
-            x = self.patch_embed(self.stem(pixel_values)).flatten(2).transpose(1, 2)
+            xy = self.coords.to(pixel_values.dtype).expand(pixel_values.shape[0], -1, -1, -1)
+            x = self.patch_embed(self.stem(torch.cat([pixel_values, xy], 1))).flatten(2).transpose(1, 2)
             return self.norm(x + self.pos_embed)
 
     class TinyVLAForActionPrediction(PreTrainedModel):
@@ -167,15 +172,16 @@ def tiny_classes() -> tuple[Any, Any]:
 
 @dataclass(frozen=True)
 class TinyVLASpec:
-    """Sizes of the embedded VLA (defaults: 2 Llama layers of width 64, 4 heads, 8 x 8 patches of 16 px)."""
+    """Sizes of the embedded VLA (defaults: 2 Llama layers of width 64, 4 heads, a 64 px image in 4 x 4 patches)."""
 
     hidden: int = 64
     layers: int = 2
     heads: int = 4
-    image_size: int = 128
+    image_size: int = 64
     patch_size: int = 16
     vision_width: int = 64
     action_dim: int = 3
+    init_range: float = 0.02  # std of the initial weights
 
 
 def build_tiny_vla(instructions: list[str], spec: TinyVLASpec = TinyVLASpec(), seed: int = 0) -> tuple[Any, Any]:
@@ -185,9 +191,10 @@ def build_tiny_vla(instructions: list[str], spec: TinyVLASpec = TinyVLASpec(), s
     text = dict(vocab_size=len(tok), hidden_size=spec.hidden, intermediate_size=4 * spec.hidden,
                 num_hidden_layers=spec.layers, num_attention_heads=spec.heads, num_key_value_heads=spec.heads,
                 max_position_embeddings=512, rms_norm_eps=1e-5, tie_word_embeddings=False,
+                initializer_range=spec.init_range,
                 bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id, pad_token_id=tok.pad_token_id)
     cfg = cfg_cls(text_config=text, image_size=spec.image_size, patch_size=spec.patch_size,
-                  vision_width=spec.vision_width, action_dim=spec.action_dim)
+                  vision_width=spec.vision_width, action_dim=spec.action_dim, initializer_range=spec.init_range)
     torch.manual_seed(seed)
     return model_cls(cfg).eval(), tok
 

@@ -1,8 +1,8 @@
 """Real OpenVLA-style checkpoints from a local folder: they ship their own modeling code.
 
-OpenVLA's Hugging Face release (``OpenVLAForActionPrediction``) is loaded through ``AutoModelForVision2Seq``
-with ``trust_remote_code=True`` (its ``config.json`` maps the auto classes to ``modeling_prismatic.py`` in the
-folder). The attention must be ``sdpa`` so that :class:`robosteer.vla.prefix.AttentionPrefix` reaches the
+OpenVLA's Hugging Face release (``OpenVLAForActionPrediction``) maps ``AutoModelForVision2Seq`` to
+``modeling_prismatic.py`` in its folder (``config.json``'s ``auto_map``); the class is read from that file,
+which runs the folder's code and so needs ``trust_remote_code``. The attention must be ``sdpa`` so that :class:`robosteer.vla.prefix.AttentionPrefix` reaches the
 patched ``scaled_dot_product_attention``; flash attention would bypass it.
 """
 
@@ -15,19 +15,27 @@ from typing import Any
 from robosteer.errors import RobosteerError
 
 
+MODEL_KEYS = ("AutoModelForVision2Seq", "AutoModelForImageTextToText", "AutoModelForCausalLM")
+
+
 def load_remote_model(path: str | Path, trust_remote_code: bool) -> Any:
+    """The model class the folder's ``config.json`` ``auto_map`` names (OpenVLA: ``AutoModelForVision2Seq`` ->
+    ``modeling_prismatic.OpenVLAForActionPrediction``), from the folder's own code, with SDPA attention."""
     path = Path(path)
     cfg = json.loads((path / "config.json").read_text())
-    if cfg.get("auto_map") and not trust_remote_code:
-        raise RobosteerError(f"{path} ships its own modeling code ({', '.join(sorted(set(cfg['auto_map'].values())))});"
-                             f" pass --trust-remote-code to run it")
-    from transformers import AutoConfig, AutoModelForVision2Seq
+    auto = cfg.get("auto_map") or {}
+    ref = next((auto[k] for k in MODEL_KEYS if k in auto), None)
+    if ref is None:
+        raise RobosteerError(f"{path}: config.json names no model class for a VLA (auto_map needs one of "
+                             f"{', '.join(MODEL_KEYS)}); is this an OpenVLA-style checkpoint?")
+    if not trust_remote_code:
+        raise RobosteerError(f"{path} ships its own modeling code ({ref}); pass --trust-remote-code to run it")
+    from transformers.dynamic_module_utils import get_class_from_dynamic_module
 
     try:
-        config = AutoConfig.from_pretrained(path, trust_remote_code=trust_remote_code)
-        return AutoModelForVision2Seq.from_pretrained(path, config=config, trust_remote_code=trust_remote_code,
-                                                      attn_implementation="sdpa").eval()
-    except (OSError, ValueError) as e:
+        cls = get_class_from_dynamic_module(ref, str(path))
+        return cls.from_pretrained(path, attn_implementation="sdpa").eval()
+    except (OSError, ValueError, ImportError) as e:
         raise RobosteerError(f"cannot load the VLA in {path}: {str(e).splitlines()[0]}") from None
 
 
