@@ -288,3 +288,23 @@ def test_a_checkpoint_with_its_own_modeling_code_needs_trust_remote_code(policy,
     mod = make_module("prefix", remote, k=2)  # the prefix reaches the remote model's SDPA
     assert mod.k.abs().sum() > 0
     mod.detach()
+
+
+def test_vla_commands_end_to_end_and_bad_input_is_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "robosteer", "vla", *args], capture_output=True, text=True)
+
+    r = cli("tiny", "--out", str(tmp_path / "p"), "--hidden", "16", "--layers", "1")
+    assert r.returncode == 0, r.stderr
+    r = cli("eval", "--policy", str(tmp_path / "p"), "--tasks", "press_button", "--states", "0-1",
+            "--json", str(tmp_path / "e.json"))
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "e.json").read_text())["episodes"] == 2
+    r = cli("eval", "--policy", str(tmp_path / "missing"))
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "vla bc" in r.stderr
+    r = cli("eval", "--policy", str(tmp_path / "p"), "--states", "0-60")
+    assert r.returncode == 2 and "evaluation states are 0..49" in r.stderr
+    assert not (tmp_path / "missing").exists()

@@ -111,15 +111,16 @@ def tiny_classes() -> tuple[Any, Any]:
         def __init__(self, cfg: Any):
             super().__init__()
             g = cfg.image_size // cfg.patch_size
-            lin = torch.linspace(-1.0, 1.0, cfg.image_size)
-            self.register_buffer("coords", torch.stack(torch.meshgrid(lin, lin, indexing="ij"))[None], persistent=False)
+            self.size = cfg.image_size  # the coordinate channels are made per call: a buffer made in __init__
+            # is left uninitialised by from_pretrained's meta-device loading
             self.stem = nn.Sequential(nn.Conv2d(5, 32, 4, 2, 1), nn.GELU())
             self.patch_embed = nn.Conv2d(32, cfg.vision_width, cfg.patch_size // 2, cfg.patch_size // 2)
             self.pos_embed = nn.Parameter(torch.randn(1, g * g, cfg.vision_width) * 0.02)
             self.norm = nn.LayerNorm(cfg.vision_width)
 
         def forward(self, pixel_values: Tensor) -> Tensor:
-            xy = self.coords.to(pixel_values.dtype).expand(pixel_values.shape[0], -1, -1, -1)
+            lin = torch.linspace(-1.0, 1.0, self.size, dtype=pixel_values.dtype, device=pixel_values.device)
+            xy = torch.stack(torch.meshgrid(lin, lin, indexing="ij"))[None].expand(pixel_values.shape[0], -1, -1, -1)
             x = self.patch_embed(self.stem(torch.cat([pixel_values, xy], 1))).flatten(2).transpose(1, 2)
             return self.norm(x + self.pos_embed)
 
@@ -273,13 +274,20 @@ class VLAPolicy:
 
     def pixels(self, frames: np.ndarray) -> Tensor:
         """uint8 ``[B, H, W, 3]`` -> float ``[B, 3, S, S]`` in [-1, 1], area-averaged to the model's size ``S``
-        (``H`` a multiple of it)."""
-        x = torch.from_numpy(np.ascontiguousarray(frames)).to(self.device).permute(0, 3, 1, 2).float()
-        if x.shape[2] != self.image_size:
-            if x.shape[2] % self.image_size:
-                raise RobosteerError(f"frames of {x.shape[2]} px for a policy that reads {self.image_size} px")
-            x = torch.nn.functional.avg_pool2d(x, x.shape[2] // self.image_size)
-        return x.div_(127.5).sub_(1.0)
+        (``H`` a multiple of it; summed as integers straight from a strided view, no copy first)."""
+        x = torch.from_numpy(frames)
+        k = x.shape[1] // self.image_size
+        if x.shape[1] % self.image_size or x.shape[1] != x.shape[2]:
+            raise RobosteerError(f"frames of {x.shape[1]}x{x.shape[2]} px for a policy that reads {self.image_size} px")
+        if k > 1:
+            acc = torch.zeros((x.shape[0], self.image_size, self.image_size, 3), dtype=torch.int32)
+            for dy in range(k):
+                for dx in range(k):
+                    acc += x[:, dy::k, dx::k]
+            y = acc.to(self.device).permute(0, 3, 1, 2).float().div_(127.5 * k * k)
+        else:
+            y = x.to(self.device).permute(0, 3, 1, 2).float().div_(127.5)
+        return y.sub_(1.0)
 
     def encode(self, frames: np.ndarray, instructions: list[str]) -> Batch:
         seqs = [self.prompt_ids(s) for s in instructions]

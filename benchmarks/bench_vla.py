@@ -1,0 +1,111 @@
+"""Control steps per second with the embedded token-action VLA in the loop, batched against one at a time.
+
+* ``batched``: 64 MemTable-Goal episodes stepped together: each control step renders the running episodes'
+  frames, encodes them with their prompts, decodes the three action tokens of every episode in one KV-cached
+  pass and steps the world once; the time is split into env (world step), render, encode and policy (act).
+* ``sequential``: the same episodes (same tasks, states and seeds) one at a time through the same code.
+
+Both runs use the same per-episode seeds, so each episode takes the same actions in both (checked: equal step
+counts). The ratio inside one run is the figure to trust; absolute rates depend on the machine.
+
+Usage: python benchmarks/bench_vla.py [--policy DIR] [--episodes 64] [--steps 60] [--threads 2]
+                                      [--json benchmarks/results/vla.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _policy(path: str | None):
+    from robosteer.envs.memtable.goal import GOAL_TASKS
+    from robosteer.vla.action_tokenizer import ActionStats
+    from robosteer.vla.policy import VLAPolicy, build_tiny_vla
+
+    if path:
+        return VLAPolicy.load(path)
+    model, tok = build_tiny_vla([t.instruction for t in GOAL_TASKS])
+    return VLAPolicy(model, tok, ActionStats([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0], [True, True, False]))
+
+
+def run(policy, tasks: list[int], states: list[int], seeds: list[int], max_steps: int) -> dict:
+    """Step the episodes together for at most ``max_steps`` control steps; time each part."""
+    from robosteer.envs.memtable.goal import GoalEnv
+    from robosteer.envs.memtable.world import episode_rng
+
+    env = GoalEnv(tasks, states, noise_seeds=seeds)
+    rngs = [episode_rng(s, "policy") for s in seeds]
+    parts = dict(render=0.0, encode=0.0, policy=0.0, env=0.0)
+    steps = 0
+    for _ in range(max_steps):
+        if env.done.all():
+            break
+        idx = np.nonzero(~env.done)[0]
+        t0 = time.perf_counter()
+        frames = env.observe(idx)
+        t1 = time.perf_counter()
+        batch = policy.encode(frames, [env.instructions[i] for i in idx])
+        t2 = time.perf_counter()
+        acts, _, _ = policy.act(batch, True, 1.0, [rngs[i] for i in idx])
+        t3 = time.perf_counter()
+        full = np.zeros((env.n, 3))
+        full[idx] = acts
+        env.step(full)
+        t4 = time.perf_counter()
+        for k, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+            parts[k] += dt
+        steps += len(idx)
+    total = sum(parts.values())
+    return {"control_steps": steps, "seconds": total, "steps_per_s": steps / total,
+            "split_s": {k: round(v, 4) for k, v in parts.items()}, "episode_steps": env.t.tolist()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--policy", default=None, help="A policy folder (default: the tiny VLA, random weights).")
+    ap.add_argument("--episodes", type=int, default=64)
+    ap.add_argument("--steps", type=int, default=60, help="Control steps per episode at most.")
+    ap.add_argument("--sequential-episodes", type=int, default=8,
+                    help="How many of the episodes the one-at-a-time run repeats (it is slow).")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", default="benchmarks/results/vla.json")
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(args.threads)
+    policy = _policy(args.policy)
+    n = args.episodes
+    tasks = [i % 10 for i in range(n)]
+    states = [1000 + i for i in range(n)]
+    seeds = [7_000 + i for i in range(n)]
+    run(policy, tasks[:4], states[:4], seeds[:4], 3)  # warm-up: first-call costs out of both
+    batched = run(policy, tasks, states, seeds, args.steps)
+    k = min(args.sequential_episodes, n)
+    seq = [run(policy, [tasks[i]], [states[i]], [seeds[i]], args.steps) for i in range(k)]
+    seq_steps = sum(r["control_steps"] for r in seq)
+    seq_s = sum(r["seconds"] for r in seq)
+    sequential = {"episodes": k, "control_steps": seq_steps, "seconds": seq_s, "steps_per_s": seq_steps / seq_s,
+                  "split_s": {p: round(sum(r["split_s"][p] for r in seq), 4) for p in seq[0]["split_s"]}}
+    same = [r["episode_steps"][0] for r in seq] == batched["episode_steps"][:k]
+    out = {"benchmark": "vla control steps", "episodes": n, "max_steps": args.steps, "threads": args.threads,
+           "policy": args.policy or "tiny VLA (random weights)",
+           "parameters": int(sum(p.numel() for p in policy.model.parameters())),
+           "batched": {k_: v for k_, v in batched.items() if k_ != "episode_steps"}, "sequential": sequential,
+           "speedup": batched["steps_per_s"] / sequential["steps_per_s"], "same_episodes": same,
+           "machine": {"cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
+                       "torch": torch.__version__, "transformers": __import__("transformers").__version__}}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    print(f"batched x{n}: {batched['steps_per_s']:.0f} control steps/s {batched['split_s']}; one at a time: "
+          f"{sequential['steps_per_s']:.0f}/s; speedup {out['speedup']:.1f}x; same episodes: {same}")
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
