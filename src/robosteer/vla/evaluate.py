@@ -11,8 +11,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from robosteer.envs.memtable.goal import GOAL_TASKS, GoalEnv, state_seed
 from robosteer.eval.stats import wilson
 from robosteer.vla.rollout import run_policy
@@ -110,9 +108,5 @@ def per_state_outcomes(result: dict[str, Any], task: str | None = None) -> dict[
     return dict(sorted(out.items()))
 
 
-def rates(result: dict[str, Any]) -> np.ndarray:
-    return np.array([np.mean(v) for v in per_state_outcomes(result).values()])
-
-
-__all__ = ["episode_key", "evaluate_policy", "per_state_outcomes", "rates", "summarize", "task_table", "trial_seed",
+__all__ = ["episode_key", "evaluate_policy", "per_state_outcomes", "summarize", "task_table", "trial_seed",
            "write_eval"]
