@@ -1,14 +1,15 @@
 """Control steps per second with the embedded token-action VLA in the loop, batched against one at a time.
 
-* ``batched``: 64 MemTable-Goal episodes stepped together: each control step renders the running episodes'
-  frames, encodes them with their prompts, decodes the three action tokens of every episode in one KV-cached
-  pass and steps the world once; the time is split into env (world step), render, encode and policy (act).
+* ``batched``: 64 MemTable-Goal episodes stepped together to their ends (``robosteer.vla.rollout.run_policy``):
+  each control step renders the running episodes' frames, encodes them with their prompts, decodes the three
+  action tokens of every episode in one KV-cached pass and steps the world once; the time is split into env
+  (world step), render, encode and policy (act).
 * ``sequential``: the same episodes (same tasks, states and seeds) one at a time through the same code.
 
 Both runs use the same per-episode seeds, so each episode takes the same actions in both (checked: equal step
 counts). The ratio inside one run is the figure to trust; absolute rates depend on the machine.
 
-Usage: python benchmarks/bench_vla.py [--policy DIR] [--episodes 64] [--steps 60] [--threads 2]
+Usage: python benchmarks/bench_vla.py [--policy DIR] [--episodes 64] [--threads 2]
                                       [--json benchmarks/results/vla.json]
 """
 
@@ -17,10 +18,8 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import time
 from pathlib import Path
 
-import numpy as np
 
 
 def _policy(path: str | None):
@@ -34,43 +33,23 @@ def _policy(path: str | None):
     return VLAPolicy(model, tok, ActionStats([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0], [True, True, False]))
 
 
-def run(policy, tasks: list[int], states: list[int], seeds: list[int], max_steps: int) -> dict:
-    """Step the episodes together for at most ``max_steps`` control steps; time each part."""
+def run(policy, tasks: list[int], states: list[int], seeds: list[int]) -> dict:
+    """The episodes stepped together to their ends (``run_policy``), with the time split into its parts."""
     from robosteer.envs.memtable.goal import GoalEnv
-    from robosteer.envs.memtable.world import episode_rng
+    from robosteer.vla.rollout import run_policy
 
-    env = GoalEnv(tasks, states, noise_seeds=seeds)
-    rngs = [episode_rng(s, "policy") for s in seeds]
-    parts = dict(render=0.0, encode=0.0, policy=0.0, env=0.0)
-    steps = 0
-    for _ in range(max_steps):
-        if env.done.all():
-            break
-        idx = np.nonzero(~env.done)[0]
-        t0 = time.perf_counter()
-        frames = env.observe(idx)
-        t1 = time.perf_counter()
-        batch = policy.encode(frames, [env.instructions[i] for i in idx])
-        t2 = time.perf_counter()
-        acts, _, _ = policy.act(batch, True, 1.0, [rngs[i] for i in idx])
-        t3 = time.perf_counter()
-        full = np.zeros((env.n, 3))
-        full[idx] = acts
-        env.step(full)
-        t4 = time.perf_counter()
-        for k, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
-            parts[k] += dt
-        steps += len(idx)
+    parts: dict[str, float] = {}
+    ep = run_policy(GoalEnv(tasks, states, noise_seeds=seeds), policy, seeds, timings=parts)
     total = sum(parts.values())
+    steps = int(ep.steps.sum())
     return {"control_steps": steps, "seconds": total, "steps_per_s": steps / total,
-            "split_s": {k: round(v, 4) for k, v in parts.items()}, "episode_steps": env.t.tolist()}
+            "split_s": {k: round(v, 4) for k, v in parts.items()}, "episode_steps": ep.steps.tolist()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", default=None, help="A policy folder (default: the tiny VLA, random weights).")
     ap.add_argument("--episodes", type=int, default=64)
-    ap.add_argument("--steps", type=int, default=60, help="Control steps per episode at most.")
     ap.add_argument("--sequential-episodes", type=int, default=8,
                     help="How many of the episodes the one-at-a-time run repeats (it is slow).")
     ap.add_argument("--threads", type=int, default=2)
@@ -84,16 +63,16 @@ def main() -> None:
     tasks = [i % 10 for i in range(n)]
     states = [1000 + i for i in range(n)]
     seeds = [7_000 + i for i in range(n)]
-    run(policy, tasks[:4], states[:4], seeds[:4], 3)  # warm-up: first-call costs out of both
-    batched = run(policy, tasks, states, seeds, args.steps)
+    run(policy, [6], [1000], [1])  # warm-up: first-call costs out of both
+    batched = run(policy, tasks, states, seeds)
     k = min(args.sequential_episodes, n)
-    seq = [run(policy, [tasks[i]], [states[i]], [seeds[i]], args.steps) for i in range(k)]
+    seq = [run(policy, [tasks[i]], [states[i]], [seeds[i]]) for i in range(k)]
     seq_steps = sum(r["control_steps"] for r in seq)
     seq_s = sum(r["seconds"] for r in seq)
     sequential = {"episodes": k, "control_steps": seq_steps, "seconds": seq_s, "steps_per_s": seq_steps / seq_s,
                   "split_s": {p: round(sum(r["split_s"][p] for r in seq), 4) for p in seq[0]["split_s"]}}
     same = [r["episode_steps"][0] for r in seq] == batched["episode_steps"][:k]
-    out = {"benchmark": "vla control steps", "episodes": n, "max_steps": args.steps, "threads": args.threads,
+    out = {"benchmark": "vla control steps", "episodes": n, "threads": args.threads,
            "policy": args.policy or "tiny VLA (random weights)",
            "parameters": int(sum(p.numel() for p in policy.model.parameters())),
            "batched": {k_: v for k_, v in batched.items() if k_ != "episode_steps"}, "sequential": sequential,

@@ -215,6 +215,8 @@ def test_bc_writes_a_loadable_policy_with_its_table(tmp_path):
     cfg = BCConfig(demos_per_task=2, steps=3, batch=8, hidden=16, layers=1, heads=2, eval_trials=0)
     info = train_bc(cfg, tmp_path / "bc", progress=False)
     assert info["demos"] >= 15 and np.isfinite(info["final_loss"])
+    nll = info["heldout_nll_per_dim"]
+    assert len(nll) == 3 and all(0 < v < 6 for v in nll)  # nats; about log(256) = 5.55 untrained
     pol = VLAPolicy.load(tmp_path / "bc")
     stats = json.loads((tmp_path / "bc" / "action_stats.json").read_text())
     assert stats["mask"] == [True, True, False]
@@ -308,3 +310,22 @@ def test_vla_commands_end_to_end_and_bad_input_is_one_line(tmp_path):
     r = cli("eval", "--policy", str(tmp_path / "p"), "--states", "0-60")
     assert r.returncode == 2 and "evaluation states are 0..49" in r.stderr
     assert not (tmp_path / "missing").exists()
+
+
+def test_vla_without_transformers_is_one_line(monkeypatch):
+    import importlib.util
+
+    from robosteer.vla.policy import require_transformers
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "transformers" else real(name, *a))
+    with pytest.raises(RobosteerError, match=r"pip install -e '\.\[vla\]'"):
+        require_transformers()
+
+
+def test_run_policy_reports_where_the_time_went(policy):
+    env = GoalEnv([6, 1], [0, 1])
+    spent = {}
+    ep = run_policy(env, policy, [1, 2], timings=spent, video_of=(1,))
+    assert set(spent) == {"render", "encode", "policy", "env"} and all(v > 0 for v in spent.values())
+    assert len(ep.videos[1]) == ep.steps[1] and 0 not in ep.videos

@@ -538,7 +538,11 @@ def _goal_states(text: str) -> list[int]:
     from robosteer.envs.memtable.goal import check_state
     from robosteer.envs.registry import parse_seed_range
 
-    return [check_state(s) for part in text.split(",") for s in parse_seed_range(part)]
+    try:
+        ranges = [parse_seed_range(part) for part in text.split(",")]
+    except RobosteerError:
+        raise RobosteerError(f"bad --states {text!r}: expected A-B or A, comma-separated (e.g. 0-49 or 0-9,20)") from None
+    return [check_state(s) for r in ranges for s in r]
 
 
 def _print_vla_eval(res: dict) -> None:
@@ -598,15 +602,16 @@ def vla_bc(
 
     cfg = BCConfig(**{k: v for k, v in (overrides or {}).items() if v is not None})
     info = train_bc(cfg, out, progress=console.is_terminal)
-    console.print(f"{out}: {info['demos']} demonstrations, loss {info['final_loss']:.3f}, "
-                  f"{info['train_seconds']:.0f}s")
+    nll = ", ".join(f"{v:.2f}" for v in info["heldout_nll_per_dim"])
+    console.print(f"{out}: {info['demos']} demonstrations, loss {info['final_loss']:.3f}, held-out NLL per action "
+                  f"dimension [{nll}] nats, {info['train_seconds']:.0f}s")
     if "eval" in info:
         console.print((out / "tasks.md").read_text())
 
 
 @vla_app.command("eval")
 def vla_eval(
-    policy: Path = typer.Option(..., "--policy", help="Policy folder (`vla bc` or a local OpenVLA-style checkpoint)."),
+    policy: Path = typer.Option(..., "--policy", help="Policy folder (`vla bc`, `vla tiny`, or one with its own modeling code)."),
     soft_prompt: Optional[Path] = typer.Option(None, "--soft-prompt", help="A trained soft prompt to attach."),
     prefix: Optional[Path] = typer.Option(None, "--prefix", help="A trained attention prefix to attach."),
     tasks_: str = typer.Option("all", "--tasks", help="Goal tasks: all, or ids / names, comma-separated."),

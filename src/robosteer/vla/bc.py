@@ -67,11 +67,32 @@ def demo_stats(actions: np.ndarray) -> ActionStats:
     return stats
 
 
+VAL_DEMOS_PER_TASK = 3
+VAL_START = TRAIN_STATES_START + 500_000  # training states no BC run draws its demonstrations from
+
+
+@torch.no_grad()
+def heldout_nll(policy: VLAPolicy, demos_per_task: int = VAL_DEMOS_PER_TASK, batch: int = 256) -> list[float]:
+    """Mean negative log-likelihood (nats) of each action dimension's expert token on demonstrations from
+    training states the BC data never uses. Ignoring the image gives about the tokens' marginal entropy."""
+    val = collect_demos(demos_per_task, start=VAL_START)
+    tokens = torch.from_numpy(policy.action_tokens(val.actions))
+    total = torch.zeros(policy.action_dim, dtype=torch.float64)
+    for lo in range(0, len(tokens), batch):
+        rows = np.arange(lo, min(lo + batch, len(tokens)))
+        b = policy.encode(val.frames[rows], [GOAL_TASKS[t].instruction for t in val.task[rows]])
+        total -= policy.logprobs(b, tokens[rows]).double().sum(0)
+    return (total / len(tokens)).tolist()
+
+
 def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str, Any]:
     """Collect demonstrations, train the tiny VLA, save it to ``out`` and evaluate it on the evaluation states."""
     out = Path(out)
     if (out / "config.json").exists():
         raise RobosteerError(f"{out} already holds a policy; choose a new --out")
+    if cfg.demos_per_task > VAL_START - TRAIN_STATES_START:
+        raise RobosteerError(f"bc demos_per_task must be <= {VAL_START - TRAIN_STATES_START} (the held-out states "
+                             f"start after them), got {cfg.demos_per_task}")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.time()
@@ -116,6 +137,7 @@ def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str,
     train_s = time.time() - t0
     info = {"demos": demos.episodes, "expert_success": demos.expert_success, "rows": int(len(tokens)),
             "final_loss": float(np.mean(losses[-50:])), "train_seconds": train_s,
+            "heldout_nll_per_dim": heldout_nll(policy, VAL_DEMOS_PER_TASK),
             "parameters": int(sum(p.numel() for p in model.parameters()))}
     (out / "bc_config.json").write_text(json.dumps({**asdict(cfg), **info}, indent=2) + "\n")
     if cfg.eval_trials:

@@ -39,6 +39,14 @@ SPECIALS = ("<pad>", "<s>", "</s>", "<unk>")
 MODEL_TYPE = "robosteer-tiny-vla"
 
 
+def require_transformers() -> None:
+    """One clear line when the ``vla`` extra (transformers, tokenizers) is not installed."""
+    from importlib.util import find_spec
+
+    if find_spec("transformers") is None or find_spec("tokenizers") is None:
+        raise RobosteerError("the VLA lever needs transformers and tokenizers: `pip install -e '.[vla]'`")
+
+
 def prompt_text(instruction: str) -> str:
     return PROMPT.format(instruction=instruction.strip().lower().rstrip("."))
 
@@ -58,6 +66,7 @@ def _words(instructions: list[str]) -> list[str]:
 def build_tokenizer(instructions: list[str]):
     """A word-level tokenizer over the prompt and ``instructions`` (unknown words map to ``<unk>``), with
     ``<pad> <s> </s> <unk>`` first and 256 action tokens as the last ids, as OpenVLA keeps them."""
+    require_transformers()
     from tokenizers import Tokenizer, models, pre_tokenizers
     from transformers import PreTrainedTokenizerFast
 
@@ -98,6 +107,7 @@ def tiny_classes() -> tuple[Any, Any]:
     transformers."""
     if _CLASSES:
         return _CLASSES["config"], _CLASSES["model"]
+    require_transformers()
     from transformers import LlamaForCausalLM, PreTrainedModel
 
     TinyVLAConfig = _config_classes()
@@ -225,9 +235,7 @@ class VLAPolicy:
         self.action_dim = int(getattr(cfg, "action_dim", stats.dim))
         if stats.dim != self.action_dim:
             raise RobosteerError(f"action statistics of {stats.dim} dimensions for a policy acting in {self.action_dim}")
-        vocab = getattr(cfg, "text_config", None)
-        vocab = vocab["vocab_size"] if isinstance(vocab, dict) else model.get_input_embeddings().num_embeddings
-        self.actions = ActionTokenizer(int(vocab))
+        self.actions = ActionTokenizer(int(model.get_input_embeddings().num_embeddings))
         self.bos_id, self.pad_id = int(tokenizer.bos_token_id), int(tokenizer.pad_token_id)
         self.image_size = int(getattr(cfg, "image_size", 224))
         self._ids: dict[str, list[int]] = {}
@@ -248,6 +256,7 @@ class VLAPolicy:
         if not (path / "config.json").is_file():
             raise RobosteerError(f"{path} is not a policy folder (no config.json); make one with `robosteer vla bc`")
         stats = ActionStats.load(path)
+        require_transformers()
         model_type = json.loads((path / "config.json").read_text()).get("model_type")
         from transformers import AutoTokenizer
         from transformers.utils import logging as hf_logging
@@ -364,4 +373,4 @@ class VLAPolicy:
 
 
 __all__ = ["Batch", "MODEL_TYPE", "PROMPT", "TinyVLASpec", "VLAPolicy", "build_tiny_vla", "build_tokenizer",
-           "prompt_text", "tiny_classes"]
+           "prompt_text", "require_transformers", "tiny_classes"]

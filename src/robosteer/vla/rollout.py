@@ -11,6 +11,7 @@ is the same alone or inside any batch, and a (state, trial) pair is reproducible
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -35,31 +36,42 @@ class Episodes:
 
 def run_policy(env: Any, policy: Any, seeds: list[int], sample: bool = True, temperature: float = 1.0,
                record: bool = False, video_of: tuple[int, ...] = (), progress: Callable[[int], None] | None = None,
-               ) -> Episodes:
-    """Run every episode of ``env`` to its end with ``policy`` (a :class:`robosteer.vla.policy.VLAPolicy`)."""
+               timings: dict[str, float] | None = None) -> Episodes:
+    """Run every episode of ``env`` to its end with ``policy`` (a :class:`robosteer.vla.policy.VLAPolicy`).
+    ``timings``: seconds spent rendering, encoding, in the policy and in the env are added to it."""
     rngs = [episode_rng(int(s), "policy") for s in seeds]
     out = Episodes(np.zeros(env.n, bool), np.zeros(env.n, np.int64))
     d = policy.action_dim
+    clock = time.perf_counter
+    spent = dict.fromkeys(("render", "encode", "policy", "env"), 0.0)
     while not env.done.all():
         idx = np.nonzero(~env.done)[0]
+        t0 = clock()
         frames = env.observe(idx)
+        t1 = clock()
         batch = policy.encode(frames, [env.instructions[i] for i in idx])
+        t2 = clock()
         acts, toks, lps = policy.act(batch, sample, temperature, [rngs[i] for i in idx] if sample else None)
+        t3 = clock()
         full = np.zeros((env.n, d))
         full[idx] = acts
         env.step(full)
+        for k, dt in zip(spent, (t1 - t0, t2 - t1, t3 - t2, clock() - t3)):
+            spent[k] += dt
         if record:
             out.frames += list(frames)
             out.row_episode += idx.tolist()
             out.tokens += list(toks)
             out.logps += list(lps)
             out.actions += list(acts)
-        for k, i in enumerate(idx.tolist()):
-            if i in video_of:
-                out.videos.setdefault(i, []).append(frames[k])
+        for k in np.nonzero(np.isin(idx, video_of))[0] if video_of else ():
+            out.videos.setdefault(int(idx[k]), []).append(frames[k])
         if progress is not None:
             progress(len(idx))
     out.success, out.steps = env.success.copy(), env.t.copy()
+    if timings is not None:
+        for k, v in spent.items():
+            timings[k] = timings.get(k, 0.0) + v
     return out
 
 

@@ -77,7 +77,8 @@ class SoftPromptModule(nn.Module):
         is_bos = ids == self.bos_id
         if not bool(is_bos.any()):  # a decode step: nothing to steer
             return out
-        after = (is_bos.int().cumsum(1) > 0) & ~(is_bos & (is_bos.int().cumsum(1) == 1))  # after the first BOS
+        seen = is_bos.int().cumsum(1)
+        after = (seen > 0) & ~(is_bos & (seen == 1))  # after the first BOS
         if self.pad_id is not None:
             after &= ids != self.pad_id
         rank = after.int().cumsum(1) - 1  # 0 for the first text token after BOS
