@@ -16,7 +16,7 @@ from robosteer.config import config_options
 from robosteer.errors import RobosteerError
 from robosteer.rl.config import RLConfig
 from robosteer.sft.config import SFTConfig
-from robosteer.vla.config import BCConfig
+from robosteer.vla.config import BCConfig, VLATrainConfig
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Train the small things that steer a frozen robot policy, and measure whether they help.")
@@ -527,11 +527,9 @@ def hf_tiny_model(
 
 
 def _goal_tasks(text: str) -> list[int]:
-    from robosteer.envs.memtable.goal import GOAL_TASKS, task_id
+    from robosteer.envs.memtable.goal import parse_tasks
 
-    if text.strip().lower() == "all":
-        return list(range(len(GOAL_TASKS)))
-    return [task_id(t.strip()) for t in text.split(",") if t.strip()]
+    return parse_tasks(text)
 
 
 def _goal_states(text: str) -> list[int]:
@@ -609,6 +607,42 @@ def vla_bc(
         console.print((out / "tasks.md").read_text())
 
 
+@vla_app.command("train")
+@config_options(VLATrainConfig, skip=("policy", "threads", "device"),
+                flags={"k": ("--k", "-k"), "rollouts": ("--rollouts", "-n")})
+def vla_train(
+    out: Path = typer.Option(..., "--out", help="Run folder, e.g. runs/vla-prompt."),
+    policy: Optional[Path] = typer.Option(None, "--policy", help="Frozen policy folder (`vla bc`)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
+    threads: int = typer.Option(0, "--threads", min=0, help="Torch threads (0: torch's default)."),
+    overrides: dict = None,
+) -> None:
+    """GRPO with binary reward on a soft prompt or an attention prefix of a frozen VLA (training states
+    only); metrics.jsonl, checkpoints, exact --resume. Every VLATrainConfig field is an option."""
+    from robosteer.config import apply
+    from robosteer.runs import read_config
+    from robosteer.vla.trainer import PLACEMENT, train_vla
+
+    over = {k: v for k, v in (overrides or {}).items() if v is not None}
+    if resume and (out / "config.json").exists():
+        cfg = apply(VLATrainConfig(**read_config(out)), {k: v for k, v in over.items() if k in PLACEMENT})
+        cfg.threads = threads
+    else:
+        if policy is None:
+            raise RobosteerError("--policy is required (a folder written by `robosteer vla bc`)")
+        over = {**over, "module": over.get("module", "soft_prompt").replace("-", "_")}
+        cfg = apply(VLATrainConfig(), {**over, "policy": str(policy), "threads": threads})
+    cfg.check()
+
+    def info(m: dict) -> str:
+        return (f"train SR {m['train_success']:.2f} kept {m['groups_kept']} groups, {m['episodes_drawn']} drawn, "
+                f"|g| {m['grad_norm']:.3g}" + (f" | eval SR {m['eval/rate']:.2f}" if "eval/rate" in m else ""))
+
+    res = _train_with_progress(f"vla {cfg.module}", cfg.steps, info,
+                               lambda p: train_vla(cfg, out, resume=resume, progress=p), log_every_step=True)
+    console.print(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; module {out / 'last'}")
+
+
 @vla_app.command("eval")
 def vla_eval(
     policy: Path = typer.Option(..., "--policy", help="Policy folder (`vla bc`, `vla tiny`, or one with its own modeling code)."),
@@ -641,7 +675,9 @@ def vla_eval(
 def vla_states(
     policy: Path = typer.Option(..., "--policy", help="Policy folder."),
     task: str = typer.Option(..., "--task", help="One goal task (id or name)."),
-    states: int = typer.Option(50, "--states", min=1, max=50, help="Evaluation states 0..N-1."),
+    states: int = typer.Option(50, "--states", min=1, help="How many states (the first N of the split)."),
+    split: str = typer.Option("eval", "--split", help="eval: evaluation states 0..N-1; train: training states "
+                                                    "(what a curriculum must read)."),
     trials: int = typer.Option(10, "--trials", min=2, help="Trials per state."),
     batch_rollouts: int = typer.Option(8, "--batch", min=1, help="Rollouts per GRPO batch, for the chance spread."),
     temperature: float = typer.Option(1.0, "--temperature", min=0.0),
@@ -654,11 +690,18 @@ def vla_states(
     state explains (ICC), and how far an N-rollout batch's success moves by which states it drew."""
     from robosteer.vla.states import write_state_diagnostic
 
+    from robosteer.envs.memtable.goal import N_EVAL_STATES, TRAIN_STATES_START, check_state
+
     t = _goal_tasks(task)
     if len(t) != 1:
         raise RobosteerError("--task takes one goal task")
+    if split not in ("eval", "train"):
+        raise RobosteerError(f"unknown --split {split!r}; choose eval or train")
+    if split == "eval" and states > N_EVAL_STATES:
+        raise RobosteerError(f"--states {states}: there are {N_EVAL_STATES} evaluation states")
+    ids = list(range(states)) if split == "eval" else [check_state(TRAIN_STATES_START + i) for i in range(states)]
     pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code)
-    res = write_state_diagnostic(pol, t[0], list(range(states)), trials, batch_rollouts, temperature, out,
+    res = write_state_diagnostic(pol, t[0], ids, trials, batch_rollouts, temperature, out,
                                  progress=console.is_terminal)
     v, s = res["variance"], res["batch_spread"]
     console.print(f"{res['task']}: SR {res['rate']:.1%} over {res['episodes']} episodes; per-state SR "

@@ -21,10 +21,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from robosteer.envs.memtable.goal import GOAL_TASKS, N_EVAL_STATES, TRAIN_STATES_START, GoalEnv, GoalExpert
+from robosteer.envs.memtable.goal import (GOAL_TASKS, N_EVAL_STATES, TRAIN_STATES_START, GoalEnv, GoalExpert,
+                                          parse_tasks)
 from robosteer.errors import RobosteerError
 from robosteer.vla.action_tokenizer import ActionStats
-from robosteer.vla.config import BCConfig
+from robosteer.vla.config import SCENE_POINTS, BCConfig
 from robosteer.vla.policy import TinyVLASpec, VLAPolicy, build_tiny_vla
 from robosteer.vla.rollout import run_expert
 
@@ -34,6 +35,7 @@ class Demos:
     frames: np.ndarray  # uint8 [R, H, W, 3]
     task: np.ndarray  # [R] task ids
     actions: np.ndarray  # [R, 3] raw expert actions
+    scene: np.ndarray  # [R, 7, 2] object and gripper positions (GoalEnv.scene)
     episodes: int
     expert_success: float
 
@@ -41,7 +43,7 @@ class Demos:
 def collect_demos(demos_per_task: int, tasks: list[int] | None = None, start: int = TRAIN_STATES_START) -> Demos:
     """Expert demonstrations on training states ``start, start + 1, ...`` of every task (successes only)."""
     tasks = list(range(len(GOAL_TASKS))) if tasks is None else tasks
-    frames, task, actions = [], [], []
+    frames, task, actions, scene = [], [], [], []
     kept = total = 0
     for t in tasks:
         states = list(range(start, start + demos_per_task))
@@ -51,10 +53,12 @@ def collect_demos(demos_per_task: int, tasks: list[int] | None = None, start: in
         keep = ep.success[rows]
         frames.append(np.stack(ep.frames)[keep])
         actions.append(np.stack(ep.actions)[keep])
+        scene.append(np.stack(ep.scene)[keep])
         task.append(np.full(int(keep.sum()), t))
         kept += int(ep.success.sum())
         total += len(states)
-    return Demos(np.concatenate(frames), np.concatenate(task), np.concatenate(actions), kept, kept / max(total, 1))
+    return Demos(np.concatenate(frames), np.concatenate(task), np.concatenate(actions), np.concatenate(scene), kept,
+                 kept / max(total, 1))
 
 
 def demo_stats(actions: np.ndarray) -> ActionStats:
@@ -67,15 +71,36 @@ def demo_stats(actions: np.ndarray) -> ActionStats:
     return stats
 
 
+def random_shift(pixels: torch.Tensor, pad: int, rng: np.random.Generator,
+                 points: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Each image translated by up to ``pad`` pixels each way (edge pixels repeated), as "Image Augmentation
+    Is All You Need" (DrQ, section 3.1) augments: the expert's action depends on where the gripper is relative
+    to its target, which a translation keeps, so the model cannot memorise absolute layouts instead.
+    ``points`` ``[B, P, 2]`` (y, x in [-1, 1]) are moved with their image."""
+    if pad <= 0:
+        return pixels, points
+    size = pixels.shape[-1]
+    padded = torch.nn.functional.pad(pixels, (pad,) * 4, mode="replicate")
+    out = torch.empty_like(pixels)
+    shifts = rng.integers(0, 2 * pad + 1, size=(pixels.shape[0], 2))
+    for i, (dy, dx) in enumerate(shifts):
+        out[i] = padded[i, :, dy:dy + size, dx:dx + size]
+    if points is not None:  # the crop at (dy, dx) moves the content by (pad - dy, pad - dx) pixels
+        moved = torch.from_numpy((pad - shifts) * 2.0 / (size - 1)).to(points.dtype)
+        points = points + moved[:, None, :]
+    return out, points
+
+
 VAL_DEMOS_PER_TASK = 3
 VAL_START = TRAIN_STATES_START + 500_000  # training states no BC run draws its demonstrations from
 
 
 @torch.no_grad()
-def heldout_nll(policy: VLAPolicy, demos_per_task: int = VAL_DEMOS_PER_TASK, batch: int = 256) -> list[float]:
+def heldout_nll(policy: VLAPolicy, demos_per_task: int = VAL_DEMOS_PER_TASK, batch: int = 256,
+                tasks: list[int] | None = None) -> list[float]:
     """Mean negative log-likelihood (nats) of each action dimension's expert token on demonstrations from
     training states the BC data never uses. Ignoring the image gives about the tokens' marginal entropy."""
-    val = collect_demos(demos_per_task, start=VAL_START)
+    val = collect_demos(demos_per_task, tasks, start=VAL_START)
     tokens = torch.from_numpy(policy.action_tokens(val.actions))
     total = torch.zeros(policy.action_dim, dtype=torch.float64)
     for lo in range(0, len(tokens), batch):
@@ -96,9 +121,11 @@ def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str,
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.time()
-    demos = collect_demos(cfg.demos_per_task)
-    model, tok = build_tiny_vla([t.instruction for t in GOAL_TASKS],
-                                TinyVLASpec(cfg.hidden, cfg.layers, cfg.heads, cfg.image_size, cfg.patch_size), cfg.seed)
+    tasks = parse_tasks(cfg.tasks)
+    demos = collect_demos(cfg.demos_per_task, tasks)
+    spec = TinyVLASpec(cfg.hidden, cfg.layers, cfg.heads, cfg.image_size, cfg.patch_size, keypoints=cfg.keypoints,
+                       init_range=cfg.init_range)
+    model, tok = build_tiny_vla([t.instruction for t in GOAL_TASKS], spec, cfg.seed)
     policy = VLAPolicy(model, tok, demo_stats(demos.actions))
     for p in model.parameters():  # the policy freezes its model; behaviour cloning is what trains it
         p.requires_grad_(True)
@@ -113,11 +140,17 @@ def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str,
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.steps, desc="vla bc", unit="step", leave=False)
+    supervise = bool(cfg.keypoints and cfg.keypoint_weight)
     model.train()
     for step in range(cfg.steps):
         rows = rng.integers(0, len(tokens), size=cfg.batch)
         batch = policy.encode(demos.frames[rows], [instructions[t] for t in demos.task[rows]])
+        scene = torch.from_numpy(demos.scene[rows])
+        batch.pixel_values, scene = random_shift(batch.pixel_values, cfg.shift_px, rng, scene)
         loss = -policy.logprobs(batch, tokens[rows]).mean()
+        if supervise:
+            kp = model.vision_backbone.keypoints(batch.pixel_values)[:, :SCENE_POINTS, :2]
+            loss = loss + cfg.keypoint_weight * ((kp - scene) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -137,13 +170,13 @@ def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str,
     train_s = time.time() - t0
     info = {"demos": demos.episodes, "expert_success": demos.expert_success, "rows": int(len(tokens)),
             "final_loss": float(np.mean(losses[-50:])), "train_seconds": train_s,
-            "heldout_nll_per_dim": heldout_nll(policy, VAL_DEMOS_PER_TASK),
+            "heldout_nll_per_dim": heldout_nll(policy, VAL_DEMOS_PER_TASK, tasks=tasks),
             "parameters": int(sum(p.numel() for p in model.parameters()))}
     (out / "bc_config.json").write_text(json.dumps({**asdict(cfg), **info}, indent=2) + "\n")
     if cfg.eval_trials:
         from robosteer.vla.evaluate import evaluate_policy, task_table, write_eval
 
-        res = evaluate_policy(policy, list(range(len(GOAL_TASKS))), list(range(N_EVAL_STATES)), cfg.eval_trials,
+        res = evaluate_policy(policy, tasks, list(range(N_EVAL_STATES)), cfg.eval_trials,
                               progress=progress)
         res["policy"] = str(out)
         write_eval(res, out / "eval.json")
@@ -153,4 +186,4 @@ def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str,
     return info
 
 
-__all__ = ["BCConfig", "Demos", "collect_demos", "demo_stats", "train_bc"]
+__all__ = ["BCConfig", "Demos", "collect_demos", "demo_stats", "random_shift", "train_bc"]

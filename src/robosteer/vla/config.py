@@ -7,6 +7,9 @@ from dataclasses import dataclass
 from robosteer.errors import RobosteerError
 
 
+SCENE_POINTS = 7  # GoalEnv.scene: three cubes, bin, pad, button, gripper
+
+
 @dataclass
 class BCConfig:
     demos_per_task: int = 40  # expert episodes per task (training states; failures dropped)
@@ -20,6 +23,12 @@ class BCConfig:
     heads: int = 4
     image_size: int = 64  # the model's input (frames are area-averaged to it)
     patch_size: int = 16
+    keypoints: int = 0  # 0: one token per image patch; else this many spatial-softmax keypoint tokens
+    init_range: float = 0.125  # std of the initial language-model weights (about 1 / sqrt(hidden))
+    keypoint_weight: float = 1.0  # keypoints only: the first 7 regress the cubes', bin's, pad's, button's and
+    # gripper's positions (GoalEnv.scene), as a pretrained vision backbone knows where things are (0: off)
+    shift_px: int = 3  # random-shift augmentation of each training image by up to this many pixels (0: none)
+    tasks: str = ""  # goal tasks cloned and evaluated (ids / names, comma-separated; "" = every task)
     eval_trials: int = 1  # trials per evaluation state in the closing evaluation (0: none)
     threads: int = 0
 
@@ -31,6 +40,73 @@ class BCConfig:
             raise RobosteerError("bc image_size must be a multiple of patch_size and hidden of heads")
         if self.lr <= 0:
             raise RobosteerError(f"bc lr must be > 0, got {self.lr}")
+        if self.keypoints < 0 or self.init_range <= 0 or self.shift_px < 0 or self.keypoint_weight < 0:
+            raise RobosteerError("bc keypoints, shift_px and keypoint_weight must be >= 0 and init_range > 0")
+        if self.keypoints and self.keypoint_weight and self.keypoints < SCENE_POINTS:
+            raise RobosteerError(f"bc keypoint_weight supervises {SCENE_POINTS} keypoints; give --keypoints >= "
+                                 f"{SCENE_POINTS} or --keypoint-weight 0")
 
 
-__all__ = ["BCConfig"]
+GROUP_BY = ("batch", "state")
+
+
+@dataclass
+class VLATrainConfig:
+    """GRPO on a steering module of a frozen VLA ("Lightweight Adaptation of Pretrained Robot Manipulation
+    Systems", section 4.2.2, eqs. 6-7); defaults are the seed's where it gives them."""
+
+    policy: str = ""  # policy folder (`vla bc`)
+    module: str = "soft_prompt"  # soft_prompt | prefix
+    k: int = 16  # soft-prompt vectors / prefix slots
+    mode: str = "add"  # soft prompt: add (eq. 5) | prepend
+    tasks: str = ""  # goal tasks trained on (ids / names, comma-separated; "" = every task)
+    group_by: str = "batch"  # batch: one group of all rollouts (the seed) | state: normalised per initial state
+    rollouts: int = 8  # episodes kept per step (n_rollouts)
+    per_state: int = 4  # group_by=state: rollouts per initial state
+    steps: int = 50
+    lr: float = 1e-2
+    weight_decay: float = 0.0
+    temperature: float = 1.3
+    scale_std: bool = True  # eq. 6 divides by the group's std
+    dynamic_sampling: bool = True  # drop groups whose rewards are all equal ...
+    max_draws: int = 3  # ... drawing at most this many times the kept rollouts per step
+    eps_low: float = 0.2
+    eps_high: float = 0.28
+    epochs: int = 1  # passes over a step's rollouts (1: on-policy, the ratio is 1)
+    minibatch: int = 512  # policy steps per backward pass
+    kl_weight: float = 0.0  # k3 KL to the policy without the module
+    grad_clip: float = 1.0
+    curriculum: str = ""  # a `vla states --split train` states.json: train on its states ...
+    curriculum_min: float = 0.6  # ... whose success is at least this
+    bc_steps: int = 0  # BC warm start: supervised steps on the module before GRPO (0: none)
+    bc_demos: int = 16  # expert demonstrations per task for the warm start
+    bc_lr: float = 1e-2
+    eval_every: int = 0  # 0: no evaluation during training
+    eval_states: int = 10  # evaluation states 0..N-1 used by those evaluations
+    save_every: int = 10
+    seed: int = 0
+    threads: int = 0
+    device: str = "cpu"
+
+    def check(self) -> "VLATrainConfig":
+        from robosteer.registry import did_you_mean
+
+        if self.module not in ("soft_prompt", "prefix"):
+            raise RobosteerError(f"unknown steering module {self.module!r}"
+                                 f"{did_you_mean(self.module, ['soft_prompt', 'prefix'])}")
+        if self.group_by not in GROUP_BY:
+            raise RobosteerError(f"unknown --group-by {self.group_by!r}; choose batch or state")
+        for k in ("k", "rollouts", "steps", "max_draws", "epochs", "minibatch", "eval_states"):
+            if getattr(self, k) < 1:
+                raise RobosteerError(f"vla train {k} must be >= 1, got {getattr(self, k)}")
+        if self.group_by == "state" and (self.per_state < 2 or self.rollouts % self.per_state):
+            raise RobosteerError(f"--group-by state needs per_state >= 2 dividing rollouts, got per_state "
+                                 f"{self.per_state} for {self.rollouts} rollouts")
+        if self.lr <= 0 or self.temperature <= 0:
+            raise RobosteerError("vla train lr and temperature must be > 0")
+        if not 0 <= self.curriculum_min <= 1:
+            raise RobosteerError(f"curriculum_min must be in [0, 1], got {self.curriculum_min}")
+        return self
+
+
+__all__ = ["BCConfig", "GROUP_BY", "VLATrainConfig"]

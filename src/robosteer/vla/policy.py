@@ -86,8 +86,10 @@ def _config_classes():
         model_type = MODEL_TYPE
 
         def __init__(self, text_config: dict | None = None, image_size: int = 128, patch_size: int = 16,
-                     vision_width: int = 64, action_dim: int = 3, n_action_bins: int = N_BINS, **kw: Any):
+                     vision_width: int = 64, action_dim: int = 3, n_action_bins: int = N_BINS,
+                     keypoints: int = 0, **kw: Any):
             self.text_config = dict(text_config or {})
+            self.keypoints = int(keypoints)
             self.image_size, self.patch_size, self.vision_width = int(image_size), int(patch_size), int(vision_width)
             self.action_dim, self.n_action_bins = int(action_dim), int(n_action_bins)
             super().__init__(**kw)
@@ -102,6 +104,14 @@ def _config_classes():
 _CLASSES: dict[str, Any] = {}
 
 
+def _with_coords(pixel_values: Tensor, size: int) -> Tensor:
+    """The image with two coordinate channels (y, x in [-1, 1]) appended (CoordConv). Made per call: a buffer
+    made in ``__init__`` is left uninitialised by ``from_pretrained``'s meta-device loading."""
+    lin = torch.linspace(-1.0, 1.0, size, dtype=pixel_values.dtype, device=pixel_values.device)
+    yx = torch.stack(torch.meshgrid(lin, lin, indexing="ij"))[None].expand(pixel_values.shape[0], -1, -1, -1)
+    return torch.cat([pixel_values, yx], 1)
+
+
 def tiny_classes() -> tuple[Any, Any]:
     """(TinyVLAConfig, TinyVLAForActionPrediction), built on first use so importing this module needs no
     transformers."""
@@ -113,26 +123,66 @@ def tiny_classes() -> tuple[Any, Any]:
     TinyVLAConfig = _config_classes()
 
     class PatchEncoder(nn.Module):
-        """A convolutional stem (stride 2) over the image and two coordinate channels (CoordConv: "An intriguing
-        failing of convolutional neural networks and the CoordConv solution"), then non-overlapping patches
-        embedded linearly, a learned position embedding, LayerNorm: ``[B, 3, S, S]`` -> ``[B, (S / patch)^2,
-        width]``."""
+        """A small convolutional backbone whose output grid is the patch tokens, as hybrid ViTs take theirs
+        ("An Image is Worth 16x16 Words", section 3.1, "hybrid architecture"): ``log2(patch_size)`` stride-2
+        convolutions over the image and two coordinate channels (CoordConv: "An intriguing failing of
+        convolutional neural networks and the CoordConv solution"), then a learned position embedding and
+        LayerNorm: ``[B, 3, S, S]`` -> ``[B, (S / patch)^2, width]``. A single linear patch embedding does not
+        learn where the gripper is relative to a target from behaviour cloning at this scale; this does."""
 
         def __init__(self, cfg: Any):
             super().__init__()
             g = cfg.image_size // cfg.patch_size
-            self.size = cfg.image_size  # the coordinate channels are made per call: a buffer made in __init__
-            # is left uninitialised by from_pretrained's meta-device loading
-            self.stem = nn.Sequential(nn.Conv2d(5, 32, 4, 2, 1), nn.GELU())
-            self.patch_embed = nn.Conv2d(32, cfg.vision_width, cfg.patch_size // 2, cfg.patch_size // 2)
+            n = int(np.log2(cfg.patch_size))
+            if 2 ** n != cfg.patch_size or n < 1:
+                raise RobosteerError(f"the tiny VLA's patch_size must be a power of two, got {cfg.patch_size}")
+            self.size = cfg.image_size
+            widths = [5] + [32 if i < n // 2 else cfg.vision_width for i in range(n)]
+            layers: list[nn.Module] = []
+            for i in range(n):
+                k = 4 if i == 0 else 3
+                layers += [nn.Conv2d(widths[i], widths[i + 1], k, 2, 1), nn.GELU()]
+            self.backbone = nn.Sequential(*layers)
             self.pos_embed = nn.Parameter(torch.randn(1, g * g, cfg.vision_width) * 0.02)
             self.norm = nn.LayerNorm(cfg.vision_width)
 
         def forward(self, pixel_values: Tensor) -> Tensor:
-            lin = torch.linspace(-1.0, 1.0, self.size, dtype=pixel_values.dtype, device=pixel_values.device)
-            xy = torch.stack(torch.meshgrid(lin, lin, indexing="ij"))[None].expand(pixel_values.shape[0], -1, -1, -1)
-            x = self.patch_embed(self.stem(torch.cat([pixel_values, xy], 1))).flatten(2).transpose(1, 2)
+            x = self.backbone(_with_coords(pixel_values, self.size)).flatten(2).transpose(1, 2)
             return self.norm(x + self.pos_embed)
+
+    class KeypointEncoder(nn.Module):
+        """Spatial-softmax keypoints ("End-to-End Training of Deep Visuomotor Policies", section 4.1), the
+        image encoder of many visuomotor policies: two stride-2 convolutions (with coordinate channels), a
+        third at full width, a 1x1 convolution to ``keypoints`` feature maps, and per map the softmax-weighted
+        mean image position (y, x) and the map's log-sum-exp (how present the feature is). Token ``j`` is a
+        linear embedding of those three numbers plus a learned identity of keypoint ``j``: ``[B, 3, S, S]``
+        -> ``[B, keypoints, width]``. Positions enter the tokens linearly, so "where is the gripper relative
+        to the named object" is a difference the language model can read off."""
+
+        def __init__(self, cfg: Any):
+            super().__init__()
+            self.size, w, k = cfg.image_size, cfg.vision_width, cfg.keypoints
+            self.backbone = nn.Sequential(nn.Conv2d(5, 32, 4, 2, 1), nn.GELU(), nn.Conv2d(32, w, 3, 2, 1), nn.GELU(),
+                                          nn.Conv2d(w, w, 3, 1, 1), nn.GELU(), nn.Conv2d(w, k, 1))
+            self.embed = nn.Linear(3, w)
+            self.identity = nn.Parameter(torch.randn(1, k, w) * 0.02)
+            self.norm = nn.LayerNorm(w)
+
+        def keypoints(self, pixel_values: Tensor) -> Tensor:
+            """``[B, keypoints, 3]``: each map's expected (y, x) in [-1, 1] and its log-sum-exp presence."""
+            logits = self.backbone(_with_coords(pixel_values, self.size))  # [B, k, h, w]
+            b, k, h, w = logits.shape
+            flat = logits.flatten(2)
+            att = torch.softmax(flat, -1).view(b, k, h, w)
+            ys = torch.linspace(-1.0, 1.0, h, dtype=logits.dtype, device=logits.device)
+            xs = torch.linspace(-1.0, 1.0, w, dtype=logits.dtype, device=logits.device)
+            y = (att.sum(3) * ys).sum(2)
+            x = (att.sum(2) * xs).sum(2)
+            presence = torch.logsumexp(flat, -1) - float(np.log(h * w))
+            return torch.stack([y, x, presence], -1)
+
+        def forward(self, pixel_values: Tensor) -> Tensor:
+            return self.norm(self.embed(self.keypoints(pixel_values)) + self.identity)
 
     class TinyVLAForActionPrediction(PreTrainedModel):
         config_class = TinyVLAConfig
@@ -144,15 +194,25 @@ def tiny_classes() -> tuple[Any, Any]:
             super().__init__(config)
             llama = config.llama
             llama._attn_implementation = "sdpa"
-            self.vision_backbone = PatchEncoder(config)
+            self.vision_backbone = KeypointEncoder(config) if config.keypoints else PatchEncoder(config)
             self.projector = nn.Sequential(nn.Linear(config.vision_width, llama.hidden_size), nn.GELU(),
                                            nn.Linear(llama.hidden_size, llama.hidden_size))
             self.language_model = LlamaForCausalLM(llama)
             self.post_init()
 
+        def _init_weights(self, module: nn.Module) -> None:
+            """The language model's modules as Llama initialises them; the vision side with PyTorch's
+            default (fan-in scaled) init, since a std of ``initializer_range`` through a stack of
+            convolutions all but erases the image, and LayerNorm as the identity."""
+            vision = [*self.vision_backbone.modules(), *self.projector.modules()]
+            if isinstance(module, (nn.Conv2d, nn.Linear, nn.LayerNorm)) and any(module is m for m in vision):
+                module.reset_parameters()
+                return
+            super()._init_weights(module)
+
         @property
         def num_patches(self) -> int:
-            return (self.config.image_size // self.config.patch_size) ** 2
+            return self.config.keypoints or (self.config.image_size // self.config.patch_size) ** 2
 
         def get_input_embeddings(self) -> nn.Module:
             return self.language_model.get_input_embeddings()
@@ -192,7 +252,9 @@ class TinyVLASpec:
     patch_size: int = 16
     vision_width: int = 64
     action_dim: int = 3
-    init_range: float = 0.02  # std of the initial weights
+    keypoints: int = 0  # 0: one token per image patch; else this many spatial-softmax keypoint tokens
+    init_range: float = 0.125  # std of the initial Llama weights: about 1 / sqrt(hidden); Llama's 0.02 (made for
+    # widths of thousands) leaves attention uniform and the image's gradient ~100x below the text's at width 64
 
 
 def build_tiny_vla(instructions: list[str], spec: TinyVLASpec = TinyVLASpec(), seed: int = 0) -> tuple[Any, Any]:
@@ -205,7 +267,8 @@ def build_tiny_vla(instructions: list[str], spec: TinyVLASpec = TinyVLASpec(), s
                 initializer_range=spec.init_range,
                 bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id, pad_token_id=tok.pad_token_id)
     cfg = cfg_cls(text_config=text, image_size=spec.image_size, patch_size=spec.patch_size,
-                  vision_width=spec.vision_width, action_dim=spec.action_dim, initializer_range=spec.init_range)
+                  vision_width=spec.vision_width, action_dim=spec.action_dim,
+                  keypoints=spec.keypoints, initializer_range=spec.init_range)
     torch.manual_seed(seed)
     return model_cls(cfg).eval(), tok
 
@@ -262,6 +325,7 @@ class VLAPolicy:
         from transformers.utils import logging as hf_logging
 
         hf_logging.set_verbosity_error()
+        hf_logging.disable_progress_bar()  # no per-load weight bar on stderr
         if model_type == MODEL_TYPE:
             _, model_cls = tiny_classes()
             model = model_cls.from_pretrained(path)

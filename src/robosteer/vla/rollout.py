@@ -31,6 +31,7 @@ class Episodes:
     tokens: list[np.ndarray] = field(default_factory=list)  # per row: [D] action tokens
     logps: list[np.ndarray] = field(default_factory=list)  # per row: [D] their sampling log-probs
     actions: list[np.ndarray] = field(default_factory=list)  # per row: [D] raw actions taken
+    scene: list[np.ndarray] = field(default_factory=list)  # per row (run_expert, where the env has ``scene``)
     videos: dict[int, list[np.ndarray]] = field(default_factory=dict)  # episode -> frames (``video_of``)
 
 
@@ -81,6 +82,8 @@ def run_expert(env: Any, expert: Any, record: bool = True) -> Episodes:
     while not env.done.all():
         idx = np.nonzero(~env.done)[0]
         frames = env.observe(idx) if record else None
+        if record and hasattr(env, "scene"):
+            out.scene += list(env.scene(idx))
         acts = expert.act()
         env.step(acts)
         if record:

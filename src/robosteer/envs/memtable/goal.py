@@ -83,6 +83,13 @@ def task_id(task: "int | str") -> int:
     return TASK_NAMES.index(task)
 
 
+def parse_tasks(text: str) -> list[int]:
+    """``all`` (or empty) -> every task; else ids / names, comma-separated."""
+    if text.strip().lower() in ("all", ""):
+        return list(range(len(GOAL_TASKS)))
+    return [task_id(t.strip()) for t in text.split(",") if t.strip()]
+
+
 def check_state(state: int) -> int:
     state = int(state)
     if 0 <= state < N_EVAL_STATES or TRAIN_STATES_START <= state <= MAX_TRAIN_STATE:
@@ -163,6 +170,13 @@ class GoalEnv:
         k = SIZE // self.size
         return frames[:, ::k, ::k] if k > 1 else frames
 
+    def scene(self, idx: "np.ndarray | list[int]") -> np.ndarray:
+        """float32 ``[len(idx), 7, 2]``: the (y, x) image positions of the three cubes, bin, pad, button and
+        the gripper, scaled to [-1, 1] over the frame (a supervision target for keypoint image encoders)."""
+        idx = np.asarray(idx, np.int64)
+        pts = np.concatenate([self.world.pos[idx], self.world.gpos[idx][:, None]], 1)
+        return (pts / (SIZE - 1) * 2.0 - 1.0).astype(np.float32)
+
     def step(self, actions: np.ndarray, active: "np.ndarray | None" = None) -> np.ndarray:
         """Advance the running episodes (or those in ``active``) by one control step; returns the [N] mask
         of episodes that stepped. ``actions``: float [N, 3]."""
@@ -200,5 +214,5 @@ class GoalExpert:
         return self.actor.act(w)
 
 
-__all__ = ["GOAL_TASKS", "GoalEnv", "GoalExpert", "GoalTask", "MAX_TRAIN_STATE", "N_EVAL_STATES",
+__all__ = ["GOAL_TASKS", "GoalEnv", "GoalExpert", "GoalTask", "MAX_TRAIN_STATE", "N_EVAL_STATES", "parse_tasks",
            "TASK_NAMES", "TRAIN_STATES_START", "check_state", "goal_spec", "is_eval_state", "state_seed", "task_id"]
