@@ -189,6 +189,29 @@ def test_soft_prompt_skips_the_padding_between_bos_and_text(policy):
         sp.detach()
 
 
+@pytest.mark.parametrize("kind", ["soft_prompt", "prefix"])
+def test_sampled_logps_equal_teacher_forced_ones_with_a_trained_module(policy, kind):
+    """What GRPO's ratio needs: with a module attached (a soft prompt longer than the prompt, so it must not
+    spill onto the action tokens teacher forcing appends), the log-probs recorded while sampling with the KV
+    cache equal those recomputed in one teacher-forced pass."""
+    from robosteer.vla.modules import make_module
+    
+
+    mod = make_module(kind, policy, k=48)
+    try:
+        with torch.no_grad():
+            for p in mod.parameters():
+                p.normal_(0, 0.5)
+        frames = GoalEnv([6, 0, 1], [0, 1, 2]).observe()
+        b = policy.encode(frames, [GOAL_TASKS[t].instruction for t in (6, 0, 1)])
+        rngs = [np.random.default_rng(i) for i in range(3)]
+        _, toks, lps = policy.act(b, True, 1.3, rngs)
+        tf = policy.logprobs(b, torch.from_numpy(toks), 1.3).detach().double().numpy()
+        np.testing.assert_allclose(tf, lps, atol=1e-4)
+    finally:
+        mod.detach()
+
+
 def test_module_checkpoint_round_trip_and_wrong_size_error(policy, tmp_path):
     from robosteer.vla.modules import load_module, make_module, save_module
     from robosteer.vla.policy import TinyVLASpec, VLAPolicy, build_tiny_vla

@@ -229,22 +229,35 @@ def render(
 
 @app.command()
 def demo(
+    study_: str = typer.Option("memory", "--study",
+                               help="memory: the memory-planner study | prompt: soft prompt and attention prefix "
+                                    "GRPO on the frozen tiny VLA"),
     preset: str = typer.Option("default", "--preset",
-                               help="quick (about 3 min, CI) | default (at most 20 min) | lite (all SFT data, "
-                                    "about 23 min) | study (GRPO at 16 groups a step from SFT step 1,000: hours)"),
-    out: Path = typer.Option(Path("runs/demo"), "--out", help="Study folder (a rerun resumes it)."),
+                               help="memory: quick (about 3 min, CI) | default (at most 20 min) | lite (all SFT "
+                                    "data, about 23 min) | study (GRPO at 16 groups a step from SFT step 1,000: "
+                                    "hours). prompt: quick (about 3 min) | default (at most 25 min)"),
+    out: Optional[Path] = typer.Option(None, "--out", help="Study folder (a rerun resumes it; default "
+                                                           "runs/demo, or runs/demo-prompt for --study prompt)."),
     threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: torch's default)."),
     workers: int = typer.Option(0, "--workers", min=0,
-                                help="Processes that train and evaluate the GRPO conditions side by side "
-                                     "(0: one per CPU core, at most 4; 1: all in this process)."),
+                                help="memory study: processes that train and evaluate the GRPO conditions side "
+                                     "by side (0: one per CPU core, at most 4; 1: all in this process)."),
 ) -> None:
-    """The main job on the embedded default: baselines, SFT warm start, streaming GRPO and the buffer
-    ablations trained the same way, each evaluated on held-out test seeds over 5 seed sets; writes
-    report.md, report.html, PNG plots, videos and study.json. A rerun continues where it stopped."""
+    """The main job on the embedded default. --study memory (the default): baselines, SFT warm start,
+    streaming GRPO and the buffer ablations trained the same way, each evaluated on held-out test seeds over 5
+    seed sets. --study prompt: a behaviour-cloned frozen VLA, soft prompt and prefix GRPO by batch and by
+    state, curriculum and BC warm start, each paired with vanilla on the evaluation states. Both write
+    report.md, report.html, PNG plots and study.json; a rerun continues where it stopped."""
     import os
 
     from rich.table import Table
 
+    if study_ == "prompt":
+        _demo_prompt(preset, out or Path("runs/demo-prompt"), threads)
+        return
+    if study_ != "memory":
+        raise RobosteerError(f"unknown --study {study_!r}; choose memory or prompt")
+    out = out or Path("runs/demo")
     from robosteer.study import run_study
     from robosteer.study.report import wall_text
 
@@ -259,6 +272,28 @@ def demo(
                       f"[{lo:.3f}, {hi:.3f}]", f"{r['valid_episodes']}/{r['episodes']}", f"{r['mean_progress']:.3f}")
     console.print(table)
     console.print(f"wrote {out / 'report.md'}, {out / 'report.html'}, {out / 'study.json'} in {wall_text(study)}")
+
+
+def _demo_prompt(preset: str, out: Path, threads: int) -> None:
+    from rich.table import Table
+
+    from robosteer.vla.study import get_prompt_preset, run_prompt_study
+
+    p = get_prompt_preset(preset)
+    study = run_prompt_study(p, out, log=lambda m: console.print(m, markup=False, highlight=False), threads=threads,
+                             command=f"robosteer demo --study prompt --preset {preset} --out {out}")
+    table = Table(title=f"{study['task']}: evaluation states, {p.eval_sets} seed sets, paired with vanilla")
+    for col in ("row", "success (mean ± std)", "pooled 95% CI", "vs vanilla", "McNemar p", "median grad norm"):
+        table.add_column(col)
+    for r in study["rows"]:
+        pr, tr = r.get("paired"), r.get("train")
+        table.add_row(r["name"], f"{r['success_mean']:.3f} ± {r['success_std']:.3f}",
+                      f"[{r['pooled_ci95'][0]:.3f}, {r['pooled_ci95'][1]:.3f}]",
+                      f"{pr['difference']:+.3f}" if pr else "", f"{pr['p_mcnemar']:.3g}" if pr else "",
+                      f"{tr['grad_norm_median']:.3g}" if tr else "")
+    console.print(table)
+    console.print(f"wrote {out / 'report.md'}, {out / 'report.html'}, {out / 'study.json'} in "
+                  f"{study['wall_s'] / 60:.1f} min")
 
 
 

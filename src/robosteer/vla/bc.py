@@ -123,7 +123,9 @@ def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str,
     t0 = time.time()
     tasks = parse_tasks(cfg.tasks)
     demos = collect_demos(cfg.demos_per_task, tasks)
+    supervise = bool(cfg.keypoints and cfg.keypoint_weight)
     spec = TinyVLASpec(cfg.hidden, cfg.layers, cfg.heads, cfg.image_size, cfg.patch_size, keypoints=cfg.keypoints,
+                       keypoint_anchor=SCENE_POINTS - 1 if supervise and cfg.egocentric else -1,
                        init_range=cfg.init_range)
     model, tok = build_tiny_vla([t.instruction for t in GOAL_TASKS], spec, cfg.seed)
     policy = VLAPolicy(model, tok, demo_stats(demos.actions))
@@ -140,7 +142,6 @@ def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str,
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.steps, desc="vla bc", unit="step", leave=False)
-    supervise = bool(cfg.keypoints and cfg.keypoint_weight)
     model.train()
     for step in range(cfg.steps):
         rows = rng.integers(0, len(tokens), size=cfg.batch)

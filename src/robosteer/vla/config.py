@@ -27,6 +27,7 @@ class BCConfig:
     init_range: float = 0.125  # std of the initial language-model weights (about 1 / sqrt(hidden))
     keypoint_weight: float = 1.0  # keypoints only: the first 7 regress the cubes', bin's, pad's, button's and
     # gripper's positions (GoalEnv.scene), as a pretrained vision backbone knows where things are (0: off)
+    egocentric: bool = True  # supervised keypoints: tokens also carry their offset from the gripper's keypoint
     shift_px: int = 3  # random-shift augmentation of each training image by up to this many pixels (0: none)
     tasks: str = ""  # goal tasks cloned and evaluated (ids / names, comma-separated; "" = every task)
     eval_trials: int = 1  # trials per evaluation state in the closing evaluation (0: none)

@@ -24,7 +24,7 @@ def make_module(kind: str, policy: Any, k: int = 16, mode: str = "add", gate: bo
     keys come from one activation capture on a sample prompt of the goal suite."""
     if kind == "soft_prompt":
         dim = policy.model.get_input_embeddings().embedding_dim
-        return SoftPromptModule(k, dim, mode).attach(policy.model, policy.bos_id, policy.pad_id)
+        return attach(SoftPromptModule(k, dim, mode), policy)
     if kind == "prefix":
         pre = AttentionPrefix.for_model(policy.model, k, gate=gate).attach(policy.model)
         import numpy as np
@@ -37,6 +37,13 @@ def make_module(kind: str, policy: Any, k: int = 16, mode: str = "add", gate: bo
     from robosteer.registry import did_you_mean
 
     raise RobosteerError(f"unknown steering module {kind!r}{did_you_mean(kind, list(KINDS))}")
+
+
+def attach(module: Any, policy: Any) -> Any:
+    """Attach ``module`` to ``policy``'s model (a soft prompt learns where the prompt starts and ends)."""
+    if isinstance(module, SoftPromptModule):
+        return module.attach(policy.model, policy.bos_id, policy.pad_id, policy.actions.first_id)
+    return module.attach(policy.model)
 
 
 def module_kind(module: Any) -> str:
@@ -67,7 +74,7 @@ def load_module(path: str | Path, policy: Any) -> Any:
     meta = json.loads((path / "module.json").read_text())
     if meta.get("kind") == "soft_prompt":
         mod = SoftPromptModule(int(meta["k"]), int(meta["dim"]), meta.get("mode", "add"))
-        mod.attach(policy.model, policy.bos_id, policy.pad_id)
+        attach(mod, policy)
     elif meta.get("kind") == "prefix":
         n_layers, n_kv, n_prefix, d_h = (int(x) for x in meta["shape"])
         mod = AttentionPrefix(n_layers, n_kv, n_prefix, d_h, gate=bool(meta.get("gate"))).attach(policy.model)
@@ -80,4 +87,4 @@ def load_module(path: str | Path, policy: Any) -> Any:
     return mod
 
 
-__all__ = ["KINDS", "load_module", "make_module", "module_kind", "save_module"]
+__all__ = ["KINDS", "attach", "load_module", "make_module", "module_kind", "save_module"]

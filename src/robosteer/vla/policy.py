@@ -87,9 +87,9 @@ def _config_classes():
 
         def __init__(self, text_config: dict | None = None, image_size: int = 128, patch_size: int = 16,
                      vision_width: int = 64, action_dim: int = 3, n_action_bins: int = N_BINS,
-                     keypoints: int = 0, **kw: Any):
+                     keypoints: int = 0, keypoint_anchor: int = -1, **kw: Any):
             self.text_config = dict(text_config or {})
-            self.keypoints = int(keypoints)
+            self.keypoints, self.keypoint_anchor = int(keypoints), int(keypoint_anchor)
             self.image_size, self.patch_size, self.vision_width = int(image_size), int(patch_size), int(vision_width)
             self.action_dim, self.n_action_bins = int(action_dim), int(n_action_bins)
             super().__init__(**kw)
@@ -156,15 +156,22 @@ def tiny_classes() -> tuple[Any, Any]:
         third at full width, a 1x1 convolution to ``keypoints`` feature maps, and per map the softmax-weighted
         mean image position (y, x) and the map's log-sum-exp (how present the feature is). Token ``j`` is a
         linear embedding of those three numbers plus a learned identity of keypoint ``j``: ``[B, 3, S, S]``
-        -> ``[B, keypoints, width]``. Positions enter the tokens linearly, so "where is the gripper relative
-        to the named object" is a difference the language model can read off."""
+        -> ``[B, keypoints, width]``. With ``keypoint_anchor`` ``a >= 0`` each token also carries its offset
+        from keypoint ``a`` (the gripper's, where the keypoints are supervised; scaled by ``REL_SCALE``), an
+        egocentric view in which "how far is the named object from the gripper" is one token's value rather
+        than a difference the small language model must learn to take."""
+
+        REL_SCALE = 8.0  # a 6 px gripper step is ~0.05 in [-1, 1] coordinates
 
         def __init__(self, cfg: Any):
             super().__init__()
             self.size, w, k = cfg.image_size, cfg.vision_width, cfg.keypoints
             self.backbone = nn.Sequential(nn.Conv2d(5, 32, 4, 2, 1), nn.GELU(), nn.Conv2d(32, w, 3, 2, 1), nn.GELU(),
                                           nn.Conv2d(w, w, 3, 1, 1), nn.GELU(), nn.Conv2d(w, k, 1))
-            self.embed = nn.Linear(3, w)
+            self.anchor = int(getattr(cfg, "keypoint_anchor", -1))
+            if self.anchor >= k:
+                raise ValueError(f"keypoint_anchor {self.anchor} must be < keypoints {k}")
+            self.embed = nn.Linear(5 if self.anchor >= 0 else 3, w)
             self.identity = nn.Parameter(torch.randn(1, k, w) * 0.02)
             self.norm = nn.LayerNorm(w)
 
@@ -182,7 +189,11 @@ def tiny_classes() -> tuple[Any, Any]:
             return torch.stack([y, x, presence], -1)
 
         def forward(self, pixel_values: Tensor) -> Tensor:
-            return self.norm(self.embed(self.keypoints(pixel_values)) + self.identity)
+            kp = self.keypoints(pixel_values)
+            if self.anchor >= 0:
+                rel = (kp[..., :2] - kp[:, self.anchor: self.anchor + 1, :2]) * self.REL_SCALE
+                kp = torch.cat([kp, rel], -1)
+            return self.norm(self.embed(kp) + self.identity)
 
     class TinyVLAForActionPrediction(PreTrainedModel):
         config_class = TinyVLAConfig
@@ -253,6 +264,7 @@ class TinyVLASpec:
     vision_width: int = 64
     action_dim: int = 3
     keypoints: int = 0  # 0: one token per image patch; else this many spatial-softmax keypoint tokens
+    keypoint_anchor: int = -1  # >= 0: keypoint tokens also carry their offset from this keypoint
     init_range: float = 0.125  # std of the initial Llama weights: about 1 / sqrt(hidden); Llama's 0.02 (made for
     # widths of thousands) leaves attention uniform and the image's gradient ~100x below the text's at width 64
 
@@ -268,7 +280,7 @@ def build_tiny_vla(instructions: list[str], spec: TinyVLASpec = TinyVLASpec(), s
                 bos_token_id=tok.bos_token_id, eos_token_id=tok.eos_token_id, pad_token_id=tok.pad_token_id)
     cfg = cfg_cls(text_config=text, image_size=spec.image_size, patch_size=spec.patch_size,
                   vision_width=spec.vision_width, action_dim=spec.action_dim,
-                  keypoints=spec.keypoints, initializer_range=spec.init_range)
+                  keypoints=spec.keypoints, keypoint_anchor=spec.keypoint_anchor, initializer_range=spec.init_range)
     torch.manual_seed(seed)
     return model_cls(cfg).eval(), tok
 

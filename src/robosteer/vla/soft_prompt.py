@@ -8,7 +8,10 @@ included (it embeds the text, then inserts the image patches after BOS, so "the 
 the K tokens after BOS in ``input_ids``).
 
 The hook finds each row's BOS in the ``input_ids`` it embeds and adds phi to the K tokens after it, skipping
-padding (``pad_id``), so left-padded batches and batches padded between BOS and the text both work; a call
+padding (``pad_id``) and action tokens (ids from ``first_action_id`` on: a prompt shorter than K must not
+steer the action tokens a teacher-forced pass appends, or training would score tokens under a different
+prompt than the one that sampled them), so left-padded batches and batches padded between BOS and the text
+both work; a call
 whose rows hold no BOS (a decode step with a KV cache) is left alone, so the prompt is steered once, at
 prefill.
 
@@ -43,8 +46,10 @@ class SoftPromptModule(nn.Module):
         self._handle: Any = None
         self.bos_id: int | None = None
         self.pad_id: int | None = None
+        self.first_action_id: int | None = None
 
-    def attach(self, model: Any, bos_id: int, pad_id: int | None = None) -> "SoftPromptModule":
+    def attach(self, model: Any, bos_id: int, pad_id: int | None = None,
+               first_action_id: int | None = None) -> "SoftPromptModule":
         """Hook the model's input embedding layer (``mode="add"``); every base weight is frozen."""
         emb = model.get_input_embeddings()
         if emb.embedding_dim != self.dim:
@@ -55,6 +60,7 @@ class SoftPromptModule(nn.Module):
         self.detach()
         self.bos_id = int(bos_id)
         self.pad_id = None if pad_id is None else int(pad_id)
+        self.first_action_id = None if first_action_id is None else int(first_action_id)
         if self.mode == "add":
             self._handle = emb.register_forward_hook(self._add)
         return self
@@ -81,12 +87,14 @@ class SoftPromptModule(nn.Module):
         after = (seen > 0) & ~(is_bos & (seen == 1))  # after the first BOS
         if self.pad_id is not None:
             after &= ids != self.pad_id
+        if self.first_action_id is not None:
+            after &= ids < self.first_action_id
         rank = after.int().cumsum(1) - 1  # 0 for the first text token after BOS
         sel = after & (rank < self.k)  # a prompt shorter than K tokens takes the first vectors only
-        r, c = torch.nonzero(sel, as_tuple=True)
-        delta = torch.zeros_like(out)
-        delta[r, c] = self.phi.to(out.dtype)[rank[r, c]]
-        return out + delta
+        # a one-hot product rather than an indexed write: its gradient is a matmul, the same sum in the same
+        # order on every run (an index's backward scatter-adds, which threads may order differently)
+        onehot = torch.nn.functional.one_hot(rank.clamp(0, self.k - 1), self.k) * sel[..., None]
+        return out + onehot.to(out.dtype) @ self.phi.to(out.dtype)
 
     def prepend(self, embeds: Tensor, attention_mask: Tensor, input_ids: Tensor) -> tuple[Tensor, Tensor]:
         """``mode="prepend"``: ``[B, T, d]`` embeddings and ``[B, T]`` mask with phi inserted after each row's BOS

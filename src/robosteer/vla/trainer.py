@@ -45,7 +45,7 @@ from robosteer.rl.losses import clipped_pg_loss, kl_k3
 from robosteer.runs import (MetricsLogger, check_resume, due, load_train_state, open_run, read_config,
                             save_checkpoint, step_range, truncate_metrics, write_config)
 from robosteer.vla.config import VLATrainConfig
-from robosteer.vla.modules import load_module, make_module, module_kind, save_module
+from robosteer.vla.modules import attach, load_module, make_module, save_module
 from robosteer.vla.policy import VLAPolicy
 from robosteer.vla.rollout import run_policy
 
@@ -155,10 +155,7 @@ def module_off(module: Any, policy: VLAPolicy) -> Iterator[None]:
     try:
         yield
     finally:
-        if module_kind(module) == "soft_prompt":
-            module.attach(policy.model, policy.bos_id, policy.pad_id)
-        else:
-            module.attach(policy.model)
+        attach(module, policy)
 
 
 def grpo_update(policy: VLAPolicy, module: Any, opt: torch.optim.Optimizer, groups: list[Group],
@@ -309,6 +306,7 @@ def train_vla(cfg: VLATrainConfig, out: str | Path, resume: bool = False,
                 progress(done, last)
     finally:
         logger.close()
+        module.detach()  # a prefix patches attention process-wide until detached
     done = start + len(step_range(start, cfg.steps, stop_after))
     return {"run": str(run), "step": done, "wall_s": time.perf_counter() - t_start,
             **{k: v for k, v in last.items() if k != "rewards"}}

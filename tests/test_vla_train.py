@@ -1,0 +1,166 @@
+"""GRPO on steering modules of the frozen VLA: groups, dynamic sampling, the curriculum, BC warm start, exact
+resume, and the `vla train` command."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from robosteer.envs.memtable.goal import GOAL_TASKS, TRAIN_STATES_START, is_eval_state
+from robosteer.errors import RobosteerError
+from robosteer.vla.config import VLATrainConfig
+
+
+@pytest.fixture(scope="module")
+def bc_policy(tmp_path_factory):
+    """A tiny VLA cloned on press_button, good enough to succeed on some training states and fail on others."""
+    from robosteer.vla.bc import train_bc
+    from robosteer.vla.config import BCConfig
+
+    out = tmp_path_factory.mktemp("vla") / "bc"
+    cfg = BCConfig(tasks="press_button", demos_per_task=16, steps=300, batch=32, lr=3e-3, hidden=32, layers=1,
+                   heads=2, keypoints=8, keypoint_weight=20.0, eval_trials=0)
+    train_bc(cfg, out, progress=False)
+    return out
+
+
+def _cfg(policy, **kw):
+    base = dict(policy=str(policy), tasks="press_button", rollouts=8, per_state=4, steps=3, save_every=1,
+                max_draws=2, lr=0.05, seed=3)
+    return VLATrainConfig(**{**base, **kw})
+
+
+def test_by_state_groups_share_one_state_and_batch_groups_draw_a_state_each():
+    from robosteer.vla.trainer import draw_episodes
+
+    pool = [(6, -1)]
+    rng = np.random.default_rng(0)
+    by_state = draw_episodes(VLATrainConfig(group_by="state", rollouts=8, per_state=4), pool, rng)
+    assert len(by_state) == 8 and len({g for _, _, g in by_state}) == 2
+    for g in (0, 1):
+        assert len({s for _, s, gg in by_state if gg == g}) == 1
+    batch = draw_episodes(VLATrainConfig(group_by="batch", rollouts=8), pool, rng)
+    assert {g for _, _, g in batch} == {0} and len({s for _, s, _ in batch}) == 8
+    assert all(s >= TRAIN_STATES_START for _, s, _ in by_state + batch)
+
+
+def test_grpo_update_moves_the_module_towards_the_rewarded_episode(bc_policy):
+    from robosteer.vla.modules import make_module
+    from robosteer.vla.policy import VLAPolicy
+    from robosteer.vla.trainer import Group, grpo_update
+
+    pol = VLAPolicy.load(bc_policy)
+    mod = make_module("soft_prompt", pol, k=4)
+    frame = np.full((128, 128, 3), 120, np.uint8)
+    instr = GOAL_TASKS[6].instruction
+    b = pol.encode(frame[None].repeat(2, 0), [instr] * 2)
+    good, bad = np.array([pol.actions.first_id + 10] * 3), np.array([pol.actions.first_id + 200] * 3)
+    toks = torch.from_numpy(np.stack([good, bad]))
+    before = pol.logprobs(b, toks, 1.3).sum(1).detach()
+    g = Group([1.0, 0.0], [frame, frame], [instr] * 2, [good, bad], list(before[:, None].expand(2, 3).numpy() / 3),
+              [0, 1], [TRAIN_STATES_START] * 2)
+    g.logps = [pol.logprobs(b, toks, 1.3)[i].detach().numpy() for i in range(2)]
+    opt = torch.optim.Adam(mod.parameters(), lr=0.05)
+    m = grpo_update(pol, mod, opt, [g], VLATrainConfig())
+    after = pol.logprobs(b, toks, 1.3).sum(1).detach()
+    assert m["optimizer_stepped"] == 1 and m["grad_norm"] > 0 and m["policy_steps"] == 2
+    # the rewarded episode's tokens gain, and gain on the unrewarded one's
+    assert after[0] > before[0] and after[0] - after[1] > before[0] - before[1]
+    assert grpo_update(pol, mod, opt, [], VLATrainConfig())["optimizer_stepped"] == 0
+    mod.detach()
+
+
+def test_resume_after_a_stop_equals_the_uninterrupted_run(bc_policy, tmp_path):
+    from robosteer.vla.trainer import read_metrics, train_vla
+
+    cfg = _cfg(bc_policy, group_by="state")
+    full = train_vla(cfg, tmp_path / "a")
+    train_vla(_cfg(bc_policy, group_by="state"), tmp_path / "b", stop_after=1)
+    part = train_vla(_cfg(bc_policy, group_by="state"), tmp_path / "b", resume=True)
+    assert full["step"] == part["step"] == 3
+    ma, mb = read_metrics(tmp_path / "a"), read_metrics(tmp_path / "b")
+    keep = lambda rows: [{k: v for k, v in r.items() if not k.startswith("time_")} for r in rows]  # noqa: E731
+    assert keep(ma) == keep(mb)
+    assert any(r.get("optimizer_stepped") for r in ma), "no step kept a group with mixed rewards"
+    from safetensors.torch import load_file
+
+    wa = load_file(str(tmp_path / "a" / "last" / "module.safetensors"))
+    wb = load_file(str(tmp_path / "b" / "last" / "module.safetensors"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert any(wa[k].abs().sum() > 0 for k in wa)  # the soft prompt moved from zero
+
+
+def test_dynamic_sampling_keeps_only_groups_with_mixed_rewards(bc_policy, tmp_path):
+    from robosteer.vla.policy import VLAPolicy
+    from robosteer.vla.trainer import collect, train_pool
+
+    pol = VLAPolicy.load(bc_policy)
+    cfg = _cfg(bc_policy, group_by="state", max_draws=3)
+    groups, info = collect(pol, cfg, 0, train_pool(cfg), {})
+    assert all(0 < np.mean(g.rewards) < 1 for g in groups)
+    assert all(len(set(g.states)) == 1 and not is_eval_state(g.states[0]) for g in groups)
+    assert info["groups_kept"] == len(groups) <= 2 and info["episodes_drawn"] % 8 == 0
+    off, info_off = collect(pol, _cfg(bc_policy, group_by="state", dynamic_sampling=False), 0, train_pool(cfg), {})
+    assert len(off) == 2 and info_off["draws"] == 1
+
+
+def test_curriculum_reads_training_states_and_refuses_evaluation_ones(tmp_path):
+    from robosteer.vla.trainer import train_pool
+
+    rows = [{"state": TRAIN_STATES_START + i, "rate": r} for i, r in enumerate([0.9, 0.5, 0.6, 0.0])]
+    (tmp_path / "train.json").write_text(json.dumps({"task": "press_button", "states": rows}))
+    pool = train_pool(VLATrainConfig(tasks="press_button", curriculum=str(tmp_path / "train.json")))
+    assert pool == [(6, TRAIN_STATES_START), (6, TRAIN_STATES_START + 2)]
+    (tmp_path / "eval.json").write_text(json.dumps({"task": "press_button", "states": [{"state": 3, "rate": 1.0}]}))
+    with pytest.raises(RobosteerError, match="evaluation states"):
+        train_pool(VLATrainConfig(tasks="press_button", curriculum=str(tmp_path / "eval.json")))
+    with pytest.raises(RobosteerError, match="not found"):
+        train_pool(VLATrainConfig(curriculum=str(tmp_path / "none.json")))
+    with pytest.raises(RobosteerError, match="lower --curriculum-min"):
+        train_pool(VLATrainConfig(tasks="press_button", curriculum=str(tmp_path / "train.json"), curriculum_min=0.95))
+
+
+def test_bc_warm_start_lowers_the_modules_demonstration_loss(bc_policy, tmp_path):
+    from robosteer.vla.trainer import read_metrics, train_vla
+
+    train_vla(_cfg(bc_policy, module="prefix", k=4, steps=1, bc_steps=15, bc_demos=2), tmp_path / "w")
+    head = read_metrics(tmp_path / "w")[0]
+    assert head["bc_loss_last"] < head["bc_loss_first"] and head["parameters"] == 1 * 2 * 2 * 4 * 16 + 1  # K, V and the gate
+
+
+def test_bad_train_configs_are_one_line_errors(bc_policy, tmp_path):
+    from robosteer.vla.trainer import train_vla
+
+    with pytest.raises(RobosteerError, match="unknown steering module 'prompt'"):
+        VLATrainConfig(module="prompt").check()
+    with pytest.raises(RobosteerError, match="per_state >= 2 dividing rollouts"):
+        VLATrainConfig(group_by="state", rollouts=6, per_state=4).check()
+    with pytest.raises(RobosteerError, match="unknown --group-by"):
+        VLATrainConfig(group_by="task").check()
+    with pytest.raises(RobosteerError, match="--policy is required"):
+        train_vla(VLATrainConfig(), tmp_path / "x")
+    train_vla(_cfg(bc_policy, steps=1), tmp_path / "r")
+    with pytest.raises(RobosteerError, match="config differs"):
+        train_vla(_cfg(bc_policy, steps=1, lr=0.5), tmp_path / "r", resume=True)
+
+
+def test_vla_train_command_and_train_split_states(bc_policy, tmp_path):
+    import subprocess
+    import sys
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "robosteer", "vla", *args], capture_output=True, text=True)
+
+    r = cli("states", "--policy", str(bc_policy), "--task", "press_button", "--split", "train", "--states", "3",
+            "--trials", "2", "--out", str(tmp_path / "st"))
+    assert r.returncode == 0, r.stderr
+    diag = json.loads((tmp_path / "st" / "states.json").read_text())
+    assert all(s["state"] >= TRAIN_STATES_START for s in diag["states"])
+    r = cli("train", "--policy", str(bc_policy), "--out", str(tmp_path / "t"), "--tasks", "press_button",
+            "--module", "prefix", "-k", "2", "--steps", "1", "--rollouts", "4", "--curriculum",
+            str(tmp_path / "st" / "states.json"), "--curriculum-min", "0")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "t" / "last" / "module.json").is_file()
+    r = cli("train", "--out", str(tmp_path / "u"))
+    assert r.returncode == 2 and "--policy is required" in r.stderr
