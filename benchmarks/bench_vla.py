@@ -9,6 +9,11 @@
 Both runs use the same per-episode seeds, so each episode takes the same actions in both (checked: equal step
 counts). The ratio inside one run is the figure to trust; absolute rates depend on the machine.
 
+* ``grpo_step``: one step of ``robosteer vla train`` for each module (soft prompt, prefix) on one task: the
+  rollouts (``robosteer.vla.trainer.collect``, split into env / render / encode / policy) and the update
+  (``grpo_update``: encode, teacher-forced log-probs, backward through the module, optimizer step). Dynamic
+  sampling is off so the update runs even when every reward is equal (a random-weight policy never succeeds).
+
 Usage: python benchmarks/bench_vla.py [--policy DIR] [--episodes 64] [--threads 2]
                                       [--json benchmarks/results/vla.json]
 """
@@ -46,6 +51,34 @@ def run(policy, tasks: list[int], states: list[int], seeds: list[int]) -> dict:
             "split_s": {k: round(v, 4) for k, v in parts.items()}, "episode_steps": ep.steps.tolist()}
 
 
+def grpo_step(policy, kind: str, task: str, rollouts: int) -> dict:
+    """Seconds of one GRPO step with a ``kind`` module: rollouts (by part) and the update."""
+    import time
+
+    from robosteer.vla.config import VLATrainConfig
+    from robosteer.vla.modules import make_module
+    from robosteer.vla.trainer import collect, grpo_update, train_pool
+
+    cfg = VLATrainConfig(module=kind, tasks=task, rollouts=rollouts, dynamic_sampling=False)
+    mod = make_module(kind, policy, cfg.k)
+    try:
+        import torch
+
+        opt = torch.optim.AdamW([p for p in mod.parameters() if p.requires_grad], lr=cfg.lr)
+        parts: dict[str, float] = {}
+        t0 = time.perf_counter()
+        groups, info = collect(policy, cfg, 0, train_pool(cfg), parts)
+        t1 = time.perf_counter()
+        upd = grpo_update(policy, mod, opt, groups, cfg)
+        t2 = time.perf_counter()
+    finally:
+        mod.detach()
+    split = {**{k: round(v, 4) for k, v in parts.items()}, "learn": round(t2 - t1, 4)}
+    return {"module": kind, "task": task, "rollouts": rollouts, "policy_steps": upd.get("policy_steps", 0),
+            "seconds": round(t2 - t0, 4), "rollout_s": round(t1 - t0, 4), "split_s": split,
+            "train_success": info["train_success"]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", default=None, help="A policy folder (default: the tiny VLA, random weights).")
@@ -53,6 +86,8 @@ def main() -> None:
     ap.add_argument("--sequential-episodes", type=int, default=8,
                     help="How many of the episodes the one-at-a-time run repeats (it is slow).")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--grpo-task", default="blue_on_pad", help="The task of the timed GRPO steps.")
+    ap.add_argument("--grpo-rollouts", type=int, default=8)
     ap.add_argument("--json", default="benchmarks/results/vla.json")
     args = ap.parse_args()
     import torch
@@ -72,17 +107,20 @@ def main() -> None:
     sequential = {"episodes": k, "control_steps": seq_steps, "seconds": seq_s, "steps_per_s": seq_steps / seq_s,
                   "split_s": {p: round(sum(r["split_s"][p] for r in seq), 4) for p in seq[0]["split_s"]}}
     same = [r["episode_steps"][0] for r in seq] == batched["episode_steps"][:k]
+    grpo = [grpo_step(policy, kind, args.grpo_task, args.grpo_rollouts) for kind in ("soft_prompt", "prefix")]
     out = {"benchmark": "vla control steps", "episodes": n, "threads": args.threads,
            "policy": args.policy or "tiny VLA (random weights)",
            "parameters": int(sum(p.numel() for p in policy.model.parameters())),
            "batched": {k_: v for k_, v in batched.items() if k_ != "episode_steps"}, "sequential": sequential,
-           "speedup": batched["steps_per_s"] / sequential["steps_per_s"], "same_episodes": same,
+           "speedup": batched["steps_per_s"] / sequential["steps_per_s"], "same_episodes": same, "grpo_step": grpo,
            "machine": {"cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
                        "torch": torch.__version__, "transformers": __import__("transformers").__version__}}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
     print(f"batched x{n}: {batched['steps_per_s']:.0f} control steps/s {batched['split_s']}; one at a time: "
           f"{sequential['steps_per_s']:.0f}/s; speedup {out['speedup']:.1f}x; same episodes: {same}")
+    for g in grpo:
+        print(f"one GRPO step, {g['module']}: {g['seconds']:.2f}s {g['split_s']}")
     print(f"wrote {args.json}")
 
 

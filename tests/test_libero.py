@@ -46,3 +46,43 @@ def test_errors():
         LiberoEnv("libero_gaol")
     with pytest.raises(RobosteerError, match="tasks 0..9"):
         LiberoEnv("libero_goal", 12)
+
+
+@pytest.mark.parametrize("kind", ["soft_prompt", "prefix"])
+def test_a_token_action_vla_with_a_steering_module_drives_libero_goal(env, kind):
+    """The frozen-VLA lever's code path on the real simulator: a 7-dimensional OpenVLA-shaped policy (random
+    weights; no OpenVLA weights can be fetched here) with a trained-looking module attached acts on LIBERO-Goal
+    frames through ``obs_policy`` and ``evaluate``'s loop for a few steps."""
+    pytest.importorskip("transformers")
+    import torch
+
+    from robosteer.vla.action_tokenizer import ActionStats
+    from robosteer.vla.modules import make_module
+    from robosteer.vla.policy import TinyVLASpec, VLAPolicy, build_tiny_vla
+    from robosteer.vla.rollout import obs_policy
+
+    model, tok = build_tiny_vla([env.instruction], TinyVLASpec(hidden=32, layers=1, heads=2, action_dim=7))
+    stats = ActionStats([-0.9] * 6 + [0.0], [0.9] * 6 + [1.0], [True] * 6 + [False])
+    pol = VLAPolicy(model, tok, stats)
+    frames = np.stack([env.reset(0)[0]["agentview_image"]])
+    b = pol.encode(frames, [env.instruction])
+    toks = torch.full((1, 7), pol.actions.first_id + 5)
+    vanilla = pol.logprobs(b, toks).detach()
+    mod = make_module(kind, pol, k=4)
+    try:
+        with torch.no_grad():
+            for p in mod.parameters():
+                p.normal_(0, 0.5)
+        assert not torch.allclose(pol.logprobs(b, toks).detach(), vanilla)  # the module steers this policy
+        fn = obs_policy(pol, sample=True, seed=3)
+        obs, _ = env.reset(1)
+        seen = []
+        for _ in range(4):  # the loop of robosteer.envs.libero.evaluate, a few steps of it
+            seen.append(fn(obs, env.instruction))
+            obs, _r, success, truncated, _ = env.step(seen[-1])
+            assert not (success or truncated)
+    finally:
+        mod.detach()
+    assert env.steps == 4
+    acts = np.stack(seen)
+    assert acts.shape == (4, 7) and np.all(np.abs(acts[:, :6]) <= 0.9 + 1e-6) and set(acts[:, 6]) <= {-1.0, 1.0}

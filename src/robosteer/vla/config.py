@@ -12,10 +12,10 @@ SCENE_POINTS = 7  # GoalEnv.scene: three cubes, bin, pad, button, gripper
 
 @dataclass
 class BCConfig:
-    demos_per_task: int = 40  # expert episodes per task (training states; failures dropped)
-    steps: int = 1500  # optimizer steps
+    demos_per_task: int = 100  # expert episodes per task (training states; failures dropped)
+    steps: int = 3000  # optimizer steps
     batch: int = 64
-    lr: float = 1e-3
+    lr: float = 3e-3
     weight_decay: float = 0.0
     seed: int = 0
     hidden: int = 64  # Llama width
@@ -23,9 +23,9 @@ class BCConfig:
     heads: int = 4
     image_size: int = 64  # the model's input (frames are area-averaged to it)
     patch_size: int = 16
-    keypoints: int = 0  # 0: one token per image patch; else this many spatial-softmax keypoint tokens
+    keypoints: int = 16  # spatial-softmax keypoint tokens (0: one token per image patch instead)
     init_range: float = 0.125  # std of the initial language-model weights (about 1 / sqrt(hidden))
-    keypoint_weight: float = 1.0  # keypoints only: the first 7 regress the cubes', bin's, pad's, button's and
+    keypoint_weight: float = 20.0  # keypoints only: the first 7 regress the cubes', bin's, pad's, button's and
     # gripper's positions (GoalEnv.scene), as a pretrained vision backbone knows where things are (0: off)
     egocentric: bool = True  # supervised keypoints: tokens also carry their offset from the gripper's keypoint
     shift_px: int = 3  # random-shift augmentation of each training image by up to this many pixels (0: none)

@@ -94,4 +94,19 @@ def run_expert(env: Any, expert: Any, record: bool = True) -> Episodes:
     return out
 
 
-__all__ = ["Episodes", "run_expert", "run_policy"]
+def obs_policy(policy: Any, image_key: str = "agentview_image", sample: bool = False, temperature: float = 1.0,
+               seed: int = 0) -> Callable[[dict, str], np.ndarray]:
+    """``fn(obs, instruction) -> action [D]`` for a one-episode simulator wrapper (LIBERO's and MetaWorld's
+    ``evaluate``): the frame ``obs[image_key]`` and the instruction through the same ``encode`` / ``act`` as the
+    batched rollouts, so a steering module attached to ``policy`` steers it too."""
+    rng = episode_rng(int(seed), "policy")
+
+    def act(obs: dict, instruction: str) -> np.ndarray:
+        batch = policy.encode(np.asarray(obs[image_key])[None], [instruction])
+        acts, _tok, _lp = policy.act(batch, sample, temperature, [rng] if sample else None)
+        return acts[0]
+
+    return act
+
+
+__all__ = ["Episodes", "obs_policy", "run_expert", "run_policy"]

@@ -54,12 +54,12 @@ def _bc(**kw: Any) -> dict[str, Any]:
 
 PROMPT_PRESETS: dict[str, PromptPreset] = {
     # a smoke run of every stage (at most ~3 minutes on 2 cores): too small to decide anything
-    "quick": PromptPreset("quick", _bc(tasks="press_button", demos_per_task=8, steps=150, batch=32, lr=3e-3,
-                                       hidden=32, layers=1, heads=2, keypoints=8),
+    "quick": PromptPreset("quick", _bc(tasks="press_button", demos_per_task=16, steps=300, batch=32, hidden=32,
+                                       layers=1, heads=2, keypoints=8),
                           task="press_button", steps=2, eval_states=10, eval_sets=2, bc_eval_trials=0,
                           diag_states=6, diag_trials=2, warm_steps=5, train={"k": 4}),
     # the study at this machine's scale (at most ~25 minutes on 2 cores)
-    "default": PromptPreset("default", _bc(), task="red_in_bin", steps=30),
+    "default": PromptPreset("default", _bc(), task="blue_on_pad", steps=30),
 }
 
 # (row name, VLATrainConfig overrides); "curriculum" and "warm" are filled from the preset
