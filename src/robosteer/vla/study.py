@@ -9,7 +9,7 @@ embedded default (MemTable-Goal and the behaviour-cloned tiny VLA):
 3. the curriculum's diagnostic on *training* states (never the evaluation states);
 4. GRPO rows, each from the same frozen policy: soft prompt and attention prefix, each grouped by batch (the
    seed's setting) and by initial state; the curriculum prefix (section 4.3.4); BC warm start then GRPO
-   (section 4.3.5);
+   of the soft prompt (section 4.3.5);
 5. every row evaluated on the same (state, trial) episodes as vanilla: mean +- std over the seed sets, a
    pooled Wilson interval and the exact McNemar test against vanilla (:func:`robosteer.eval.compare.compare_files`);
 6. ``report.md`` / ``report.html`` with the training curves (rollouts faded), the gradient norms of the two
@@ -69,12 +69,13 @@ ROWS: tuple[tuple[str, dict[str, Any]], ...] = (
     ("prefix-batch", {"module": "prefix", "group_by": "batch"}),
     ("prefix-state", {"module": "prefix", "group_by": "state"}),
     ("prefix-curriculum", {"module": "prefix", "group_by": "batch", "curriculum": True}),
-    ("prefix-bc_warm_start", {"module": "prefix", "group_by": "batch", "warm": True}),
+    # section 4.3.5 warm-starts the soft prompt, with 16 rollouts a step
+    ("soft_prompt-bc_warm_start", {"module": "soft_prompt", "group_by": "batch", "warm": True, "rollouts": 16}),
 )
 LABELS = {"vanilla": "vanilla (frozen policy)", "soft_prompt-batch": "soft prompt, grouped by batch",
           "soft_prompt-state": "soft prompt, grouped by state", "prefix-batch": "prefix, grouped by batch",
           "prefix-state": "prefix, grouped by state", "prefix-curriculum": "prefix, curriculum (by batch)",
-          "prefix-bc_warm_start": "prefix, BC warm start then GRPO (by batch)"}
+          "soft_prompt-bc_warm_start": "soft prompt, BC warm start then GRPO (by batch, 16 rollouts)"}
 
 
 def get_prompt_preset(name: str) -> PromptPreset:
@@ -156,6 +157,10 @@ def run_prompt_study(preset: str | PromptPreset, out: str | Path, log: Callable[
             shutil.rmtree(policy_dir)
         stages.run("behaviour cloning", lambda: train_bc(bc_cfg, policy_dir, progress=True))
     bc_info = json.loads((policy_dir / "bc_config.json").read_text())
+    if (policy_dir / "eval.json").exists():  # the per-task table of the closing evaluation
+        ev = json.loads((policy_dir / "eval.json").read_text())
+        bc_info["eval"] = {"rate": ev["rate"], "ci95": ev["ci95"], "episodes": ev["episodes"],
+                           "per_task": {r["task"]: r["rate"] for r in ev["tasks"]}}
 
     def evaluate(name: str, module: Path | None) -> dict[str, Any]:
         path = out / "evals" / f"{name}.json"
@@ -192,6 +197,7 @@ def run_prompt_study(preset: str | PromptPreset, out: str | Path, log: Callable[
                           threads=threads, **p.train)
     rows = [row_summary("vanilla", vanilla, p.eval_sets)]
     trained: dict[str, dict[str, Any]] = {}
+    skipped: dict[str, str] = {}
     for name, over in ROWS:
         kw = {k: v for k, v in over.items() if k not in ("curriculum", "warm")}
         if over.get("curriculum"):
@@ -210,6 +216,7 @@ def run_prompt_study(preset: str | PromptPreset, out: str | Path, log: Callable[
                 if "no state" not in str(e):
                     raise
                 log(f"[prompt] {name} skipped: {e}")
+                skipped[name] = str(e)
                 continue
             finally:
                 if bar is not None:
@@ -235,7 +242,7 @@ def run_prompt_study(preset: str | PromptPreset, out: str | Path, log: Callable[
              "diagnostic_train": {"rate": cur["rate"], "variance": cur["variance"], "state_min": cur["state_min"],
                                   "state_max": cur["state_max"],
                                   "curriculum_states": sum(r["rate"] >= base.curriculum_min for r in cur["states"])},
-             "rows": rows, "grad_norm_ratio_soft_over_prefix": ratio,
+             "rows": rows, "skipped": skipped, "grad_norm_ratio_soft_over_prefix": ratio,
              "stage_seconds": stages.times, "stage_seconds_total": stages.total, "wall_s": stages.wall_total}
     (out / "study.json").write_text(json.dumps(study, indent=1) + "\n")
     from robosteer.vla.study_report import write_prompt_report

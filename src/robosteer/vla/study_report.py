@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from robosteer.study.report import Section, md_table, write_page
+from robosteer.vla.study import LABELS
 
 
 def rows_table_md(rows: list[dict[str, Any]]) -> str:
@@ -112,7 +113,9 @@ def write_prompt_report(out: Path, study: dict[str, Any]) -> None:
             "Difference = row minus vanilla over the paired episodes; `only vanilla / only row` are the discordant "
             "pairs the McNemar test reads.",
             (f"Median gradient norm, soft prompt over prefix (both grouped by batch): {ratio:.3g}x."
-             if ratio is not None else "")], rows_table_md(rows),
+             if ratio is not None else ""),
+            *[f"Not run: {LABELS.get(k, k)} ({v})." for k, v in study.get("skipped", {}).items()]],
+            rows_table_md(rows),
             [("success per row", plot_rows(rows, out / "rows.png", f"{study['task']}: success on evaluation states"))]),
         Section("Initial-state variance (section 4.3.2)", [
             f"Vanilla on the evaluation states: per-state success from {de['state_min']:.2f} to "

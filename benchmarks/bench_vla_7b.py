@@ -1,0 +1,134 @@
+"""The steering modules on a Llama-7B-shaped frozen language model (OpenVLA-7B's: 32 layers of width 4096, 32
+heads, vocabulary 32,064), random bf16 weights, on one GPU: what one GRPO update and one acting step cost with
+no module, a soft prompt (K=16) and an attention prefix (16 slots per layer), and the peak GPU memory of each.
+
+* ``update``: teacher-forced log-probs of 7 action tokens for a minibatch of sequences of OpenVLA's length
+  (BOS, 256 image-patch positions, a ~20-token prompt, 7 action tokens), backward through the module only;
+* ``act``: a prefill of the prompt and 6 KV-cached decode steps (the 7 action tokens) for a batch of episodes.
+
+The image patches are token positions here (a plain Llama takes ids), which costs what OpenVLA's projected
+patches cost. Times are the median of ``--repeats`` after a warm-up, synchronised.
+
+Usage (GPU): python benchmarks/bench_vla_7b.py [--batch 8] [--minibatch 16] [--json benchmarks/results/vla_7b.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+SEQ = 1 + 256 + 20  # BOS, patches, prompt
+ACTION_TOKENS = 7
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=8, help="Episodes acting together (GRPO's n_rollouts).")
+    ap.add_argument("--minibatch", type=int, default=16, help="Sequences per backward pass of the update.")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--layers", type=int, default=32, help="Fewer for a smoke run.")
+    ap.add_argument("--json", default="benchmarks/results/vla_7b.json")
+    args = ap.parse_args()
+    import torch
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    from robosteer.vla.prefix import AttentionPrefix
+    from robosteer.vla.soft_prompt import SoftPromptModule
+
+    if not torch.cuda.is_available():
+        raise SystemExit("bench_vla_7b needs a GPU")
+    dev = torch.device("cuda")
+    cfg = LlamaConfig(hidden_size=4096, intermediate_size=11008, num_hidden_layers=args.layers,
+                      num_attention_heads=32, num_key_value_heads=32, vocab_size=32064, max_position_embeddings=2048,
+                      bos_token_id=1, pad_token_id=0, eos_token_id=2)
+    cfg._attn_implementation = "sdpa"
+    torch.manual_seed(0)
+    with torch.device(dev):
+        model = LlamaForCausalLM(cfg).to(torch.bfloat16).eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    first_action = cfg.vocab_size - 256
+    g = torch.Generator(device="cpu").manual_seed(0)
+
+    def ids(b: int, n: int) -> torch.Tensor:
+        x = torch.randint(3, first_action, (b, n), generator=g)
+        x[:, 0] = 1
+        return x.to(dev)
+
+    def timed(fn) -> float:
+        fn()
+        torch.cuda.synchronize()
+        out = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            fn()
+            torch.cuda.synchronize()
+            out.append(time.perf_counter() - t0)
+        return statistics.median(out)
+
+    prompt = ids(args.batch, SEQ)
+    seqs = torch.cat([ids(args.minibatch, SEQ), torch.randint(first_action, cfg.vocab_size, (args.minibatch, ACTION_TOKENS),
+                                                              generator=g).to(dev)], 1)
+
+    def update(params: list[torch.Tensor]) -> None:
+        logits = model(input_ids=seqs, logits_to_keep=ACTION_TOKENS + 1).logits[:, :-1].float()
+        lp = torch.log_softmax(logits[..., first_action:], -1)
+        tok = (seqs[:, -ACTION_TOKENS:] - first_action)[..., None]
+        loss = -lp.gather(-1, tok).sum()
+        if params:
+            loss.backward()
+            for p in params:
+                p.grad = None
+
+    @torch.no_grad()
+    def act() -> None:
+        out = model(input_ids=prompt, use_cache=True, logits_to_keep=1)
+        past = out.past_key_values
+        tok = out.logits[:, -1, first_action:].argmax(-1) + first_action
+        for _ in range(ACTION_TOKENS - 1):
+            out = model(input_ids=tok[:, None], past_key_values=past, use_cache=True)
+            past = out.past_key_values
+            tok = out.logits[:, -1, first_action:].argmax(-1) + first_action
+
+    rows = []
+    for kind in ("none", "soft_prompt", "prefix"):
+        mod = None
+        if kind == "soft_prompt":
+            mod = SoftPromptModule(16, cfg.hidden_size).to(dev).attach(model, 1, 0, first_action)
+        elif kind == "prefix":
+            mod = AttentionPrefix.for_model(model, 16, gate=True).to(dev).attach(model)
+            mod.init_keys(model, input_ids=prompt[:1])
+        params = [p for p in mod.parameters()] if mod is not None else []
+        if mod is not None:
+            with torch.no_grad():
+                for p in params:
+                    p.normal_(0, 0.02)
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats()
+        t_up = timed(lambda: update(params)) if params else timed(lambda: update([]))
+        peak_up = torch.cuda.max_memory_allocated()
+        torch.cuda.reset_peak_memory_stats()
+        t_act = timed(act)
+        peak_act = torch.cuda.max_memory_allocated()
+        n_params = sum(p.numel() for p in params if p.dim() > 1)  # the gate's n_layers scalars aside
+        rows.append({"module": kind, "parameters": n_params, "update_s": t_up,
+                     "update_seq_per_s": args.minibatch / t_up, "update_peak_gib": peak_up / 2**30,
+                     "act_step_s": t_act, "act_episodes_per_s": args.batch / t_act, "act_peak_gib": peak_act / 2**30})
+        print(rows[-1], flush=True)
+        if mod is not None:
+            mod.detach()
+    out = {"benchmark": "steering modules on a Llama-7B-shaped LM", "layers": args.layers, "batch": args.batch,
+           "minibatch": args.minibatch, "sequence": SEQ + ACTION_TOKENS, "dtype": "bfloat16",
+           "gpu": torch.cuda.get_device_name(0), "torch": torch.__version__,
+           "transformers": __import__("transformers").__version__,
+           "model_gib": sum(p.numel() * p.element_size() for p in model.parameters()) / 2**30, "rows": rows}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
