@@ -9,7 +9,7 @@ from robosteer.errors import RobosteerError
 
 
 def _preset():
-    from robosteer.vla.study import PromptPreset
+    from robosteer.study.prompt import PromptPreset
 
     return PromptPreset("test", dict(tasks="press_button", demos_per_task=16, steps=300, batch=32, hidden=32, layers=1,
                                      heads=2, keypoints=8),
@@ -18,7 +18,7 @@ def _preset():
 
 
 def test_prompt_study_runs_every_row_paired_with_vanilla_and_resumes(tmp_path):
-    from robosteer.vla.study import ROWS, run_prompt_study
+    from robosteer.study.prompt import ROWS, run_prompt_study
 
     out = tmp_path / "study"
     study = run_prompt_study(_preset(), out, log=lambda m: None)
@@ -51,7 +51,7 @@ def test_unknown_prompt_preset_and_study_are_one_line_errors():
     import subprocess
     import sys
 
-    from robosteer.vla.study import get_prompt_preset
+    from robosteer.study.prompt import get_prompt_preset
 
     with pytest.raises(RobosteerError, match="did you mean 'quick'"):
         get_prompt_preset("quik")

@@ -277,7 +277,7 @@ def demo(
 def _demo_prompt(preset: str, out: Path, threads: int) -> None:
     from rich.table import Table
 
-    from robosteer.vla.study import get_prompt_preset, run_prompt_study
+    from robosteer.study.prompt import get_prompt_preset, run_prompt_study
 
     p = get_prompt_preset(preset)
     study = run_prompt_study(p, out, log=lambda m: console.print(m, markup=False, highlight=False), threads=threads,

@@ -134,6 +134,17 @@ def last_step(run: Path) -> int:
     return int(torch.load(state, weights_only=True, map_location="cpu")["step"])
 
 
+def restore_train_state(run: Path, opt: torch.optim.Optimizer) -> tuple[int, dict[str, Any]]:
+    """Resume from the run's last checkpoint: the optimizer's state and torch's RNG restored, the metrics
+    logged after the checkpoint dropped. Returns ``(step, state)`` (``state`` holds what else a trainer saved)."""
+    state = load_train_state(run)
+    opt.load_state_dict(state["optimizer"])
+    torch.set_rng_state(state["torch_rng"])
+    start = int(state["step"])
+    truncate_metrics(run, start)
+    return start, state
+
+
 def truncate_metrics(run: Path, step: int) -> None:
     """Drop metrics logged after the checkpoint being resumed (the killed tail is recomputed identically)."""
     mpath = run / "metrics.jsonl"
@@ -166,6 +177,6 @@ def train_or_resume(fn: Callable[..., Any], cfg: Any, run: Path, steps: int) -> 
     return fn(cfg, run)
 
 
-__all__ = ["MetricsLogger", "PLACEMENT_FIELDS", "check_resume", "due", "last_step", "load_train_state", "open_run",
+__all__ = ["MetricsLogger", "PLACEMENT_FIELDS", "check_resume", "due", "last_step", "load_train_state", "open_run", "restore_train_state",
            "read_config", "resolve_device", "save_checkpoint", "step_range", "train_or_resume", "truncate_metrics",
            "write_config"]

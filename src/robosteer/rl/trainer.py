@@ -47,8 +47,8 @@ from robosteer.rl.advantages import (
 )
 from robosteer.rl.losses import clipped_pg_loss, kl_k3, token_entropy, value_loss
 from robosteer.rollout import RolloutConfig, RolloutStats, rollout
-from robosteer.runs import (MetricsLogger, check_resume, due, load_train_state, open_run, read_config,
-                            resolve_device, save_checkpoint, step_range, truncate_metrics, write_config)
+from robosteer.runs import (MetricsLogger, check_resume, due, open_run, read_config, resolve_device,
+                            restore_train_state, save_checkpoint, step_range, write_config)
 
 class ValueHead(nn.Module):
     """Scalar value of a planner call from the planner's pooled features (read detached: the value loss does
@@ -287,15 +287,11 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
         vopt = torch.optim.Adam(value.parameters(), lr=cfg.value_lr)
     start = 0
     if resume:
-        state = load_train_state(run)
-        opt.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["torch_rng"])
+        start, state = restore_train_state(run, opt)
         planner.set_sampler_state(state["sampler"])
         if value is not None:
             value.load_state_dict(state["value"])
             vopt.load_state_dict(state["value_opt"])
-        start = int(state["step"])
-        truncate_metrics(run, start)
     else:
         run.mkdir(parents=True, exist_ok=True)
     write_config(run, cfg)

@@ -23,8 +23,8 @@ from robosteer.errors import RobosteerError
 from robosteer.eval.diagnostics import coord_error, coordinate_spread, jaccard
 from robosteer.planners.contract import parse_output
 from robosteer.planners.tiny import TinyPlanner
-from robosteer.runs import (MetricsLogger, check_resume, due, load_train_state, open_run, read_config,
-                            resolve_device, save_checkpoint, step_range, truncate_metrics, write_config)
+from robosteer.runs import (MetricsLogger, check_resume, due, open_run, read_config, resolve_device,
+                            restore_train_state, save_checkpoint, step_range, write_config)
 from robosteer.sft.config import SFTConfig
 from robosteer.sft.dataset import SFTSplit, load_dataset
 
@@ -138,11 +138,7 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
 
         planner = load_planner(str(ckpt)).to(device)
         opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        state = load_train_state(run)
-        opt.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["torch_rng"])
-        start = int(state["step"])
-        truncate_metrics(run, start)
+        start, _ = restore_train_state(run, opt)
     else:
         if cfg.init:
             from robosteer.planners.base import load_planner, require_trainable

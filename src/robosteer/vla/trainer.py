@@ -42,8 +42,8 @@ from robosteer.envs.memtable.goal import (GOAL_TASKS, MAX_TRAIN_STATE, TRAIN_STA
 from robosteer.errors import RobosteerError
 from robosteer.rl.advantages import grpo_advantages, zero_variance
 from robosteer.rl.losses import clipped_pg_loss, kl_k3
-from robosteer.runs import (MetricsLogger, check_resume, due, load_train_state, open_run, read_config,
-                            save_checkpoint, step_range, truncate_metrics, write_config)
+from robosteer.runs import (MetricsLogger, check_resume, due, open_run, read_config, restore_train_state,
+                            save_checkpoint, step_range, write_config)
 from robosteer.vla.config import VLATrainConfig
 from robosteer.vla.modules import attach, load_module, make_module, save_module
 from robosteer.vla.policy import VLAPolicy
@@ -267,11 +267,7 @@ def train_vla(cfg: VLATrainConfig, out: str | Path, resume: bool = False,
     params = [p for p in module.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     if resume:
-        state = load_train_state(run)
-        opt.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["torch_rng"])
-        start = int(state["step"])
-        truncate_metrics(run, start)
+        start, _ = restore_train_state(run, opt)
     else:
         run.mkdir(parents=True, exist_ok=True)
     write_config(run, cfg)

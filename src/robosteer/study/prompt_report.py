@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from robosteer.study.report import Section, md_table, write_page
-from robosteer.vla.study import LABELS
+from robosteer.study.prompt import LABELS
 
 
 def rows_table_md(rows: list[dict[str, Any]]) -> str:

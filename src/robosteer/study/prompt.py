@@ -245,7 +245,7 @@ def run_prompt_study(preset: str | PromptPreset, out: str | Path, log: Callable[
              "rows": rows, "skipped": skipped, "grad_norm_ratio_soft_over_prefix": ratio,
              "stage_seconds": stages.times, "stage_seconds_total": stages.total, "wall_s": stages.wall_total}
     (out / "study.json").write_text(json.dumps(study, indent=1) + "\n")
-    from robosteer.vla.study_report import write_prompt_report
+    from robosteer.study.prompt_report import write_prompt_report
 
     write_prompt_report(out, study)
     return study
