@@ -220,4 +220,80 @@ def evaluate_grid(task_names: list[str], cameras: tuple[str, ...] = CAMERAS, see
             "wall_s": time.perf_counter() - t0}
 
 
-__all__ = ["CAMERAS", "MetaWorldEnv", "run_episode", "evaluate_grid", "expert_policy", "tasks"]
+def instruction(task: str) -> str:
+    """A language instruction for a MetaWorld task (its name without the version: ``button-press-v3`` ->
+    ``button press``), what a language-conditioned policy is given."""
+    return check_task(task).rsplit("-v", 1)[0].replace("-", " ")
+
+
+class MetaWorldBatch:
+    """``N`` MetaWorld episodes (one env each, its seed its initial state) in the shape of
+    :class:`robosteer.envs.memtable.goal.GoalEnv`: ``n``, ``done``, ``success``, ``t``, ``instructions``,
+    ``observe(idx)`` and ``step(actions[N, 4])``, so :func:`robosteer.vla.rollout.run_policy` and
+    :func:`~robosteer.vla.rollout.run_expert` drive MetaWorld as they drive MemTable-Goal. MuJoCo steps one env
+    at a time; the batch is for the policy. Episodes end on success or at ``max_steps``."""
+
+    def __init__(self, tasks: list[str], seeds: list[int], camera: str = "corner", image_size: int = 64,
+                 max_steps: int = MAX_STEPS):
+        if len(tasks) != len(seeds) or not tasks:
+            raise RobosteerError(f"MetaWorldBatch needs one task per seed, got {len(tasks)} and {len(seeds)}")
+        self.envs = [MetaWorldEnv(t, camera, image_size, True, max_steps) for t in tasks]
+        self.instructions = [instruction(t) for t in tasks]
+        self.obs = [e.reset(int(sd))[0] for e, sd in zip(self.envs, seeds)]
+        self.n = len(self.envs)
+        self._done = np.zeros(self.n, bool)
+        self._success = np.zeros(self.n, bool)
+
+    @property
+    def done(self) -> np.ndarray:
+        return self._done.copy()
+
+    @property
+    def success(self) -> np.ndarray:
+        return self._success.copy()
+
+    @property
+    def t(self) -> np.ndarray:
+        return np.array([e.steps for e in self.envs], np.int64)
+
+    def observe(self, idx: "np.ndarray | list[int] | None" = None) -> np.ndarray:
+        """uint8 ``[len(idx), S, S, 3]``: the current frames of episodes ``idx`` (default: those running)."""
+        idx = np.nonzero(~self._done)[0] if idx is None else np.asarray(idx, np.int64)
+        return np.stack([self.obs[int(i)]["image"] for i in idx])
+
+    def states(self, idx: "np.ndarray | list[int]") -> list[np.ndarray]:
+        return [self.obs[int(i)]["state"] for i in idx]
+
+    def step(self, actions: np.ndarray) -> np.ndarray:
+        """Step every running episode with its row of ``actions`` ``[N, 4]``; returns the mask that stepped."""
+        a = np.asarray(actions, float)
+        if a.shape != (self.n, 4):
+            raise RobosteerError(f"MetaWorldBatch.step takes actions [N={self.n}, 4], got {tuple(a.shape)}")
+        act = ~self._done
+        for i in np.nonzero(act)[0]:
+            self.obs[i], _r, ok, truncated, _ = self.envs[i].step(a[i])
+            self._success[i] |= ok
+            self._done[i] = ok or truncated
+        return act
+
+    def close(self) -> None:
+        for e in self.envs:
+            e.close()
+
+
+class MetaWorldBatchExpert:
+    """MetaWorld's scripted policies for a :class:`MetaWorldBatch`: ``act() -> [N, 4]`` (zeros where done)."""
+
+    def __init__(self, env: MetaWorldBatch):
+        self.env = env
+        self.policies = [expert_policy(e) for e in env.envs]
+
+    def act(self) -> np.ndarray:
+        out = np.zeros((self.env.n, 4))
+        for i in np.nonzero(~self.env.done)[0]:
+            out[i] = self.policies[i](self.env.obs[i])
+        return out
+
+
+__all__ = ["CAMERAS", "MetaWorldBatch", "MetaWorldBatchExpert", "MetaWorldEnv", "run_episode", "evaluate_grid",
+           "expert_policy", "instruction", "tasks"]
