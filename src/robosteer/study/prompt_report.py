@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from robosteer.study.report import Section, md_table, write_page
+from robosteer.study.report import Section, md_table, plot_success, write_page
 from robosteer.study.prompt import LABELS
 
 
@@ -73,27 +73,6 @@ def plot_training(runs: dict[str, Path], path: Path) -> Path | None:
     return path
 
 
-def plot_rows(rows: list[dict[str, Any]], path: Path, title: str) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(rows)), 4))
-    x = np.arange(len(rows))
-    ax.bar(x, [r["success_mean"] for r in rows], yerr=[r["success_std"] for r in rows], capsize=4,
-           color=["#999999" if r["name"] == "vanilla" else "#3b75af" for r in rows])
-    for i, r in enumerate(rows):
-        ax.scatter([i] * len(r["per_set"]), r["per_set"], s=10, color="black", alpha=0.5, zorder=3)
-    ax.set_xticks(x, [r["name"] for r in rows], rotation=20, fontsize=8)
-    ax.set(ylabel="success on evaluation states", ylim=(0, 1.05), title=title)
-    ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
 def write_prompt_report(out: Path, study: dict[str, Any]) -> None:
     rows = study["rows"]
     p = study["preset_config"]
@@ -116,7 +95,8 @@ def write_prompt_report(out: Path, study: dict[str, Any]) -> None:
              if ratio is not None else ""),
             *[f"Not run: {LABELS.get(k, k)} ({v})." for k, v in study.get("skipped", {}).items()]],
             rows_table_md(rows),
-            [("success per row", plot_rows(rows, out / "rows.png", f"{study['task']}: success on evaluation states"))]),
+            [("success per row", plot_success(rows, out / "rows.png", f"{study['task']}: success on evaluation states",
+                                              baselines=("vanilla",), ylabel="success on evaluation states"))]),
         Section("Initial-state variance (section 4.3.2)", [
             f"Vanilla on the evaluation states: per-state success from {de['state_min']:.2f} to "
             f"{de['state_max']:.2f}; the initial state explains {de['variance']['icc']:.2f} of the reward variance "
@@ -147,4 +127,4 @@ def write_prompt_report(out: Path, study: dict[str, Any]) -> None:
     write_page(out, f"Prompt steering of a frozen VLA: {study['task']}", intro, sections)
 
 
-__all__ = ["plot_rows", "plot_training", "rows_table_md", "write_prompt_report"]
+__all__ = ["plot_training", "rows_table_md", "write_prompt_report"]

@@ -189,7 +189,11 @@ def plot_training(runs: dict[str, Path], path: Path) -> Path | None:
     return path
 
 
-def plot_success(rows: list[dict[str, Any]], path: Path, title: str) -> Path:
+def plot_success(rows: list[dict[str, Any]], path: Path, title: str,
+                 baselines: tuple[str, ...] = ("oracle", "memoryless", "none"),
+                 ylabel: str = "success (over valid episodes)") -> Path:
+    """Mean success per row with its standard deviation over seed sets and each set's value as a dot; the
+    ``baselines`` rows in grey."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -199,13 +203,13 @@ def plot_success(rows: list[dict[str, Any]], path: Path, title: str) -> Path:
     x = np.arange(len(rows))
     means = [r["success_mean"] for r in rows]
     stds = [r["success_std"] for r in rows]
-    color = ["#999999" if r["name"] in ("oracle", "memoryless", "none") else "#3b75af" for r in rows]
+    color = ["#999999" if r["name"] in baselines else "#3b75af" for r in rows]
     ax.bar(x, means, yerr=stds, capsize=4, color=color)
     for i, r in enumerate(rows):
         for v in r["per_set"]:
             ax.scatter(i, v, s=10, color="black", alpha=0.5, zorder=3)
     ax.set_xticks(x, [r["name"] for r in rows], rotation=20)
-    ax.set(ylabel="success (over valid episodes)", ylim=(0, 1.05), title=title)
+    ax.set(ylabel=ylabel, ylim=(0, 1.05), title=title)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
