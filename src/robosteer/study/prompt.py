@@ -8,7 +8,7 @@ embedded default (MemTable-Goal and the behaviour-cloned tiny VLA):
    outcomes (per-state success, intraclass correlation; figure 6);
 3. the curriculum's diagnostic on *training* states (never the evaluation states);
 4. GRPO rows, each from the same frozen policy: soft prompt and attention prefix, each grouped by batch (the
-   seed's setting) and by initial state; the curriculum prefix (section 4.3.4); BC warm start then GRPO
+   paper's setting) and by initial state; the curriculum prefix (section 4.3.4); BC warm start then GRPO
    of the soft prompt (section 4.3.5);
 5. every row evaluated on the same (state, trial) episodes as vanilla: mean +- std over the seed sets, a
    pooled Wilson interval and the exact McNemar test against vanilla (:func:`robosteer.eval.compare.compare_files`);
@@ -21,7 +21,6 @@ A rerun skips finished stages and resumes a GRPO run that was cut off (``vla tra
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
@@ -29,6 +28,7 @@ from typing import Any, Callable
 import numpy as np
 
 from robosteer.errors import RobosteerError
+from robosteer.study.prompt_report import write_prompt_report
 
 PAPER = "Lightweight Adaptation of Pretrained Robot Manipulation Systems"
 
@@ -37,8 +37,8 @@ PAPER = "Lightweight Adaptation of Pretrained Robot Manipulation Systems"
 class PromptPreset:
     name: str
     bc: dict[str, Any]  # BCConfig fields of the frozen policy
-    task: str  # the goal task trained on and evaluated (the seed trains on one task)
-    steps: int  # GRPO steps per row (the seed ran ~43-63)
+    task: str  # the goal task trained on and evaluated (the paper trains on one task)
+    steps: int  # GRPO steps per row (the paper ran ~43-63)
     eval_states: int = 50
     eval_sets: int = 5  # seed set j = trial j on every evaluation state
     bc_eval_trials: int = 1  # the per-task table: trials per evaluation state of every task (0: none)
@@ -216,7 +216,7 @@ def run_prompt_study(preset: str | PromptPreset, out: str | Path, log: Callable[
                 if "no state" not in str(e):
                     raise
                 log(f"[prompt] {name} skipped: {e}")
-                skipped[name] = str(e)
+                skipped[name] = f"{LABELS.get(name, name)}: {e}"
                 continue
             finally:
                 if bar is not None:
@@ -245,8 +245,6 @@ def run_prompt_study(preset: str | PromptPreset, out: str | Path, log: Callable[
              "rows": rows, "skipped": skipped, "grad_norm_ratio_soft_over_prefix": ratio,
              "stage_seconds": stages.times, "stage_seconds_total": stages.total, "wall_s": stages.wall_total}
     (out / "study.json").write_text(json.dumps(study, indent=1) + "\n")
-    from robosteer.study.prompt_report import write_prompt_report
-
     write_prompt_report(out, study)
     return study
 

@@ -8,8 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from robosteer.study.report import Section, md_table, plot_success, write_page
-from robosteer.study.prompt import LABELS
+from robosteer.study.report import Section, faded_rollouts, md_table, plot_success, write_page
 
 
 def rows_table_md(rows: list[dict[str, Any]]) -> str:
@@ -35,7 +34,7 @@ def _metrics(run: Path) -> list[dict[str, Any]]:
 
 def plot_training(runs: dict[str, Path], path: Path) -> Path | None:
     """Training success per step (each drawn rollout faded) and the gradient norm per optimizer step (log
-    scale: the seed's figure 8 compares the two modules' norms)."""
+    scale: the paper's figure 8 compares the two modules' norms)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -51,11 +50,7 @@ def plot_training(runs: dict[str, Path], path: Path) -> Path | None:
     for c, (name, ms) in zip(colors, data.items()):
         steps = [m["step"] for m in ms]
         for m in ms:
-            rs = [x for g in m.get("rewards", []) for x in g]
-            if rs:
-                axes[0].scatter(m["step"] + jitter.uniform(-0.3, 0.3, len(rs)),
-                                np.asarray(rs) + jitter.uniform(-0.02, 0.02, len(rs)), s=6, alpha=0.12, color=c,
-                                linewidths=0)
+            faded_rollouts(axes[0], m["step"], [x for g in m.get("rewards", []) for x in g], c, jitter, 0.3, 0.02)
         axes[0].plot(steps, [m["train_success"] for m in ms], color=c, lw=1.6, label=name)
         st = [(m["step"], m["grad_norm"]) for m in ms if m.get("optimizer_stepped") and m["grad_norm"] > 0]
         if st:
@@ -93,7 +88,7 @@ def write_prompt_report(out: Path, study: dict[str, Any]) -> None:
             "pairs the McNemar test reads.",
             (f"Median gradient norm, soft prompt over prefix (both grouped by batch): {ratio:.3g}x."
              if ratio is not None else ""),
-            *[f"Not run: {LABELS.get(k, k)} ({v})." for k, v in study.get("skipped", {}).items()]],
+            *[f"Not run: {v}." for v in study.get("skipped", {}).values()]],
             rows_table_md(rows),
             [("success per row", plot_success(rows, out / "rows.png", f"{study['task']}: success on evaluation states",
                                               baselines=("vanilla",), ylabel="success on evaluation states"))]),

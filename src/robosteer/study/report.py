@@ -155,6 +155,14 @@ def timings_section(study: dict[str, Any]) -> Section:
 # ---------------------------------------------------------------- plots and videos
 
 
+def faded_rollouts(ax: Any, step: int, rewards: list[float], color: str, rng: np.random.Generator,
+                   dx: float = 0.25, dy: float = 0.012) -> None:
+    """One step's rollout rewards as faint dots, jittered (the rewards take few values, so they would stack)."""
+    if len(rewards):
+        ax.scatter(step + rng.uniform(-dx, dx, len(rewards)), np.asarray(rewards) + rng.uniform(-dy, dy, len(rewards)),
+                   s=7, alpha=0.15, color=color, linewidths=0)
+
+
 def plot_training(runs: dict[str, Path], path: Path) -> Path | None:
     import matplotlib
 
@@ -170,10 +178,8 @@ def plot_training(runs: dict[str, Path], path: Path) -> Path | None:
     jitter = np.random.default_rng(0)
     for c, (name, ms) in zip(colors, data.items()):
         steps = [m["step"] for m in ms]
-        for m in ms:  # every rollout, faded; jittered sideways since progress rewards take few values
-            xs = m["step"] + jitter.uniform(-0.25, 0.25, len(m["rewards"]))
-            ys = np.asarray(m["rewards"]) + jitter.uniform(-0.012, 0.012, len(m["rewards"]))
-            axes[0].scatter(xs, ys, s=7, alpha=0.15, color=c, linewidths=0)
+        for m in ms:
+            faded_rollouts(axes[0], m["step"], m["rewards"], c, jitter)
         axes[0].plot(steps, [m["reward_mean"] for m in ms], color=c, lw=2, label=name)
         axes[1].step(steps, [m["cum_optimizer_steps"] for m in ms], where="post", color=c, lw=2, label=name)
     axes[0].set(xlabel="training step", ylabel="episode reward (dense progress)", title="reward per step",

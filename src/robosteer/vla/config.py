@@ -54,7 +54,7 @@ GROUP_BY = ("batch", "state")
 @dataclass
 class VLATrainConfig:
     """GRPO on a steering module of a frozen VLA ("Lightweight Adaptation of Pretrained Robot Manipulation
-    Systems", section 4.2.2, eqs. 6-7); defaults are the seed's where it gives them."""
+    Systems", section 4.2.2, eqs. 6-7); defaults are the paper's where it gives them."""
 
     policy: str = ""  # policy folder (`vla bc`)
     module: str = "soft_prompt"  # soft_prompt | prefix

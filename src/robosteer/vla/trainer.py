@@ -8,11 +8,11 @@ action token of every episode (eq. 7, divided by the number of episodes), throug
 
 Groups (``group_by``):
 
-* ``batch`` (the seed's setting): one group of ``rollouts`` episodes, each from its own randomly drawn
+* ``batch`` (the paper's setting): one group of ``rollouts`` episodes, each from its own randomly drawn
   training state, so the group's mean mixes easy and hard states;
 * ``state``: ``rollouts / per_state`` training states, ``per_state`` episodes from each, normalised within
   each state, the way GRPO groups completions by prompt for language models; the between-state variance
-  the seed blames (section 4.3.2) no longer enters the advantage.
+  the paper blames (section 4.3.2) no longer enters the advantage.
 
 Dynamic sampling drops groups whose rewards are all equal and draws again, up to ``max_draws`` times the
 rollouts per step. Training states are ``TRAIN_STATES_START`` on, never the evaluation states 0..49; a
