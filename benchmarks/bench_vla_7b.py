@@ -30,7 +30,9 @@ def main() -> None:
     ap.add_argument("--minibatch", type=int, default=16, help="Sequences per backward pass of the update.")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--layers", type=int, default=32, help="Fewer for a smoke run.")
+    ap.add_argument("--width", type=int, default=4096, help="Smaller for a smoke run (heads of 128).")
     ap.add_argument("--json", default="benchmarks/results/vla_7b.json")
+    ap.add_argument("--device", default="cuda", help="cpu runs a smoke check of the code (use --layers 1).")
     args = ap.parse_args()
     import torch
     from transformers import LlamaConfig, LlamaForCausalLM
@@ -38,11 +40,17 @@ def main() -> None:
     from robosteer.vla.prefix import AttentionPrefix
     from robosteer.vla.soft_prompt import SoftPromptModule
 
-    if not torch.cuda.is_available():
-        raise SystemExit("bench_vla_7b needs a GPU")
-    dev = torch.device("cuda")
-    cfg = LlamaConfig(hidden_size=4096, intermediate_size=11008, num_hidden_layers=args.layers,
-                      num_attention_heads=32, num_key_value_heads=32, vocab_size=32064, max_position_embeddings=2048,
+    dev = torch.device(args.device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("bench_vla_7b needs a GPU (or --device cpu for a smoke check)")
+    cuda = dev.type == "cuda"
+
+    def sync() -> None:
+        if cuda:
+            torch.cuda.synchronize()
+    heads = max(1, args.width // 128)
+    cfg = LlamaConfig(hidden_size=args.width, intermediate_size=args.width * 11008 // 4096, num_hidden_layers=args.layers,
+                      num_attention_heads=heads, num_key_value_heads=heads, vocab_size=32064, max_position_embeddings=2048,
                       bos_token_id=1, pad_token_id=0, eos_token_id=2)
     cfg._attn_implementation = "sdpa"
     torch.manual_seed(0)
@@ -60,12 +68,12 @@ def main() -> None:
 
     def timed(fn) -> float:
         fn()
-        torch.cuda.synchronize()
+        sync()
         out = []
         for _ in range(args.repeats):
             t0 = time.perf_counter()
             fn()
-            torch.cuda.synchronize()
+            sync()
             out.append(time.perf_counter() - t0)
         return statistics.median(out)
 
@@ -106,13 +114,15 @@ def main() -> None:
             with torch.no_grad():
                 for p in params:
                     p.normal_(0, 0.02)
-        torch.cuda.empty_cache()
-        torch.cuda.reset_peak_memory_stats()
+        if cuda:
+            torch.cuda.empty_cache()
+            torch.cuda.reset_peak_memory_stats()
         t_up = timed(lambda: update(params)) if params else timed(lambda: update([]))
-        peak_up = torch.cuda.max_memory_allocated()
-        torch.cuda.reset_peak_memory_stats()
+        peak_up = torch.cuda.max_memory_allocated() if cuda else 0
+        if cuda:
+            torch.cuda.reset_peak_memory_stats()
         t_act = timed(act)
-        peak_act = torch.cuda.max_memory_allocated()
+        peak_act = torch.cuda.max_memory_allocated() if cuda else 0
         n_params = sum(p.numel() for p in params if p.dim() > 1)  # the gate's n_layers scalars aside
         rows.append({"module": kind, "parameters": n_params, "update_s": t_up,
                      "update_seq_per_s": args.minibatch / t_up, "update_peak_gib": peak_up / 2**30,
@@ -120,9 +130,9 @@ def main() -> None:
         print(rows[-1], flush=True)
         if mod is not None:
             mod.detach()
-    out = {"benchmark": "steering modules on a Llama-7B-shaped LM", "layers": args.layers, "batch": args.batch,
+    out = {"benchmark": "steering modules on a Llama-7B-shaped LM", "layers": args.layers, "width": args.width, "batch": args.batch,
            "minibatch": args.minibatch, "sequence": SEQ + ACTION_TOKENS, "dtype": "bfloat16",
-           "gpu": torch.cuda.get_device_name(0), "torch": torch.__version__,
+           "gpu": torch.cuda.get_device_name(0) if cuda else "cpu", "torch": torch.__version__,
            "transformers": __import__("transformers").__version__,
            "model_gib": sum(p.numel() * p.element_size() for p in model.parameters()) / 2**30, "rows": rows}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -93,3 +93,85 @@ def test_a_batch_of_metaworld_episodes_runs_through_the_vla_rollouts():
     assert out.steps.tolist() == [6, 6, 6] and len(out.tokens) == 18
     rows = [i for i, e in enumerate(out.row_episode) if e == 1]
     np.testing.assert_array_equal(np.stack([out.tokens[i] for i in rows]), np.stack(one.tokens))
+
+
+def test_seed_blocks_give_new_layouts_and_block_zero_is_mt1_seed_zero():
+    """Seeds 0-49 are the variations gymnasium's MT1 draws with seed 0; seed 50 on are further blocks of 50
+    (``metaworld.MT1(task, seed=block)``), so a training seed never shares an evaluation seed's layout."""
+    import gymnasium as gym
+    from metaworld.wrappers import RandomTaskSelectWrapper
+
+    from robosteer.envs.metaworld import variations
+
+    env = MetaWorldEnv("button-press-v3", "corner", image_size=32, render=False)
+    try:
+        first = {s: env.reset(s)[0]["state"] for s in (0, 1, 50, 51)}
+        again = env.reset(50)[0]["state"]
+    finally:
+        env.close()
+    np.testing.assert_array_equal(first[50], again)
+    assert np.abs(first[0] - first[50]).max() > 1e-3 and np.abs(first[1] - first[51]).max() > 1e-3
+    g = gym.make("Meta-World/MT1", env_name="button-press-v3", seed=0, disable_env_checker=True)
+    w = g
+    while not isinstance(w, RandomTaskSelectWrapper):
+        w = w.env
+    assert [t.data for t in w.tasks] == [t.data for t in variations("button-press-v3", 0)]
+    g.close()
+    with pytest.raises(RobosteerError, match=">= 0"):
+        MetaWorldEnv("button-press-v3", render=False).reset(-1)
+
+
+@pytest.mark.parametrize("camera", ["corner", "corner3"])
+def test_projected_scene_points_land_on_the_button_and_move_with_the_gripper(camera):
+    """The keypoint targets: MuJoCo's pinhole projection, rows mirrored as the upright frames are. The
+    button-press task's button is red: the pixel under its projected point is red from two cameras (one of
+    them, corner3, would land on the table if the rows were not mirrored)."""
+    env = MetaWorldEnv("button-press-v3", camera, image_size=128)
+    try:
+        obs, _ = env.reset(3)
+        pts = env.scene(obs["state"])
+        assert pts.shape == (3, 2) and np.abs(pts).max() < 1
+        y, x = np.round((pts[0] + 1) / 2 * 127).astype(int)
+        r, g, b = obs["image"][y - 1:y + 2, x - 1:x + 2].reshape(-1, 3).astype(int).mean(0)
+        assert r > g + 60 and r > b + 60, (r, g, b)
+        pol = expert_policy(env)
+        for _ in range(15):
+            obs, *_ = env.step(pol(obs))
+        assert np.abs(env.scene(obs["state"])[2] - pts[2]).max() > 0.02  # the gripper's point moved
+        np.testing.assert_allclose(env.scene(obs["state"])[0], pts[0], atol=5e-3)  # the button barely settles
+    finally:
+        env.close()
+
+
+def test_the_frozen_vla_lever_clones_evaluates_and_steers_on_metaworld(tmp_path):
+    """``vla bc --suite metaworld`` on the scripted expert's demonstrations (training seeds 50 on, keypoints
+    supervised by the projected object, goal and gripper), the folder's suite read back by the evaluator
+    (per-episode keys on evaluation seeds) and by GRPO, which draws training seeds only."""
+    pytest.importorskip("transformers")
+    import json
+
+    from robosteer.vla.bc import train_bc
+    from robosteer.vla.config import BCConfig, VLATrainConfig
+    from robosteer.vla.evaluate import evaluate_policy
+    from robosteer.vla.policy import VLAPolicy
+    from robosteer.vla.suites import suite_of
+    from robosteer.vla.trainer import draw_episodes, read_metrics, train_pool, train_vla
+
+    cfg = BCConfig(suite="metaworld", tasks="button-press-v3", demos_per_task=2, steps=3, batch=16, hidden=32,
+                   layers=1, heads=2, keypoints=4, max_steps=80, eval_trials=0)
+    info = train_bc(cfg, tmp_path / "pol", progress=False)
+    assert info["demos"] == 2 and info["rows"] > 100 and len(info["heldout_nll_per_dim"]) == 4
+    suite = suite_of(tmp_path / "pol")
+    assert suite.name == "metaworld" and suite.tasks == ("button-press-v3",) and suite.max_steps == 80
+    pol = VLAPolicy.load(tmp_path / "pol")
+    assert pol.action_dim == 4
+    res = evaluate_policy(pol, [0], [0, 1], 1, suite=suite)
+    assert res["episodes"] == 2 and set(res["tasks"][0]["outcomes"]) == {"0/0", "1/0"}
+    assert res["tasks"][0]["instruction"] == "button press" and res["suite"] == "metaworld"
+    tc = VLATrainConfig(policy=str(tmp_path / "pol"), steps=1, rollouts=2, dynamic_sampling=False, save_every=1)
+    drawn = draw_episodes(tc, train_pool(tc), np.random.default_rng(0))
+    assert all(t == 0 and 50 <= s <= 949 for t, s, _ in drawn)
+    train_vla(tc, tmp_path / "run")
+    m = read_metrics(tmp_path / "run")[-1]
+    assert m["episodes_drawn"] == 2 and "grad_norm" in m
+    assert json.loads((tmp_path / "pol" / "suite.json").read_text())["camera"] == "corner"

@@ -561,15 +561,17 @@ def hf_tiny_model(
                   f"--hf image_size=64 --task ButtonUnmask --episodes 4")
 
 
-def _goal_tasks(text: str) -> list[int]:
-    from robosteer.envs.memtable.goal import parse_tasks
+def _goal_tasks(text: str, suite: Any = None) -> list[int]:
+    from robosteer.vla.suites import MEMTABLE
 
-    return parse_tasks(text)
+    return (suite or MEMTABLE).parse_tasks(text)
 
 
-def _goal_states(text: str) -> list[int]:
-    from robosteer.envs.memtable.goal import check_state
+def _goal_states(text: str, suite: Any = None) -> list[int]:
     from robosteer.envs.registry import parse_seed_range
+    from robosteer.vla.suites import MEMTABLE
+
+    check_state = (suite or MEMTABLE).check_state
 
     try:
         ranges = [parse_seed_range(part) for part in text.split(",")]
@@ -629,8 +631,9 @@ def vla_bc(
     out: Path = typer.Option(..., "--out", help="Policy folder to write (Hugging Face layout)."),
     overrides: dict = None,
 ) -> None:
-    """Behaviour-clone the tiny VLA on expert demonstrations of MemTable-Goal (training states), save it
-    frozen, and write its per-task table on the 50 evaluation states (tasks.md, eval.json)."""
+    """Behaviour-clone the tiny VLA on expert demonstrations of a goal suite (MemTable-Goal, or MetaWorld tasks
+    with --suite metaworld; training states), save it frozen, and write its per-task table on the 50
+    evaluation states (tasks.md, eval.json)."""
     from robosteer.vla.bc import train_bc
 
     cfg = BCConfig(**{k: v for k, v in (overrides or {}).items() if v is not None})
@@ -693,11 +696,14 @@ def vla_eval(
     """Success per task with Wilson intervals over tasks x states x trials; --json pairs with `robosteer compare`."""
     from robosteer.vla.evaluate import evaluate_policy, write_eval
 
+    from robosteer.vla.suites import suite_of
+
     out = _out_path(json_path, ".json")
-    task_ids, state_ids = _goal_tasks(tasks_), _goal_states(states)
+    suite = suite_of(policy)
+    task_ids, state_ids = _goal_tasks(tasks_, suite), _goal_states(states, suite)
     pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code)
     res = evaluate_policy(pol, task_ids, state_ids, trials, sample=temperature > 0, temperature=temperature,
-                          progress=console.is_terminal)
+                          progress=console.is_terminal, suite=suite)
     res["policy"] = str(policy) + (f" + {soft_prompt or prefix}" if (soft_prompt or prefix) else "")
     res["planner"] = res["policy"]
     _print_vla_eval(res)
@@ -724,20 +730,21 @@ def vla_states(
     """The initial-state variance diagnostic: per-state success (Wilson), the share of reward variance the
     state explains (ICC), and how far an N-rollout batch's success moves by which states it drew."""
     from robosteer.vla.states import write_state_diagnostic
+    from robosteer.vla.suites import suite_of
 
-    from robosteer.envs.memtable.goal import N_EVAL_STATES, TRAIN_STATES_START, check_state
-
-    t = _goal_tasks(task)
+    suite = suite_of(policy)
+    N_EVAL_STATES, check_state = suite.n_eval_states, suite.check_state
+    t = _goal_tasks(task, suite)
     if len(t) != 1:
         raise RobosteerError("--task takes one goal task")
     if split not in ("eval", "train"):
         raise RobosteerError(f"unknown --split {split!r}; choose eval or train")
     if split == "eval" and states > N_EVAL_STATES:
         raise RobosteerError(f"--states {states}: there are {N_EVAL_STATES} evaluation states")
-    ids = list(range(states)) if split == "eval" else [check_state(TRAIN_STATES_START + i) for i in range(states)]
+    ids = list(range(states)) if split == "eval" else [check_state(suite.train_start + i) for i in range(states)]
     pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code)
     res = write_state_diagnostic(pol, t[0], ids, trials, batch_rollouts, temperature, out,
-                                 progress=console.is_terminal)
+                                 progress=console.is_terminal, suite=suite)
     v, s = res["variance"], res["batch_spread"]
     console.print(f"{res['task']}: SR {res['rate']:.1%} over {res['episodes']} episodes; per-state SR "
                   f"{res['state_min']:.0%}..{res['state_max']:.0%}; ICC {v['icc']:.2f}; a batch of "

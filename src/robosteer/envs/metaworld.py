@@ -3,9 +3,12 @@ and a goal frame; success within the step budget).
 
 ``MetaWorldEnv(task, camera, image_size)`` wraps ``gymnasium.make("Meta-World/MT1", ...)``:
 
-* an episode is its seed: ``reset(seed=s)`` sets MT1's goal variation ``s mod 50`` (MT1 would draw a random one
-  at every reset, making an episode depend on what ran before) and seeds the env with ``s``, so seed ``s`` is
-  the same episode whatever ran before it (a test checks), and one env serves every seed;
+* an episode is its seed: ``reset(seed=s)`` sets goal variation ``s mod 50`` of the 50 that ``metaworld.MT1(task,
+  seed=s // 50)`` draws (MT1 would draw a random one at every reset, making an episode depend on what ran
+  before) and seeds the env with ``s``, so seed ``s`` is the same episode whatever ran before it (a test
+  checks), one env serves every seed, and seeds 0-49 are the 50 variations MT1 gives with seed 0 while every
+  further block of 50 seeds is another 50 layouts (the initial state is the variation alone: the env's own seed
+  changes nothing at reset), so training seeds from 50 on never repeat an evaluation seed's layout;
 * observations ``{"image": uint8 [S, S, 3] upright, "state": float32 [39]}``; MetaWorld's offscreen frames
   come out upside down on Linux (Farama-Foundation/Metaworld#516), so they are flipped vertically;
 * fast rendering: shadow map size 0 before the first render, shadows and reflections off in the scene
@@ -32,6 +35,23 @@ from robosteer.errors import RobosteerError
 
 CAMERAS = ("corner", "corner2", "corner3")
 MAX_STEPS = 500  # MetaWorld's max_path_length
+
+
+N_VARIATIONS = 50  # goal variations MT1 draws per seed
+
+
+_VARIATIONS: dict[tuple[str, int], list[Any]] = {}
+
+
+def variations(task: str, block: int) -> list[Any]:
+    """The 50 goal variations ``metaworld.MT1(task, seed=block)`` draws (cached; a block costs one env build and
+    50 resets)."""
+    key = (task, int(block))
+    if key not in _VARIATIONS:
+        import metaworld
+
+        _VARIATIONS[key] = list(metaworld.MT1(task, seed=int(block)).train_tasks)
+    return _VARIATIONS[key]
 
 
 def _import() -> tuple[Any, Any]:
@@ -111,6 +131,8 @@ class MetaWorldEnv:
     def reset(self, seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
         from metaworld.wrappers import RandomTaskSelectWrapper
 
+        if int(seed) < 0:
+            raise RobosteerError(f"MetaWorld seeds are >= 0, got {seed}")
         if self.env is None:
             self.env = self._make(0)  # the 50 goal variations of MT1 with seed 0
             self._scene_fast = False
@@ -118,7 +140,7 @@ class MetaWorldEnv:
         while not isinstance(w, RandomTaskSelectWrapper):
             w = w.env
         w.toggle_sample_tasks_on_reset(False)
-        w.unwrapped.set_task(w.tasks[int(seed) % len(w.tasks)])
+        w.unwrapped.set_task(variations(self.task, int(seed) // N_VARIATIONS)[int(seed) % N_VARIATIONS])
         state, info = self.env.reset(seed=int(seed))
         self.steps = 0
         self.seed = int(seed)
@@ -137,6 +159,27 @@ class MetaWorldEnv:
     def expert(self) -> Any:
         """MetaWorld's scripted policy: ``expert().get_action(state) -> action [4]``."""
         return self._policies[self.task]()
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """World points ``[P, 3]`` -> float32 ``[P, 2]``: their (y, x) positions in this env's upright frames,
+        scaled to [-1, 1] over the frame (MuJoCo's pinhole camera; the rows mirrored as the frames are)."""
+        import mujoco
+
+        u = self.env.unwrapped
+        cid = mujoco.mj_name2id(u.model, mujoco.mjtObj.mjOBJ_CAMERA, self.camera)
+        pc = (np.asarray(points, np.float64) - u.data.cam_xpos[cid]) @ u.data.cam_xmat[cid].reshape(3, 3)
+        f = 0.5 * self.image_size / np.tan(np.deg2rad(u.model.cam_fovy[cid]) / 2)
+        depth = np.maximum(-pc[:, 2], 1e-6)  # the camera looks down its -z axis
+        half = 0.5 * self.image_size
+        row = half + f * pc[:, 1] / depth - 0.5
+        col = half + f * pc[:, 0] / depth - 0.5
+        return (np.stack([row, col], 1) / (self.image_size - 1) * 2.0 - 1.0).astype(np.float32)
+
+    def scene(self, state: np.ndarray) -> np.ndarray:
+        """The task's object, its goal and the gripper (MetaWorld's observation: ``[4:7]``, ``[36:39]``,
+        ``[0:3]``) projected into the frame: float32 ``[3, 2]``, the gripper last."""
+        st = np.asarray(state, np.float64)
+        return self.project(np.stack([st[4:7], st[36:39], st[0:3]]))
 
     def goal_frame(self, seed: int) -> np.ndarray:
         """The expert's last frame of episode ``seed`` (its success frame when it succeeds)."""
@@ -237,7 +280,7 @@ class MetaWorldBatch:
                  max_steps: int = MAX_STEPS):
         if len(tasks) != len(seeds) or not tasks:
             raise RobosteerError(f"MetaWorldBatch needs one task per seed, got {len(tasks)} and {len(seeds)}")
-        self.envs = [MetaWorldEnv(t, camera, image_size, True, max_steps) for t in tasks]
+        self.envs = [_take(t, camera, image_size, max_steps) for t in tasks]
         self.instructions = [instruction(t) for t in tasks]
         self.obs = [e.reset(int(sd))[0] for e, sd in zip(self.envs, seeds)]
         self.n = len(self.envs)
@@ -264,6 +307,10 @@ class MetaWorldBatch:
     def states(self, idx: "np.ndarray | list[int]") -> list[np.ndarray]:
         return [self.obs[int(i)]["state"] for i in idx]
 
+    def scene(self, idx: "np.ndarray | list[int]") -> np.ndarray:
+        """float32 ``[len(idx), 3, 2]``: object, goal and gripper in each frame (:meth:`MetaWorldEnv.scene`)."""
+        return np.stack([self.envs[int(i)].scene(self.obs[int(i)]["state"]) for i in idx])
+
     def step(self, actions: np.ndarray) -> np.ndarray:
         """Step every running episode with its row of ``actions`` ``[N, 4]``; returns the mask that stepped."""
         a = np.asarray(actions, float)
@@ -277,8 +324,25 @@ class MetaWorldBatch:
         return act
 
     def close(self) -> None:
+        """Hand the envs back to the pool the next batch takes from (building one costs a MuJoCo model and
+        a renderer)."""
         for e in self.envs:
-            e.close()
+            _POOL.setdefault((e.task, e.camera, e.image_size, e.max_steps), []).append(e)
+        self.envs = []
+
+    def __enter__(self) -> "MetaWorldBatch":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+_POOL: dict[tuple[str, str, int, int], list[MetaWorldEnv]] = {}
+
+
+def _take(task: str, camera: str, image_size: int, max_steps: int) -> MetaWorldEnv:
+    free = _POOL.get((task, camera, image_size, max_steps))
+    return free.pop() if free else MetaWorldEnv(task, camera, image_size, True, max_steps)
 
 
 class MetaWorldBatchExpert:
@@ -295,5 +359,5 @@ class MetaWorldBatchExpert:
         return out
 
 
-__all__ = ["CAMERAS", "MetaWorldBatch", "MetaWorldBatchExpert", "MetaWorldEnv", "run_episode", "evaluate_grid",
+__all__ = ["CAMERAS", "N_VARIATIONS", "variations", "MetaWorldBatch", "MetaWorldBatchExpert", "MetaWorldEnv", "run_episode", "evaluate_grid",
            "expert_policy", "instruction", "tasks"]

@@ -1,12 +1,13 @@
-"""Behaviour cloning of the embedded VLA on scripted-expert demonstrations of MemTable-Goal (``robosteer vla bc``).
+"""Behaviour cloning of the embedded VLA on scripted-expert demonstrations of a goal suite (``robosteer vla bc``):
+MemTable-Goal by default, MetaWorld tasks with ``--suite metaworld`` (:mod:`robosteer.vla.suites`).
 
-Demonstrations come from the expert on *training* states only (``TRAIN_STATES_START`` on; failed demonstrations
-are dropped). The model learns each action token by cross-entropy over the 256 action ids, teacher-forced, as
+Demonstrations come from the expert on *training* states only (the suite's ``train_start`` on; failed
+demonstrations are dropped). The model learns each action token by cross-entropy over the 256 action ids, teacher-forced, as
 OpenVLA is fine-tuned. The budget (demonstrations and steps) is chosen so the frozen policy leaves room for
 steering, as OpenVLA does on LIBERO-Goal: see docs/results/vla.md for the per-task table it gives.
 
 The folder written is a complete policy: ``config.json`` + ``model.safetensors`` (Hugging Face layout), the
-tokenizer, ``action_stats.json`` (q01 / q99 of the demonstrations), ``bc_config.json`` and the evaluation
+tokenizer, ``action_stats.json`` (q01 / q99 of the demonstrations), ``suite.json``, ``bc_config.json`` and the evaluation
 on the 50 evaluation states per task (``eval.json``, ``tasks.md``).
 """
 
@@ -21,13 +22,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from robosteer.envs.memtable.goal import (GOAL_TASKS, N_EVAL_STATES, TRAIN_STATES_START, GoalEnv, GoalExpert,
-                                          parse_tasks)
 from robosteer.errors import RobosteerError
 from robosteer.vla.action_tokenizer import ActionStats
-from robosteer.vla.config import SCENE_POINTS, BCConfig
+from robosteer.vla.config import BCConfig
 from robosteer.vla.policy import TinyVLASpec, VLAPolicy, build_tiny_vla
 from robosteer.vla.rollout import run_expert
+from robosteer.vla.suites import MEMTABLE, Suite, close_env
 
 
 @dataclass
@@ -35,20 +35,37 @@ class Demos:
     frames: np.ndarray  # uint8 [R, H, W, 3]
     task: np.ndarray  # [R] task ids
     actions: np.ndarray  # [R, 3] raw expert actions
-    scene: np.ndarray  # [R, 7, 2] object and gripper positions (GoalEnv.scene)
+    scene: np.ndarray  # [R, P, 2] object and gripper positions (the env's ``scene``)
     episodes: int
     expert_success: float
 
 
-def collect_demos(demos_per_task: int, tasks: list[int] | None = None, start: int = TRAIN_STATES_START) -> Demos:
-    """Expert demonstrations on training states ``start, start + 1, ...`` of every task (successes only)."""
-    tasks = list(range(len(GOAL_TASKS))) if tasks is None else tasks
+def collect_demos(demos_per_task: int, tasks: list[int] | None = None, start: int | None = None,
+                  suite: Suite = MEMTABLE, progress: bool = False) -> Demos:
+    """Expert demonstrations on training states ``start, start + 1, ...`` (default: the suite's first training
+    state) of every task (successes only)."""
+    tasks = list(range(len(suite.task_names))) if tasks is None else tasks
+    start = suite.train_start if start is None else start
     frames, task, actions, scene = [], [], [], []
     kept = total = 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks) * demos_per_task, desc="expert demos", unit="ep", leave=False)
     for t in tasks:
         states = list(range(start, start + demos_per_task))
-        env = GoalEnv([t] * len(states), states)
-        ep = run_expert(env, GoalExpert(env))
+        ep = None
+        for lo in range(0, len(states), suite.batch):
+            chunk = states[lo: lo + suite.batch]
+            env = suite.make_env([t] * len(chunk), chunk)
+            try:
+                part = run_expert(env, suite.expert(env))
+            finally:
+                close_env(env)
+            ep = part if ep is None else _join(ep, part)
+            if bar is not None:
+                bar.update(len(chunk))
         rows = np.array(ep.row_episode)
         keep = ep.success[rows]
         frames.append(np.stack(ep.frames)[keep])
@@ -57,8 +74,22 @@ def collect_demos(demos_per_task: int, tasks: list[int] | None = None, start: in
         task.append(np.full(int(keep.sum()), t))
         kept += int(ep.success.sum())
         total += len(states)
+    if bar is not None:
+        bar.close()
     return Demos(np.concatenate(frames), np.concatenate(task), np.concatenate(actions), np.concatenate(scene), kept,
                  kept / max(total, 1))
+
+
+def _join(a: Any, b: Any) -> Any:
+    """Two expert runs as one (``b``'s episodes numbered after ``a``'s)."""
+    n = len(a.success)
+    a.frames += b.frames
+    a.actions += b.actions
+    a.scene += b.scene
+    a.row_episode += [n + e for e in b.row_episode]
+    a.success = np.concatenate([a.success, b.success])
+    a.steps = np.concatenate([a.steps, b.steps])
+    return a
 
 
 def demo_stats(actions: np.ndarray) -> ActionStats:
@@ -92,20 +123,20 @@ def random_shift(pixels: torch.Tensor, pad: int, rng: np.random.Generator,
 
 
 VAL_DEMOS_PER_TASK = 3
-VAL_START = TRAIN_STATES_START + 500_000  # training states no BC run draws its demonstrations from
 
 
 @torch.no_grad()
 def heldout_nll(policy: VLAPolicy, demos_per_task: int = VAL_DEMOS_PER_TASK, batch: int = 256,
-                tasks: list[int] | None = None) -> list[float]:
+                tasks: list[int] | None = None, suite: Suite = MEMTABLE) -> list[float]:
     """Mean negative log-likelihood (nats) of each action dimension's expert token on demonstrations from
-    training states the BC data never uses. Ignoring the image gives about the tokens' marginal entropy."""
-    val = collect_demos(demos_per_task, tasks, start=VAL_START)
+    training states the BC data never uses (the suite's ``val_start`` on). Ignoring the image gives about the
+    tokens' marginal entropy."""
+    val = collect_demos(demos_per_task, tasks, start=suite.val_start, suite=suite)
     tokens = torch.from_numpy(policy.action_tokens(val.actions))
     total = torch.zeros(policy.action_dim, dtype=torch.float64)
     for lo in range(0, len(tokens), batch):
         rows = np.arange(lo, min(lo + batch, len(tokens)))
-        b = policy.encode(val.frames[rows], [GOAL_TASKS[t].instruction for t in val.task[rows]])
+        b = policy.encode(val.frames[rows], [suite.instructions[t] for t in val.task[rows]])
         total -= policy.logprobs(b, tokens[rows]).double().sum(0)
     return (total / len(tokens)).tolist()
 
@@ -115,19 +146,21 @@ def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str,
     out = Path(out)
     if (out / "config.json").exists():
         raise RobosteerError(f"{out} already holds a policy; choose a new --out")
-    if cfg.demos_per_task > VAL_START - TRAIN_STATES_START:
-        raise RobosteerError(f"bc demos_per_task must be <= {VAL_START - TRAIN_STATES_START} (the held-out states "
-                             f"start after them), got {cfg.demos_per_task}")
+    suite = cfg.make_suite()
+    if cfg.demos_per_task > suite.val_start - suite.train_start:
+        raise RobosteerError(f"bc demos_per_task must be <= {suite.val_start - suite.train_start} on {suite.name} "
+                             f"(the held-out states start after them), got {cfg.demos_per_task}")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.time()
-    tasks = parse_tasks(cfg.tasks)
-    demos = collect_demos(cfg.demos_per_task, tasks)
+    tasks = list(range(len(suite.task_names))) if suite.name != "memtable" else suite.parse_tasks(cfg.tasks)
+    demos = collect_demos(cfg.demos_per_task, tasks, suite=suite, progress=progress)
+    points = suite.scene_points
     supervise = bool(cfg.keypoints and cfg.keypoint_weight)
     spec = TinyVLASpec(cfg.hidden, cfg.layers, cfg.heads, cfg.image_size, cfg.patch_size, keypoints=cfg.keypoints,
-                       keypoint_anchor=SCENE_POINTS - 1 if supervise and cfg.egocentric else -1,
-                       init_range=cfg.init_range)
-    model, tok = build_tiny_vla([t.instruction for t in GOAL_TASKS], spec, cfg.seed)
+                       keypoint_anchor=points - 1 if supervise and cfg.egocentric else -1,
+                       init_range=cfg.init_range, action_dim=suite.action_dim)
+    model, tok = build_tiny_vla(list(suite.instructions), spec, cfg.seed)
     policy = VLAPolicy(model, tok, demo_stats(demos.actions))
     for p in model.parameters():  # the policy freezes its model; behaviour cloning is what trains it
         p.requires_grad_(True)
@@ -135,7 +168,7 @@ def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str,
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / 50) * max(0.0, 1 - s / cfg.steps) + 1e-3)
     rng = np.random.default_rng(cfg.seed)
-    instructions = [GOAL_TASKS[t].instruction for t in range(len(GOAL_TASKS))]
+    instructions = list(suite.instructions)
     losses = []
     bar = None
     if progress:
@@ -150,7 +183,7 @@ def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str,
         batch.pixel_values, scene = random_shift(batch.pixel_values, cfg.shift_px, rng, scene)
         loss = -policy.logprobs(batch, tokens[rows]).mean()
         if supervise:
-            kp = model.vision_backbone.keypoints(batch.pixel_values)[:, :SCENE_POINTS, :2]
+            kp = model.vision_backbone.keypoints(batch.pixel_values)[:, :points, :2]
             loss = loss + cfg.keypoint_weight * ((kp - scene) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -168,17 +201,18 @@ def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str,
     for p in model.parameters():
         p.requires_grad_(False)
     policy.save(out)
+    suite.save(out)
     train_s = time.time() - t0
     info = {"demos": demos.episodes, "expert_success": demos.expert_success, "rows": int(len(tokens)),
             "final_loss": float(np.mean(losses[-50:])), "train_seconds": train_s,
-            "heldout_nll_per_dim": heldout_nll(policy, VAL_DEMOS_PER_TASK, tasks=tasks),
+            "heldout_nll_per_dim": heldout_nll(policy, VAL_DEMOS_PER_TASK, tasks=tasks, suite=suite),
             "parameters": int(sum(p.numel() for p in model.parameters()))}
     (out / "bc_config.json").write_text(json.dumps({**asdict(cfg), **info}, indent=2) + "\n")
     if cfg.eval_trials:
         from robosteer.vla.evaluate import evaluate_policy, task_table, write_eval
 
-        res = evaluate_policy(policy, tasks, list(range(N_EVAL_STATES)), cfg.eval_trials,
-                              progress=progress)
+        res = evaluate_policy(policy, tasks, list(range(suite.n_eval_states)), cfg.eval_trials,
+                              progress=progress, suite=suite)
         res["policy"] = str(out)
         write_eval(res, out / "eval.json")
         (out / "tasks.md").write_text(task_table(res))

@@ -7,9 +7,6 @@ from dataclasses import dataclass
 from robosteer.errors import RobosteerError
 
 
-SCENE_POINTS = 7  # GoalEnv.scene: three cubes, bin, pad, button, gripper
-
-
 @dataclass
 class BCConfig:
     demos_per_task: int = 100  # expert episodes per task (training states; failures dropped)
@@ -25,11 +22,16 @@ class BCConfig:
     patch_size: int = 16
     keypoints: int = 16  # spatial-softmax keypoint tokens (0: one token per image patch instead)
     init_range: float = 0.125  # std of the initial language-model weights (about 1 / sqrt(hidden))
-    keypoint_weight: float = 20.0  # keypoints only: the first 7 regress the cubes', bin's, pad's, button's and
-    # gripper's positions (GoalEnv.scene), as a pretrained vision backbone knows where things are (0: off)
+    keypoint_weight: float = 20.0  # keypoints only: the first ones regress the scene's points (memtable: the
+    # cubes', bin's, pad's, button's and gripper's; metaworld: object, goal, gripper), as a pretrained vision
+    # backbone knows where things are (0: off)
     egocentric: bool = True  # supervised keypoints: tokens also carry their offset from the gripper's keypoint
     shift_px: int = 3  # random-shift augmentation of each training image by up to this many pixels (0: none)
-    tasks: str = ""  # goal tasks cloned and evaluated (ids / names, comma-separated; "" = every task)
+    tasks: str = ""  # goal tasks cloned and evaluated (ids / names, comma-separated; "" = every task; metaworld:
+    # the suite's tasks, MetaWorld names, "" = button-press-v3, drawer-close-v3, plate-slide-v3)
+    suite: str = "memtable"  # memtable | metaworld (robosteer.vla.suites)
+    camera: str = "corner"  # metaworld: the camera the policy sees through
+    max_steps: int = 150  # metaworld: an episode's step budget
     eval_trials: int = 1  # trials per evaluation state in the closing evaluation (0: none)
     threads: int = 0
 
@@ -43,9 +45,19 @@ class BCConfig:
             raise RobosteerError(f"bc lr must be > 0, got {self.lr}")
         if self.keypoints < 0 or self.init_range <= 0 or self.shift_px < 0 or self.keypoint_weight < 0:
             raise RobosteerError("bc keypoints, shift_px and keypoint_weight must be >= 0 and init_range > 0")
-        if self.keypoints and self.keypoint_weight and self.keypoints < SCENE_POINTS:
-            raise RobosteerError(f"bc keypoint_weight supervises {SCENE_POINTS} keypoints; give --keypoints >= "
-                                 f"{SCENE_POINTS} or --keypoint-weight 0")
+        points = self.make_suite().scene_points
+        if self.keypoints and self.keypoint_weight and self.keypoints < points:
+            raise RobosteerError(f"bc keypoint_weight supervises {points} keypoints; give --keypoints >= "
+                                 f"{points} or --keypoint-weight 0")
+
+    def make_suite(self):  # -> robosteer.vla.suites.Suite
+        from robosteer.vla.suites import get_suite
+
+        if self.suite == "memtable":
+            return get_suite("memtable")
+        names = tuple(t.strip() for t in self.tasks.split(",") if t.strip() and t.strip().lower() != "all")
+        return get_suite(self.suite, tasks=names, camera=self.camera, image_size=self.image_size,
+                         max_steps=self.max_steps)
 
 
 GROUP_BY = ("batch", "state")

@@ -1,4 +1,4 @@
-"""Evaluation of a token-action policy on MemTable-Goal: tasks x initial states x trials.
+"""Evaluation of a token-action policy on a goal suite (MemTable-Goal by default): tasks x initial states x trials.
 
 Every (task, state, trial) episode has its own seed (:func:`trial_seed`), so two policies evaluated on the
 same triples meet the same chance events and their outcomes pair up for an exact McNemar test
@@ -11,22 +11,25 @@ import json
 from pathlib import Path
 from typing import Any
 
-from robosteer.envs.memtable.goal import GOAL_TASKS, GoalEnv, state_seed
 from robosteer.eval.stats import wilson
 from robosteer.vla.rollout import run_policy
+from robosteer.vla.suites import MEMTABLE, Suite, close_env
 
 
-def trial_seed(task: int, state: int, trial: int) -> int:
-    return state_seed(task, state) * 1000 + int(trial)
+def trial_seed(task: int, state: int, trial: int, suite: Suite = MEMTABLE) -> int:
+    return suite.state_seed(task, state) * 1000 + int(trial)
 
 
-def episode_key(task: int, state: int, trial: int) -> str:
-    return f"{GOAL_TASKS[task].name}/{state}/{trial}"
+def episode_key(task: int, state: int, trial: int, suite: Suite = MEMTABLE) -> str:
+    return f"{suite.task_names[task]}/{state}/{trial}"
 
 
 def evaluate_policy(policy: Any, tasks: list[int], states: list[int], trials: int = 1, sample: bool = True,
-                    temperature: float = 1.0, batch: int = 256, progress: bool = False) -> dict[str, Any]:
-    """Outcomes of ``tasks x states x trials`` episodes, in batches of ``batch`` episodes stepped together."""
+                    temperature: float = 1.0, batch: int | None = None, progress: bool = False,
+                    suite: Suite = MEMTABLE) -> dict[str, Any]:
+    """Outcomes of ``tasks x states x trials`` episodes, in batches of ``batch`` episodes stepped together
+    (default: the suite's)."""
+    batch = batch or suite.batch
     triples = [(t, s, k) for t in tasks for s in states for k in range(trials)]
     outcomes: dict[str, bool] = {}
     steps: dict[str, int] = {}
@@ -37,25 +40,29 @@ def evaluate_policy(policy: Any, tasks: list[int], states: list[int], trials: in
         bar = tqdm(total=len(triples), desc="vla eval", unit="ep", leave=False)
     for lo in range(0, len(triples), batch):
         chunk = triples[lo: lo + batch]
-        seeds = [trial_seed(*c) for c in chunk]
-        env = GoalEnv([c[0] for c in chunk], [c[1] for c in chunk], noise_seeds=seeds)
-        ep = run_policy(env, policy, seeds, sample=sample, temperature=temperature)
+        seeds = [trial_seed(*c, suite=suite) for c in chunk]
+        env = suite.make_env([c[0] for c in chunk], [c[1] for c in chunk], noise_seeds=seeds)
+        try:
+            ep = run_policy(env, policy, seeds, sample=sample, temperature=temperature)
+        finally:
+            close_env(env)
         for c, ok, n in zip(chunk, ep.success.tolist(), ep.steps.tolist()):
-            outcomes[episode_key(*c)] = bool(ok)
-            steps[episode_key(*c)] = int(n)
+            outcomes[episode_key(*c, suite=suite)] = bool(ok)
+            steps[episode_key(*c, suite=suite)] = int(n)
         if bar is not None:
             bar.update(len(chunk))
     if bar is not None:
         bar.close()
-    return summarize(outcomes, {"task_ids": tasks, "states": states, "trials": trials, "sample": sample,
-                                "temperature": temperature}, steps)
+    return summarize(outcomes, {"suite": suite.name, "task_ids": tasks, "states": states, "trials": trials,
+                                "sample": sample, "temperature": temperature}, steps, suite)
 
 
-def summarize(outcomes: dict[str, bool], meta: dict[str, Any], steps: dict[str, int] | None = None) -> dict[str, Any]:
+def summarize(outcomes: dict[str, bool], meta: dict[str, Any], steps: dict[str, int] | None = None,
+              suite: Suite = MEMTABLE) -> dict[str, Any]:
     """Per-task rows (Wilson intervals, outcomes keyed ``state/trial``) and the overall rate, in the layout
     ``robosteer compare`` reads (``tasks``: rows with ``task`` and ``outcomes``)."""
     steps = steps or {}
-    names = [t.name for t in GOAL_TASKS]
+    names = list(suite.task_names)
     per_task: dict[str, dict[str, bool]] = {}
     for key, ok in outcomes.items():
         name, rest = key.split("/", 1)
@@ -64,19 +71,13 @@ def summarize(outcomes: dict[str, bool], meta: dict[str, Any], steps: dict[str, 
     for name, oks in per_task.items():
         k, n = sum(oks.values()), len(oks)
         lo, hi = wilson(k, n)
-        rows.append({"task": name, "id": names.index(name) if name in names else -1, "instruction": _instruction(name),
+        i = names.index(name) if name in names else -1
+        rows.append({"task": name, "id": i, "instruction": suite.instructions[i] if i >= 0 else "",
                      "successes": k, "episodes": n, "rate": k / n, "ci95": [lo, hi], "outcomes": oks,
                      "steps": {r: steps[f"{name}/{r}"] for r in oks if f"{name}/{r}" in steps}})
     k, n = sum(outcomes.values()), len(outcomes)
     lo, hi = wilson(k, n)
     return {**meta, "successes": k, "episodes": n, "rate": k / max(n, 1), "ci95": [lo, hi], "tasks": rows}
-
-
-def _instruction(name: str) -> str:
-    for t in GOAL_TASKS:
-        if t.name == name:
-            return t.instruction
-    return ""
 
 
 def task_table(result: dict[str, Any]) -> str:

@@ -12,9 +12,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-from robosteer.envs.memtable.goal import GOAL_TASKS
 from robosteer.vla.diagnostic import batch_spread, per_state, variance_split
 from robosteer.vla.evaluate import evaluate_policy, per_state_outcomes
+from robosteer.vla.suites import MEMTABLE, Suite
 
 
 def state_diagnostic(result: dict[str, Any], n_rollouts: int = 8, task: str | None = None) -> dict[str, Any]:
@@ -49,18 +49,19 @@ def plot_states(rows: list[dict], title: str, path: Path) -> Path:
 
 
 def write_state_diagnostic(policy: Any, task: int, states: list[int], trials: int, n_rollouts: int,
-                           temperature: float, out: str | Path, progress: bool = False) -> dict[str, Any]:
+                           temperature: float, out: str | Path, progress: bool = False,
+                           suite: Suite = MEMTABLE) -> dict[str, Any]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     res = evaluate_policy(policy, [task], states, trials, sample=temperature > 0, temperature=temperature,
-                          progress=progress)
+                          progress=progress, suite=suite)
     diag = state_diagnostic(res, n_rollouts)
-    name = GOAL_TASKS[task].name
-    full = {"task": name, "instruction": GOAL_TASKS[task].instruction, "rate": res["rate"], "ci95": res["ci95"],
+    name = suite.task_names[task]
+    full = {"task": name, "instruction": suite.instructions[task], "rate": res["rate"], "ci95": res["ci95"],
             "episodes": res["episodes"], "trials": trials, "temperature": temperature, **diag}
     (out / "states.json").write_text(json.dumps(full, indent=1) + "\n")
     v = diag["variance"]
-    plot_states(diag["states"], f"{GOAL_TASKS[task].instruction}: per-state success ({len(states)} states x "
+    plot_states(diag["states"], f"{suite.instructions[task]}: per-state success ({len(states)} states x "
                 f"{trials} trials), ICC {v['icc']:.2f}", out / "states.png")
     return full
 

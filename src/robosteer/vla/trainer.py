@@ -15,7 +15,8 @@ Groups (``group_by``):
   the paper blames (section 4.3.2) no longer enters the advantage.
 
 Dynamic sampling drops groups whose rewards are all equal and draws again, up to ``max_draws`` times the
-rollouts per step. Training states are ``TRAIN_STATES_START`` on, never the evaluation states 0..49; a
+rollouts per step. The suite (MemTable-Goal or MetaWorld) is the policy folder's (:func:`robosteer.vla.suites.
+suite_of`). Training states are the suite's training range, never the evaluation states 0..49; a
 curriculum restricts them to those whose success in a ``vla states --split train`` diagnostic is at least
 ``curriculum_min`` (0.6, section 4.3.4). ``bc_steps`` trains the module by behaviour cloning on expert
 demonstrations first (BC warm start, section 4.3.5).
@@ -37,8 +38,6 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
-from robosteer.envs.memtable.goal import (GOAL_TASKS, MAX_TRAIN_STATE, TRAIN_STATES_START, GoalEnv, is_eval_state,
-                                          parse_tasks, state_seed, task_id)
 from robosteer.errors import RobosteerError
 from robosteer.rl.advantages import grpo_advantages, zero_variance
 from robosteer.rl.losses import clipped_pg_loss, kl_k3
@@ -48,6 +47,7 @@ from robosteer.vla.config import VLATrainConfig
 from robosteer.vla.modules import attach, load_module, make_module, save_module
 from robosteer.vla.policy import VLAPolicy
 from robosteer.vla.rollout import run_policy
+from robosteer.vla.suites import Suite, close_env, suite_of
 
 # placement fields of a vla run: they may change on resume
 PLACEMENT = ("steps", "threads", "device", "eval_every", "save_every")
@@ -67,20 +67,25 @@ class Group:
 
 
 # ---------------------------------------------------------------------------------------------------- states
+def _suite(cfg: VLATrainConfig) -> Suite:
+    return suite_of(cfg.policy or None)
+
+
 def train_pool(cfg: VLATrainConfig) -> list[tuple[int, int]]:
     """The (task, state) pairs GRPO draws from: every training state of the tasks, or the curriculum's."""
-    tasks = parse_tasks(cfg.tasks)
+    suite = _suite(cfg)
+    tasks = suite.parse_tasks(cfg.tasks)
     if not cfg.curriculum:
         return [(t, -1) for t in tasks]  # -1: any training state, drawn uniformly
     path = Path(cfg.curriculum)
     if not path.is_file():
         raise RobosteerError(f"curriculum file {path} not found; write one with `robosteer vla states --split train`")
     diag = json.loads(path.read_text())
-    t = task_id(diag["task"])
+    t = suite.task_id(diag["task"])
     if t not in tasks:
         raise RobosteerError(f"curriculum {path} is for task {diag['task']}, not among the trained tasks")
     rows = diag["states"]
-    if any(is_eval_state(r["state"]) for r in rows):
+    if any(suite.is_eval_state(r["state"]) for r in rows):
         raise RobosteerError(f"curriculum {path} lists evaluation states: training on them leaks the evaluation; "
                              f"run `robosteer vla states --split train`")
     pool = [(t, int(r["state"])) for r in rows if r["rate"] >= cfg.curriculum_min]
@@ -91,13 +96,14 @@ def train_pool(cfg: VLATrainConfig) -> list[tuple[int, int]]:
 
 def draw_episodes(cfg: VLATrainConfig, pool: list[tuple[int, int]], rng: np.random.Generator) -> list[tuple[int, int, int]]:
     """``rollouts`` (task, state, group) triples: one group over random states (batch) or per state (state)."""
+    suite = _suite(cfg)
     n_states = cfg.rollouts if cfg.group_by == "batch" else cfg.rollouts // cfg.per_state
     picks = rng.integers(0, len(pool), size=n_states)
     drawn = []
     for i, p in enumerate(picks):
         t, s = pool[int(p)]
         if s < 0:
-            s = int(rng.integers(TRAIN_STATES_START, MAX_TRAIN_STATE + 1))
+            s = int(rng.integers(suite.train_start, suite.max_train_state + 1))
         drawn.append((t, s))
     if cfg.group_by == "batch":
         return [(t, s, 0) for t, s in drawn]
@@ -108,6 +114,7 @@ def collect(policy: VLAPolicy, cfg: VLATrainConfig, step: int, pool: list[tuple[
             timings: dict[str, float]) -> tuple[list[Group], dict[str, Any]]:
     """The kept groups of one step and what was drawn (a pure function of ``(cfg.seed, step)``)."""
     rng = np.random.default_rng([cfg.seed, step, 7])
+    suite = _suite(cfg)
     kept: list[Group] = []
     want = cfg.rollouts // (cfg.rollouts if cfg.group_by == "batch" else cfg.per_state)
     drawn = successes = 0
@@ -115,9 +122,13 @@ def collect(policy: VLAPolicy, cfg: VLATrainConfig, step: int, pool: list[tuple[
     states: list[int] = []
     for d in range(cfg.max_draws):
         triples = draw_episodes(cfg, pool, rng)
-        seeds = [int(state_seed(t, s)) * 1000 + int(rng.integers(0, 1000)) for t, s, _ in triples]
-        env = GoalEnv([t for t, _, _ in triples], [s for _, s, _ in triples], noise_seeds=seeds)
-        ep = run_policy(env, policy, seeds, sample=True, temperature=cfg.temperature, record=True, timings=timings)
+        seeds = [int(suite.state_seed(t, s)) * 1000 + int(rng.integers(0, 1000)) for t, s, _ in triples]
+        env = suite.make_env([t for t, _, _ in triples], [s for _, s, _ in triples], noise_seeds=seeds)
+        try:
+            ep = run_policy(env, policy, seeds, sample=True, temperature=cfg.temperature, record=True,
+                            timings=timings)
+        finally:
+            close_env(env)
         ok = ep.success.astype(float)
         drawn += len(triples)
         successes += int(ok.sum())
@@ -212,8 +223,8 @@ def bc_warm_start(policy: VLAPolicy, module: Any, cfg: VLATrainConfig) -> dict[s
     """Train only the module by cross-entropy on expert demonstrations (training states of the trained tasks)."""
     from robosteer.vla.bc import collect_demos
 
-    tasks = parse_tasks(cfg.tasks)
-    demos = collect_demos(cfg.bc_demos, tasks)
+    suite = _suite(cfg)
+    demos = collect_demos(cfg.bc_demos, suite.parse_tasks(cfg.tasks), suite=suite)
     tokens = torch.from_numpy(policy.action_tokens(demos.actions))
     params = [p for p in module.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.bc_lr)
@@ -221,7 +232,7 @@ def bc_warm_start(policy: VLAPolicy, module: Any, cfg: VLATrainConfig) -> dict[s
     losses = []
     for _ in range(cfg.bc_steps):
         rows = rng.integers(0, len(tokens), size=min(64, len(tokens)))
-        batch = policy.encode(demos.frames[rows], [GOAL_TASKS[t].instruction for t in demos.task[rows]])
+        batch = policy.encode(demos.frames[rows], [suite.instructions[t] for t in demos.task[rows]])
         loss = -policy.logprobs(batch, tokens[rows]).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -244,7 +255,8 @@ class _ModuleSaver:
 def evaluate_module(policy: VLAPolicy, cfg: VLATrainConfig) -> dict[str, float]:
     from robosteer.vla.evaluate import evaluate_policy
 
-    res = evaluate_policy(policy, parse_tasks(cfg.tasks), list(range(cfg.eval_states)), 1)
+    suite = _suite(cfg)
+    res = evaluate_policy(policy, suite.parse_tasks(cfg.tasks), list(range(cfg.eval_states)), 1, suite=suite)
     return {"rate": res["rate"], "episodes": res["episodes"]}
 
 
