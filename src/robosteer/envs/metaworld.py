@@ -324,10 +324,14 @@ class MetaWorldBatch:
         return act
 
     def close(self) -> None:
-        """Hand the envs back to the pool the next batch takes from (building one costs a MuJoCo model and
-        a renderer)."""
+        """Hand the envs back to the pool the next batch takes from (building one costs about a second and
+        ~115 MB, most of it the renderer), keeping at most :data:`POOL_SIZE` per kind and closing the rest."""
         for e in self.envs:
-            _POOL.setdefault((e.task, e.camera, e.image_size, e.max_steps), []).append(e)
+            free = _POOL.setdefault((e.task, e.camera, e.image_size, e.max_steps), [])
+            if len(free) < POOL_SIZE:
+                free.append(e)
+            else:
+                e.close()
         self.envs = []
 
     def __enter__(self) -> "MetaWorldBatch":
@@ -337,6 +341,7 @@ class MetaWorldBatch:
         self.close()
 
 
+POOL_SIZE = 16  # idle envs kept per (task, camera, size, budget)
 _POOL: dict[tuple[str, str, int, int], list[MetaWorldEnv]] = {}
 
 

@@ -103,8 +103,9 @@ class Suite:
 
     @property
     def batch(self) -> int:
-        """Episodes stepped together in evaluation (MetaWorld holds one MuJoCo env and renderer each)."""
-        return 256 if self.name == "memtable" else 64
+        """Episodes stepped together in evaluation (MetaWorld holds one MuJoCo env and renderer each, ~115 MB,
+        and steps them one after another, so a larger batch would only save policy calls)."""
+        return 256 if self.name == "memtable" else 16
 
     def task_id(self, task: "int | str") -> int:
         if self.name == "memtable":
