@@ -175,3 +175,19 @@ def test_the_frozen_vla_lever_clones_evaluates_and_steers_on_metaworld(tmp_path)
     m = read_metrics(tmp_path / "run")[-1]
     assert m["episodes_drawn"] == 2 and "grad_norm" in m
     assert json.loads((tmp_path / "pol" / "suite.json").read_text())["camera"] == "corner"
+
+
+def test_frames_stay_right_with_envs_of_other_tasks_alive():
+    """gymnasium makes a viewer's GL context current only when it creates it: an env rendering after another
+    task's env was built must switch to its own context, or it draws with the other's meshes."""
+    a = MetaWorldEnv("button-press-v3", "corner", image_size=64)
+    try:
+        first = a.reset(0)[0]["image"]
+        b = MetaWorldEnv("plate-slide-v3", "corner", image_size=64)
+        try:
+            b.reset(0)
+            np.testing.assert_array_equal(a.reset(0)[0]["image"], first)
+        finally:
+            b.close()
+    finally:
+        a.close()

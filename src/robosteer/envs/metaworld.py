@@ -110,11 +110,15 @@ class MetaWorldEnv:
     def _frame(self) -> np.ndarray | None:
         if not self.render:
             return None
+        # gymnasium makes a viewer's GL context current only when it creates it, so with several envs alive a
+        # render would draw this env's scene with the last-created env's context (its meshes and textures):
+        # wrong frames as soon as that env holds another task. Make ours current first.
+        viewer = self.env.unwrapped.mujoco_renderer._get_viewer("rgb_array")
+        viewer.make_context_current()
         img = self.env.render()
         if not self._scene_fast:  # the renderer's scene exists after the first render
             import mujoco
 
-            viewer = self.env.unwrapped.mujoco_renderer._get_viewer("rgb_array")
             viewer.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
             self._scene_fast = True
