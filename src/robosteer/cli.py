@@ -733,15 +733,14 @@ def vla_states(
     from robosteer.vla.suites import suite_of
 
     suite = suite_of(policy)
-    N_EVAL_STATES, check_state = suite.n_eval_states, suite.check_state
     t = _goal_tasks(task, suite)
     if len(t) != 1:
         raise RobosteerError("--task takes one goal task")
     if split not in ("eval", "train"):
         raise RobosteerError(f"unknown --split {split!r}; choose eval or train")
-    if split == "eval" and states > N_EVAL_STATES:
-        raise RobosteerError(f"--states {states}: there are {N_EVAL_STATES} evaluation states")
-    ids = list(range(states)) if split == "eval" else [check_state(suite.train_start + i) for i in range(states)]
+    if split == "eval" and states > suite.n_eval_states:
+        raise RobosteerError(f"--states {states}: there are {suite.n_eval_states} evaluation states")
+    ids = list(range(states)) if split == "eval" else [suite.check_state(suite.train_start + i) for i in range(states)]
     pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code)
     res = write_state_diagnostic(pol, t[0], ids, trials, batch_rollouts, temperature, out,
                                  progress=console.is_terminal, suite=suite)

@@ -61,7 +61,7 @@ def _import() -> tuple[Any, Any]:
         import metaworld  # noqa: F401  (registers Meta-World/*)
         from metaworld.policies import ENV_POLICY_MAP
     except ImportError as e:
-        raise RobosteerError(f"MetaWorld is not installed ({e.name}); run `bash scripts/setup_sims.sh` or "
+        raise RobosteerError(f"MetaWorld is not installed ({e.name}); run `bash scripts/setup-sims.sh metaworld` or "
                              "`pip install -e '.[sims]'`") from None
     return gym, ENV_POLICY_MAP
 

@@ -27,7 +27,7 @@ from robosteer.vla.action_tokenizer import ActionStats
 from robosteer.vla.config import BCConfig
 from robosteer.vla.policy import TinyVLASpec, VLAPolicy, build_tiny_vla
 from robosteer.vla.rollout import run_expert
-from robosteer.vla.suites import MEMTABLE, Suite, close_env
+from robosteer.vla.suites import MEMTABLE, Suite
 
 
 @dataclass
@@ -62,7 +62,7 @@ def collect_demos(demos_per_task: int, tasks: list[int] | None = None, start: in
             try:
                 part = run_expert(env, suite.expert(env))
             finally:
-                close_env(env)
+                env.close()
             ep = part if ep is None else _join(ep, part)
             if bar is not None:
                 bar.update(len(chunk))
@@ -153,7 +153,7 @@ def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str,
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.time()
-    tasks = list(range(len(suite.task_names))) if suite.name != "memtable" else suite.parse_tasks(cfg.tasks)
+    tasks = suite.parse_tasks(cfg.tasks)
     demos = collect_demos(cfg.demos_per_task, tasks, suite=suite, progress=progress)
     points = suite.scene_points
     supervise = bool(cfg.keypoints and cfg.keypoint_weight)

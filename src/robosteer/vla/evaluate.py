@@ -13,7 +13,7 @@ from typing import Any
 
 from robosteer.eval.stats import wilson
 from robosteer.vla.rollout import run_policy
-from robosteer.vla.suites import MEMTABLE, Suite, close_env
+from robosteer.vla.suites import MEMTABLE, Suite
 
 
 def trial_seed(task: int, state: int, trial: int, suite: Suite = MEMTABLE) -> int:
@@ -45,10 +45,10 @@ def evaluate_policy(policy: Any, tasks: list[int], states: list[int], trials: in
         try:
             ep = run_policy(env, policy, seeds, sample=sample, temperature=temperature)
         finally:
-            close_env(env)
+            env.close()
         for c, ok, n in zip(chunk, ep.success.tolist(), ep.steps.tolist()):
-            outcomes[episode_key(*c, suite=suite)] = bool(ok)
-            steps[episode_key(*c, suite=suite)] = int(n)
+            key = episode_key(*c, suite=suite)
+            outcomes[key], steps[key] = bool(ok), int(n)
         if bar is not None:
             bar.update(len(chunk))
     if bar is not None:

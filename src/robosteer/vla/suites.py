@@ -193,12 +193,6 @@ def get_suite(name: str = "memtable", **kw: Any) -> Suite:
     return Suite(name, **kw)
 
 
-def close_env(env: Any) -> None:
-    """Release what a suite's env holds (MetaWorld's envs go back to their pool)."""
-    if hasattr(env, "close"):
-        env.close()
-
-
 def suite_of(policy_dir: "str | Path | None") -> Suite:
     """The suite a policy folder was cloned on (``suite.json``; a folder without one is MemTable-Goal's)."""
     if policy_dir is None:
@@ -215,4 +209,4 @@ def suite_of(policy_dir: "str | Path | None") -> Suite:
 
 MEMTABLE = Suite()
 
-__all__ = ["MEMTABLE", "METAWORLD_TASKS", "SUITES", "SUITE_FILE", "Suite", "close_env", "get_suite", "suite_of"]
+__all__ = ["MEMTABLE", "METAWORLD_TASKS", "SUITES", "SUITE_FILE", "Suite", "get_suite", "suite_of"]

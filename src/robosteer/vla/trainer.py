@@ -28,6 +28,7 @@ resumed run ends identical to an uninterrupted one.
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from contextlib import contextmanager
@@ -47,7 +48,7 @@ from robosteer.vla.config import VLATrainConfig
 from robosteer.vla.modules import attach, load_module, make_module, save_module
 from robosteer.vla.policy import VLAPolicy
 from robosteer.vla.rollout import run_policy
-from robosteer.vla.suites import Suite, close_env, suite_of
+from robosteer.vla.suites import Suite, suite_of
 
 # placement fields of a vla run: they may change on resume
 PLACEMENT = ("steps", "threads", "device", "eval_every", "save_every")
@@ -67,8 +68,14 @@ class Group:
 
 
 # ---------------------------------------------------------------------------------------------------- states
+@functools.lru_cache(maxsize=8)
+def _policy_suite(policy: str) -> Suite:
+    return suite_of(policy or None)
+
+
 def _suite(cfg: VLATrainConfig) -> Suite:
-    return suite_of(cfg.policy or None)
+    """The policy folder's suite, read once per folder (a step draws and rolls out through it)."""
+    return _policy_suite(cfg.policy)
 
 
 def train_pool(cfg: VLATrainConfig) -> list[tuple[int, int]]:
@@ -128,7 +135,7 @@ def collect(policy: VLAPolicy, cfg: VLATrainConfig, step: int, pool: list[tuple[
             ep = run_policy(env, policy, seeds, sample=True, temperature=cfg.temperature, record=True,
                             timings=timings)
         finally:
-            close_env(env)
+            env.close()
         ok = ep.success.astype(float)
         drawn += len(triples)
         successes += int(ok.sum())

@@ -185,6 +185,9 @@ class GoalEnv:
             raise RobosteerError(f"GoalEnv.step takes actions [N={self.n}, 3], got {tuple(a.shape)}")
         return self.world.step(a, active)
 
+    def close(self) -> None:
+        """Nothing to release (the batched-env interface MetaWorld's batch shares: its envs go back to a pool)."""
+
     def info(self, i: int) -> dict:
         w = self.world
         return {"task": GOAL_TASKS[int(self.tasks[i])].name, "state": int(self.states[i]), "steps": int(w.t[i]),
