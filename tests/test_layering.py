@@ -15,7 +15,7 @@ LAYERS = [
     {"planners"},
     {"rollout"},
     {"eval"},
-    {"rl", "sft", "vla"},
+    {"rl", "sft", "vla", "diffusion"},
     {"study"},
     {"cli", "__main__", "bench"},
 ]
