@@ -154,7 +154,7 @@ def test_the_frozen_vla_lever_clones_evaluates_and_steers_on_metaworld(tmp_path)
     from robosteer.vla.config import BCConfig, VLATrainConfig
     from robosteer.vla.evaluate import evaluate_policy
     from robosteer.vla.policy import VLAPolicy
-    from robosteer.vla.suites import suite_of
+    from robosteer.envs.suites import suite_of
     from robosteer.vla.trainer import draw_episodes, read_metrics, train_pool, train_vla
 
     cfg = BCConfig(suite="metaworld", tasks="button-press-v3", demos_per_task=2, steps=3, batch=16, hidden=32,

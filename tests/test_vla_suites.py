@@ -3,7 +3,7 @@
 import pytest
 
 from robosteer.errors import RobosteerError
-from robosteer.vla.suites import MEMTABLE, Suite, get_suite, suite_of
+from robosteer.envs.suites import MEMTABLE, Suite, get_suite, suite_of
 
 
 def test_the_memtable_suite_is_memtable_goal():

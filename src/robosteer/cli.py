@@ -13,6 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from robosteer.config import config_options
+from robosteer.diffusion.config import VideoTrainConfig
 from robosteer.errors import RobosteerError
 from robosteer.rl.config import RLConfig
 from robosteer.sft.config import SFTConfig
@@ -26,7 +27,10 @@ hf_app = typer.Typer(no_args_is_help=True, help="The hf (Qwen-VL + LoRA) planner
 bench_app = typer.Typer(no_args_is_help=True, help="Throughput benchmarks (JSON out; more programs in benchmarks/).")
 vla_app = typer.Typer(no_args_is_help=True, help="The frozen token-action VLA on MemTable-Goal: build, clone, "
                                                   "evaluate, diagnose.")
-for _sub, _name in ((sft_app, "sft"), (mw_app, "metaworld"), (hf_app, "hf"), (bench_app, "bench"), (vla_app, "vla")):
+video_app = typer.Typer(no_args_is_help=True, help="The frozen video-diffusion planner and its samplers: train, "
+                                                    "generate, evaluate.")
+for _sub, _name in ((sft_app, "sft"), (mw_app, "metaworld"), (hf_app, "hf"), (bench_app, "bench"), (vla_app, "vla"),
+                    (video_app, "video")):
     app.add_typer(_sub, name=_name)
 console = Console(width=None if sys.stdout.isatty() else 160)
 
@@ -562,14 +566,14 @@ def hf_tiny_model(
 
 
 def _goal_tasks(text: str, suite: Any = None) -> list[int]:
-    from robosteer.vla.suites import MEMTABLE
+    from robosteer.envs.suites import MEMTABLE
 
     return (suite or MEMTABLE).parse_tasks(text)
 
 
 def _goal_states(text: str, suite: Any = None) -> list[int]:
     from robosteer.envs.registry import parse_seed_range
-    from robosteer.vla.suites import MEMTABLE
+    from robosteer.envs.suites import MEMTABLE
 
     check_state = (suite or MEMTABLE).check_state
 
@@ -696,7 +700,7 @@ def vla_eval(
     """Success per task with Wilson intervals over tasks x states x trials; --json pairs with `robosteer compare`."""
     from robosteer.vla.evaluate import evaluate_policy, write_eval
 
-    from robosteer.vla.suites import suite_of
+    from robosteer.envs.suites import suite_of
 
     out = _out_path(json_path, ".json")
     suite = suite_of(policy)
@@ -730,7 +734,7 @@ def vla_states(
     """The initial-state variance diagnostic: per-state success (Wilson), the share of reward variance the
     state explains (ICC), and how far an N-rollout batch's success moves by which states it drew."""
     from robosteer.vla.states import write_state_diagnostic
-    from robosteer.vla.suites import suite_of
+    from robosteer.envs.suites import suite_of
 
     suite = suite_of(policy)
     t = _goal_tasks(task, suite)
@@ -789,6 +793,43 @@ def bench_env(
            "--seconds", str(seconds)] + ([] if maniskill else ["--no-maniskill"]) + \
         ([] if simulators else ["--no-simulators"])
     raise typer.Exit(subprocess.call(cmd))
+
+
+
+@video_app.command("train")
+@config_options(VideoTrainConfig, skip=("threads", "device"))
+def video_train(
+    out: Path = typer.Option(..., "--out", help="Run folder, e.g. runs/video."),
+    preset_: str = typer.Option("default", "--preset", help="quick | default | gpu (robosteer.diffusion.config)"),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
+    threads: int = typer.Option(0, "--threads", min=0, help="Torch threads (0: torch's default)."),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda | auto (default: the preset's)."),
+    overrides: dict = None,
+) -> None:
+    """Train the video planner on expert videos (MemTable-Goal, or MetaWorld's scripted experts on three
+    cameras with --env metaworld); metrics.jsonl, checkpoints, samples.png; --resume continues exactly. Every
+    VideoTrainConfig field is an option; given ones override the preset."""
+    from robosteer.config import apply
+    from robosteer.diffusion.config import video_preset
+    from robosteer.diffusion.train import train_video
+    from robosteer.runs import PLACEMENT_FIELDS, read_config
+
+    over = {k: v for k, v in (overrides or {}).items() if v is not None}
+    place = {"threads": threads, **({"device": device} if device else {})}
+    if resume and (out / "config.json").exists():
+        cfg = apply(VideoTrainConfig(**read_config(out)),
+                    {**{k: v for k, v in over.items() if k in PLACEMENT_FIELDS}, **place})
+    else:
+        cfg = apply(video_preset(preset_), {**over, **place})
+
+    def info(m: dict) -> str:
+        text = f"v-loss {m['loss/v']:.4f}" + (f" align acc {m['train/align_acc']:.2f}" if "train/align_acc" in m else "")
+        return text + (f" | val v-loss {m['eval/v_loss']:.4f}" if "eval/v_loss" in m else "")
+
+    res = _train_with_progress("video", cfg.steps, info,
+                               lambda p: train_video(cfg, out, resume=resume, progress=p,
+                                                     show_collect=console.is_terminal))
+    console.print(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; model {res['model']}")
 
 
 def main() -> None:

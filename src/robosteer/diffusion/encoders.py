@@ -57,7 +57,8 @@ class TextEncoder(nn.Module):
         ids = [self.ids(t) for t in texts]
         flat = torch.tensor([i for row in ids for i in row], dtype=torch.long)
         offsets = torch.tensor(np.cumsum([0] + [len(r) for r in ids[:-1]]), dtype=torch.long)
-        return nn.functional.normalize(self.proj(self.embed(flat, offsets)), dim=-1)
+        dev = self.embed.weight.device
+        return nn.functional.normalize(self.proj(self.embed(flat.to(dev), offsets.to(dev))), dim=-1)
 
 
 def to_unit(frames: "np.ndarray | torch.Tensor") -> torch.Tensor:
@@ -81,7 +82,7 @@ class EmbeddedImageEncoder(nn.Module):
             nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(width * 2, dim))
 
     def forward(self, frames: "np.ndarray | torch.Tensor") -> torch.Tensor:
-        x = to_unit(frames)
+        x = to_unit(frames).to(self.net[0].weight.device)
         if x.shape[-1] != self.size or x.shape[-2] != self.size:
             raise RobosteerError(f"goal image is {x.shape[-2]}x{x.shape[-1]}, the video model's frames are "
                                  f"{self.size}x{self.size}")
@@ -121,7 +122,7 @@ class ClipImageEncoder(nn.Module):
 
     @torch.no_grad()
     def forward(self, frames: "np.ndarray | torch.Tensor") -> torch.Tensor:
-        x = (to_unit(frames) + 1.0) / 2.0
+        x = (to_unit(frames).to(self.mean.device) + 1.0) / 2.0
         x = nn.functional.interpolate(x, size=(self.res, self.res), mode="bicubic", align_corners=False).clamp(0, 1)
         out = self.model(pixel_values=(x - self.mean) / self.std)
         return nn.functional.normalize(out.image_embeds.float(), dim=-1)

@@ -1,5 +1,5 @@
 """Behaviour cloning of the embedded VLA on scripted-expert demonstrations of a goal suite (``robosteer vla bc``):
-MemTable-Goal by default, MetaWorld tasks with ``--suite metaworld`` (:mod:`robosteer.vla.suites`).
+MemTable-Goal by default, MetaWorld tasks with ``--suite metaworld`` (:mod:`robosteer.envs.suites`).
 
 Demonstrations come from the expert on *training* states only (the suite's ``train_start`` on; failed
 demonstrations are dropped). The model learns each action token by cross-entropy over the 256 action ids, teacher-forced, as
@@ -27,7 +27,7 @@ from robosteer.vla.action_tokenizer import ActionStats
 from robosteer.vla.config import BCConfig
 from robosteer.vla.policy import TinyVLASpec, VLAPolicy, build_tiny_vla
 from robosteer.vla.rollout import run_expert
-from robosteer.vla.suites import MEMTABLE, Suite
+from robosteer.envs.suites import MEMTABLE, Suite
 
 
 @dataclass

@@ -29,7 +29,7 @@ class BCConfig:
     shift_px: int = 3  # random-shift augmentation of each training image by up to this many pixels (0: none)
     tasks: str = ""  # goal tasks cloned and evaluated (ids / names, comma-separated; "" = every task; metaworld:
     # the suite's tasks, MetaWorld names, "" = button-press-v3, drawer-close-v3, plate-slide-v3)
-    suite: str = "memtable"  # memtable | metaworld (robosteer.vla.suites)
+    suite: str = "memtable"  # memtable | metaworld (robosteer.envs.suites)
     camera: str = "corner"  # metaworld: the camera the policy sees through
     max_steps: int = 150  # metaworld: an episode's step budget
     eval_trials: int = 1  # trials per evaluation state in the closing evaluation (0: none)
@@ -50,8 +50,8 @@ class BCConfig:
             raise RobosteerError(f"bc keypoint_weight supervises {points} keypoints; give --keypoints >= "
                                  f"{points} or --keypoint-weight 0")
 
-    def make_suite(self):  # -> robosteer.vla.suites.Suite
-        from robosteer.vla.suites import get_suite
+    def make_suite(self):  # -> robosteer.envs.suites.Suite
+        from robosteer.envs.suites import get_suite
 
         if self.suite == "memtable":
             return get_suite("memtable")

@@ -13,7 +13,7 @@ from typing import Any
 
 from robosteer.eval.stats import wilson
 from robosteer.vla.rollout import run_policy
-from robosteer.vla.suites import MEMTABLE, Suite
+from robosteer.envs.suites import MEMTABLE, Suite
 
 
 def trial_seed(task: int, state: int, trial: int, suite: Suite = MEMTABLE) -> int:

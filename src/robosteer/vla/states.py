@@ -14,7 +14,7 @@ from typing import Any
 
 from robosteer.vla.diagnostic import batch_spread, per_state, variance_split
 from robosteer.vla.evaluate import evaluate_policy, per_state_outcomes
-from robosteer.vla.suites import MEMTABLE, Suite
+from robosteer.envs.suites import MEMTABLE, Suite
 
 
 def state_diagnostic(result: dict[str, Any], n_rollouts: int = 8, task: str | None = None) -> dict[str, Any]:

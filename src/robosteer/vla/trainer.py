@@ -15,7 +15,7 @@ Groups (``group_by``):
   the paper blames (section 4.3.2) no longer enters the advantage.
 
 Dynamic sampling drops groups whose rewards are all equal and draws again, up to ``max_draws`` times the
-rollouts per step. The suite (MemTable-Goal or MetaWorld) is the policy folder's (:func:`robosteer.vla.suites.
+rollouts per step. The suite (MemTable-Goal or MetaWorld) is the policy folder's (:func:`robosteer.envs.suites.
 suite_of`). Training states are the suite's training range, never the evaluation states 0..49; a
 curriculum restricts them to those whose success in a ``vla states --split train`` diagnostic is at least
 ``curriculum_min`` (0.6, section 4.3.4). ``bc_steps`` trains the module by behaviour cloning on expert
@@ -48,7 +48,7 @@ from robosteer.vla.config import VLATrainConfig
 from robosteer.vla.modules import attach, load_module, make_module, save_module
 from robosteer.vla.policy import VLAPolicy
 from robosteer.vla.rollout import run_policy
-from robosteer.vla.suites import Suite, suite_of
+from robosteer.envs.suites import Suite, suite_of
 
 # placement fields of a vla run: they may change on resume
 PLACEMENT = ("steps", "threads", "device", "eval_every", "save_every")

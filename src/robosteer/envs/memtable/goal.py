@@ -131,9 +131,14 @@ class GoalEnv:
     """``N`` MemTable-Goal episodes stepped as arrays: ``step(actions[N, 3])``; frames only on ``observe``."""
 
     def __init__(self, tasks: "list[int] | np.ndarray", states: "list[int] | np.ndarray", size: int = 128,
-                 noise_seeds: "list[int] | None" = None):
+                 noise_seeds: "list[int] | None" = None, resample: str = "stride"):
         """``noise_seeds``: one per episode, seeding the world's chance events (grasp slips) so trials from one
-        initial state differ; by default the layout seed does."""
+        initial state differ; by default the layout seed does. ``resample``: how frames shrink to ``size``:
+        ``stride`` keeps every k-th pixel (what the cloned VLAs were trained on), ``area`` averages k x k blocks
+        (small frames that keep thin parts such as the gripper's fingers)."""
+        if resample not in ("stride", "area"):
+            raise RobosteerError(f"unknown resample {resample!r} (stride or area)")
+        self.resample = resample
         tasks, states = [task_id(int(t)) for t in tasks], [check_state(s) for s in states]
         if len(tasks) != len(states) or not tasks:
             raise RobosteerError(f"GoalEnv needs one task per state, got {len(tasks)} tasks and {len(states)} states")
@@ -168,7 +173,13 @@ class GoalEnv:
         idx = np.nonzero(~self.world.done)[0] if idx is None else np.asarray(idx, np.int64)
         frames = render(self.world, idx)
         k = SIZE // self.size
-        return frames[:, ::k, ::k] if k > 1 else frames
+        if k == 1:
+            return frames
+        if self.resample == "area":
+            n = len(frames)
+            blocks = frames.reshape(n, self.size, k, self.size, k, 3).astype(np.float32).mean((2, 4))
+            return np.rint(blocks).astype(np.uint8)
+        return frames[:, ::k, ::k]
 
     def scene(self, idx: "np.ndarray | list[int]") -> np.ndarray:
         """float32 ``[len(idx), 7, 2]``: the (y, x) image positions of the three cubes, bin, pad, button and

@@ -1,4 +1,4 @@
-"""Goal suites: the task sets a token-action policy is cloned, steered and evaluated on.
+"""Goal suites: the task sets a token-action policy or a video planner is trained, steered and evaluated on.
 
 A suite names its tasks and their instructions, splits initial states into evaluation states (``0..49``) and a
 disjoint range of training states, builds the batched env of a list of (task, state) episodes and its scripted
@@ -154,17 +154,26 @@ class Suite:
         return 10_000 * (int(task) + 1) + self.check_state(state)
 
     # ------------------------------------------------------------------------------------------- envs
-    def make_env(self, tasks: list[int], states: list[int], noise_seeds: "list[int] | None" = None) -> Any:
+    def make_env(self, tasks: list[int], states: list[int], noise_seeds: "list[int] | None" = None,
+                 frame_size: "int | None" = None, camera: "str | None" = None) -> Any:
         """The batched env of episodes ``(tasks[i], states[i])``; ``noise_seeds`` seed chance events where the
-        simulator has them (MuJoCo steps deterministically: MetaWorld ignores them)."""
+        simulator has them (MuJoCo steps deterministically: MetaWorld ignores them). ``frame_size`` and
+        ``camera`` override the suite's frames (MemTable: area-averaged from its 256 px camera; by default
+        every second pixel, 128 px)."""
         if self.name == "memtable":
             from robosteer.envs.memtable.goal import GoalEnv
 
-            return GoalEnv(tasks, states, noise_seeds=noise_seeds)
-        from robosteer.envs.metaworld import MetaWorldBatch
+            if frame_size is None:
+                return GoalEnv(tasks, states, noise_seeds=noise_seeds)
+            return GoalEnv(tasks, states, size=frame_size, noise_seeds=noise_seeds, resample="area")
+        from robosteer.envs.metaworld import CAMERAS, MetaWorldBatch
 
+        camera = camera or self.camera
+        if camera not in CAMERAS:
+            raise RobosteerError(f"unknown MetaWorld camera {camera!r}; choose one of {', '.join(CAMERAS)}")
         return MetaWorldBatch([self.tasks[self.task_id(int(t))] for t in tasks],
-                              [self.check_state(s) for s in states], self.camera, self.image_size, self.max_steps)
+                              [self.check_state(s) for s in states], camera, frame_size or self.image_size,
+                              self.max_steps)
 
     def expert(self, env: Any) -> Any:
         if self.name == "memtable":
