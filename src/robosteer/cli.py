@@ -832,6 +832,73 @@ def video_train(
     console.print(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; model {res['model']}")
 
 
+
+def _sampler_spec(sampler: str, lam: float, rho: float, goal_embed: str, steps: int, cfg_scale: float) -> Any:
+    from robosteer.diffusion.sample import SamplerSpec
+
+    if goal_embed not in ("on", "off", "forward"):
+        raise RobosteerError(f"--goal-embed must be on, off or forward, got {goal_embed!r}")
+    place = "none" if goal_embed == "off" else ("forward" if goal_embed == "forward" or sampler == "ddim" else "backward")
+    return SamplerSpec(sampler, lam=lam, rho=rho, goal_embed=place, steps=steps, cfg_scale=cfg_scale,
+                       cfg_scale_flip=cfg_scale)
+
+
+@video_app.command("eval")
+def video_eval(
+    model_: Path = typer.Option(..., "--model", help="A video run folder (robosteer video train) or a model folder."),
+    task: str = typer.Option("all", "--task", help="Tasks (ids / names, comma-separated; all = the model's)."),
+    sampler: str = typer.Option("ddim", "--sampler", help="ddim | bidir | vibid"),
+    lam: float = typer.Option(0.5, "--lam", help="bidir: weight of the forward pass, eq. 1 (1 = plain DDIM)."),
+    rho: float = typer.Option(1.0, "--rho", help="bidir: re-noise scale, eq. 2."),
+    goal: str = typer.Option("none", "--goal", help="sim | none | generator:MODULE:FUNCTION | command:CMD"),
+    goal_embed: str = typer.Option("off", "--goal-embed", help="on (the goal pass: backward for bidir/vibid, forward "
+                                                               "for ddim) | off | forward (the forward-only ablation)."),
+    replan: str = typer.Option("none", "--replan", help="none (one video, NR) | full (replan on stall, at most 5)."),
+    steps: int = typer.Option(10, "--steps", min=1, help="DDIM sampling steps."),
+    cfg_scale: float = typer.Option(1.0, "--cfg-scale", help="vibid: classifier-free guidance scale."),
+    episodes: int = typer.Option(50, "--episodes", min=1, help="Evaluation states per task (the first N of 0..49)."),
+    seeds: Optional[str] = typer.Option(None, "--seeds", help="Evaluation states A-B (inclusive); overrides --episodes."),
+    threads: int = typer.Option(0, "--threads", min=0, help="Torch threads (0: torch's default)."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Write the result here (robosteer compare pairs two)."),
+) -> None:
+    """Evaluate a frozen video planner under a sampler on held-out MemTable-Goal states: per-task success with
+    Wilson intervals, valid plans, per-episode outcomes (JSON)."""
+    import torch
+
+    from robosteer.diffusion.evaluate import evaluate_video, write_eval
+    from robosteer.diffusion.model import VideoPlanner, resolve_model
+    from robosteer.envs.registry import parse_seed_range
+    from robosteer.envs.suites import get_suite
+
+    spec = _sampler_spec(sampler, lam, rho, goal_embed, steps, cfg_scale)
+    out = _out_path(json_path)
+    if threads:
+        torch.set_num_threads(threads)
+    path = resolve_model(model_)
+    model = VideoPlanner.load(path)
+    if model.spec.env != "memtable":
+        raise RobosteerError(f"{path} was trained on {model.spec.env}; robosteer video eval runs MemTable-Goal models")
+    suite = get_suite("memtable")
+    names = model.spec.tasks if task.strip().lower() in ("", "all") else [suite.task_names[t] for t in
+                                                                           suite.parse_tasks(task)]
+    tasks = [suite.task_id(n) for n in names]
+    states = parse_seed_range(seeds) if seeds is not None else list(range(min(episodes, suite.n_eval_states)))
+    res = evaluate_video(model, tasks, states, spec, goal=goal, replan=replan, progress=console.is_terminal)
+    res["model"] = str(path)
+    table = Table(title=f"{res['planner']} on {res['episodes']} episodes, goal {goal}")
+    for col in ("task", "success", "95% CI", "valid plans", "videos / episode"):
+        table.add_column(col)
+    for r in res["tasks"]:
+        table.add_row(r["task"], f"{r['success']:.3f}", f"[{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]",
+                      f"{r['valid_episodes']}/{r['episodes']}", f"{r['mean_videos']:.2f}")
+    table.add_row("all", f"{res['success']:.3f}", f"[{res['ci95'][0]:.3f}, {res['ci95'][1]:.3f}]",
+                  f"{res['valid_episodes']}/{res['episodes']}", "")
+    console.print(table)
+    if out is not None:
+        write_eval(res, out)
+        console.print(f"wrote {out}")
+
+
 def main() -> None:
     try:
         app()

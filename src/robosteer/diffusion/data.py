@@ -78,7 +78,7 @@ def collect_videos(suite: Suite, tasks: list[int], episodes_per_task: int, size:
                 chunk = todo[lo: lo + suite.batch]
                 env = suite.make_env([t] * len(chunk), chunk, frame_size=size, camera=cam or None)
                 try:
-                    eps = _record(env, suite.expert(env))
+                    eps = record_episodes(env, suite.expert(env))
                 finally:
                     env.close()
                 for k, (ok, fr) in enumerate(eps):
@@ -100,7 +100,7 @@ def collect_videos(suite: Suite, tasks: list[int], episodes_per_task: int, size:
                   np.array(states))
 
 
-def _record(env: Any, expert: Any) -> list[tuple[bool, np.ndarray]]:
+def record_episodes(env: Any, expert: Any) -> list[tuple[bool, np.ndarray]]:
     """Run every episode of ``env`` with ``expert``; per episode (success, uint8 frames [T + 1, S, S, 3])."""
     n = env.n
     seq: list[list[np.ndarray]] = [[] for _ in range(n)]
@@ -116,4 +116,4 @@ def _record(env: Any, expert: Any) -> list[tuple[bool, np.ndarray]]:
     return [(bool(ok[i]), np.stack(seq[i] + [last[i]])) for i in range(n)]
 
 
-__all__ = ["Videos", "collect_videos"]
+__all__ = ["Videos", "collect_videos", "record_episodes"]

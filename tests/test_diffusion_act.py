@@ -1,0 +1,88 @@
+"""From videos to actions on MemTable-Goal: the expert's own videos must become plans that succeed about as
+often as the expert does (on evaluation states), a video in which nothing happens must give no plan (counted
+invalid), and noise must never crash an episode."""
+
+import numpy as np
+import pytest
+
+from robosteer.diffusion.act import memtable_plan
+from robosteer.diffusion.data import record_episodes
+from robosteer.diffusion.evaluate import run_memtable, summarise
+from robosteer.envs.memtable.goal import GoalEnv
+from robosteer.envs.suites import get_suite
+
+SIZE = 32
+
+
+def expert_videos(tasks, states):
+    suite = get_suite("memtable")
+    env = suite.make_env(tasks, states, frame_size=SIZE)
+    eps = record_episodes(env, suite.expert(env))
+
+    def videos(frames, instr, goals, seeds, idx):
+        out = []
+        for i in idx:
+            fr = eps[i][1]
+            out.append(fr[np.linspace(0, len(fr) - 1, 8).round().astype(int)[1:]])
+        return np.stack(out)
+
+    return videos, float(np.mean([ok for ok, _ in eps]))
+
+
+def test_expert_videos_become_plans_that_succeed_as_often_as_the_expert():
+    tasks = [t for t in range(10) for _ in range(10)]
+    states = [s for _ in range(10) for s in range(10)]
+    videos, expert = expert_videos(tasks, states)
+    res = summarise(run_memtable(videos, tasks, states, SIZE, None, "none"), {})
+    assert res["valid_episodes"] == 100
+    assert res["success"] >= expert - 0.12, (res["success"], expert)
+    assert res["success"] >= 0.8
+
+
+def test_a_still_video_gives_no_plan_and_noise_never_crashes():
+    env = GoalEnv([1, 3], [0, 1], size=SIZE, resample="area")
+    frames = env.observe([0, 1])
+    still = np.repeat(frames[:, None], 7, axis=1)
+    for i in range(2):
+        plan = memtable_plan(env.world, i, still[i])
+        assert not plan.valid and "nothing changes" in plan.reason
+    rng = np.random.default_rng(0)
+
+    def noise(frames, instr, goals, seeds, idx):
+        return rng.integers(0, 256, size=(len(idx), 7, SIZE, SIZE, 3), dtype=np.uint8)
+
+    for replan in ("none", "full"):
+        recs = run_memtable(noise, [0, 1, 6], [0, 1, 2], SIZE, None, replan)
+        assert len(recs) == 3 and all(r["videos"] >= 1 for r in recs)
+        if replan == "none":
+            assert all(r["videos"] == 1 for r in recs)
+        else:
+            assert all(r["videos"] <= 6 for r in recs)
+
+
+def test_full_replanning_recovers_from_a_still_first_video():
+    tasks, states = [6, 2], [3, 4]
+    good, _ = expert_videos(tasks, states)
+    calls = {"n": 0}
+
+    def first_still(frames, instr, goals, seeds, idx):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            return np.repeat(frames[:, None], 7, axis=1)
+        return good(frames, instr, goals, seeds, idx)
+
+    nr = run_memtable(first_still, tasks, states, SIZE, None, "none")
+    assert not any(r["success"] for r in nr) and all(not r["first_plan_valid"] for r in nr)
+    calls["n"] = 0
+    full = run_memtable(first_still, tasks, states, SIZE, None, "full")
+    assert all(r["videos"] >= 2 for r in full)
+    assert sum(r["success"] for r in full) >= 1
+
+
+@pytest.mark.parametrize("bad", ["nope", "generator:only"])
+def test_unknown_goal_source_is_one_line(bad):
+    from robosteer.diffusion.goals import check_source
+    from robosteer.errors import RobosteerError
+
+    with pytest.raises(RobosteerError):
+        check_source(bad)
