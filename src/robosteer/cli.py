@@ -899,6 +899,58 @@ def video_eval(
         console.print(f"wrote {out}")
 
 
+
+@video_app.command("sweep")
+def video_sweep(
+    model_: Path = typer.Option(..., "--model", help="A video run folder (robosteer video train) or a model folder."),
+    task: str = typer.Option("press_then_bin_red", "--task", help="Tasks (ids / names, comma-separated)."),
+    goal: str = typer.Option("sim", "--goal", help="sim | generator:MODULE:FUNCTION | command:CMD"),
+    goal_embed: str = typer.Option("off", "--goal-embed", help="on (goal embedding in the backward pass) | off"),
+    replan: str = typer.Option("none", "--replan", help="none | full"),
+    lambdas: str = typer.Option("0.1,0.3,0.5,0.7,0.9", "--lambdas"),
+    rhos: str = typer.Option("0.0,0.3,0.5,0.7,1.0", "--rhos"),
+    steps: int = typer.Option(10, "--steps", min=1, help="DDIM sampling steps."),
+    episodes: int = typer.Option(25, "--episodes", min=1, help="Evaluation states per task (the first N of 0..49)."),
+    threads: int = typer.Option(0, "--threads", min=0),
+    out: Path = typer.Option(Path("runs/video-sweep"), "--out", help="Folder for sweep.json, heatmap.png, lambda.png."),
+) -> None:
+    """Bidirectional DDIM over lambda x rho against plain DDIM on the same states: sweep.json (each cell with
+    its paired p), a success heat map and the lambda curve at rho = 1."""
+    import torch
+
+    from robosteer.diffusion.model import VideoPlanner, resolve_model
+    from robosteer.diffusion.sweep import best_cell, plot_sweep, run_sweep, write_sweep
+    from robosteer.envs.suites import get_suite
+
+    if goal_embed not in ("on", "off"):
+        raise RobosteerError(f"--goal-embed must be on or off, got {goal_embed!r}")
+
+    def floats(text: str, flag: str) -> tuple[float, ...]:
+        try:
+            vals = tuple(float(v) for v in text.split(",") if v.strip())
+        except ValueError:
+            raise RobosteerError(f"{flag} must be comma-separated numbers, got {text!r}") from None
+        if not vals or any(not 0.0 <= v <= 1.0 for v in vals):
+            raise RobosteerError(f"{flag} values must lie in [0, 1], got {text!r}")
+        return vals
+
+    lams, rs = floats(lambdas, "--lambdas"), floats(rhos, "--rhos")
+    if threads:
+        torch.set_num_threads(threads)
+    model = VideoPlanner.load(resolve_model(model_))
+    suite = get_suite("memtable")
+    tasks = suite.parse_tasks(task)
+    states = list(range(min(episodes, suite.n_eval_states)))
+    sw = run_sweep(model, tasks, states, goal=goal, goal_embed=goal_embed == "on", lambdas=lams, rhos=rs,
+                   replan=replan, steps=steps, log=lambda m: console.print(m, markup=False, highlight=False))
+    write_sweep(sw, out)
+    pngs = plot_sweep(sw, out, rho_curve=1.0 if 1.0 in rs else rs[-1])
+    b = best_cell(sw)
+    console.print(f"plain DDIM {sw['ddim']['success']:.3f}; best lambda {b['lam']:g} rho {b['rho']:g}: "
+                  f"{b['success']:.3f} (paired p {b['p_mcnemar']:.2g}); wrote {out / 'sweep.json'}, "
+                  + ", ".join(str(p) for p in pngs))
+
+
 def main() -> None:
     try:
         app()
