@@ -235,13 +235,13 @@ def render(
 def demo(
     study_: str = typer.Option("memory", "--study",
                                help="memory: the memory-planner study | prompt: soft prompt and attention prefix "
-                                    "GRPO on the frozen tiny VLA"),
+                                    "GRPO on the frozen tiny VLA | guidance: samplers of a frozen video planner"),
     preset: str = typer.Option("default", "--preset",
                                help="memory: quick (about 3 min, CI) | default (at most 20 min) | lite (all SFT "
                                     "data, about 23 min) | study (GRPO at 16 groups a step from SFT step 1,000: "
-                                    "hours). prompt: quick (about 3 min) | default (at most 25 min)"),
+                                    "hours). prompt: quick (about 3 min) | default (at most 25 min). guidance: quick | default"),
     out: Optional[Path] = typer.Option(None, "--out", help="Study folder (a rerun resumes it; default "
-                                                           "runs/demo, or runs/demo-prompt for --study prompt)."),
+                                                           "runs/demo, runs/demo-prompt or runs/demo-guidance)."),
     threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: torch's default)."),
     workers: int = typer.Option(0, "--workers", min=0,
                                 help="memory study: processes that train and evaluate the GRPO conditions side "
@@ -259,8 +259,11 @@ def demo(
     if study_ == "prompt":
         _demo_prompt(preset, out or Path("runs/demo-prompt"), threads)
         return
+    if study_ == "guidance":
+        _demo_guidance(preset, out or Path("runs/demo-guidance"), threads)
+        return
     if study_ != "memory":
-        raise RobosteerError(f"unknown --study {study_!r}; choose memory or prompt")
+        raise RobosteerError(f"unknown --study {study_!r}; choose memory, prompt or guidance")
     out = out or Path("runs/demo")
     from robosteer.study import run_study
     from robosteer.study.report import wall_text
@@ -276,6 +279,28 @@ def demo(
                       f"[{lo:.3f}, {hi:.3f}]", f"{r['valid_episodes']}/{r['episodes']}", f"{r['mean_progress']:.3f}")
     console.print(table)
     console.print(f"wrote {out / 'report.md'}, {out / 'report.html'}, {out / 'study.json'} in {wall_text(study)}")
+
+
+def _demo_guidance(preset: str, out: Path, threads: int) -> None:
+    from rich.table import Table
+
+    from robosteer.study.guidance import get_guidance_preset, run_guidance_study
+
+    p = get_guidance_preset(preset)
+    study = run_guidance_study(p, out, log=lambda m: console.print(m, markup=False, highlight=False), threads=threads,
+                               command=f"robosteer demo --study guidance --preset {preset} --out {out}")
+    for key, title in (("table1", "No-Replan"), ("table2", "Full")):
+        table = Table(title=f"{title}: {', '.join(study['tasks'])}, paired with plain DDIM")
+        for col in ("row", "success (mean ± std)", "pooled 95% CI", "vs plain DDIM", "McNemar p"):
+            table.add_column(col)
+        for r in study[key]:
+            pr = r.get("paired")
+            table.add_row(r["name"], f"{r['success_mean']:.3f} ± {r['success_std']:.3f}",
+                          f"[{r['pooled_ci95'][0]:.3f}, {r['pooled_ci95'][1]:.3f}]",
+                          f"{pr['difference']:+.3f}" if pr else "", f"{pr['p_mcnemar']:.3g}" if pr else "")
+        console.print(table)
+    console.print(f"wrote {out / 'report.md'}, {out / 'report.html'}, {out / 'study.json'} in "
+                  f"{study['wall_s'] / 60:.1f} min")
 
 
 def _demo_prompt(preset: str, out: Path, threads: int) -> None:

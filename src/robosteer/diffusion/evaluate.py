@@ -44,13 +44,18 @@ def model_videos(model: Any, spec: SamplerSpec) -> VideoFn:
     return fn
 
 
-def episode_seed(task: int, state: int, replan: int) -> int:
-    return (int(task) * 1000 + int(state)) * 16 + int(replan)
+def episode_seed(task: int, state: int, replan: int, trial: int = 0) -> int:
+    """The sampler seed of an episode's ``replan``-th video: the same for every sampler, so they pair."""
+    return ((int(task) * 10_000_000 + int(state)) * 64 + int(trial)) * 8 + int(replan)
 
 
 def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int, goals: np.ndarray | None,
-                 replan: str = "none", progress: Callable[[int], None] | None = None) -> list[dict[str, Any]]:
-    """Episodes ``(tasks[i], states[i])`` driven by videos; one record per episode."""
+                 replan: str = "none", progress: Callable[[int], None] | None = None,
+                 trials: list[int] | None = None, record: "set[int] | None" = None) -> list[dict[str, Any]]:
+    """Episodes ``(tasks[i], states[i])`` driven by videos; one record per episode. ``trials[i]`` (default 0)
+    seeds the sampler apart for repeated trials of one state; the actor and the world do not depend on it.
+    Episodes in ``record`` also keep their executed frames (every control step) and generated videos
+    (``frames``, ``generated``: uint8 arrays)."""
     from robosteer.actors.grounded import GroundedActor
     from robosteer.envs.memtable.goal import GOAL_TASKS, GoalEnv
 
@@ -69,6 +74,10 @@ def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int
     given_up = np.zeros(n, bool)
     still = np.zeros(n, np.int64)
     instr = [GOAL_TASKS[t].instruction for t in tasks]
+    trials = [0] * n if trials is None else list(trials)
+    record = set() if record is None else set(record)
+    kept_frames: dict[int, list[np.ndarray]] = {i: [] for i in record}
+    kept_videos: dict[int, list[np.ndarray]] = {i: [] for i in record}
     budget = 1 if replan == "none" else 1 + MAX_REPLANS
     finished = 0
     while True:
@@ -81,9 +90,11 @@ def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int
             given_up[need[plans[need] >= budget]] = True
             if len(can):
                 frames = env.observe(can)
-                seeds = [episode_seed(tasks[i], states[i], plans[i]) for i in can]
+                seeds = [episode_seed(tasks[i], states[i], plans[i], trials[i]) for i in can]
                 vids = videos(frames, [instr[i] for i in can], None if goals is None else goals[can], seeds, can)
                 for k, i in enumerate(can):
+                    if int(i) in record:
+                        kept_videos[int(i)].append(vids[k])
                     plan = memtable_plan(w, int(i), vids[k])
                     reasons[i].append(plan.reason)
                     if plans[i] == 0:
@@ -101,6 +112,11 @@ def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int
         live = ~w.done & ~given_up
         if not live.any():
             break
+        if record:
+            rec_now = [i for i in record if live[i]]
+            if rec_now:
+                for i, f in zip(rec_now, env.observe(rec_now)):
+                    kept_frames[i].append(f)
         before = w.gpos.copy()
         env.step(actor.act(w), active=live)
         moved = np.abs(w.gpos - before).max(1)
@@ -118,9 +134,13 @@ def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int
     if progress is not None and n > finished:
         progress(n - finished)
     ok = env.success
-    return [{"task": GOAL_TASKS[tasks[i]].name, "seed": int(states[i]), "success": bool(ok[i]),
-             "first_plan_valid": bool(first_valid[i]), "videos": int(plans[i]), "invalid_plans": int(invalid[i]),
-             "steps": int(w.t[i]), "plans": reasons[i]} for i in range(n)]
+    out = [{"task": GOAL_TASKS[tasks[i]].name, "seed": f"{int(states[i])}/{int(trials[i])}", "success": bool(ok[i]),
+            "first_plan_valid": bool(first_valid[i]), "videos": int(plans[i]), "invalid_plans": int(invalid[i]),
+            "steps": int(w.t[i]), "plans": reasons[i]} for i in range(n)]
+    for i in record:
+        out[i]["frames"] = np.stack(kept_frames[i] + [env.observe([i])[0]])
+        out[i]["generated"] = np.stack(kept_videos[i]) if kept_videos[i] else np.zeros((0,), np.uint8)
+    return out
 
 
 def summarise(records: list[dict[str, Any]], header: dict[str, Any]) -> dict[str, Any]:
@@ -143,8 +163,13 @@ def summarise(records: list[dict[str, Any]], header: dict[str, Any]) -> dict[str
 
 
 def evaluate_video(model: Any, tasks: list[int], states: list[int], spec: SamplerSpec, goal: str = "none",
-                   replan: str = "none", progress: bool = False) -> dict[str, Any]:
-    """``model`` on MemTable-Goal episodes tasks x states under ``spec``; the summary of :func:`summarise`."""
+                   replan: str = "none", progress: bool = False, trials: int = 1,
+                   selection: bool = False, record: "set[int] | None" = None) -> dict[str, Any]:
+    """``model`` on MemTable-Goal episodes tasks x states x trials under ``spec``; the summary of
+    :func:`summarise` (episode keys ``state/trial``). ``selection``: the states are training states used to
+    choose a sampler's settings (never the evaluation states the result is reported on). Episodes in
+    ``record`` (indices into tasks x states x trials) come back under ``recorded`` with their frames, videos and
+    goal frame (arrays: drop the key before writing JSON)."""
     from robosteer.envs.memtable.goal import GOAL_TASKS
     from robosteer.envs.suites import get_suite
 
@@ -154,11 +179,15 @@ def evaluate_video(model: Any, tasks: list[int], states: list[int], spec: Sample
     if model.spec.env != "memtable":
         raise RobosteerError(f"this video model was trained on {model.spec.env}; evaluate it there (--env {model.spec.env})")
     suite = get_suite("memtable")
-    ep_tasks = [t for t in tasks for _ in states]
-    ep_states = [s for _ in tasks for s in states]
+    ep_tasks = [t for t in tasks for _ in states for _ in range(trials)]
+    ep_states = [s for _ in tasks for s in states for _ in range(trials)]
+    ep_trials = [j for _ in tasks for _ in states for j in range(trials)]
     for s in states:
-        if not suite.is_eval_state(s):
-            raise RobosteerError(f"state {s} is not an evaluation state (0..{suite.n_eval_states - 1})")
+        suite.check_state(s)
+        if suite.is_eval_state(s) == selection:
+            raise RobosteerError(f"state {s} is {'an evaluation' if selection else 'a training'} state; "
+                                 + ("selection uses training states" if selection else
+                                    f"evaluation states are 0..{suite.n_eval_states - 1}"))
     for t in set(ep_tasks):
         if GOAL_TASKS[t].instruction not in model.spec.instructions:
             raise RobosteerError(f"the video model was not trained on task {GOAL_TASKS[t].name}; train it with "
@@ -178,12 +207,16 @@ def evaluate_video(model: Any, tasks: list[int], states: list[int], spec: Sample
 
         bar = tqdm(total=len(ep_tasks), desc=f"video eval {spec.label()}", unit="ep", leave=False)
     records = run_memtable(model_videos(model, spec), ep_tasks, ep_states, size, goals, replan,
-                           progress=bar.update if bar is not None else None)
+                           progress=bar.update if bar is not None else None, trials=ep_trials, record=record)
     if bar is not None:
         bar.close()
     header = {"planner": f"video:{spec.label()}" + ("" if replan == "none" else "+replan"), "env": "memtable",
               "sampler": asdict(spec), "goal": goal, "replan": replan, "seconds": time.time() - t0}
-    return summarise(records, header)
+    res = summarise(records, header)
+    if record:
+        res["recorded"] = {i: {**{k: records[i][k] for k in ("task", "seed", "success", "plans", "frames", "generated")},
+                               "goal": None if goals is None else goals[i]} for i in record}
+    return res
 
 
 def write_eval(res: dict[str, Any], path: str | Path) -> Path:

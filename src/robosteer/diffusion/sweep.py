@@ -28,15 +28,17 @@ def _outcomes(res: dict[str, Any]) -> dict[str, bool]:
 
 def run_sweep(model: Any, tasks: list[int], states: list[int], goal: str = "sim", goal_embed: bool = False,
               lambdas: tuple[float, ...] = LAMBDAS, rhos: tuple[float, ...] = RHOS, replan: str = "none",
-              steps: int = 10, log: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Plain DDIM, then every (lambda, rho); each cell's success, Wilson interval and paired p against DDIM."""
-    base = evaluate_video(model, tasks, states, SamplerSpec("ddim", steps=steps), goal="none", replan=replan)
+              steps: int = 10, log: Callable[[str], None] | None = None, selection: bool = False) -> dict[str, Any]:
+    """Plain DDIM, then every (lambda, rho); each cell's success, Wilson interval and paired p against DDIM.
+    ``selection``: ``states`` are training states (a sweep that chooses settings for a later evaluation)."""
+    base = evaluate_video(model, tasks, states, SamplerSpec("ddim", steps=steps), goal="none", replan=replan,
+                          selection=selection)
     ob = _outcomes(base)
     cells = []
     for lam in lambdas:
         for rho in rhos:
             spec = SamplerSpec("bidir", lam=lam, rho=rho, goal_embed="backward" if goal_embed else "none", steps=steps)
-            res = evaluate_video(model, tasks, states, spec, goal=goal, replan=replan)
+            res = evaluate_video(model, tasks, states, spec, goal=goal, replan=replan, selection=selection)
             p = paired(_outcomes(res), ob)
             cells.append({"lam": lam, "rho": rho, "success": res["success"], "ci95": res["ci95"],
                           "valid_episodes": res["valid_episodes"], "episodes": res["episodes"],
@@ -86,25 +88,37 @@ def plot_sweep(sweep: dict[str, Any], folder: str | Path, rho_curve: float = 1.0
     heat = folder / "heatmap.png"
     fig.savefig(heat, dpi=120)
     plt.close(fig)
-    curve = [c for c in sweep["cells"] if abs(c["rho"] - rho_curve) < 1e-9]
-    curve.sort(key=lambda c: c["lam"])
+    curve = sorted((c for c in sweep["cells"] if abs(c["rho"] - rho_curve) < 1e-9), key=lambda c: c["lam"])
+    title = f"lambda sweep, rho = {rho_curve:g}" + (", goal embedding" if sweep["goal_embed"] else ", no goal embedding")
+    lam_png = plot_lambda([(c["lam"], c["success"], c["ci95"]) for c in curve], sweep["ddim"], folder / "lambda.png",
+                          title)
+    return [heat, lam_png]
+
+
+def plot_lambda(points: list[tuple[float, float, list[float]]], ddim: dict[str, Any], path: str | Path,
+                title: str) -> Path:
+    """Success against lambda (``(lambda, success, ci95)`` points) with plain DDIM at lambda = 1 and as a dashed
+    line: the paper's figure 3."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    xs = [c["lam"] for c in curve] + [1.0]
-    ys = [c["success"] for c in curve] + [sweep["ddim"]["success"]]
-    lo = [c["ci95"][0] for c in curve] + [sweep["ddim"]["ci95"][0]]
-    hi = [c["ci95"][1] for c in curve] + [sweep["ddim"]["ci95"][1]]
-    ax.fill_between(xs, lo, hi, alpha=0.2)
+    xs = [x for x, _, _ in points] + [1.0]
+    ys = [y for _, y, _ in points] + [ddim["success"]]
+    lo = [c[0] for _, _, c in points] + [ddim["ci95"][0]]
+    hi = [c[1] for _, _, c in points] + [ddim["ci95"][1]]
+    ax.fill_between(xs, lo, hi, alpha=0.2, label="95% CI (Wilson)")
     ax.plot(xs, ys, "o-")
-    ax.axhline(sweep["ddim"]["success"], ls="--", color="gray", label="plain DDIM (lambda = 1)")
-    ax.set_xlabel("lambda")
-    ax.set_ylabel("success")
-    ax.set_title(f"lambda sweep, rho = {rho_curve:g}" + (", goal embedding" if sweep["goal_embed"] else ", no goal embedding"))
+    ax.axhline(ddim["success"], ls="--", color="gray", label="plain DDIM (lambda = 1)")
+    ax.set(xlabel="lambda (weight of the forward pass)", ylabel="success", title=title, ylim=(-0.02, 1.02))
     ax.legend(fontsize=8)
     fig.tight_layout()
-    lam_png = folder / "lambda.png"
-    fig.savefig(lam_png, dpi=120)
+    path = Path(path)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
-    return [heat, lam_png]
+    return path
 
 
 def write_sweep(sweep: dict[str, Any], folder: str | Path) -> Path:
@@ -115,4 +129,4 @@ def write_sweep(sweep: dict[str, Any], folder: str | Path) -> Path:
     return path
 
 
-__all__ = ["LAMBDAS", "RHOS", "best_cell", "plot_sweep", "run_sweep", "write_sweep"]
+__all__ = ["LAMBDAS", "RHOS", "best_cell", "plot_lambda", "plot_sweep", "run_sweep", "write_sweep"]
