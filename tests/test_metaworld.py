@@ -191,3 +191,23 @@ def test_frames_stay_right_with_envs_of_other_tasks_alive():
             b.close()
     finally:
         a.close()
+
+
+def test_video_planner_trains_on_metaworld_expert_videos_from_several_cameras(tmp_path):
+    pytest.importorskip("diffusers")
+    from robosteer.diffusion.config import video_preset
+    from robosteer.diffusion.data import Videos
+    from robosteer.diffusion.model import VideoPlanner
+    from robosteer.diffusion.sample import SamplerSpec, generate
+    from robosteer.diffusion.train import train_video
+
+    cfg = video_preset("quick", env="metaworld", tasks="button-press-v3", cameras="corner,corner2", episodes_per_task=1,
+                       size=16, channels="8,16", embed_dim=16, frames=3, steps=2, batch=2, warmup=1, val_episodes=0,
+                       threads=1, max_steps=150)
+    train_video(cfg, tmp_path / "v")
+    v = Videos.load(tmp_path / "v" / "videos.npz")
+    assert v.episodes == 2 and sorted(v.camera.tolist()) == [0, 1] and (v.state >= 50).all()
+    m = VideoPlanner.load(tmp_path / "v" / "last")
+    assert m.spec.env == "metaworld" and m.spec.cameras == ["corner", "corner2"]
+    out = generate(m, [m.spec.instructions[0]], v.frames[v.start[:1]], SamplerSpec("ddim", steps=2), [0])
+    assert out.shape == (1, 3, 16, 16, 3)
