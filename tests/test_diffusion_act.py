@@ -86,3 +86,34 @@ def test_unknown_goal_source_is_one_line(bad):
 
     with pytest.raises(RobosteerError):
         check_source(bad)
+
+
+def test_chains_are_feasible_and_goal_frames_carry_them():
+    from robosteer.diffusion.evaluate import summarise_chains
+    from robosteer.diffusion.goals import sim_chain_goals
+    from robosteer.envs.memtable.goal import CHAIN_LEN, GOAL_TASKS, GoalExpert, chain
+
+    chains = [chain(i) for i in range(30)]
+    assert chain(7) == chains[7]  # fixed per index
+    for c in chains:
+        names = [GOAL_TASKS[t].name for t in c.tasks]
+        assert 1 <= len(names) <= CHAIN_LEN and sum("press" in n for n in names) <= 1
+        assert c.stage_end[-1] == len(c.spec.stages)
+    env = GoalEnv([], [], size=SIZE, resample="area", chains=chains)
+    ex = GoalExpert(env)
+    while not env.world.done.all():
+        env.step(ex.act())
+    done = [int(np.searchsorted(c.stage_end, env.world.stage[i], side="right")) for i, c in enumerate(chains)]
+    assert np.mean(done) >= 3.0  # the expert gets most chains most of the way
+    goals = sim_chain_goals(chains, SIZE)
+
+    def goal_videos(frames, instr, g, seeds, idx):  # a video that ends on the task's goal frame
+        return np.repeat(g[:, None], 7, axis=1)
+
+    res = summarise_chains(run_memtable(goal_videos, [], [], SIZE, goals, "none", chains=chains), {})
+    assert res["avg_seq_len"] >= 2.5 and res["chains"] == 30
+    shares = [a["share"] for a in res["at_least"]]
+    assert shares == sorted(shares, reverse=True)
+    still = summarise_chains(run_memtable(lambda f, i, g, s, idx: np.repeat(f[:, None], 7, axis=1), [], [], SIZE,
+                                          None, "none", chains=chains), {})
+    assert still["avg_seq_len"] == 0.0  # no plan from a still video: no task done

@@ -883,11 +883,13 @@ def video_eval(
     cfg_scale: float = typer.Option(1.0, "--cfg-scale", help="vibid: classifier-free guidance scale."),
     episodes: int = typer.Option(50, "--episodes", min=1, help="Evaluation states per task (the first N of 0..49)."),
     seeds: Optional[str] = typer.Option(None, "--seeds", help="Evaluation states A-B (inclusive); overrides --episodes."),
+    chains: int = typer.Option(0, "--chains", min=0, help="Evaluate on the first N chains of up to 5 tasks instead "
+                                                         "(avg_seq_len, CALVIN's metric); --task is ignored."),
     threads: int = typer.Option(0, "--threads", min=0, help="Torch threads (0: torch's default)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the result here (robosteer compare pairs two)."),
 ) -> None:
     """Evaluate a frozen video planner under a sampler on held-out MemTable-Goal states: per-task success with
-    Wilson intervals, valid plans, per-episode outcomes (JSON)."""
+    Wilson intervals, valid plans, per-episode outcomes (JSON); or on chains of tasks (--chains N)."""
     import torch
 
     from robosteer.diffusion.evaluate import evaluate_video, write_eval
@@ -903,6 +905,19 @@ def video_eval(
     model = VideoPlanner.load(path)
     if model.spec.env != "memtable":
         raise RobosteerError(f"{path} was trained on {model.spec.env}; robosteer video eval runs MemTable-Goal models")
+    if chains:
+        from robosteer.diffusion.evaluate import evaluate_chains
+
+        res = evaluate_chains(model, chains, spec, goal=goal, replan=replan, progress=console.is_terminal)
+        res["model"] = str(path)
+        lo, hi = res["avg_seq_len_ci95"]
+        console.print(f"{res['planner']} on {res['chains']} chains: avg_seq_len {res['avg_seq_len']:.3f} "
+                      f"[{lo:.3f}, {hi:.3f}]; at least k tasks: "
+                      + ", ".join(f"{a['k']}: {a['share']:.2f}" for a in res["at_least"]))
+        if out is not None:
+            write_eval(res, out)
+            console.print(f"wrote {out}")
+        return
     suite = get_suite("memtable")
     names = model.spec.tasks if task.strip().lower() in ("", "all") else [suite.task_names[t] for t in
                                                                            suite.parse_tasks(task)]

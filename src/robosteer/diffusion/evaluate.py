@@ -16,7 +16,6 @@ fields ``robosteer eval`` writes: per task ``episodes``, ``successes``, ``succes
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -51,17 +50,27 @@ def episode_seed(task: int, state: int, replan: int, trial: int = 0) -> int:
 
 def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int, goals: np.ndarray | None,
                  replan: str = "none", progress: Callable[[int], None] | None = None,
-                 trials: list[int] | None = None, record: "set[int] | None" = None) -> list[dict[str, Any]]:
+                 trials: list[int] | None = None, record: "set[int] | None" = None,
+                 chains: "list[Any] | None" = None) -> list[dict[str, Any]]:
     """Episodes ``(tasks[i], states[i])`` driven by videos; one record per episode. ``trials[i]`` (default 0)
     seeds the sampler apart for repeated trials of one state; the actor and the world do not depend on it.
     Episodes in ``record`` also keep their executed frames (every control step) and generated videos
-    (``frames``, ``generated``: uint8 arrays)."""
+    (``frames``, ``generated``: uint8 arrays).
+
+    ``chains`` (:func:`robosteer.envs.memtable.goal.chain`) runs chains of tasks instead (``tasks`` and
+    ``states`` are then ignored): each task of a chain gets its own instruction, videos and step budget (the
+    task's own), the chain stops at the first task not done in its budget, and ``goals`` may hold one goal per
+    task (``[N, L, S, S, 3]``). Records then carry ``completed`` (tasks done in a row)."""
     from robosteer.actors.grounded import GroundedActor
     from robosteer.envs.memtable.goal import GOAL_TASKS, GoalEnv
 
     if replan not in REPLANS:
         raise RobosteerError(f"unknown --replan {replan!r}: none or full")
-    env = GoalEnv(tasks, states, size=size, resample="area")
+    if chains is not None:
+        env = GoalEnv([], [], size=size, resample="area", chains=chains)
+        tasks, states = [c.tasks[0] for c in chains], [c.index for c in chains]
+    else:
+        env = GoalEnv(tasks, states, size=size, resample="area")
     w = env.world
     n = env.n
     actor = GroundedActor()
@@ -80,18 +89,35 @@ def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int
     kept_videos: dict[int, list[np.ndarray]] = {i: [] for i in record}
     budget = 1 if replan == "none" else 1 + MAX_REPLANS
     finished = 0
+    sub = np.zeros(n, np.int64)  # the task of its chain an episode is on
+    sub_t0 = np.zeros(n, np.int64)
+    sub_plans = np.zeros(n, np.int64)
     while True:
+        if chains is not None:
+            for i in np.nonzero(~w.done & ~given_up)[0]:
+                k = int(np.searchsorted(chains[i].stage_end, w.stage[i], side="right"))
+                if k != sub[i]:
+                    sub[i], sub_t0[i], sub_plans[i], queue[i] = k, w.t[i], 0, []
+                    instr[i] = GOAL_TASKS[chains[i].tasks[k]].instruction
+                if w.t[i] - sub_t0[i] > GOAL_TASKS[chains[i].tasks[sub[i]]].max_steps:
+                    given_up[i] = True  # this task's budget is spent: the chain ends here
         live = ~w.done & ~given_up
         if not live.any():
             break
         need = np.nonzero(live & actor.done & np.array([not q for q in queue]))[0]
         if len(need):
-            can = need[plans[need] < budget]
-            given_up[need[plans[need] >= budget]] = True
+            can = need[sub_plans[need] < budget]
+            given_up[need[sub_plans[need] >= budget]] = True
             if len(can):
                 frames = env.observe(can)
-                seeds = [episode_seed(tasks[i], states[i], plans[i], trials[i]) for i in can]
-                vids = videos(frames, [instr[i] for i in can], None if goals is None else goals[can], seeds, can)
+                if chains is None:
+                    seeds = [episode_seed(tasks[i], states[i], plans[i], trials[i]) for i in can]
+                    g = None if goals is None else goals[can]
+                else:
+                    seeds = [episode_seed(chains[i].tasks[sub[i]], 1_000_000 + 8 * states[i] + sub[i], sub_plans[i],
+                                          trials[i]) for i in can]
+                    g = None if goals is None else goals[can, sub[can]]
+                vids = videos(frames, [instr[i] for i in can], g, seeds, can)
                 for k, i in enumerate(can):
                     if int(i) in record:
                         kept_videos[int(i)].append(vids[k])
@@ -100,11 +126,12 @@ def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int
                     if plans[i] == 0:
                         first_valid[i] = plan.valid
                     plans[i] += 1
+                    sub_plans[i] += 1
                     if plan.valid:
                         queue[i] = list(plan.subgoals)
                     else:
                         invalid[i] += 1
-                        if plans[i] >= budget:
+                        if sub_plans[i] >= budget:
                             given_up[i] = True
         for i in np.nonzero(~w.done & ~given_up & actor.done)[0]:
             if queue[i]:
@@ -137,6 +164,11 @@ def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int
     out = [{"task": GOAL_TASKS[tasks[i]].name, "seed": f"{int(states[i])}/{int(trials[i])}", "success": bool(ok[i]),
             "first_plan_valid": bool(first_valid[i]), "videos": int(plans[i]), "invalid_plans": int(invalid[i]),
             "steps": int(w.t[i]), "plans": reasons[i]} for i in range(n)]
+    if chains is not None:
+        for i, c in enumerate(chains):
+            done = int(np.searchsorted(c.stage_end, w.stage[i], side="right"))
+            out[i].update(task="chain", seed=f"{c.index}/{int(trials[i])}", completed=done, length=len(c.tasks),
+                          chain=[GOAL_TASKS[t].name for t in c.tasks], success=done == len(c.tasks))
     for i in record:
         out[i]["frames"] = np.stack(kept_frames[i] + [env.observe([i])[0]])
         out[i]["generated"] = np.stack(kept_videos[i]) if kept_videos[i] else np.zeros((0,), np.uint8)
@@ -219,13 +251,65 @@ def evaluate_video(model: Any, tasks: list[int], states: list[int], spec: Sample
     return res
 
 
+def summarise_chains(records: list[dict[str, Any]], header: dict[str, Any]) -> dict[str, Any]:
+    """CALVIN's long-horizon metric: ``avg_seq_len``, the mean number of tasks done in a row (with a 95%
+    normal interval), and the share of chains that get at least k tasks done, k = 1..L (Wilson intervals)."""
+    done = np.array([r["completed"] for r in records], float)
+    n = len(done)
+    L = max(r["length"] for r in records)
+    half = 1.96 * done.std(ddof=1) / np.sqrt(n) if n > 1 else 0.0
+    at_least = [{"k": k, "share": float((done >= k).mean()), "ci95": list(wilson(int((done >= k).sum()), n))}
+                for k in range(1, L + 1)]
+    return {**header, "chains": n, "avg_seq_len": float(done.mean()), "avg_seq_len_ci95": [float(done.mean() - half),
+                                                                                            float(done.mean() + half)],
+            "at_least": at_least, "episodes": n, "successes": int(sum(r["success"] for r in records)),
+            "tasks": [{"task": "chain", "episodes": n, "per_episode": [
+                {"seed": r["seed"], "success": r["success"], "completed": r["completed"], "chain": r["chain"],
+                 "videos": r["videos"]} for r in records]}]}
+
+
+def evaluate_chains(model: Any, n_chains: int, spec: SamplerSpec, goal: str = "none", replan: str = "none",
+                    progress: bool = False, trials: int = 1) -> dict[str, Any]:
+    """``model`` on MemTable-Goal's evaluation chains 0..n_chains - 1 (each up to five tasks in one scene)."""
+    from robosteer.diffusion.goals import sim_chain_goals
+    from robosteer.envs.memtable.goal import GOAL_TASKS, N_CHAINS, chain
+
+    goal = check_source(goal)
+    if spec.needs_goal and goal != "sim":
+        raise RobosteerError(f"sampler {spec.label()} on chains needs --goal sim (a goal per task of a chain)")
+    if not 1 <= n_chains <= N_CHAINS:
+        raise RobosteerError(f"--chains must be in 1..{N_CHAINS}, got {n_chains}")
+    chains = [chain(i) for i in range(n_chains) for _ in range(trials)]
+    missing = sorted({GOAL_TASKS[t].name for c in chains for t in c.tasks} -
+                     {GOAL_TASKS[t].name for t in range(len(GOAL_TASKS)) if GOAL_TASKS[t].instruction in
+                      model.spec.instructions})
+    if missing:
+        raise RobosteerError(f"chains use tasks the video model was not trained on: {', '.join(missing)} "
+                             "(train it on every task: robosteer video train --tasks all)")
+    t0 = time.time()
+    goals = sim_chain_goals(chains, model.spec.size) if goal == "sim" and spec.needs_goal else None
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(chains), desc=f"chains {spec.label()}", unit="chain", leave=False)
+    records = run_memtable(model_videos(model, spec), [], [], model.spec.size, goals, replan,
+                           progress=bar.update if bar is not None else None,
+                           trials=[j for _ in range(n_chains) for j in range(trials)], chains=chains)
+    if bar is not None:
+        bar.close()
+    header = {"planner": f"video:{spec.label()}" + ("" if replan == "none" else "+replan"), "env": "memtable-chains",
+              "sampler": asdict(spec), "goal": goal, "replan": replan, "seconds": time.time() - t0}
+    return summarise_chains(records, header)
+
+
 def write_eval(res: dict[str, Any], path: str | Path) -> Path:
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(res, indent=1) + "\n")
-    tmp.replace(path)
-    return path
+    """The evaluation JSON, written atomically (:func:`robosteer.eval.evaluator.write_json`)."""
+    from robosteer.eval.evaluator import write_json
+
+    write_json(path, res)
+    return Path(path)
 
 
-__all__ = ["MAX_REPLANS", "REPLANS", "STALL_STEPS", "episode_seed", "evaluate_video", "model_videos",
-           "run_memtable", "summarise", "write_eval"]
+__all__ = ["MAX_REPLANS", "REPLANS", "STALL_STEPS", "episode_seed", "evaluate_chains", "evaluate_video",
+           "model_videos", "run_memtable", "summarise", "summarise_chains", "write_eval"]

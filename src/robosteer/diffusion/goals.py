@@ -50,6 +50,30 @@ def sim_goals(suite: Any, tasks: list[int], states: list[int], size: int, camera
     return np.stack(out)
 
 
+def sim_chain_goals(chains: list[Any], size: int) -> np.ndarray:
+    """For chains of MemTable-Goal tasks: the scripted expert runs each chain and the frame at the moment each
+    task is done is that task's goal, uint8 ``[N, L, S, S, 3]`` (L the longest chain; a task the expert never
+    finishes gets the expert's last frame)."""
+    from robosteer.envs.memtable.goal import GoalEnv, GoalExpert
+
+    env = GoalEnv([], [], size=size, resample="area", chains=chains)
+    expert = GoalExpert(env)
+    w = env.world
+    L = max(len(c.tasks) for c in chains)
+    out = np.zeros((env.n, L, size, size, 3), np.uint8)
+    got = np.zeros((env.n, L), bool)
+    while not w.done.all():
+        env.step(expert.act())
+        for i in range(env.n):
+            for k, end in enumerate(chains[i].stage_end):
+                if not got[i, k] and w.stage[i] >= end:
+                    out[i, k], got[i, k] = env.observe([i])[0], True
+    last = env.observe(np.arange(env.n))
+    for i in range(env.n):
+        out[i, ~got[i]] = last[i]
+    return out
+
+
 def _callable(spec: str) -> Callable[..., Any]:
     _, module, name = spec.split(":", 2)
     try:
@@ -109,4 +133,4 @@ def generated_goals(source: str, frames: np.ndarray, instructions: list[str]) ->
     return goals
 
 
-__all__ = ["check_source", "generated_goals", "sim_goals"]
+__all__ = ["check_source", "generated_goals", "sim_chain_goals", "sim_goals"]

@@ -8,7 +8,6 @@ Every condition runs the same episodes from the same initial noise, so each cell
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Callable
 
@@ -122,10 +121,10 @@ def plot_lambda(points: list[tuple[float, float, list[float]]], ddim: dict[str, 
 
 
 def write_sweep(sweep: dict[str, Any], folder: str | Path) -> Path:
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / "sweep.json"
-    path.write_text(json.dumps(sweep, indent=1) + "\n")
+    from robosteer.eval.evaluator import write_json
+
+    path = Path(folder) / "sweep.json"
+    write_json(path, sweep)
     return path
 
 

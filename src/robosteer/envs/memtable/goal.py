@@ -113,8 +113,12 @@ def state_seed(task: int, state: int) -> int:
 def goal_spec(task: "int | str", state: int) -> EpisodeSpec:
     """The episode of ``task`` from initial ``state``."""
     t = task_id(task)
-    gt = GOAL_TASKS[t]
-    seed = state_seed(t, state)
+    return _layout_spec(state_seed(t, state), [t])
+
+
+def _layout_spec(seed: int, tasks: list[int]) -> EpisodeSpec:
+    """The shared scene laid out from ``seed``, with the stages of ``tasks`` one after another (one task, or a
+    chain; the instruction is the first task's, the step budget their sum)."""
     rng = episode_rng(seed, "layout")
     pts = spaced_points(rng, 7, (28.0, 228.0), (28.0, 228.0), 52.0)
     halves = (CUBE_HALF, CUBE_HALF, CUBE_HALF, BIN_HALF, PAD_HALF, BUTTON_HALF)
@@ -122,31 +126,93 @@ def goal_spec(task: "int | str", state: int) -> EpisodeSpec:
     colors = CUBES + ("", "", "")
     objects = tuple(ObjectSpec(k, y, x, h, color=c) for k, (y, x), h, c in zip(kinds, pts[:6], halves, colors))
     names = ("red cube", "green cube", "blue cube", "bin", "pad", "button")
-    stages = tuple(Stage(verb, slot, f"{verb} the {names[slot]}") for verb, slot in gt.stages)
-    return EpisodeSpec(task=gt.name, seed=seed, difficulty="goal", instruction=gt.instruction, objects=objects,
-                       stages=stages, gripper=pts[6], max_steps=gt.max_steps)
+    stages = tuple(Stage(verb, slot, f"{verb} the {names[slot]}") for t in tasks for verb, slot in GOAL_TASKS[t].stages)
+    first = GOAL_TASKS[tasks[0]]
+    name = first.name if len(tasks) == 1 else "chain:" + ",".join(GOAL_TASKS[t].name for t in tasks)
+    return EpisodeSpec(task=name, seed=seed, difficulty="goal", instruction=first.instruction, objects=objects,
+                       stages=stages, gripper=pts[6], max_steps=sum(GOAL_TASKS[t].max_steps for t in tasks))
+
+
+CHAIN_LEN = 5  # tasks per chain, as CALVIN's evaluation chains
+N_CHAINS = 1000  # evaluation chains (CALVIN evaluates 1,000 sequences)
+# what each task does, for composing chains: (cube moved or -1, destination slot or -1, presses the button)
+_EFFECT = {t.name: (next((sl for v, sl in t.stages if v == "pick"), -1),
+                    next((sl for v, sl in t.stages if v == "place"), -1),
+                    any(v == "press" for v, _ in t.stages)) for t in GOAL_TASKS}
+
+
+@dataclass(frozen=True)
+class Chain:
+    """A chain of goal tasks done one after another in one scene (CALVIN's long-horizon evaluation, on
+    MemTable-Goal): ``tasks`` in order, ``stage_end[k]`` the world stage index after task ``k``."""
+
+    index: int
+    tasks: tuple[int, ...]
+    stage_end: tuple[int, ...]
+    spec: EpisodeSpec
+
+
+def chain(index: int, length: int = CHAIN_LEN) -> Chain:
+    """Evaluation chain ``index`` (0..N_CHAINS - 1): a layout from the test split beyond every task's
+    evaluation states, and ``length`` tasks drawn so each stays possible after the ones before it (a cube in
+    the bin is gone; the button is pressed once; the pad and the button hold one cube each)."""
+    if not 0 <= int(index) < N_CHAINS:
+        raise RobosteerError(f"unknown chain {index}: chains are 0..{N_CHAINS - 1}")
+    seed = SPLITS["test"][0] + 900_000 + int(index)
+    rng = episode_rng(seed, "chain")
+    gone, pressed, taken = set(), False, {}  # taken: destination slot -> cube on it
+    tasks: list[int] = []
+    for _ in range(length):
+        ok = []
+        for t, gt in enumerate(GOAL_TASKS):
+            cube, dest, press = _EFFECT[gt.name]
+            if press and pressed or cube in gone or (dest in taken and taken[dest] != cube):
+                continue
+            if cube >= 0 and taken.get(dest) == cube:
+                continue  # already there
+            ok.append(t)
+        if not ok:
+            break
+        t = ok[int(rng.integers(len(ok)))]
+        cube, dest, press = _EFFECT[GOAL_TASKS[t].name]
+        pressed |= press
+        if cube >= 0:
+            taken = {d: c for d, c in taken.items() if c != cube}
+            if dest == SLOT_BIN:
+                gone.add(cube)
+            else:
+                taken[dest] = cube
+        tasks.append(t)
+    ends = np.cumsum([len(GOAL_TASKS[t].stages) for t in tasks])
+    return Chain(int(index), tuple(tasks), tuple(int(e) for e in ends), _layout_spec(seed, tasks))
 
 
 class GoalEnv:
     """``N`` MemTable-Goal episodes stepped as arrays: ``step(actions[N, 3])``; frames only on ``observe``."""
 
     def __init__(self, tasks: "list[int] | np.ndarray", states: "list[int] | np.ndarray", size: int = 128,
-                 noise_seeds: "list[int] | None" = None, resample: str = "stride"):
+                 noise_seeds: "list[int] | None" = None, resample: str = "stride",
+                 chains: "list[Chain] | None" = None):
         """``noise_seeds``: one per episode, seeding the world's chance events (grasp slips) so trials from one
         initial state differ; by default the layout seed does. ``resample``: how frames shrink to ``size``:
         ``stride`` keeps every k-th pixel (what the cloned VLAs were trained on), ``area`` averages k x k blocks
-        (small frames that keep thin parts such as the gripper's fingers)."""
+        (small frames that keep thin parts such as the gripper's fingers). ``chains``: run these chains instead
+        (``tasks`` then holds each chain's first task and ``states`` its index)."""
         if resample not in ("stride", "area"):
             raise RobosteerError(f"unknown resample {resample!r} (stride or area)")
         self.resample = resample
-        tasks, states = [task_id(int(t)) for t in tasks], [check_state(s) for s in states]
+        if chains is not None:
+            tasks, states = [c.tasks[0] for c in chains], [c.index for c in chains]
+        else:
+            tasks, states = [task_id(int(t)) for t in tasks], [check_state(s) for s in states]
         if len(tasks) != len(states) or not tasks:
             raise RobosteerError(f"GoalEnv needs one task per state, got {len(tasks)} tasks and {len(states)} states")
         if SIZE % size:
             raise RobosteerError(f"frame size {size} must divide the camera's {SIZE}")
         self.tasks, self.states, self.size = np.asarray(tasks), np.asarray(states), int(size)
         self.instructions = [GOAL_TASKS[t].instruction for t in tasks]
-        self.world = World([goal_spec(t, s) for t, s in zip(tasks, states)])
+        self.world = World([c.spec for c in chains] if chains is not None else
+                           [goal_spec(t, s) for t, s in zip(tasks, states)])
         if noise_seeds is not None:
             if len(noise_seeds) != len(tasks):
                 raise RobosteerError(f"GoalEnv needs one noise seed per episode, got {len(noise_seeds)}")
@@ -228,5 +294,5 @@ class GoalExpert:
         return self.actor.act(w)
 
 
-__all__ = ["GOAL_TASKS", "GoalEnv", "GoalExpert", "GoalTask", "MAX_TRAIN_STATE", "N_EVAL_STATES", "parse_tasks",
+__all__ = ["CHAIN_LEN", "Chain", "N_CHAINS", "chain", "GOAL_TASKS", "GoalEnv", "GoalExpert", "GoalTask", "MAX_TRAIN_STATE", "N_EVAL_STATES", "parse_tasks",
            "TASK_NAMES", "TRAIN_STATES_START", "check_state", "goal_spec", "is_eval_state", "state_seed", "task_id"]
