@@ -12,12 +12,12 @@ pytest.importorskip("diffusers")
 def _preset():
     from robosteer.study.guidance import GuidancePreset
 
-    return GuidancePreset("test", "quick", {"tasks": "press_button,blue_on_pad", "episodes_per_task": 2, "steps": 4,
+    return GuidancePreset("test", "quick", {"tasks": "", "episodes_per_task": 1, "steps": 4,
                                             "val_episodes": 1, "size": 16, "channels": "8,16", "embed_dim": 16,
                                             "frames": 3, "batch": 4},
                           tasks=("press_button", "blue_on_pad"), eval_states=3, trials=2, select_states=2,
                           select_lambdas=(0.5,), select_rhos=(0.0, 1.0), curve_lambdas=(0.3, 0.7), steps=2,
-                          showcase=1)
+                          showcase=1, chains=2)
 
 
 def test_guidance_study_pairs_every_row_and_resumes(tmp_path):
@@ -34,6 +34,8 @@ def test_guidance_study_pairs_every_row_and_resumes(tmp_path):
     assert [r["name"] for r in study["table1"]][0] == "nr-ddim"
     assert all(r["replan"] == "full" for r in study["table2"])
     assert [r["name"] for r in study["table3"]] == ["lambda 0.3", "lambda 0.7", "lambda 1 (plain DDIM)"]
+    assert [r["name"] for r in study["chains"]] == ["chains-ddim", "chains-bidir-goal", "chains-vibid-goal"]
+    assert all(r["chains"] == 2 and 0 <= r["avg_seq_len"] <= 5 for r in study["chains"])
     assert all(s >= 1000 for s in study["selection"]["states"])  # chosen on training states only
     ch = study["selection"]["chosen"]
     opt = next(r for r in study["table2"] if r["name"] == "full-bidir-goal-opt")

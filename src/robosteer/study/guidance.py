@@ -53,6 +53,7 @@ class GuidancePreset:
     steps: int = 10  # DDIM sampling steps
     vibid_scale: float = 1.5  # ViBiD's guidance scale on both conditions
     showcase: int = 3  # episodes shown with their videos in the report
+    chains: int = 50  # evaluation chains of up to five tasks (avg_seq_len; 0: none)
 
 
 GUIDANCE_PRESETS: dict[str, GuidancePreset] = {
@@ -60,7 +61,8 @@ GUIDANCE_PRESETS: dict[str, GuidancePreset] = {
     "quick": GuidancePreset("quick", "quick", {"tasks": "press_button,blue_on_pad", "episodes_per_task": 4,
                                                "steps": 20, "val_episodes": 1},
                             tasks=("press_button", "blue_on_pad"), eval_states=3, trials=1, select_states=2,
-                            select_lambdas=(0.5,), select_rhos=(0.0, 1.0), curve_lambdas=(0.5,), steps=2, showcase=1),
+                            select_lambdas=(0.5,), select_rhos=(0.0, 1.0), curve_lambdas=(0.5,), steps=2, showcase=1,
+                            chains=0),
     # the study at this machine's scale (at most ~30 minutes on 2 cores, the model's training included)
     "default": GuidancePreset("default", "default"),
 }
@@ -75,6 +77,9 @@ LABELS = {
     "full-bidir": "bidirectional, no goal embedding, lambda 0.5",
     "full-bidir-goal-initial": "bidirectional + goal embedding, lambda 0.5 (initial)",
     "full-bidir-goal-opt": "bidirectional + goal embedding, chosen lambda, rho (opt)",
+    "chains-ddim": "plain DDIM",
+    "chains-bidir-goal": "bidirectional + goal embedding (chosen lambda, rho)",
+    "chains-vibid-goal": "ViBiD + goal embedding",
 }
 
 
@@ -205,6 +210,36 @@ def run_guidance_study(preset: str | GuidancePreset, out: str | Path, log: Calla
         name = f"curve-lam{lv:g}"
         curve[lv] = evaluate(name, S("bidir", lam=lv, rho=1.0, steps=steps), "sim", "none")
 
+    chain_rows = []
+    if p.chains:
+        from robosteer.diffusion.evaluate import evaluate_chains
+        from robosteer.eval.stats import paired
+
+        def chain_eval(name: str, spec: SamplerSpec) -> dict[str, Any]:
+            path = out / "evals" / f"{name}.json"
+            if path.exists():
+                return json.loads(path.read_text())
+            res = stages.run(f"evaluate {name}", lambda: evaluate_chains(model, p.chains, spec, goal="sim",
+                                                                          progress=True))
+            write_eval(res, path)
+            return res
+
+        cres = {"chains-ddim": chain_eval("chains-ddim", plan["nr-ddim"][0]),
+                "chains-bidir-goal": chain_eval("chains-bidir-goal", plan["nr-bidir-goal"][0]),
+                "chains-vibid-goal": chain_eval("chains-vibid-goal", plan["nr-vibid-goal"][0])}
+        base_c = cres["chains-ddim"]
+        for name, r in cres.items():
+            row = {"name": name, "label": LABELS.get(name, name), "avg_seq_len": r["avg_seq_len"],
+                   "avg_seq_len_ci95": r["avg_seq_len_ci95"], "at_least": r["at_least"], "chains": r["chains"]}
+            if name != "chains-ddim":
+                pr = paired(_outcomes(r), _outcomes(base_c))
+                row["paired_full_chain"] = {"only_base": pr["only_b"], "only_row": pr["only_a"],
+                                            "p_mcnemar": pr["p_mcnemar"]}
+                done = {e["seed"]: e["completed"] for e in r["tasks"][0]["per_episode"]}
+                base_done = {e["seed"]: e["completed"] for e in base_c["tasks"][0]["per_episode"]}
+                d = [done[k] - base_done[k] for k in done if k in base_done]
+                row["mean_difference"] = float(np.mean(d)) if d else 0.0
+            chain_rows.append(row)
     t1 = [row_summary(n, results[n], p.trials, None if n == "nr-ddim" else results["nr-ddim"])
           for n in ("nr-ddim", "nr-goal-forward", "nr-bidir", "nr-bidir-goal", "nr-vibid-goal")]
     t2 = [row_summary(n, results[n], p.trials, None if n == "full-ddim" else results["full-ddim"])
@@ -228,7 +263,7 @@ def run_guidance_study(preset: str | GuidancePreset, out: str | Path, log: Calla
                        "parameters": int(sum(x.numel() for x in model.parameters()))},
              "selection": {"chosen": chosen, "ddim": selection["ddim"], "cells": selection["cells"],
                            "states": selection["states"]},
-             "table1": t1, "table2": t2, "table3": t3,
+             "table1": t1, "table2": t2, "table3": t3, "chains": chain_rows,
              "findings": {"goal_vs_forward_only": vs("nr-bidir-goal", "nr-goal-forward"),
                           "goal_vs_backward_only": vs("nr-bidir-goal", "nr-bidir"),
                           "backward_only_vs_ddim": [{"lam": lv, **{k: v for k, v in

@@ -91,6 +91,22 @@ def write_guidance_report(out: Path, study: dict[str, Any]) -> None:
                    f"{r['paired']['difference']:+.3f}" if r.get("paired") else "",
                    f"{r['paired']['p_mcnemar']:.3g}" if r.get("paired") else ""] for r in t3]),
         [("success against lambda", fig3)]))
+    if study.get("chains"):
+        L = max(len(r["at_least"]) for r in study["chains"])
+        sections.append(Section("Chains of tasks (CALVIN's avg_seq_len)", [
+            f"{study['chains'][0]['chains']} evaluation chains of up to five MemTable-Goal tasks in one scene, one "
+            "video per task (No-Replan), a goal frame per task from the expert's run; a chain stops at the first "
+            "task not done within its budget. CALVIN itself does not install here. The paired test counts the "
+            "chains completed in full."],
+            md_table(["row", "avg_seq_len", "95% CI", *[f">= {k} tasks" for k in range(1, L + 1)],
+                      "mean difference vs plain DDIM", "full chains: only DDIM / only row", "McNemar p"],
+                     [[r["label"], f"{r['avg_seq_len']:.3f}", _ci(r["avg_seq_len_ci95"]),
+                       *[f"{a['share']:.2f}" for a in r["at_least"]],
+                       f"{r['mean_difference']:+.3f}" if "mean_difference" in r else "",
+                       (f"{r['paired_full_chain']['only_base']} / {r['paired_full_chain']['only_row']}"
+                        if "paired_full_chain" in r else ""),
+                       f"{r['paired_full_chain']['p_mcnemar']:.3g}" if "paired_full_chain" in r else ""]
+                      for r in study["chains"]])))
     sel = out / "selection" / "heatmap.png"
     if sel.exists():
         sections.append(Section("Choosing lambda and rho", [
