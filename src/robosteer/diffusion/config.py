@@ -28,6 +28,7 @@ class VideoTrainConfig:
     # (0: AVDC's situation, the model never sees one; eq. 4 then adds it at sampling time only)
     p_uncond: float = 0.1  # condition dropout (text and frame): the unconditional model CFG and ViBiD use
     align_weight: float = 0.1  # weight of the text-to-goal-image alignment loss (a CLIP objective)
+    snr_gamma: float = 5.0  # min-SNR-gamma loss weighting (AVDC's 5); 0 weighs every timestep's v error alike
     steps: int = 600  # optimizer steps
     batch: int = 32
     lr: float = 1e-3
@@ -52,8 +53,8 @@ class VideoTrainConfig:
         for k in ("goal_token_p", "p_uncond"):
             if not 0.0 <= getattr(self, k) <= 1.0:
                 raise RobosteerError(f"video {k} must lie in [0, 1], got {getattr(self, k)}")
-        if self.lr <= 0 or self.align_weight < 0 or self.warmup < 0 or self.val_episodes < 0:
-            raise RobosteerError("video lr must be > 0 and align_weight, warmup, val_episodes >= 0")
+        if self.lr <= 0 or self.align_weight < 0 or self.warmup < 0 or self.val_episodes < 0 or self.snr_gamma < 0:
+            raise RobosteerError("video lr must be > 0 and align_weight, warmup, val_episodes, snr_gamma >= 0")
         widths = self.channel_list()
         if self.size % (2 ** (len(widths) - 1)):
             raise RobosteerError(f"video size {self.size} must be divisible by {2 ** (len(widths) - 1)} "

@@ -43,6 +43,16 @@ def model_videos(model: Any, spec: SamplerSpec) -> VideoFn:
     return fn
 
 
+def goal_videos(frames_per_video: int) -> VideoFn:
+    """No video model: every "video" is the goal frame held still, so the plan is what the goal frame alone
+    shows (the reference a goal-conditioned sampler can at most reach through the endpoint)."""
+
+    def fn(frames, instructions, goals, seeds, idx):
+        return np.repeat(np.asarray(goals)[:, None], frames_per_video, axis=1)
+
+    return fn
+
+
 def episode_seed(task: int, state: int, replan: int, trial: int = 0) -> int:
     """The sampler seed of an episode's ``replan``-th video: the same for every sampler, so they pair."""
     return ((int(task) * 10_000_000 + int(state)) * 64 + int(trial)) * 8 + int(replan)
@@ -196,7 +206,8 @@ def summarise(records: list[dict[str, Any]], header: dict[str, Any]) -> dict[str
 
 def evaluate_video(model: Any, tasks: list[int], states: list[int], spec: SamplerSpec, goal: str = "none",
                    replan: str = "none", progress: bool = False, trials: int = 1,
-                   selection: bool = False, record: "set[int] | None" = None) -> dict[str, Any]:
+                   selection: bool = False, record: "set[int] | None" = None,
+                   goal_only: bool = False) -> dict[str, Any]:
     """``model`` on MemTable-Goal episodes tasks x states x trials under ``spec``; the summary of
     :func:`summarise` (episode keys ``state/trial``). ``selection``: the states are training states used to
     choose a sampler's settings (never the evaluation states the result is reported on). Episodes in
@@ -206,6 +217,8 @@ def evaluate_video(model: Any, tasks: list[int], states: list[int], spec: Sample
     from robosteer.envs.suites import get_suite
 
     goal = check_source(goal)
+    if goal_only and goal == "none":
+        raise RobosteerError("goal_only reads the plan from the goal frame: give a goal source")
     if spec.needs_goal and goal == "none":
         raise RobosteerError(f"sampler {spec.label()} needs goal frames: pass --goal sim (or a generator)")
     if model.spec.env != "memtable":
@@ -227,7 +240,7 @@ def evaluate_video(model: Any, tasks: list[int], states: list[int], spec: Sample
     size = model.spec.size
     t0 = time.time()
     goals = None
-    if spec.needs_goal or goal != "none":
+    if spec.needs_goal or goal != "none" or goal_only:
         if goal == "sim":
             goals = sim_goals(suite, ep_tasks, ep_states, size)
         elif goal != "none":
@@ -238,11 +251,13 @@ def evaluate_video(model: Any, tasks: list[int], states: list[int], spec: Sample
         from tqdm import tqdm
 
         bar = tqdm(total=len(ep_tasks), desc=f"video eval {spec.label()}", unit="ep", leave=False)
-    records = run_memtable(model_videos(model, spec), ep_tasks, ep_states, size, goals, replan,
+    fn = goal_videos(model.spec.frames) if goal_only else model_videos(model, spec)
+    records = run_memtable(fn, ep_tasks, ep_states, size, goals, replan,
                            progress=bar.update if bar is not None else None, trials=ep_trials, record=record)
     if bar is not None:
         bar.close()
-    header = {"planner": f"video:{spec.label()}" + ("" if replan == "none" else "+replan"), "env": "memtable",
+    label = "goal-frame-alone" if goal_only else f"video:{spec.label()}"
+    header = {"planner": label + ("" if replan == "none" else "+replan"), "env": "memtable",
               "sampler": asdict(spec), "goal": goal, "replan": replan, "seconds": time.time() - t0}
     res = summarise(records, header)
     if record:
@@ -311,5 +326,5 @@ def write_eval(res: dict[str, Any], path: str | Path) -> Path:
     return Path(path)
 
 
-__all__ = ["MAX_REPLANS", "REPLANS", "STALL_STEPS", "episode_seed", "evaluate_chains", "evaluate_video",
+__all__ = ["MAX_REPLANS", "REPLANS", "STALL_STEPS", "episode_seed", "evaluate_chains", "evaluate_video", "goal_videos",
            "model_videos", "run_memtable", "summarise", "summarise_chains", "write_eval"]

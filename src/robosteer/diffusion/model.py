@@ -105,9 +105,9 @@ class VideoPlanner(nn.Module):
 
     def condition(self, instructions: list[str], frames: "np.ndarray | torch.Tensor") -> Cond:
         """The forward condition of a batch: uint8 condition frames ``[B, H, W, 3]`` and the instructions."""
-        frame = self.check_frames(frames)
         tokens = self.text_tokens(instructions)
-        return Cond(frame, tokens, torch.ones(tokens.shape[:2], dtype=torch.bool))
+        frame = self.check_frames(frames).to(tokens.device)
+        return Cond(frame, tokens, torch.ones(tokens.shape[:2], dtype=torch.bool, device=tokens.device))
 
     def check_frames(self, frames: "np.ndarray | torch.Tensor") -> torch.Tensor:
         x = to_unit(frames)
@@ -117,8 +117,8 @@ class VideoPlanner(nn.Module):
         return x
 
     def pool(self, cond: Cond) -> torch.Tensor:
-        tokens, mask = cond.tokens, cond.mask
-        drop = cond.drop.to(tokens.device)
+        tokens = cond.tokens
+        mask, drop = cond.mask.to(tokens.device), cond.drop.to(tokens.device)
         if bool(drop.any()):
             null = self.null.expand(tokens.shape[0], 1, -1)
             tokens = torch.where(drop[:, None, None], torch.nn.functional.pad(null, (0, 0, 0, tokens.shape[1] - 1)),
@@ -137,6 +137,7 @@ class VideoPlanner(nn.Module):
         b, f, c, h, w = x_t.shape
         frame = cond.frame.to(x_t.dtype)
         drop = cond.drop.to(x_t.device)
+        frame = frame.to(x_t.device)
         if bool(drop.any()):
             frame = torch.where(drop[:, None, None, None], torch.zeros_like(frame), frame)
         tt = torch.as_tensor(t, device=x_t.device)

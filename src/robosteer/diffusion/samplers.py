@@ -50,22 +50,22 @@ class Cond:
 
     def __post_init__(self) -> None:
         if self.drop is None:
-            self.drop = torch.zeros(self.frame.shape[0], dtype=torch.bool)
+            self.drop = torch.zeros(self.frame.shape[0], dtype=torch.bool, device=self.tokens.device)
 
     @property
     def n(self) -> int:
         return int(self.frame.shape[0])
 
     def unconditional(self) -> "Cond":
-        return replace(self, drop=torch.ones(self.n, dtype=torch.bool))
+        return replace(self, drop=torch.ones(self.n, dtype=torch.bool, device=self.tokens.device))
 
     def with_frame(self, frame: torch.Tensor) -> "Cond":
         return replace(self, frame=frame)
 
     def with_token(self, token: torch.Tensor) -> "Cond":
         """One more token ``[B, D]`` appended (eq. 4's ``[c_text; c_goal]``)."""
-        ones = torch.ones(self.n, 1, dtype=torch.bool)
-        return replace(self, tokens=torch.cat([self.tokens, token[:, None].to(self.tokens.dtype)], 1),
+        ones = torch.ones(self.n, 1, dtype=torch.bool, device=self.mask.device)
+        return replace(self, tokens=torch.cat([self.tokens, token[:, None].to(self.tokens)], 1),
                        mask=torch.cat([self.mask, ones], 1))
 
     @staticmethod
@@ -77,8 +77,9 @@ class Cond:
             pad = L - p.tokens.shape[1]
             toks.append(torch.nn.functional.pad(p.tokens, (0, 0, 0, pad)))
             masks.append(torch.nn.functional.pad(p.mask, (0, pad), value=False))
-        return Cond(torch.cat([p.frame for p in parts]), torch.cat(toks), torch.cat(masks),
-                    torch.cat([p.drop for p in parts]))
+        dev = parts[0].tokens.device
+        return Cond(torch.cat([p.frame for p in parts]), torch.cat(toks), torch.cat([m.to(dev) for m in masks]),
+                    torch.cat([p.drop.to(dev) for p in parts]))
 
 
 Denoise = Callable[[torch.Tensor, int, Cond], torch.Tensor]
@@ -140,7 +141,7 @@ def bidirectional(denoise: Denoise, sched: Any, cond_fwd: Cond, cond_bwd: Cond, 
         x0 = lam * x0_f + (1.0 - lam) * flip(x0_b)  # eq. 1
         x_re = a ** 0.5 * x0  # eq. 2
         if rho > 0:
-            x_re = x_re + rho * (1.0 - a) ** 0.5 * randn(gens, tuple(x.shape[1:]))
+            x_re = x_re + rho * (1.0 - a) ** 0.5 * randn(gens, tuple(x.shape[1:])).to(x.device)
         _, eps = split_v(denoise(x_re, t, cond_fwd), x_re, a)
         x = ddim_update(x0, eps, ap)  # eq. 3
     return x
@@ -199,7 +200,7 @@ def vibid(denoise: Denoise, sched: Any, cond_start: Cond, cond_goal: Cond, start
         a, ap = abars(sched, t)
         x = _vibid_half(denoise, x, t, a, ap, cond_start, goal, scale, dds_iters)
         ratio = a / ap
-        x = ratio ** 0.5 * x + (1.0 - ratio) ** 0.5 * randn(gens, tuple(x.shape[1:]))  # back to level t
+        x = ratio ** 0.5 * x + (1.0 - ratio) ** 0.5 * randn(gens, tuple(x.shape[1:])).to(x.device)  # back to level t
         y = _vibid_half(denoise, flip(x), t, a, ap, cond_goal, start, scale_flip, dds_iters)
         x = flip(y)
     return x

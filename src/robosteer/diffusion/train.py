@@ -1,12 +1,13 @@
-"""Training the video planner (``robosteer video train``): v-prediction on expert clips, min-SNR weighted.
+"""Training the video planner (``robosteer video train``): v-prediction on expert clips.
 
 Per step: a batch of clips (:meth:`~robosteer.diffusion.data.Videos.clip_rows`), a timestep and noise per clip,
 condition dropout (``p_uncond``: text and frame both, for classifier-free guidance), the goal token on a
 ``goal_token_p`` share of clips, and the loss
 
-    min_snr_5(abar_t) * |v_theta(x_t, t, c) - v|^2   +   align_weight * CE(goal image -> its instruction)
+    w(abar_t) * |v_theta(x_t, t, c) - v|^2   +   align_weight * CE(goal image -> its instruction)
 
-where the second term is CLIP's objective between goal-image and instruction embeddings, so a goal embedding
+with AVDC's min-SNR-gamma weights (``snr_gamma = 5``; 0 for ``w = 1``: after the default preset's 600 steps,
+uniform weights left more noise in the generated frames, measured). The second term is CLIP's objective between goal-image and instruction embeddings, so a goal embedding
 appended at sampling time (eq. 4) lives in the text's space. Every random draw of step ``s`` comes from
 generators seeded by ``(seed, s)``, so a resumed run repeats exactly what an uninterrupted one does.
 
@@ -80,7 +81,7 @@ def to_video(frames: np.ndarray) -> torch.Tensor:
 
 def losses(model: VideoPlanner, sched: Any, videos: Videos, episodes: np.ndarray, rows: np.ndarray,
            gen: torch.Generator, drop: np.ndarray, goal_token: np.ndarray, task_pos: np.ndarray,
-           device: torch.device) -> dict[str, torch.Tensor]:
+           device: torch.device, snr_gamma: float = 0.0) -> dict[str, torch.Tensor]:
     """The two losses of one batch (see the module docstring); ``task_pos``: each clip's index among the
     model's instructions."""
     spec = model.spec
@@ -99,7 +100,7 @@ def losses(model: VideoPlanner, sched: Any, videos: Videos, episodes: np.ndarray
     mask[:, 1] = torch.from_numpy(goal_token)
     cond = Cond(model.check_frames(cond_f).to(device), tokens, mask.to(device), torch.from_numpy(drop).to(device))
     v = model(x_t, t.to(device), cond)
-    w = min_snr_weight(abar.flatten())
+    w = min_snr_weight(abar.flatten(), snr_gamma) if snr_gamma > 0 else torch.ones(b, device=device)
     v_loss = (w * ((v - v_target(x0, eps, abar)) ** 2).mean(dim=(1, 2, 3, 4))).mean()
     out = {"v": v_loss}
     if len(spec.instructions) > 1:
@@ -132,7 +133,8 @@ def validation_loss(model: VideoPlanner, sched: Any, cfg: VideoTrainConfig, val:
     gen = torch.Generator().manual_seed(VAL_SEED)
     pos = np.array([task_pos_of[int(val.task[e])] for e in episodes])
     model.eval()
-    out = losses(model, sched, val, episodes, rows, gen, np.zeros(n, bool), np.zeros(n, bool), pos, device)
+    out = losses(model, sched, val, episodes, rows, gen, np.zeros(n, bool), np.zeros(n, bool), pos, device,
+                 cfg.snr_gamma)
     model.train()
     return float(out["v"])
 
@@ -180,7 +182,7 @@ def train_video(cfg: VideoTrainConfig, run: str | Path, resume: bool = False,
             pos = np.array([task_pos_of[int(train.task[e])] for e in episodes])
             for g in opt.param_groups:
                 g["lr"] = _lr(cfg, step)
-            out = losses(model, sched, train, episodes, rows, gen, drop, goal_token, pos, device)
+            out = losses(model, sched, train, episodes, rows, gen, drop, goal_token, pos, device, cfg.snr_gamma)
             loss = out["v"] + cfg.align_weight * out.get("align", torch.zeros(()))
             opt.zero_grad(set_to_none=True)
             loss.backward()

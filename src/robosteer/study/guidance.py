@@ -14,7 +14,8 @@ its sampler.
    with it at lambda 0.5 ("initial"); with it at the chosen setting ("opt");
 5. table 3: bidirectional without the embedding at rho = 1 for each lambda, and lambda = 1 (plain DDIM);
 6. every row on the same evaluation episodes (tasks x states x trials, the same sampler noise), each paired
-   with plain DDIM of its table by the exact McNemar test; ``report.md`` / ``report.html`` with the tables,
+   with plain DDIM of its table by the exact McNemar test; beside them, the plan read from the goal frame
+   itself with no video model (what a sampler can reach by copying the endpoint); ``report.md`` / ``report.html`` with the tables,
    the lambda curve, the selection heat map, a few generated videos beside their executed episodes, and
    ``study.json`` with every number.
 
@@ -45,15 +46,15 @@ class GuidancePreset:
     video: dict[str, Any] = field(default_factory=dict)  # VideoTrainConfig overrides
     tasks: tuple[str, ...] = ("press_button", "blue_on_pad", "green_in_bin", "press_then_bin_red")
     eval_states: int = 25  # evaluation states per task (0..n-1)
-    trials: int = 2  # sampler-noise trials per state (seed set j = trial j of every state)
+    trials: int = 1  # sampler-noise trials per state (seed set j = trial j of every state)
     select_states: int = 10  # training states per task for the (lambda, rho) choice
     select_lambdas: tuple[float, ...] = (0.3, 0.5, 0.7, 0.9)
-    select_rhos: tuple[float, ...] = (0.0, 0.5, 1.0)
+    select_rhos: tuple[float, ...] = (0.0, 1.0)
     curve_lambdas: tuple[float, ...] = (0.1, 0.3, 0.5, 0.7, 0.9)
     steps: int = 10  # DDIM sampling steps
     vibid_scale: float = 1.5  # ViBiD's guidance scale on both conditions
     showcase: int = 3  # episodes shown with their videos in the report
-    chains: int = 50  # evaluation chains of up to five tasks (avg_seq_len; 0: none)
+    chains: int = 30  # evaluation chains of up to five tasks (avg_seq_len; 0: none)
 
 
 GUIDANCE_PRESETS: dict[str, GuidancePreset] = {
@@ -73,6 +74,7 @@ LABELS = {
     "nr-bidir": "bidirectional, no goal embedding",
     "nr-bidir-goal": "bidirectional + goal embedding (chosen lambda, rho)",
     "nr-vibid-goal": "ViBiD + goal embedding",
+    "goal-alone": "reference: the plan read from the goal frame itself (no video model)",
     "full-ddim": "plain DDIM, Full (replanning)",
     "full-bidir": "bidirectional, no goal embedding, lambda 0.5",
     "full-bidir-goal-initial": "bidirectional + goal embedding, lambda 0.5 (initial)",
@@ -182,7 +184,7 @@ def run_guidance_study(preset: str | GuidancePreset, out: str | Path, log: Calla
         record = set(range(p.showcase)) if name in ("nr-ddim", "nr-bidir-goal") else None
         res = stages.run(f"evaluate {name}", lambda: evaluate_video(model, tasks, states, spec, goal=goal,
                                                                      replan=replan, progress=True, trials=p.trials,
-                                                                     record=record))
+                                                                     record=record, goal_only=name == "goal-alone"))
         rec = res.pop("recorded", None)
         if rec:
             _save_showcase(out / "showcase" / name, rec)
@@ -199,6 +201,7 @@ def run_guidance_study(preset: str | GuidancePreset, out: str | Path, log: Calla
         "nr-bidir-goal": (S("bidir", lam=lam, rho=rho, goal_embed="backward", steps=steps), "sim", "none"),
         "nr-vibid-goal": (S("vibid", goal_embed="backward", cfg_scale=p.vibid_scale, cfg_scale_flip=p.vibid_scale,
                             steps=steps), "sim", "none"),
+        "goal-alone": (S("ddim", steps=steps), "sim", "none"),
         "full-ddim": (S("ddim", steps=steps), "none", "full"),
         "full-bidir": (S("bidir", lam=0.5, rho=1.0, steps=steps), "sim", "full"),
         "full-bidir-goal-initial": (S("bidir", lam=0.5, rho=1.0, goal_embed="backward", steps=steps), "sim", "full"),
@@ -241,7 +244,7 @@ def run_guidance_study(preset: str | GuidancePreset, out: str | Path, log: Calla
                 row["mean_difference"] = float(np.mean(d)) if d else 0.0
             chain_rows.append(row)
     t1 = [row_summary(n, results[n], p.trials, None if n == "nr-ddim" else results["nr-ddim"])
-          for n in ("nr-ddim", "nr-goal-forward", "nr-bidir", "nr-bidir-goal", "nr-vibid-goal")]
+          for n in ("nr-ddim", "nr-goal-forward", "nr-bidir", "nr-bidir-goal", "nr-vibid-goal", "goal-alone")]
     t2 = [row_summary(n, results[n], p.trials, None if n == "full-ddim" else results["full-ddim"])
           for n in ("full-ddim", "full-bidir", "full-bidir-goal-initial", "full-bidir-goal-opt")]
     t3 = [row_summary(f"lambda {lv:g}", curve[lv], p.trials, results["nr-ddim"]) for lv in p.curve_lambdas]
@@ -250,21 +253,23 @@ def run_guidance_study(preset: str | GuidancePreset, out: str | Path, log: Calla
 
     def vs(a: str, b: str) -> dict[str, Any]:
         r = paired(_outcomes(results[a]), _outcomes(results[b]))
-        return {"a": a, "b": b, "difference": r["difference"], "only_a": r["only_a"], "only_b": r["only_b"],
-                "p_mcnemar": r["p_mcnemar"]}
+        return {"a": a, "b": b, "n": r["n"], "difference": r["difference"], "only_a": r["only_a"],
+                "only_b": r["only_b"], "p_mcnemar": r["p_mcnemar"]}
 
     vinfo = json.loads((vrun / "config.json").read_text())
     vmetrics = [json.loads(x) for x in (vrun / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    train_s = float(sum(m.get("time/step_s", 0.0) for m in vmetrics))
     study = {"paper": PAPER, "preset": p.name, "preset_config": asdict(p), "command": command,
              "tasks": [GOAL_TASKS[t].name for t in tasks], "instructions": [GOAL_TASKS[t].instruction for t in tasks],
              "video": {"config": vinfo, "final_v_loss": vmetrics[-1].get("loss/v") if vmetrics else None,
                        "val_v_loss": next((m["eval/v_loss"] for m in reversed(vmetrics) if "eval/v_loss" in m), None),
                        "align_acc": vmetrics[-1].get("train/align_acc") if vmetrics else None,
-                       "parameters": int(sum(x.numel() for x in model.parameters()))},
+                       "parameters": int(sum(x.numel() for x in model.parameters())), "train_step_seconds": train_s},
              "selection": {"chosen": chosen, "ddim": selection["ddim"], "cells": selection["cells"],
                            "states": selection["states"]},
              "table1": t1, "table2": t2, "table3": t3, "chains": chain_rows,
              "findings": {"goal_vs_forward_only": vs("nr-bidir-goal", "nr-goal-forward"),
+                          "bidir_vs_goal_alone": vs("nr-bidir-goal", "goal-alone"),
                           "goal_vs_backward_only": vs("nr-bidir-goal", "nr-bidir"),
                           "backward_only_vs_ddim": [{"lam": lv, **{k: v for k, v in
                                                                    row_summary("", curve[lv], p.trials,

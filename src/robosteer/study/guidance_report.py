@@ -41,6 +41,13 @@ def _verdicts(study: dict[str, Any]) -> list[str]:
     lines.append(f"\"Backward + goal embedding beats either alone\": against the backward pass alone "
                  f"{a['difference']:+.3f} (p {a['p_mcnemar']:.2g}); against the goal embedding in the forward pass "
                  f"only {b['difference']:+.3f} (p {b['p_mcnemar']:.2g}).")
+    g = f.get("bidir_vs_goal_alone")
+    if g:
+        lines.append(f"Where the gain comes from: bidirectional + goal embedding and the plan read from the goal frame "
+                     f"alone (no video model) agree on {g['n'] - g['only_a'] - g['only_b']} of {g['n']} episodes "
+                     f"({g['difference']:+.3f}, p {g['p_mcnemar']:.2g}). The backward pass takes the goal frame as "
+                     "its condition frame, and the plan reads the video's last frame, so the sampler's gain here is "
+                     "the goal frame's endpoint carried into the video.")
     base, best = t1["nr-ddim"], t1["nr-bidir-goal"]
     per = [f"{t} {best['per_task'][t]['success'] - base['per_task'][t]['success']:+.2f}" for t in study["tasks"]]
     lines.append("\"NR gains concentrate on tasks with clear spatial endpoints\": per task, bidirectional + goal "
@@ -57,7 +64,8 @@ def write_guidance_report(out: Path, study: dict[str, Any]) -> None:
     intro = [f"Command: `{study['command'] or 'robosteer demo --study guidance'}` (preset `{study['preset']}`, "
              f"wall time {study['wall_s'] / 60:.1f} min).",
              f"Questions of \"{study['paper']}\", section 3, on MemTable-Goal with a video planner trained here "
-             f"({v['parameters']:,} parameters, {v['config']['steps']} steps; final v-loss "
+             f"({v['parameters']:,} parameters, {v['config']['steps']} steps, {v.get('train_step_seconds', 0) / 60:.1f} min "
+             f"of optimizer steps; final v-loss "
              f"{v['final_v_loss'] or 0:.4f}, held-out {v['val_v_loss'] or 0:.4f}). Only the sampler changes between "
              f"rows. Tasks: {', '.join(tasks)}; evaluation states 0-{p['eval_states'] - 1} x {p['trials']} "
              f"sampler-noise trials (seed set j = trial j), the same episodes and initial noise for every row, so "
