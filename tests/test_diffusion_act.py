@@ -117,3 +117,40 @@ def test_chains_are_feasible_and_goal_frames_carry_them():
     still = summarise_chains(run_memtable(lambda f, i, g, s, idx: np.repeat(f[:, None], 7, axis=1), [], [], SIZE,
                                           None, "none", chains=chains), {})
     assert still["avg_seq_len"] == 0.0  # no plan from a still video: no task done
+
+
+def _wrong_shape(frames, instructions):
+    return frames[:, :8]
+
+
+def _same(frames, instructions):
+    return frames.copy()
+
+
+def _raises(frames, instructions):
+    raise ValueError("model not loaded")
+
+
+def test_goal_generators_are_checked_and_fail_in_one_line(tmp_path):
+    import sys
+
+    from robosteer.diffusion.goals import generated_goals
+    from robosteer.errors import RobosteerError
+
+    frames = GoalEnv([1, 2], [0, 1], size=SIZE, resample="area").observe([0, 1])
+    instr = ["put the red cube in the bin", "put the green cube in the bin"]
+    mod = __name__
+    assert np.array_equal(generated_goals(f"generator:{mod}:_same", frames, instr), frames)
+    with pytest.raises(RobosteerError, match="returned shape"):
+        generated_goals(f"generator:{mod}:_wrong_shape", frames, instr)
+    with pytest.raises(RobosteerError, match="raised ValueError: model not loaded"):
+        generated_goals(f"generator:{mod}:_raises", frames, instr)
+    with pytest.raises(RobosteerError, match="cannot be loaded"):
+        generated_goals("generator:no_such_module_x:fn", frames, instr)
+    # a command that copies its input to its output is a valid (if useless) generator
+    copy = f"command:{sys.executable} -c \"import shutil, sys; shutil.copy(sys.argv[1], sys.argv[2])\" {{input}} {{output}}"
+    assert np.array_equal(generated_goals(copy, frames, instr), frames)
+    with pytest.raises(RobosteerError, match="wrote no image"):
+        generated_goals(f"command:{sys.executable} -c pass", frames, instr)
+    with pytest.raises(RobosteerError, match="failed \\(exit 3\\)"):
+        generated_goals(f"command:{sys.executable} -c \"import sys; sys.exit(3)\"", frames, instr)
