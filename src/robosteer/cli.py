@@ -870,7 +870,8 @@ def _sampler_spec(sampler: str, lam: float, rho: float, goal_embed: str, steps: 
 
 @video_app.command("eval")
 def video_eval(
-    model_: Path = typer.Option(..., "--model", help="A video run folder (robosteer video train) or a model folder."),
+    model_: Optional[Path] = typer.Option(None, "--model", help="A video run folder (robosteer video train) or a "
+                                                                 "model folder."),
     task: str = typer.Option("all", "--task", help="Tasks (ids / names, comma-separated; all = the model's)."),
     sampler: str = typer.Option("ddim", "--sampler", help="ddim | bidir | vibid"),
     lam: float = typer.Option(0.5, "--lam", help="bidir: weight of the forward pass, eq. 1 (1 = plain DDIM)."),
@@ -885,11 +886,16 @@ def video_eval(
     seeds: Optional[str] = typer.Option(None, "--seeds", help="Evaluation states A-B (inclusive); overrides --episodes."),
     chains: int = typer.Option(0, "--chains", min=0, help="Evaluate on the first N chains of up to 5 tasks instead "
                                                          "(avg_seq_len, CALVIN's metric); --task is ignored."),
+    cameras: str = typer.Option("corner,corner2,corner3", "--cameras", help="MetaWorld: cameras of the grid."),
+    expert_video: bool = typer.Option(False, "--expert-video", help="MetaWorld: the scripted expert's own video "
+                                      "instead of a model's (the video-to-action's ceiling; --task names the tasks)."),
+    max_steps: int = typer.Option(500, "--max-steps", min=1, help="MetaWorld: step budget of an episode."),
     threads: int = typer.Option(0, "--threads", min=0, help="Torch threads (0: torch's default)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the result here (robosteer compare pairs two)."),
 ) -> None:
-    """Evaluate a frozen video planner under a sampler on held-out MemTable-Goal states: per-task success with
-    Wilson intervals, valid plans, per-episode outcomes (JSON); or on chains of tasks (--chains N)."""
+    """Evaluate a frozen video planner under a sampler: held-out MemTable-Goal states (or chains of tasks,
+    --chains N), or a MetaWorld model on tasks x cameras x seeds 0..24 (AVDC's video-to-action). Per-task (and
+    per-camera) success with Wilson intervals, valid plans, per-episode outcomes (JSON)."""
     import torch
 
     from robosteer.diffusion.evaluate import evaluate_video, write_eval
@@ -901,10 +907,35 @@ def video_eval(
     out = _out_path(json_path)
     if threads:
         torch.set_num_threads(threads)
-    path = resolve_model(model_)
-    model = VideoPlanner.load(path)
-    if model.spec.env != "memtable":
-        raise RobosteerError(f"{path} was trained on {model.spec.env}; robosteer video eval runs MemTable-Goal models")
+    if model_ is None and not expert_video:
+        raise RobosteerError("give --model (a video run or model folder), or --expert-video on MetaWorld")
+    path = resolve_model(model_) if model_ is not None else None
+    model = VideoPlanner.load(path) if path is not None else None
+    if expert_video or model.spec.env == "metaworld":
+        from robosteer.diffusion.config import METAWORLD_VIDEO_TASKS
+        from robosteer.diffusion.evaluate import evaluate_video_metaworld
+
+        if task.strip().lower() in ("", "all"):
+            names = list(model.spec.tasks) if model is not None else list(METAWORLD_VIDEO_TASKS)
+        else:
+            names = [t.strip() for t in task.split(",") if t.strip()]
+        mw_seeds = parse_seed_range(seeds) if seeds is not None else list(range(min(episodes, 25)))
+        cams = tuple(c.strip() for c in cameras.split(",") if c.strip())
+        res = evaluate_video_metaworld(model, names, mw_seeds, spec, cameras=cams, goal=goal, replan=replan,
+                                       max_steps=max_steps, progress=console.is_terminal, expert_video=expert_video)
+        res["model"] = None if path is None else str(path)
+        table = Table(title=f"{res['planner']} on MetaWorld, {res['episodes']} episodes, goal {goal}")
+        for col in ("task", *cams, "all", "95% CI", "valid plans", "videos / episode"):
+            table.add_column(col)
+        for r in res["tasks"]:
+            table.add_row(r["task"], *(f"{r['cameras'][c]['success']:.3f}" for c in cams), f"{r['success']:.3f}",
+                          f"[{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]", f"{r['valid_episodes']}/{r['episodes']}",
+                          f"{r['mean_videos']:.2f}")
+        console.print(table)
+        if out is not None:
+            write_eval(res, out)
+            console.print(f"wrote {out}")
+        return
     if chains:
         from robosteer.diffusion.evaluate import evaluate_chains
 

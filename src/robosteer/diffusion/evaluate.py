@@ -17,6 +17,7 @@ fields ``robosteer eval`` writes: per task ``episodes``, ``successes``, ``succes
 from __future__ import annotations
 
 import time
+import zlib
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
@@ -30,6 +31,7 @@ from robosteer.errors import RobosteerError
 from robosteer.eval.stats import wilson
 
 STALL_STEPS, STALL_EPS, MAX_REPLANS = 15, 1e-3, 5
+STALL_MOVE_M = 1e-3  # MetaWorld: a hand moving less than this per step is still (AVDC's rule)
 REPLANS = ("none", "full")
 
 # videos(frames [n, S, S, 3], instructions, goals or None, seeds, idx) -> uint8 [n, F, S, S, 3]
@@ -185,6 +187,208 @@ def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int
     return out
 
 
+def expert_videos(frames_per_video: int, size: int, max_steps: int = 500) -> VideoFn:
+    """MetaWorld, no video model: the scripted expert's own episode from the same (task, seed, camera),
+    ``frames_per_video`` frames evenly spaced to its end. It only knows episode starts (No-Replan), and reads
+    the episodes from the records of :func:`run_metaworld` through ``idx``: the ceiling a video model can reach
+    through this video-to-action."""
+    from robosteer.envs.metaworld import MetaWorldEnv, expert_policy, run_episode
+
+    def fn(frames, instructions, goals, seeds, idx, episodes=None):
+        out = []
+        for i in idx:
+            task, seed, camera = episodes[int(i)]
+            env = MetaWorldEnv(task, camera, size, max_steps=max_steps)
+            try:
+                ep = run_episode(env, seed, expert_policy(env), keep_frames=True)
+            finally:
+                env.close()
+            fr = np.stack(ep.frames)
+            out.append(fr[np.linspace(0, len(fr) - 1, frames_per_video + 1).astype(int)[1:]])
+        return np.stack(out)
+
+    fn.needs_episodes = True  # type: ignore[attr-defined]
+    return fn
+
+
+def run_metaworld(videos: VideoFn, tasks: list[str], seeds: list[int], camera: str, size: int,
+                  goals: np.ndarray | None, replan: str = "none", max_steps: int = 500,
+                  progress: Callable[[int], None] | None = None, trial: int = 0) -> list[dict[str, Any]]:
+    """MetaWorld episodes ``(tasks[i], seeds[i])`` seen from ``camera``, driven by videos through AVDC's
+    video-to-action (:mod:`robosteer.diffusion.mw_act`): one record per episode. ``replan``: ``none`` plans once;
+    ``full`` plans again from the current frame when the arm has not moved (less than 1 mm a step) for
+    ``STALL_STEPS`` steps, at most ``MAX_REPLANS`` times. An episode whose arm stalls with no replan left, or
+    whose video gives no plan then, ends there (standing still it cannot succeed)."""
+    from robosteer.diffusion.mw_act import WaypointController, plan_from_video
+    from robosteer.envs.metaworld import MetaWorldBatch, instruction
+
+    if replan not in REPLANS:
+        raise RobosteerError(f"unknown --replan {replan!r}: none or full")
+    env = MetaWorldBatch(tasks, seeds, camera=camera, image_size=size, max_steps=max_steps)
+    n = env.n
+    try:
+        ctl: list[Any] = [None] * n
+        plans = np.zeros(n, np.int64)
+        invalid = np.zeros(n, np.int64)
+        first_valid = np.zeros(n, bool)
+        reasons: list[list[str]] = [[] for _ in range(n)]
+        given_up = np.zeros(n, bool)
+        still = np.zeros(n, np.int64)
+        budget = 1 if replan == "none" else 1 + MAX_REPLANS
+        instr = [instruction(t) for t in tasks]
+        episodes = [(t, int(s), camera) for t, s in zip(tasks, seeds)]
+        cam_id = ("corner", "corner2", "corner3").index(camera) if camera in ("corner", "corner2", "corner3") else 0
+        finished = 0
+        last = np.stack([st[:3] for st in env.states(range(n))])
+        while True:
+            live = ~env.done & ~given_up
+            need = np.nonzero(live & np.array([c is None for c in ctl]))[0]
+            if len(need):
+                given_up[need[plans[need] >= budget]] = True
+                can = need[plans[need] < budget]
+                if len(can):
+                    frames = env.observe(can)
+                    sd = [episode_seed(zlib.crc32(tasks[i].encode()) % 1000 * 3 + cam_id, seeds[i], plans[i], trial)
+                          for i in can]
+                    kw = {"episodes": episodes} if getattr(videos, "needs_episodes", False) else {}
+                    vids = videos(frames, [instr[i] for i in can], None if goals is None else goals[can], sd, can, **kw)
+                    for k, i in enumerate(can):
+                        video = np.concatenate([frames[k][None], vids[k]])
+                        plan = plan_from_video(env.envs[i], video, np.random.default_rng(sd[k]))
+                        reasons[i].append(plan.reason)
+                        if plans[i] == 0:
+                            first_valid[i] = plan.valid
+                        plans[i] += 1
+                        if plan.valid:
+                            ctl[i] = WaypointController(plan)
+                        else:
+                            invalid[i] += 1
+                            given_up[i] = True
+                        still[i] = 0
+            live = ~env.done & ~given_up
+            if not live.any():
+                break
+            actions = np.zeros((n, 4))
+            states = env.states(range(n))
+            for i in np.nonzero(live)[0]:
+                actions[i] = ctl[i].act(states[i][:3])
+            env.step(np.where(live[:, None], actions, 0.0))
+            hand = np.stack([st[:3] for st in env.states(range(n))])
+            moved = np.linalg.norm(hand - last, axis=1)
+            last = hand
+            still = np.where(live & (moved < STALL_MOVE_M), still + 1, 0)
+            for i in np.nonzero(live & (still >= STALL_STEPS) & ~env.done)[0]:
+                ctl[i] = None  # replan (full) or give up (none, or the replans are spent)
+                if plans[i] >= budget:
+                    given_up[i] = True
+            done_now = int((env.done | given_up).sum())
+            if progress is not None and done_now > finished:
+                progress(done_now - finished)
+                finished = done_now
+        if progress is not None and n > finished:
+            progress(n - finished)
+        ok = env.success
+        t = env.t
+        return [{"task": tasks[i], "camera": camera, "seed": f"{int(seeds[i])}/{camera}", "success": bool(ok[i]),
+                 "first_plan_valid": bool(first_valid[i]), "videos": int(plans[i]), "invalid_plans": int(invalid[i]),
+                 "steps": int(t[i]), "plans": reasons[i]} for i in range(n)]
+    finally:
+        env.close()
+
+
+def evaluate_video_metaworld(model: Any, tasks: list[str], seeds: list[int], spec: SamplerSpec,
+                             cameras: tuple[str, ...] = ("corner", "corner2", "corner3"), goal: str = "none",
+                             replan: str = "none", max_steps: int = 500, progress: bool = False,
+                             expert_video: bool = False) -> dict[str, Any]:
+    """``model`` on MetaWorld: tasks x cameras x seeds (the paper's grid: 3 cameras x 25 seeds), per task and
+    per camera success with Wilson intervals (the summary of :func:`summarise`; episode keys ``seed/camera``).
+    ``expert_video``: the scripted expert's own video instead of the model's (the video-to-action's ceiling;
+    No-Replan only)."""
+    from robosteer.envs.metaworld import CAMERAS, check_task
+    from robosteer.envs.suites import get_suite
+
+    goal = check_source(goal)
+    for t in tasks:
+        check_task(t)
+    for c in cameras:
+        if c not in CAMERAS:
+            from robosteer.registry import did_you_mean
+
+            raise RobosteerError(f"unknown MetaWorld camera {c!r}{did_you_mean(c, list(CAMERAS))}")
+    for s in seeds:
+        if not 0 <= s < 50:
+            raise RobosteerError(f"MetaWorld evaluation seeds are 0..49 (training videos use 50 on), got {s}")
+    if expert_video and replan != "none":
+        raise RobosteerError("the expert-video reference plans once (No-Replan): use --replan none")
+    size = model.spec.size if model is not None else 64
+    if model is not None:
+        if model.spec.env != "metaworld":
+            raise RobosteerError(f"this video model was trained on {model.spec.env}; evaluate it there")
+        missing = [t for t in tasks if instruction_of(t) not in model.spec.instructions]
+        if missing:
+            raise RobosteerError(f"the video model was not trained on {', '.join(missing)}; train it with --tasks "
+                                 "including them")
+    if spec.needs_goal and goal == "none" and not expert_video:
+        raise RobosteerError(f"sampler {spec.label()} needs goal frames: pass --goal sim (or a generator)")
+    t0 = time.time()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks) * len(seeds) * len(cameras), desc="video eval metaworld", unit="ep", leave=False)
+    records = []
+    ep_tasks = [t for t in tasks for _ in seeds]
+    ep_seeds = [s for _ in tasks for s in seeds]
+    for cam in cameras:
+        goals = None
+        if not expert_video and (spec.needs_goal or goal != "none"):
+            suite = get_suite("metaworld", tasks=tuple(tasks), camera=cam, image_size=size, max_steps=max_steps)
+            ids = [suite.task_id(t) for t in ep_tasks]
+            if goal == "sim":
+                goals = sim_goals(suite, ids, ep_seeds, size, camera=cam)
+            else:
+                first = suite.make_env(ids, ep_seeds, frame_size=size, camera=cam)
+                try:
+                    frames = first.observe(np.arange(len(ids)))
+                finally:
+                    first.close()
+                from robosteer.envs.metaworld import instruction
+
+                goals = generated_goals(goal, frames, [instruction(t) for t in ep_tasks])
+        fn = expert_videos(model.spec.frames if model is not None else 7, size, max_steps) if expert_video \
+            else model_videos(model, spec)
+        records += run_metaworld(fn, ep_tasks, ep_seeds, cam, size, goals, replan, max_steps,
+                                 progress=bar.update if bar is not None else None)
+    if bar is not None:
+        bar.close()
+    label = "expert-video" if expert_video else f"video:{spec.label()}"
+    header = {"planner": label + ("" if replan == "none" else "+replan"), "env": "metaworld",
+              "sampler": asdict(spec), "goal": goal, "replan": replan, "cameras": list(cameras),
+              "max_steps": max_steps, "seconds": time.time() - t0}
+    res = summarise(records, header)
+    per_cam = {}
+    for task in res["tasks"]:
+        rs = [r for r in records if r["task"] == task["task"]]
+        task["cameras"] = {}
+        for cam in cameras:
+            k = sum(r["success"] for r in rs if r["camera"] == cam)
+            m = sum(1 for r in rs if r["camera"] == cam)
+            task["cameras"][cam] = {"episodes": m, "successes": k, "success": k / m if m else 0.0,
+                                    "ci95": list(wilson(k, m))}
+    for cam in cameras:
+        k = sum(r["success"] for r in records if r["camera"] == cam)
+        m = sum(1 for r in records if r["camera"] == cam)
+        per_cam[cam] = {"episodes": m, "successes": k, "success": k / m if m else 0.0, "ci95": list(wilson(k, m))}
+    res["cameras_summary"] = per_cam
+    return res
+
+
+def instruction_of(task: str) -> str:
+    from robosteer.envs.metaworld import instruction
+
+    return instruction(task)
+
+
 def summarise(records: list[dict[str, Any]], header: dict[str, Any]) -> dict[str, Any]:
     """The evaluation JSON: per task and overall success with Wilson intervals, validity, replans."""
     tasks = []
@@ -326,5 +530,6 @@ def write_eval(res: dict[str, Any], path: str | Path) -> Path:
     return Path(path)
 
 
-__all__ = ["MAX_REPLANS", "REPLANS", "STALL_STEPS", "episode_seed", "evaluate_chains", "evaluate_video", "goal_videos",
+__all__ = ["MAX_REPLANS", "REPLANS", "STALL_STEPS", "episode_seed", "evaluate_chains", "evaluate_video",
+           "evaluate_video_metaworld", "expert_videos", "goal_videos", "run_metaworld",
            "model_videos", "run_memtable", "summarise", "summarise_chains", "write_eval"]

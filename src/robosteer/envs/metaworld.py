@@ -97,6 +97,7 @@ class MetaWorldEnv:
         self.env: Any = None
         self.steps = 0
         self._scene_fast = False
+        self._renderers: dict[Any, Any] = {}
 
     def _make(self, seed: int) -> Any:
         kw: dict[str, Any] = dict(env_name=self.task, seed=seed, disable_env_checker=True)
@@ -164,20 +165,53 @@ class MetaWorldEnv:
         """MetaWorld's scripted policy: ``expert().get_action(state) -> action [4]``."""
         return self._policies[self.task]()
 
-    def project(self, points: np.ndarray) -> np.ndarray:
-        """World points ``[P, 3]`` -> float32 ``[P, 2]``: their (y, x) positions in this env's upright frames,
-        scaled to [-1, 1] over the frame (MuJoCo's pinhole camera; the rows mirrored as the frames are)."""
+    def camera_model(self, size: int | None = None) -> "Camera":
+        """This env's camera as a pinhole model for ``size`` px upright frames (default: its own size)."""
         import mujoco
 
         u = self.env.unwrapped
         cid = mujoco.mj_name2id(u.model, mujoco.mjtObj.mjOBJ_CAMERA, self.camera)
-        pc = (np.asarray(points, np.float64) - u.data.cam_xpos[cid]) @ u.data.cam_xmat[cid].reshape(3, 3)
-        f = 0.5 * self.image_size / np.tan(np.deg2rad(u.model.cam_fovy[cid]) / 2)
-        depth = np.maximum(-pc[:, 2], 1e-6)  # the camera looks down its -z axis
-        half = 0.5 * self.image_size
-        row = half + f * pc[:, 1] / depth - 0.5
-        col = half + f * pc[:, 0] / depth - 0.5
-        return (np.stack([row, col], 1) / (self.image_size - 1) * 2.0 - 1.0).astype(np.float32)
+        size = self.image_size if size is None else int(size)
+        f = 0.5 * size / np.tan(np.deg2rad(u.model.cam_fovy[cid]) / 2)
+        return Camera(u.data.cam_xpos[cid].copy(), u.data.cam_xmat[cid].reshape(3, 3).copy(), float(f), size)
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """World points ``[P, 3]`` -> float32 ``[P, 2]``: their (y, x) positions in this env's upright frames,
+        scaled to [-1, 1] over the frame (MuJoCo's pinhole camera; the rows mirrored as the frames are)."""
+        uv, _ = self.camera_model().to_pixels(points)
+        return (uv[:, ::-1] / (self.image_size - 1) * 2.0 - 1.0).astype(np.float32)
+
+    def object_geom(self) -> int:
+        """The visible geom nearest to the task's object position in MetaWorld's observation (``state[4:7]``):
+        the part a policy acts on (the button, the door's handle, the wrench's handle)."""
+        u = self.env.unwrapped
+        obj = np.asarray(u._get_curr_obs_combined_no_goal()[4:7], np.float64)  # no side effect, unlike _get_obs
+        visible = np.nonzero(u.model.geom_group < 3)[0]  # groups MuJoCo renders by default
+        hand = {i for i in range(u.model.nbody) if _below(u.model, i, "hand")}
+        visible = np.array([g for g in visible if u.model.geom_bodyid[g] not in hand and u.model.geom_bodyid[g] != 0])
+        return int(visible[np.argmin(np.linalg.norm(u.data.geom_xpos[visible] - obj, axis=1))])
+
+    def depth_and_mask(self, size: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """MuJoCo's depth (metres along the view axis) and the object's segmentation mask (:meth:`object_geom`)
+        from this env's camera, upright, ``size`` px (default: its own size): float32 ``[S, S]``, bool ``[S, S]``."""
+        import mujoco
+
+        u = self.env.unwrapped
+        size = self.image_size if size is None else int(size)
+        key = ("depth", size)
+        r = self._renderers.get(key)
+        if r is None:
+            r = self._renderers[key] = mujoco.Renderer(u.model, size, size)
+        r.enable_depth_rendering()
+        r.update_scene(u.data, camera=self.camera)
+        depth = np.ascontiguousarray(r.render()[::-1], np.float32)
+        r.disable_depth_rendering()
+        r.enable_segmentation_rendering()
+        r.update_scene(u.data, camera=self.camera)
+        seg = r.render()[::-1]
+        r.disable_segmentation_rendering()
+        mask = (seg[..., 0] == self.object_geom()) & (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM))
+        return depth, np.ascontiguousarray(mask)
 
     def scene(self, state: np.ndarray) -> np.ndarray:
         """The task's object, its goal and the gripper (MetaWorld's observation: ``[4:7]``, ``[36:39]``,
@@ -191,9 +225,53 @@ class MetaWorldEnv:
         return ep.last_frame
 
     def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers = {}
         if self.env is not None:
             self.env.close()
             self.env = None
+
+
+def _below(model: Any, body: int, name: str) -> bool:
+    """Whether ``body`` is the body called ``name`` or inside it."""
+    import mujoco
+
+    root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+    while body > 0:
+        if body == root:
+            return True
+        body = int(model.body_parentid[body])
+    return False
+
+
+@dataclass
+class Camera:
+    """A MuJoCo camera as a pinhole model of upright ``size`` px frames: ``pos`` its world position, ``rot``
+    its axes as columns (MuJoCo's ``cam_xmat``: it looks down its -z axis), ``f`` the focal length in pixels.
+    Pixel coordinates are ``(col, row)`` with pixel centres at integers; frames are mirrored in rows as
+    MetaWorld's upright frames are."""
+
+    pos: np.ndarray
+    rot: np.ndarray
+    f: float
+    size: int
+
+    def to_pixels(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points ``[P, 3]`` -> ``(uv [P, 2], depth [P])``."""
+        pc = (np.asarray(points, np.float64) - self.pos) @ self.rot
+        depth = np.maximum(-pc[:, 2], 1e-6)
+        half = 0.5 * self.size
+        uv = np.stack([half + self.f * pc[:, 0] / depth - 0.5, half + self.f * pc[:, 1] / depth - 0.5], 1)
+        return uv, depth
+
+    def from_pixels(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`to_pixels`: pixels ``[P, 2]`` at ``depth`` ``[P]`` -> world points ``[P, 3]``."""
+        uv = np.asarray(uv, np.float64)
+        d = np.asarray(depth, np.float64)
+        half = 0.5 * self.size
+        pc = np.stack([(uv[:, 0] + 0.5 - half) * d / self.f, (uv[:, 1] + 0.5 - half) * d / self.f, -d], 1)
+        return self.pos + pc @ self.rot.T
 
 
 def expert_policy(env: MetaWorldEnv) -> Callable[[dict[str, Any]], np.ndarray]:
@@ -368,5 +446,5 @@ class MetaWorldBatchExpert:
         return out
 
 
-__all__ = ["CAMERAS", "N_VARIATIONS", "variations", "MetaWorldBatch", "MetaWorldBatchExpert", "MetaWorldEnv", "run_episode", "evaluate_grid",
+__all__ = ["CAMERAS", "Camera", "N_VARIATIONS", "variations", "MetaWorldBatch", "MetaWorldBatchExpert", "MetaWorldEnv", "run_episode", "evaluate_grid",
            "expert_policy", "instruction", "tasks"]
