@@ -158,7 +158,29 @@ def test_the_metaworld_grid_runs_with_the_expert_video_and_with_a_model(tmp_path
         evaluate_video_metaworld(m, ["button-press-v3"], [60], SamplerSpec(), cameras=("corner",))
     with pytest.raises(RobosteerError, match="not trained on"):
         evaluate_video_metaworld(m, ["door-open-v3"], [0], SamplerSpec(), cameras=("corner",))
-    with pytest.raises(RobosteerError, match="No-Replan"):
-        evaluate_video_metaworld(None, ["button-press-v3"], [0], SamplerSpec(), expert_video=True, replan="full")
     with pytest.raises(RobosteerError, match="needs goal frames"):
         evaluate_video_metaworld(m, ["button-press-v3"], [0], SamplerSpec("bidir"), cameras=("corner",))
+
+
+@pytest.mark.sim
+def test_the_expert_looks_ahead_and_leaves_the_episode_as_it_was():
+    from robosteer.envs.metaworld import expert_policy
+
+    env = _mw()("door-open-v3", "corner", 32)
+    try:
+        obs, _ = env.reset(4)
+        act = expert_policy(env)
+        for _ in range(10):
+            obs, *_ = env.step(act(obs))
+        ok, frames = env.expert_lookahead()
+        assert ok and frames.shape[1:] == (32, 32, 3) and np.array_equal(frames[0], obs["image"])
+        after = [env.step(act(obs))[0] for _ in range(1)][0]
+        env.reset(4)
+        o = env.reset(4)[0]
+        for _ in range(10):
+            o, *_ = env.step(act(o))
+        again = env.step(act(o))[0]
+        assert np.allclose(after["state"], again["state"]) and np.array_equal(after["image"], again["image"])
+        assert env.steps == 11
+    finally:
+        env.close()

@@ -187,27 +187,20 @@ def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int
     return out
 
 
-def expert_videos(frames_per_video: int, size: int, max_steps: int = 500) -> VideoFn:
-    """MetaWorld, no video model: the scripted expert's own episode from the same (task, seed, camera),
-    ``frames_per_video`` frames evenly spaced to its end. It only knows episode starts (No-Replan), and reads
-    the episodes from the records of :func:`run_metaworld` through ``idx``: the ceiling a video model can reach
-    through this video-to-action."""
-    from robosteer.envs.metaworld import MetaWorldEnv, expert_policy, run_episode
+def expert_videos(frames_per_video: int) -> VideoFn:
+    """MetaWorld, no video model: the scripted expert's own video from the episode's current state (run ahead
+    on the live env and put back: :meth:`robosteer.envs.metaworld.MetaWorldEnv.expert_lookahead`),
+    ``frames_per_video`` frames evenly spaced to its end. The ceiling a video model can reach through this
+    video-to-action, for No-Replan and Full alike."""
 
-    def fn(frames, instructions, goals, seeds, idx, episodes=None):
+    def fn(frames, instructions, goals, seeds, idx, batch=None):
         out = []
         for i in idx:
-            task, seed, camera = episodes[int(i)]
-            env = MetaWorldEnv(task, camera, size, max_steps=max_steps)
-            try:
-                ep = run_episode(env, seed, expert_policy(env), keep_frames=True)
-            finally:
-                env.close()
-            fr = np.stack(ep.frames)
+            _ok, fr = batch.envs[int(i)].expert_lookahead()
             out.append(fr[np.linspace(0, len(fr) - 1, frames_per_video + 1).astype(int)[1:]])
         return np.stack(out)
 
-    fn.needs_episodes = True  # type: ignore[attr-defined]
+    fn.needs_batch = True  # type: ignore[attr-defined]
     return fn
 
 
@@ -236,7 +229,6 @@ def run_metaworld(videos: VideoFn, tasks: list[str], seeds: list[int], camera: s
         still = np.zeros(n, np.int64)
         budget = 1 if replan == "none" else 1 + MAX_REPLANS
         instr = [instruction(t) for t in tasks]
-        episodes = [(t, int(s), camera) for t, s in zip(tasks, seeds)]
         cam_id = ("corner", "corner2", "corner3").index(camera) if camera in ("corner", "corner2", "corner3") else 0
         finished = 0
         last = np.stack([st[:3] for st in env.states(range(n))])
@@ -250,7 +242,7 @@ def run_metaworld(videos: VideoFn, tasks: list[str], seeds: list[int], camera: s
                     frames = env.observe(can)
                     sd = [episode_seed(zlib.crc32(tasks[i].encode()) % 1000 * 3 + cam_id, seeds[i], plans[i], trial)
                           for i in can]
-                    kw = {"episodes": episodes} if getattr(videos, "needs_episodes", False) else {}
+                    kw = {"batch": env} if getattr(videos, "needs_batch", False) else {}
                     vids = videos(frames, [instr[i] for i in can], None if goals is None else goals[can], sd, can, **kw)
                     for k, i in enumerate(can):
                         video = np.concatenate([frames[k][None], vids[k]])
@@ -302,8 +294,8 @@ def evaluate_video_metaworld(model: Any, tasks: list[str], seeds: list[int], spe
                              expert_video: bool = False) -> dict[str, Any]:
     """``model`` on MetaWorld: tasks x cameras x seeds (the paper's grid: 3 cameras x 25 seeds), per task and
     per camera success with Wilson intervals (the summary of :func:`summarise`; episode keys ``seed/camera``).
-    ``expert_video``: the scripted expert's own video instead of the model's (the video-to-action's ceiling;
-    No-Replan only)."""
+    ``expert_video``: the scripted expert's own video from the current state instead of the model's (the
+    video-to-action's ceiling)."""
     from robosteer.envs.metaworld import CAMERAS, check_task
     from robosteer.envs.suites import get_suite
 
@@ -318,8 +310,6 @@ def evaluate_video_metaworld(model: Any, tasks: list[str], seeds: list[int], spe
     for s in seeds:
         if not 0 <= s < 50:
             raise RobosteerError(f"MetaWorld evaluation seeds are 0..49 (training videos use 50 on), got {s}")
-    if expert_video and replan != "none":
-        raise RobosteerError("the expert-video reference plans once (No-Replan): use --replan none")
     size = model.spec.size if model is not None else 64
     if model is not None:
         if model.spec.env != "metaworld":
@@ -355,8 +345,7 @@ def evaluate_video_metaworld(model: Any, tasks: list[str], seeds: list[int], spe
                 from robosteer.envs.metaworld import instruction
 
                 goals = generated_goals(goal, frames, [instruction(t) for t in ep_tasks])
-        fn = expert_videos(model.spec.frames if model is not None else 7, size, max_steps) if expert_video \
-            else model_videos(model, spec)
+        fn = expert_videos(model.spec.frames if model is not None else 7) if expert_video else model_videos(model, spec)
         records += run_metaworld(fn, ep_tasks, ep_seeds, cam, size, goals, replan, max_steps,
                                  progress=bar.update if bar is not None else None)
     if bar is not None:

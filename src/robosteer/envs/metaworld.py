@@ -161,6 +161,53 @@ class MetaWorldEnv:
         success = bool(info.get("success", 0.0))
         return self._obs(state), float(reward), success, self.steps >= self.max_steps and not success, info
 
+    def snapshot(self) -> dict[str, Any]:
+        """The episode's full state (MuJoCo's integration state and MetaWorld's own counters), for
+        :meth:`restore`: what lets an expert look ahead from here and leave the episode as it was."""
+        import mujoco
+
+        u = self.env.unwrapped
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        st = np.empty(mujoco.mj_stateSize(u.model, spec))
+        mujoco.mj_getState(u.model, u.data, st, spec)
+        return {"mj": st, "path": u.curr_path_length, "prev": np.copy(u._prev_obs), "steps": self.steps,
+                "last": None if u._last_stable_obs is None else np.copy(u._last_stable_obs)}
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        import mujoco
+
+        u = self.env.unwrapped
+        mujoco.mj_setState(u.model, u.data, snap["mj"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(u.model, u.data)
+        u.curr_path_length, u._prev_obs, self.steps = snap["path"], np.copy(snap["prev"]), snap["steps"]
+        u._last_stable_obs = snap["last"]
+
+    def expert_lookahead(self, max_steps: int = 300) -> tuple[bool, np.ndarray]:
+        """The scripted expert run from the current state (at most ``max_steps`` steps or to success) and the
+        episode put back as it was: (success, uint8 frames ``[T + 1, S, S, 3]`` from the current one)."""
+        import warnings
+
+        snap = self.snapshot()
+        u = self.env.unwrapped
+        pol = self.expert()
+        frames = [self._frame()]
+        ok = False
+        try:
+            u.curr_path_length = 0
+            obs = np.copy(snap["last"]) if snap["last"] is not None else u._get_obs()
+            for _ in range(max_steps):
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", UserWarning)
+                    a = np.clip(np.asarray(pol.get_action(obs), np.float32), -1.0, 1.0)
+                obs, _r, _t, _tr, info = u.step(a)
+                frames.append(self._frame())
+                if info.get("success", 0.0):
+                    ok = True
+                    break
+        finally:
+            self.restore(snap)
+        return ok, np.stack(frames)
+
     def expert(self) -> Any:
         """MetaWorld's scripted policy: ``expert().get_action(state) -> action [4]``."""
         return self._policies[self.task]()
