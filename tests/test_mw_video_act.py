@@ -174,6 +174,9 @@ def test_the_expert_looks_ahead_and_leaves_the_episode_as_it_was():
             obs, *_ = env.step(act(obs))
         ok, frames = env.expert_lookahead()
         assert ok and frames.shape[1:] == (32, 32, 3) and np.array_equal(frames[0], obs["image"])
+        ok8, eight = env.expert_lookahead(frames=8)  # the same frames, 8 of them evenly spaced
+        assert ok8 and len(eight) == 8
+        assert np.array_equal(eight, frames[np.linspace(0, len(frames) - 1, 8).astype(int)])
         after = [env.step(act(obs))[0] for _ in range(1)][0]
         env.reset(4)
         o = env.reset(4)[0]

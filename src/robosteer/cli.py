@@ -974,14 +974,19 @@ def video_eval(
 @video_app.command("sweep")
 def video_sweep(
     model_: Path = typer.Option(..., "--model", help="A video run folder (robosteer video train) or a model folder."),
-    task: str = typer.Option("press_then_bin_red", "--task", help="Tasks (ids / names, comma-separated)."),
+    task: str = typer.Option("", "--task", help="Tasks (ids / names, comma-separated; default press_then_bin_red, "
+                                                "MetaWorld button-press-v3)."),
     goal: str = typer.Option("sim", "--goal", help="sim | generator:MODULE:FUNCTION | command:CMD"),
     goal_embed: str = typer.Option("off", "--goal-embed", help="on (goal embedding in the backward pass) | off"),
     replan: str = typer.Option("none", "--replan", help="none | full"),
     lambdas: str = typer.Option("0.1,0.3,0.5,0.7,0.9", "--lambdas"),
     rhos: str = typer.Option("0.0,0.3,0.5,0.7,1.0", "--rhos"),
     steps: int = typer.Option(10, "--steps", min=1, help="DDIM sampling steps."),
-    episodes: int = typer.Option(25, "--episodes", min=1, help="Evaluation states per task (the first N of 0..49)."),
+    episodes: int = typer.Option(25, "--episodes", min=1, help="Evaluation states per task (the first N of 0..49; "
+                                                                "MetaWorld: seeds, at most 25, per camera)."),
+    selection: bool = typer.Option(False, "--selection", help="Sweep training states instead (MemTable: from its "
+                                   "first training state; MetaWorld: seeds 50 on), to choose settings for an evaluation."),
+    cameras: str = typer.Option("corner,corner2,corner3", "--cameras", help="MetaWorld: cameras of the sweep."),
     threads: int = typer.Option(0, "--threads", min=0),
     out: Path = typer.Option(Path("runs/video-sweep"), "--out", help="Folder for sweep.json, heatmap.png, lambda.png."),
 ) -> None:
@@ -1009,11 +1014,26 @@ def video_sweep(
     if threads:
         torch.set_num_threads(threads)
     model = VideoPlanner.load(resolve_model(model_))
-    suite = get_suite("memtable")
-    tasks = suite.parse_tasks(task)
-    states = list(range(min(episodes, suite.n_eval_states)))
+    evaluate = None
+    if model.spec.env == "metaworld":
+        from robosteer.diffusion.evaluate import evaluate_video_metaworld
+
+        tasks = [t.strip() for t in task.split(",") if t.strip()] or ["button-press-v3"]
+        first = 50 if selection else 0
+        states = list(range(first, first + min(episodes, 25)))
+        cams = tuple(c.strip() for c in cameras.split(",") if c.strip())
+
+        def evaluate(spec, g):
+            return evaluate_video_metaworld(model, tasks, states, spec, cameras=cams, goal=g, replan=replan,
+                                            selection=selection)
+    else:
+        suite = get_suite("memtable")
+        tasks = suite.parse_tasks(task or "press_then_bin_red")
+        states = (list(range(suite.train_start, suite.train_start + episodes)) if selection
+                  else list(range(min(episodes, suite.n_eval_states))))
     sw = run_sweep(model, tasks, states, goal=goal, goal_embed=goal_embed == "on", lambdas=lams, rhos=rs,
-                   replan=replan, steps=steps, log=lambda m: console.print(m, markup=False, highlight=False))
+                   replan=replan, steps=steps, log=lambda m: console.print(m, markup=False, highlight=False),
+                   selection=selection, evaluate=evaluate)
     write_sweep(sw, out)
     pngs = plot_sweep(sw, out, rho_curve=1.0 if 1.0 in rs else rs[-1])
     b = best_cell(sw)

@@ -92,6 +92,7 @@ def collect_videos(suite: Suite, tasks: list[int], episodes_per_task: int, size:
                         row += len(fr)
                 if bar is not None:
                     bar.update(len(chunk))
+            suite.release()  # this (task, camera) does not come again
     if bar is not None:
         bar.close()
     if not frames:

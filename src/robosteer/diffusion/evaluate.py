@@ -31,6 +31,7 @@ from robosteer.errors import RobosteerError
 from robosteer.eval.stats import wilson
 
 STALL_STEPS, STALL_EPS, MAX_REPLANS = 15, 1e-3, 5
+MW_CHUNK = 25  # MetaWorld episodes run side by side (about 150 MB of renderer each)
 STALL_MOVE_M = 1e-3  # MetaWorld: a hand moving less than this per step is still (AVDC's rule)
 REPLANS = ("none", "full")
 
@@ -196,8 +197,8 @@ def expert_videos(frames_per_video: int) -> VideoFn:
     def fn(frames, instructions, goals, seeds, idx, batch=None):
         out = []
         for i in idx:
-            _ok, fr = batch.envs[int(i)].expert_lookahead()
-            out.append(fr[np.linspace(0, len(fr) - 1, frames_per_video + 1).astype(int)[1:]])
+            _ok, fr = batch.envs[int(i)].expert_lookahead(frames=frames_per_video + 1)
+            out.append(fr[1:])
         return np.stack(out)
 
     fn.needs_batch = True  # type: ignore[attr-defined]
@@ -217,7 +218,7 @@ def run_metaworld(videos: VideoFn, tasks: list[str], seeds: list[int], camera: s
 
     if replan not in REPLANS:
         raise RobosteerError(f"unknown --replan {replan!r}: none or full")
-    env = MetaWorldBatch(tasks, seeds, camera=camera, image_size=size, max_steps=max_steps)
+    env = MetaWorldBatch(tasks, seeds, camera=camera, image_size=size, max_steps=max_steps, lazy_frames=True)
     n = env.n
     try:
         ctl: list[Any] = [None] * n
@@ -291,12 +292,13 @@ def run_metaworld(videos: VideoFn, tasks: list[str], seeds: list[int], camera: s
 def evaluate_video_metaworld(model: Any, tasks: list[str], seeds: list[int], spec: SamplerSpec,
                              cameras: tuple[str, ...] = ("corner", "corner2", "corner3"), goal: str = "none",
                              replan: str = "none", max_steps: int = 500, progress: bool = False,
-                             expert_video: bool = False) -> dict[str, Any]:
+                             expert_video: bool = False, selection: bool = False) -> dict[str, Any]:
     """``model`` on MetaWorld: tasks x cameras x seeds (the paper's grid: 3 cameras x 25 seeds), per task and
     per camera success with Wilson intervals (the summary of :func:`summarise`; episode keys ``seed/camera``).
     ``expert_video``: the scripted expert's own video from the current state instead of the model's (the
-    video-to-action's ceiling)."""
-    from robosteer.envs.metaworld import CAMERAS, check_task
+    video-to-action's ceiling). ``selection``: the seeds are training seeds (50 on), for choosing a sampler's
+    settings."""
+    from robosteer.envs.metaworld import CAMERAS, check_task, release_pool
     from robosteer.envs.suites import get_suite
 
     goal = check_source(goal)
@@ -308,7 +310,9 @@ def evaluate_video_metaworld(model: Any, tasks: list[str], seeds: list[int], spe
 
             raise RobosteerError(f"unknown MetaWorld camera {c!r}{did_you_mean(c, list(CAMERAS))}")
     for s in seeds:
-        if not 0 <= s < 50:
+        if selection and s < 50:
+            raise RobosteerError(f"seed {s} is an evaluation seed; selection uses training seeds (50 on)")
+        if not selection and not 0 <= s < 50:
             raise RobosteerError(f"MetaWorld evaluation seeds are 0..49 (training videos use 50 on), got {s}")
     size = model.spec.size if model is not None else 64
     if model is not None:
@@ -346,8 +350,12 @@ def evaluate_video_metaworld(model: Any, tasks: list[str], seeds: list[int], spe
 
                 goals = generated_goals(goal, frames, [instruction(t) for t in ep_tasks])
         fn = expert_videos(model.spec.frames if model is not None else 7) if expert_video else model_videos(model, spec)
-        records += run_metaworld(fn, ep_tasks, ep_seeds, cam, size, goals, replan, max_steps,
-                                 progress=bar.update if bar is not None else None)
+        for lo in range(0, len(ep_tasks), MW_CHUNK):  # one MuJoCo env (and renderers) per episode of a chunk
+            sl = slice(lo, lo + MW_CHUNK)
+            records += run_metaworld(fn, ep_tasks[sl], ep_seeds[sl], cam, size,
+                                     None if goals is None else goals[sl], replan, max_steps,
+                                     progress=bar.update if bar is not None else None)
+            release_pool()
     if bar is not None:
         bar.close()
     label = "expert-video" if expert_video else f"video:{spec.label()}"

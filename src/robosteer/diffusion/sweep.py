@@ -25,19 +25,25 @@ def _outcomes(res: dict[str, Any]) -> dict[str, bool]:
     return {f"{t['task']}/{e['seed']}": bool(e["success"]) for t in res["tasks"] for e in t["per_episode"]}
 
 
-def run_sweep(model: Any, tasks: list[int], states: list[int], goal: str = "sim", goal_embed: bool = False,
+def run_sweep(model: Any, tasks: list[Any], states: list[int], goal: str = "sim", goal_embed: bool = False,
               lambdas: tuple[float, ...] = LAMBDAS, rhos: tuple[float, ...] = RHOS, replan: str = "none",
-              steps: int = 10, log: Callable[[str], None] | None = None, selection: bool = False) -> dict[str, Any]:
+              steps: int = 10, log: Callable[[str], None] | None = None, selection: bool = False,
+              evaluate: "Callable[[SamplerSpec, str], dict[str, Any]] | None" = None) -> dict[str, Any]:
     """Plain DDIM, then every (lambda, rho); each cell's success, Wilson interval and paired p against DDIM.
-    ``selection``: ``states`` are training states (a sweep that chooses settings for a later evaluation)."""
-    base = evaluate_video(model, tasks, states, SamplerSpec("ddim", steps=steps), goal="none", replan=replan,
-                          selection=selection)
+    ``selection``: ``states`` are training states (a sweep that chooses settings for a later evaluation).
+    ``evaluate(spec, goal) -> result``: where the episodes run (default: MemTable-Goal's ``tasks`` x
+    ``states`` through :func:`~robosteer.diffusion.evaluate.evaluate_video`; MetaWorld passes its grid)."""
+    if evaluate is None:
+        def evaluate(spec: SamplerSpec, g: str) -> dict[str, Any]:
+            return evaluate_video(model, tasks, states, spec, goal=g, replan=replan, selection=selection)
+
+    base = evaluate(SamplerSpec("ddim", steps=steps), "none")
     ob = _outcomes(base)
     cells = []
     for lam in lambdas:
         for rho in rhos:
             spec = SamplerSpec("bidir", lam=lam, rho=rho, goal_embed="backward" if goal_embed else "none", steps=steps)
-            res = evaluate_video(model, tasks, states, spec, goal=goal, replan=replan, selection=selection)
+            res = evaluate(spec, goal)
             p = paired(_outcomes(res), ob)
             cells.append({"lam": lam, "rho": rho, "success": res["success"], "ci95": res["ci95"],
                           "valid_episodes": res["valid_episodes"], "episodes": res["episodes"],

@@ -98,6 +98,7 @@ class MetaWorldEnv:
         self.steps = 0
         self._scene_fast = False
         self._renderers: dict[Any, Any] = {}
+        self.lazy_frames = False  # True: observations carry no frame; frame() renders one when asked
 
     def _make(self, seed: int) -> Any:
         kw: dict[str, Any] = dict(env_name=self.task, seed=seed, disable_env_checker=True)
@@ -126,8 +127,16 @@ class MetaWorldEnv:
             img = self.env.render()
         return np.ascontiguousarray(img[::-1])  # upright
 
+    def frame(self) -> np.ndarray:
+        """The current upright frame (also when ``lazy_frames`` leaves it out of the observations)."""
+        if not self.render:
+            raise RobosteerError("this MetaWorldEnv was made with render=False")
+        return self._frame()
+
     def _obs(self, state: np.ndarray) -> dict[str, Any]:
         obs: dict[str, Any] = {"state": np.asarray(state, np.float32)}
+        if self.lazy_frames:
+            return obs
         frame = self._frame()
         if frame is not None:
             obs["image"] = frame
@@ -182,15 +191,17 @@ class MetaWorldEnv:
         u.curr_path_length, u._prev_obs, self.steps = snap["path"], np.copy(snap["prev"]), snap["steps"]
         u._last_stable_obs = snap["last"]
 
-    def expert_lookahead(self, max_steps: int = 300) -> tuple[bool, np.ndarray]:
+    def expert_lookahead(self, max_steps: int = 300, frames: int | None = None) -> tuple[bool, np.ndarray]:
         """The scripted expert run from the current state (at most ``max_steps`` steps or to success) and the
-        episode put back as it was: (success, uint8 frames ``[T + 1, S, S, 3]`` from the current one)."""
+        episode put back as it was: (success, uint8 frames from the current one: every step's, ``[T + 1, S, S,
+        3]``, or with ``frames = K`` only K evenly spaced from the current one to the last, ``[K, S, S, 3]``,
+        rendered from states kept along an unrendered run: a few per cent of a rendered one's cost)."""
         import warnings
 
         snap = self.snapshot()
         u = self.env.unwrapped
         pol = self.expert()
-        frames = [self._frame()]
+        states = [snap]
         ok = False
         try:
             u.curr_path_length = 0
@@ -200,13 +211,18 @@ class MetaWorldEnv:
                     warnings.simplefilter("ignore", UserWarning)
                     a = np.clip(np.asarray(pol.get_action(obs), np.float32), -1.0, 1.0)
                 obs, _r, _t, _tr, info = u.step(a)
-                frames.append(self._frame())
+                states.append(self.snapshot())
                 if info.get("success", 0.0):
                     ok = True
                     break
+            pick = range(len(states)) if frames is None else np.linspace(0, len(states) - 1, frames).astype(int)
+            out = []
+            for k in pick:
+                self.restore(states[int(k)])
+                out.append(self._frame())
         finally:
             self.restore(snap)
-        return ok, np.stack(frames)
+        return ok, np.stack(out)
 
     def expert(self) -> Any:
         """MetaWorld's scripted policy: ``expert().get_action(state) -> action [4]``."""
@@ -406,10 +422,13 @@ class MetaWorldBatch:
     at a time; the batch is for the policy. Episodes end on success or at ``max_steps``."""
 
     def __init__(self, tasks: list[str], seeds: list[int], camera: str = "corner", image_size: int = 64,
-                 max_steps: int = MAX_STEPS):
+                 max_steps: int = MAX_STEPS, lazy_frames: bool = False):
         if len(tasks) != len(seeds) or not tasks:
             raise RobosteerError(f"MetaWorldBatch needs one task per seed, got {len(tasks)} and {len(seeds)}")
         self.envs = [_take(t, camera, image_size, max_steps) for t in tasks]
+        for e in self.envs:  # lazy: frames rendered only when observe() asks (a policy that reads few of them)
+            e.lazy_frames = lazy_frames
+        self.lazy_frames = lazy_frames
         self.instructions = [instruction(t) for t in tasks]
         self.obs = [e.reset(int(sd))[0] for e, sd in zip(self.envs, seeds)]
         self.n = len(self.envs)
@@ -431,6 +450,8 @@ class MetaWorldBatch:
     def observe(self, idx: "np.ndarray | list[int] | None" = None) -> np.ndarray:
         """uint8 ``[len(idx), S, S, 3]``: the current frames of episodes ``idx`` (default: those running)."""
         idx = np.nonzero(~self._done)[0] if idx is None else np.asarray(idx, np.int64)
+        if self.lazy_frames:
+            return np.stack([self.envs[int(i)].frame() for i in idx])
         return np.stack([self.obs[int(i)]["image"] for i in idx])
 
     def states(self, idx: "np.ndarray | list[int]") -> list[np.ndarray]:
@@ -474,6 +495,14 @@ POOL_SIZE = 16  # idle envs kept per (task, camera, size, budget)
 _POOL: dict[tuple[str, str, int, int], list[MetaWorldEnv]] = {}
 
 
+def release_pool() -> None:
+    """Close every idle env the batches keep for reuse (each holds its renderers' memory)."""
+    for free in _POOL.values():
+        for e in free:
+            e.close()
+    _POOL.clear()
+
+
 def _take(task: str, camera: str, image_size: int, max_steps: int) -> MetaWorldEnv:
     free = _POOL.get((task, camera, image_size, max_steps))
     return free.pop() if free else MetaWorldEnv(task, camera, image_size, True, max_steps)
@@ -494,4 +523,4 @@ class MetaWorldBatchExpert:
 
 
 __all__ = ["CAMERAS", "Camera", "N_VARIATIONS", "variations", "MetaWorldBatch", "MetaWorldBatchExpert", "MetaWorldEnv", "run_episode", "evaluate_grid",
-           "expert_policy", "instruction", "tasks"]
+           "expert_policy", "instruction", "release_pool", "tasks"]

@@ -184,6 +184,14 @@ class Suite:
 
         return MetaWorldBatchExpert(env)
 
+    def release(self) -> None:
+        """Free the simulators kept for reuse between batches (MetaWorld keeps idle envs and their renderers;
+        call this when a kind of episode will not come again)."""
+        if self.name == "metaworld":
+            from robosteer.envs.metaworld import release_pool
+
+            release_pool()
+
     # ----------------------------------------------------------------------------------------- storage
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
