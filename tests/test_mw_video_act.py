@@ -187,3 +187,35 @@ def test_the_expert_looks_ahead_and_leaves_the_episode_as_it_was():
         assert env.steps == 11
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_video_eval_runs_the_expert_video_grid_from_the_command_line(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    _mw()
+    out = tmp_path / "grid.json"
+    p = subprocess.run([sys.executable, "-m", "robosteer", "video", "eval", "--expert-video", "--task",
+                        "button-press-v3", "--seeds", "0-0", "--cameras", "corner3", "--max-steps", "120",
+                        "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(out.read_text())
+    assert r["env"] == "metaworld" and r["episodes"] == 1 and r["cameras"] == ["corner3"]
+    assert set(r["tasks"][0]["cameras"]) == {"corner3"} and r["tasks"][0]["per_episode"][0]["seed"] == "0/corner3"
+    bad = subprocess.run([sys.executable, "-m", "robosteer", "video", "eval", "--expert-video", "--task",
+                          "button-press-v3", "--cameras", "corner9"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "unknown MetaWorld camera 'corner9'" in bad.stderr
+
+
+def test_a_metaworld_suite_is_named_without_the_simulator(monkeypatch):
+    from robosteer.envs import metaworld
+    from robosteer.envs.suites import get_suite
+    from robosteer.errors import RobosteerError
+
+    monkeypatch.setattr(metaworld, "installed", lambda: False)
+    suite = get_suite("metaworld", tasks=("button-press-v3", "door-open-v3"))  # videos train where it is absent
+    assert suite.instructions == ("button press", "door open")
+    with pytest.raises(RobosteerError, match="not a MetaWorld task name"):
+        get_suite("metaworld", tasks=("Button Press",))

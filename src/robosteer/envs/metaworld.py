@@ -408,10 +408,29 @@ def evaluate_grid(task_names: list[str], cameras: tuple[str, ...] = CAMERAS, see
             "wall_s": time.perf_counter() - t0}
 
 
+def installed() -> bool:
+    """Whether MetaWorld can be imported here (a machine that only trains on collected videos needs not)."""
+    import importlib.util
+
+    return importlib.util.find_spec("metaworld") is not None
+
+
+def check_name(task: str) -> str:
+    """:func:`check_task` where MetaWorld is installed; elsewhere only the name's form (``name-vN``), so that
+    videos collected on one machine train on another without the simulator."""
+    if installed():
+        return check_task(task)
+    import re
+
+    if not re.fullmatch(r"[a-z0-9]+(-[a-z0-9]+)*-v[0-9]+", task):
+        raise RobosteerError(f"{task!r} is not a MetaWorld task name (like button-press-v3)")
+    return task
+
+
 def instruction(task: str) -> str:
     """A language instruction for a MetaWorld task (its name without the version: ``button-press-v3`` ->
     ``button press``), what a language-conditioned policy is given."""
-    return check_task(task).rsplit("-v", 1)[0].replace("-", " ")
+    return check_name(task).rsplit("-v", 1)[0].replace("-", " ")
 
 
 class MetaWorldBatch:
@@ -523,4 +542,4 @@ class MetaWorldBatchExpert:
 
 
 __all__ = ["CAMERAS", "Camera", "N_VARIATIONS", "variations", "MetaWorldBatch", "MetaWorldBatchExpert", "MetaWorldEnv", "run_episode", "evaluate_grid",
-           "expert_policy", "instruction", "release_pool", "tasks"]
+           "expert_policy", "installed", "check_name", "instruction", "release_pool", "tasks"]

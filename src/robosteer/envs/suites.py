@@ -53,11 +53,11 @@ class Suite:
             self.instructions = tuple(t.instruction for t in GOAL_TASKS)
             self.tasks = ()
             return
-        from robosteer.envs.metaworld import CAMERAS, check_task, instruction
+        from robosteer.envs.metaworld import CAMERAS, check_name, instruction
 
         self.tasks = tuple(self.tasks) or METAWORLD_TASKS
         for t in self.tasks:
-            check_task(t)
+            check_name(t)  # the names alone where MetaWorld is not installed: building an env then says so
         if self.camera not in CAMERAS:
             raise RobosteerError(f"unknown MetaWorld camera {self.camera!r}; choose one of {', '.join(CAMERAS)}")
         if self.image_size < 16 or self.max_steps < 1:
