@@ -61,6 +61,21 @@ def episode_seed(task: int, state: int, replan: int, trial: int = 0) -> int:
     return ((int(task) * 10_000_000 + int(state)) * 64 + int(trial)) * 8 + int(replan)
 
 
+class _Finished:
+    """Reports episodes as they end to a ``progress(n)`` callback (a progress bar's ``update``)."""
+
+    def __init__(self, progress: Callable[[int], None] | None, n: int):
+        self.progress, self.n, self.seen = progress, n, 0
+
+    def update(self, done: int) -> None:
+        if self.progress is not None and done > self.seen:
+            self.progress(done - self.seen)
+            self.seen = done
+
+    def finish(self) -> None:
+        self.update(self.n)
+
+
 def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int, goals: np.ndarray | None,
                  replan: str = "none", progress: Callable[[int], None] | None = None,
                  trials: list[int] | None = None, record: "set[int] | None" = None,
@@ -101,7 +116,7 @@ def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int
     kept_frames: dict[int, list[np.ndarray]] = {i: [] for i in record}
     kept_videos: dict[int, list[np.ndarray]] = {i: [] for i in record}
     budget = 1 if replan == "none" else 1 + MAX_REPLANS
-    finished = 0
+    ended = _Finished(progress, n)
     sub = np.zeros(n, np.int64)  # the task of its chain an episode is on
     sub_t0 = np.zeros(n, np.int64)
     sub_plans = np.zeros(n, np.int64)
@@ -167,12 +182,8 @@ def run_memtable(videos: VideoFn, tasks: list[int], states: list[int], size: int
             for i in np.nonzero(stalled)[0]:
                 queue[i] = []
             still[stalled] = 0
-        done_now = int((w.done | given_up).sum())
-        if progress is not None and done_now > finished:
-            progress(done_now - finished)
-            finished = done_now
-    if progress is not None and n > finished:
-        progress(n - finished)
+        ended.update(int((w.done | given_up).sum()))
+    ended.finish()
     ok = env.success
     out = [{"task": GOAL_TASKS[tasks[i]].name, "seed": f"{int(states[i])}/{int(trials[i])}", "success": bool(ok[i]),
             "first_plan_valid": bool(first_valid[i]), "videos": int(plans[i]), "invalid_plans": int(invalid[i]),
@@ -231,7 +242,7 @@ def run_metaworld(videos: VideoFn, tasks: list[str], seeds: list[int], camera: s
         budget = 1 if replan == "none" else 1 + MAX_REPLANS
         instr = [instruction(t) for t in tasks]
         cam_id = ("corner", "corner2", "corner3").index(camera) if camera in ("corner", "corner2", "corner3") else 0
-        finished = 0
+        ended = _Finished(progress, n)
         last = np.stack([st[:3] for st in env.states(range(n))])
         while True:
             live = ~env.done & ~given_up
@@ -274,12 +285,8 @@ def run_metaworld(videos: VideoFn, tasks: list[str], seeds: list[int], camera: s
                 ctl[i] = None  # replan (full) or give up (none, or the replans are spent)
                 if plans[i] >= budget:
                     given_up[i] = True
-            done_now = int((env.done | given_up).sum())
-            if progress is not None and done_now > finished:
-                progress(done_now - finished)
-                finished = done_now
-        if progress is not None and n > finished:
-            progress(n - finished)
+            ended.update(int((env.done | given_up).sum()))
+        ended.finish()
         ok = env.success
         t = env.t
         return [{"task": tasks[i], "camera": camera, "seed": f"{int(seeds[i])}/{camera}", "success": bool(ok[i]),
