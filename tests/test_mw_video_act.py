@@ -219,3 +219,20 @@ def test_a_metaworld_suite_is_named_without_the_simulator(monkeypatch):
     assert suite.instructions == ("button press", "door open")
     with pytest.raises(RobosteerError, match="not a MetaWorld task name"):
         get_suite("metaworld", tasks=("Button Press",))
+
+
+@pytest.mark.sim
+def test_sim_goal_frames_render_only_the_last_frame_and_equal_the_recorded_ones():
+    _mw()
+    from robosteer.diffusion.data import record_episodes
+    from robosteer.diffusion.goals import sim_goals
+    from robosteer.envs.suites import get_suite
+
+    suite = get_suite("metaworld", tasks=("button-press-v3",), camera="corner2", image_size=32, max_steps=150)
+    goals = sim_goals(suite, [0, 0], [0, 1], 32, camera="corner2")
+    env = suite.make_env([0, 0], [0, 1], frame_size=32, camera="corner2")
+    try:
+        recorded = [fr[-1] for _ok, fr in record_episodes(env, suite.expert(env))]
+    finally:
+        env.close()
+    assert goals.shape == (2, 32, 32, 3) and np.array_equal(goals, np.stack(recorded))

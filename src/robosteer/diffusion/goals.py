@@ -37,14 +37,17 @@ def check_source(source: str) -> str:
 
 
 def sim_goals(suite: Any, tasks: list[int], states: list[int], size: int, camera: str | None = None) -> np.ndarray:
-    """The scripted expert's last frame of each (task, state) episode, uint8 ``[N, S, S, 3]``."""
-    from robosteer.diffusion.data import record_episodes
-
+    """The scripted expert's last frame of each (task, state) episode, uint8 ``[N, S, S, 3]`` (only that frame
+    is rendered)."""
     out = []
     for lo in range(0, len(tasks), suite.batch):
-        env = suite.make_env(tasks[lo: lo + suite.batch], states[lo: lo + suite.batch], frame_size=size, camera=camera)
+        env = suite.make_env(tasks[lo: lo + suite.batch], states[lo: lo + suite.batch], frame_size=size, camera=camera,
+                             lazy_frames=True)
         try:
-            out += [fr[-1] for _ok, fr in record_episodes(env, suite.expert(env))]
+            expert = suite.expert(env)
+            while not env.done.all():
+                env.step(expert.act())
+            out += list(env.observe(np.arange(env.n)))
         finally:
             env.close()
     return np.stack(out)

@@ -155,11 +155,12 @@ class Suite:
 
     # ------------------------------------------------------------------------------------------- envs
     def make_env(self, tasks: list[int], states: list[int], noise_seeds: "list[int] | None" = None,
-                 frame_size: "int | None" = None, camera: "str | None" = None) -> Any:
+                 frame_size: "int | None" = None, camera: "str | None" = None, lazy_frames: bool = False) -> Any:
         """The batched env of episodes ``(tasks[i], states[i])``; ``noise_seeds`` seed chance events where the
         simulator has them (MuJoCo steps deterministically: MetaWorld ignores them). ``frame_size`` and
         ``camera`` override the suite's frames (MemTable: area-averaged from its 256 px camera; by default
-        every second pixel, 128 px)."""
+        every second pixel, 128 px). ``lazy_frames``: MetaWorld renders a frame only when ``observe`` asks
+        (MemTable's frames are cheap either way)."""
         if self.name == "memtable":
             from robosteer.envs.memtable.goal import GoalEnv
 
@@ -173,7 +174,7 @@ class Suite:
             raise RobosteerError(f"unknown MetaWorld camera {camera!r}; choose one of {', '.join(CAMERAS)}")
         return MetaWorldBatch([self.tasks[self.task_id(int(t))] for t in tasks],
                               [self.check_state(s) for s in states], camera, frame_size or self.image_size,
-                              self.max_steps)
+                              self.max_steps, lazy_frames=lazy_frames)
 
     def expert(self, env: Any) -> Any:
         if self.name == "memtable":
