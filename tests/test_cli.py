@@ -140,6 +140,28 @@ def test_compare_refuses_bad_files_in_one_line(tmp_path, content, needle):
     assert p.returncode != 0 and needle in p.stderr and "Traceback" not in p.stderr
 
 
+def test_compare_pairs_one_task_of_a_multi_task_evaluation(tmp_path):
+    from robosteer.eval.compare import compare_files
+    from robosteer.errors import RobosteerError
+
+    def summary(name, outcomes):
+        return {"planner": name, "tasks": [{"task": t, "per_episode": [{"seed": f"{s}/corner", "success": v}
+                                                                        for s, v in enumerate(vs)]}
+                                           for t, vs in outcomes.items()]}
+
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(summary("A", {"press": [1, 1, 1, 0], "open": [0, 0, 0, 0]})))
+    b.write_text(json.dumps(summary("B", {"press": [0, 0, 1, 0], "open": [1, 1, 0, 0]})))
+    press = compare_files(a, b, task="press")
+    assert press["n"] == 4 and press["only_a"] == 2 and press["only_b"] == 0 and press["a"]["tasks"] == ["press"]
+    both = compare_files(a, b)
+    assert both["n"] == 8 and both["only_b"] == 2
+    with pytest.raises(RobosteerError, match="not in both evaluations"):
+        compare_files(a, b, task="stack")
+    p = run("compare", str(a), str(b), "--task", "open")
+    assert "A - B = -0.500" in p.stdout
+
+
 def test_compare_refuses_evaluations_on_different_seeds(tmp_path):
     a, b = tmp_path / "a.json", tmp_path / "b.json"
     run("eval", "--task", "ButtonUnmask", "--planner", "oracle", "--seeds", "100-104", "--json", str(a))

@@ -176,6 +176,7 @@ def _print_eval(rows: list[dict]) -> None:
 def compare(
     a: Path = typer.Argument(..., help="Evaluation JSON of planner A (`robosteer eval ... --json A.json`)."),
     b: Path = typer.Argument(..., help="Evaluation JSON of planner B, on the same task and seeds."),
+    task: Optional[str] = typer.Option(None, "--task", help="Pair one task's episodes only (of a suite's JSON)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the comparison here."),
 ) -> None:
     """Pair two evaluations seed by seed: who succeeds where the other fails, and the exact McNemar p."""
@@ -183,7 +184,7 @@ def compare(
     from robosteer.eval.evaluator import write_json
 
     out = _out_path(json_path)
-    r = compare_files(a, b)
+    r = compare_files(a, b, task=task)
     table = Table(title=f"paired on {r['n']} episodes ({', '.join(r['a']['tasks'])})")
     for col in ("", "planner", "memory", "success", "95% CI", "succeeds alone"):
         table.add_column(col)

@@ -45,10 +45,18 @@ def load_outcomes(path: str | Path) -> tuple[dict[str, bool], dict[str, Any]]:
     return out, header
 
 
-def compare_files(a: str | Path, b: str | Path) -> dict[str, Any]:
-    """Pair the two evaluations on their common (task, seed) episodes; refuses when they share none."""
+def compare_files(a: str | Path, b: str | Path, task: str | None = None) -> dict[str, Any]:
+    """Pair the two evaluations on their common (task, seed) episodes (``task``: that task's only); refuses when
+    they share none."""
     oa, ha = load_outcomes(a)
     ob, hb = load_outcomes(b)
+    if task is not None:
+        if task not in ha["tasks"] or task not in hb["tasks"]:
+            raise RobosteerError(f"--task {task!r} is not in both evaluations (A: {', '.join(ha['tasks'])}; "
+                                 f"B: {', '.join(hb['tasks'])})")
+        oa = {k: v for k, v in oa.items() if k.startswith(task + "/")}
+        ob = {k: v for k, v in ob.items() if k.startswith(task + "/")}
+        ha, hb = {**ha, "tasks": [task]}, {**hb, "tasks": [task]}
     r = paired(oa, ob)
     if not r["n"]:
         raise RobosteerError(f"{a} and {b} share no (task, seed) episodes: evaluate both on the same task and seeds")
