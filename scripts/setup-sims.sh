@@ -31,7 +31,7 @@ for sim in "${sims[@]}"; do
   case "$sim" in
     metaworld)
       apt_install libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri
-      "${PIP[@]}" "metaworld==3.1.1" "mujoco==3.3.0" packaging "opencv-python-headless>=4.8" ;;
+      "${PIP[@]}" "metaworld==3.1.1" "mujoco==3.3.0" packaging "opencv-python>=4.8,<5" ;;
     maniskill)
       if grep -q bookworm /etc/os-release 2>/dev/null &&
          ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then

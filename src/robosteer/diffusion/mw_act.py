@@ -47,7 +47,7 @@ def _need_cv2() -> Any:
     try:
         import cv2
     except ImportError:
-        raise RobosteerError("MetaWorld video-to-action needs OpenCV: pip install opencv-python-headless "
+        raise RobosteerError("MetaWorld video-to-action needs OpenCV: pip install 'opencv-python>=4.8,<5' "
                              "(bash scripts/setup-sims.sh metaworld installs it)") from None
     return cv2
 
