@@ -859,6 +859,15 @@ def video_train(
 
 
 
+def _write_result(res: dict, out: Optional[Path]) -> None:
+    """An evaluation's JSON where ``--json`` asked for it (atomically), and a line saying so."""
+    if out is not None:
+        from robosteer.diffusion.evaluate import write_eval
+
+        write_eval(res, out)
+        console.print(f"wrote {out}")
+
+
 def _sampler_spec(sampler: str, lam: float, rho: float, goal_embed: str, steps: int, cfg_scale: float) -> Any:
     from robosteer.diffusion.sample import SamplerSpec
 
@@ -899,7 +908,7 @@ def video_eval(
     per-camera) success with Wilson intervals, valid plans, per-episode outcomes (JSON)."""
     import torch
 
-    from robosteer.diffusion.evaluate import evaluate_video, write_eval
+    from robosteer.diffusion.evaluate import evaluate_video
     from robosteer.diffusion.model import VideoPlanner, resolve_model
     from robosteer.envs.registry import parse_seed_range
     from robosteer.envs.suites import get_suite
@@ -933,9 +942,7 @@ def video_eval(
                           f"[{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]", f"{r['valid_episodes']}/{r['episodes']}",
                           f"{r['mean_videos']:.2f}")
         console.print(table)
-        if out is not None:
-            write_eval(res, out)
-            console.print(f"wrote {out}")
+        _write_result(res, out)
         return
     if chains:
         from robosteer.diffusion.evaluate import evaluate_chains
@@ -946,9 +953,7 @@ def video_eval(
         console.print(f"{res['planner']} on {res['chains']} chains: avg_seq_len {res['avg_seq_len']:.3f} "
                       f"[{lo:.3f}, {hi:.3f}]; at least k tasks: "
                       + ", ".join(f"{a['k']}: {a['share']:.2f}" for a in res["at_least"]))
-        if out is not None:
-            write_eval(res, out)
-            console.print(f"wrote {out}")
+        _write_result(res, out)
         return
     suite = get_suite("memtable")
     names = model.spec.tasks if task.strip().lower() in ("", "all") else [suite.task_names[t] for t in
@@ -966,9 +971,7 @@ def video_eval(
     table.add_row("all", f"{res['success']:.3f}", f"[{res['ci95'][0]:.3f}, {res['ci95'][1]:.3f}]",
                   f"{res['valid_episodes']}/{res['episodes']}", "")
     console.print(table)
-    if out is not None:
-        write_eval(res, out)
-        console.print(f"wrote {out}")
+    _write_result(res, out)
 
 
 
@@ -1015,7 +1018,7 @@ def video_sweep(
     if threads:
         torch.set_num_threads(threads)
     model = VideoPlanner.load(resolve_model(model_))
-    evaluate = None
+    evaluate: Any = None
     if model.spec.env == "metaworld":
         from robosteer.diffusion.evaluate import evaluate_video_metaworld
 
@@ -1024,7 +1027,7 @@ def video_sweep(
         states = list(range(first, first + min(episodes, 25)))
         cams = tuple(c.strip() for c in cameras.split(",") if c.strip())
 
-        def evaluate(spec, g):
+        def evaluate(spec, g):  # noqa: F811 (the sweep's evaluator for MetaWorld models)
             return evaluate_video_metaworld(model, tasks, states, spec, cameras=cams, goal=g, replan=replan,
                                             selection=selection)
     else:

@@ -225,7 +225,7 @@ def run_metaworld(videos: VideoFn, tasks: list[str], seeds: list[int], camera: s
     ``STALL_STEPS`` steps, at most ``MAX_REPLANS`` times. An episode whose arm stalls with no replan left, or
     whose video gives no plan then, ends there (standing still it cannot succeed)."""
     from robosteer.diffusion.mw_act import WaypointController, plan_from_video
-    from robosteer.envs.metaworld import MetaWorldBatch, instruction
+    from robosteer.envs.metaworld import CAMERAS, MetaWorldBatch, instruction
 
     if replan not in REPLANS:
         raise RobosteerError(f"unknown --replan {replan!r}: none or full")
@@ -241,7 +241,7 @@ def run_metaworld(videos: VideoFn, tasks: list[str], seeds: list[int], camera: s
         still = np.zeros(n, np.int64)
         budget = 1 if replan == "none" else 1 + MAX_REPLANS
         instr = [instruction(t) for t in tasks]
-        cam_id = ("corner", "corner2", "corner3").index(camera) if camera in ("corner", "corner2", "corner3") else 0
+        cam_id = CAMERAS.index(camera)
         ended = _Finished(progress, n)
         last = np.stack([st[:3] for st in env.states(range(n))])
         while True:
@@ -305,7 +305,7 @@ def evaluate_video_metaworld(model: Any, tasks: list[str], seeds: list[int], spe
     ``expert_video``: the scripted expert's own video from the current state instead of the model's (the
     video-to-action's ceiling). ``selection``: the seeds are training seeds (50 on), for choosing a sampler's
     settings."""
-    from robosteer.envs.metaworld import CAMERAS, check_task, release_pool
+    from robosteer.envs.metaworld import CAMERAS, check_task, instruction, release_pool
     from robosteer.envs.suites import get_suite
 
     goal = check_source(goal)
@@ -325,7 +325,7 @@ def evaluate_video_metaworld(model: Any, tasks: list[str], seeds: list[int], spe
     if model is not None:
         if model.spec.env != "metaworld":
             raise RobosteerError(f"this video model was trained on {model.spec.env}; evaluate it there")
-        missing = [t for t in tasks if instruction_of(t) not in model.spec.instructions]
+        missing = [t for t in tasks if instruction(t) not in model.spec.instructions]
         if missing:
             raise RobosteerError(f"the video model was not trained on {', '.join(missing)}; train it with --tasks "
                                  "including them")
@@ -353,8 +353,6 @@ def evaluate_video_metaworld(model: Any, tasks: list[str], seeds: list[int], spe
                     frames = first.observe(np.arange(len(ids)))
                 finally:
                     first.close()
-                from robosteer.envs.metaworld import instruction
-
                 goals = generated_goals(goal, frames, [instruction(t) for t in ep_tasks])
         fn = expert_videos(model.spec.frames if model is not None else 7) if expert_video else model_videos(model, spec)
         for lo in range(0, len(ep_tasks), MW_CHUNK):  # one MuJoCo env (and renderers) per episode of a chunk
@@ -385,12 +383,6 @@ def evaluate_video_metaworld(model: Any, tasks: list[str], seeds: list[int], spe
         per_cam[cam] = {"episodes": m, "successes": k, "success": k / m if m else 0.0, "ci95": list(wilson(k, m))}
     res["cameras_summary"] = per_cam
     return res
-
-
-def instruction_of(task: str) -> str:
-    from robosteer.envs.metaworld import instruction
-
-    return instruction(task)
 
 
 def summarise(records: list[dict[str, Any]], header: dict[str, Any]) -> dict[str, Any]:
