@@ -1,5 +1,10 @@
 """GRPO step time on the CPU and what the lock-step batched driver buys, measured side by side in one run.
 
+* ``speed`` (the default section): training episodes per second of GRPO at the study's settings (16 groups of
+  8, at most 48 drawn, temperature 0.7, the frame memory frozen) for this tree and for a reference commit
+  checked out in a git worktree (``--against``, default the code before the faster decode loop), run in
+  alternating child processes on the same planner, seeds and thread count, each step split into env /
+  generate / learn / other;
 * ``grpo_step``: full GRPO optimizer steps (rollouts of B groups of K episodes, DAPO filtering, the clipped
   loss, AdamW) at K=8, B=8 by default on ButtonUnmaskSwap, with the time split into env / generate / learn;
 * ``shared_memory``: the same GRPO steps (same seeds, so the same rewards) with the tiny planner building
@@ -18,7 +23,8 @@
 The planner is a checkpoint (``--planner ckpt:runs/sft/last``), or a fresh default-size tiny planner with
 constrained decoding when none is given (same compute per token; its outputs are always well-formed).
 
-Usage: python benchmarks/bench_rl.py [--planner ckpt:PATH] [--groups 8] [--group-size 8] [--steps 2]
+Usage: python benchmarks/bench_rl.py --planner ckpt:PATH [--against REF] [--rounds 2] [--speed-steps 2]
+                                     [--threads 2] [--sections speed,shared,cache,downsample,driver]
                                      [--json benchmarks/results/rl.json]
 """
 
@@ -28,9 +34,30 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+REFERENCE = "79c97a6"  # the code before the faster decode loop and learner
+
+# runs in a child process with PYTHONPATH set to the source tree under test
+_CHILD = """
+import json, sys, time, torch
+from robosteer.rl.config import RLConfig
+from robosteer.rl.trainer import train_rl
+a = json.loads(sys.argv[1])
+torch.set_num_threads(a["threads"])
+cfg = RLConfig(algo="grpo", init="ckpt:" + a["init"], task=a["task"], steps=a["steps"], group_size=a["k"],
+               groups_per_step=a["groups"], max_groups_drawn=3 * a["groups"], temperature=0.7, freeze="memory",
+               eval_every=0, save_every=a["steps"], device="cpu", threads=a["threads"], seed=a["seed"])
+t0 = time.perf_counter()
+train_rl(cfg, a["out"])
+ms = [json.loads(x) for x in open(a["out"] + "/metrics.jsonl").read().splitlines()]
+print("RESULT " + json.dumps({"wall_s": time.perf_counter() - t0, "steps": [m for m in ms if "reward_mean" in m]}))
+"""
 
 
 def _planner_path(spec: str | None, tmp: Path) -> str:
@@ -41,6 +68,54 @@ def _planner_path(spec: str | None, tmp: Path) -> str:
     path = tmp / "fresh"
     TinyPlanner(TinyConfig(constrained=True)).save(path)
     return str(path)
+
+
+def _reference_tree(ref: str, tmp: Path) -> Path:
+    tree = tmp / f"ref-{ref}"
+    subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-f", str(tree), ref], check=True,
+                   capture_output=True)
+    return tree
+
+
+def _child_steps(src: Path, args: dict) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(src)}
+    out = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(args)], env=env, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise SystemExit(f"the GRPO run under {src} failed:\n{out.stderr[-2000:]}")
+    line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT "):])
+
+
+def speed_comparison(init: str, against: str, rounds: int, steps: int, groups: int, k: int, threads: int,
+                     task: str, tmp: Path) -> dict:
+    """Episodes per second of this tree against ``against``, alternating child runs (``rounds`` each)."""
+    trees = {"reference": _reference_tree(against, tmp) / "src", "current": REPO / "src"}
+    runs: dict[str, list] = {"reference": [], "current": []}
+    for r in range(rounds):
+        for name, src in trees.items():
+            args = {"init": init, "task": task, "steps": steps, "k": k, "groups": groups, "threads": threads,
+                    "seed": 0, "out": str(tmp / f"speed-{name}-{r}")}
+            runs[name].append(_child_steps(src, args))
+            print(f"  {name} round {r + 1}: {runs[name][-1]['wall_s']:.1f}s", flush=True)
+    out: dict = {"against": against, "rounds": rounds, "steps_per_run": steps, "groups": groups, "group_size": k,
+                 "threads": threads, "settings": "temperature 0.7, --freeze memory, at most 3 x groups drawn"}
+    for name, rs in runs.items():
+        ms = [m for r in rs for m in r["steps"]]
+        t = sum(m["time_step_s"] for m in ms)
+        gen = sum(m["time_generate_s"] for m in ms)
+        env = sum(m["time_env_s"] for m in ms)
+        learn = sum(m["time_learn_s"] for m in ms)
+        drawn = sum(m["groups_drawn"] for m in ms) * k
+        kept = sum(m["groups_kept"] for m in ms) * k
+        out[name] = {"steps": len(ms), "episodes_drawn": drawn, "episodes_kept": kept, "time_s": t,
+                     "episodes_per_s": drawn / t, "kept_episodes_per_s": kept / t,
+                     "split_s_per_step": {"env": env / len(ms), "generate": gen / len(ms), "learn": learn / len(ms),
+                                          "other": (t - env - gen - learn) / len(ms)},
+                     "planner_calls_per_step": sum(m["planner_calls"] for m in ms) / len(ms),
+                     "rewards": [m["rewards"] for m in ms]}
+    out["speedup_episodes_per_s"] = out["current"]["episodes_per_s"] / out["reference"]["episodes_per_s"]
+    out["same_rewards"] = out["current"]["rewards"] == out["reference"]["rewards"]
+    return out
 
 
 def shared_memory_comparison(init: str, groups: int, k: int, steps: int, task: str, tmp: Path) -> dict:
@@ -150,43 +225,70 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--planner", default=None)
     ap.add_argument("--task", default="ButtonUnmaskSwap")
-    ap.add_argument("--groups", type=int, default=8)
+    ap.add_argument("--groups", type=int, default=8, help="groups per step (the older sections)")
     ap.add_argument("--group-size", type=int, default=8)
-    ap.add_argument("--steps", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=2, help="GRPO steps per run (the older sections)")
     ap.add_argument("--episodes", type=int, default=64, help="episodes for the driver comparison")
+    ap.add_argument("--sections", default="speed", help="comma-separated: speed, shared, cache, downsample, driver")
+    ap.add_argument("--against", default=REFERENCE, help="git ref of the reference code (speed)")
+    ap.add_argument("--rounds", type=int, default=2, help="alternating runs per tree (speed)")
+    ap.add_argument("--speed-steps", type=int, default=2, help="GRPO steps per run (speed)")
+    ap.add_argument("--speed-groups", type=int, default=16, help="groups per step (speed; the study's 16)")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (speed)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     import torch
 
+    sections = set(a.sections.split(","))
+    unknown = sections - {"speed", "shared", "cache", "downsample", "driver"}
+    if unknown:
+        raise SystemExit(f"unknown --sections {sorted(unknown)}")
+    res: dict = {"benchmark": "rl", "planner": a.planner or "fresh tiny (constrained)", "task": a.task,
+                 "torch_threads": torch.get_num_threads(),
+                 "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+                             "python": platform.python_version(), "torch": torch.__version__}}
     with tempfile.TemporaryDirectory() as t:
         init = _planner_path(a.planner, Path(t))
-        shared = shared_memory_comparison(init, a.groups, a.group_size, a.steps, a.task, Path(t))
-        cache = frame_cache_comparison(init, a.groups, a.group_size, a.steps, a.task, Path(t))
-        step = shared["shared"]
-        drv = driver_comparison(init, a.episodes, a.task)
-        pool = downsample_comparison()
-    res = {"benchmark": "rl", "planner": a.planner or "fresh tiny (constrained)", "task": a.task,
-           "grpo_step": step, "shared_memory": shared, "frame_cache": cache, "downsample": pool, "driver": drv, "torch_threads": torch.get_num_threads(),
-           "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                       "torch": torch.__version__}}
-    print(f"GRPO step (K={a.group_size}, B={a.groups}): {step['time_step_s']:.1f}s = env {step['time_env_s']:.1f}s"
-          f" + generate {step['time_generate_s']:.1f}s + learn {step['time_learn_s']:.1f}s")
-    pr = shared["per_request"]
-    print(f"  memory once per request (before): {pr['time_step_s']:.1f}s = env {pr['time_env_s']:.1f}s + generate "
-          f"{pr['time_generate_s']:.1f}s + learn {pr['time_learn_s']:.1f}s: shared {shared['speedup_step']:.2f}x; "
-          f"same rewards: {shared['same_rewards']}")
-    for name, row in cache.items():
-        c, r = row["cached"], row["rebuild"]
-        print(f"  {name}, temperature 0.7: frames cached {c['time_step_s']:.1f}s (generate {c['time_generate_s']:.1f}s,"
-              f" learn {c['time_learn_s']:.1f}s) vs rebuilt {r['time_step_s']:.1f}s (generate "
-              f"{r['time_generate_s']:.1f}s, learn {r['time_learn_s']:.1f}s): {row['speedup_step']:.2f}x; "
-              f"same rewards: {row['same_rewards']}")
-    print(f"frame pooling 256->64: {pool['plain']['ms_per_frame']:.2f} ms -> {pool['strided']['ms_per_frame']:.2f} ms "
-          f"({pool['speedup']:.1f}x), same pixels: {pool['same']}")
-    print(f"driver, {a.episodes} sampled episodes: batched {drv['batched']['wall_s']:.1f}s "
-          f"({drv['batched']['generate_calls']} generate calls) vs one call per episode "
-          f"{drv['per_episode']['wall_s']:.1f}s ({drv['per_episode']['generate_calls']} calls): "
-          f"{drv['speedup']:.1f}x; same outcomes: {drv['same_outcomes']}")
+        try:
+            if "speed" in sections:
+                sp = res["speed"] = speed_comparison(init, a.against, a.rounds, a.speed_steps, a.speed_groups,
+                                                     a.group_size, a.threads, a.task, Path(t))
+                for name in ("reference", "current"):
+                    r = sp[name]
+                    sl = r["split_s_per_step"]
+                    print(f"{name:9s} ({a.against if name == 'reference' else 'this tree'}): "
+                          f"{r['episodes_per_s']:.2f} episodes/s ({r['kept_episodes_per_s']:.2f} kept); a step "
+                          f"{r['time_s'] / r['steps']:.1f}s = env {sl['env']:.1f} + generate {sl['generate']:.1f} + "
+                          f"learn {sl['learn']:.1f} + other {sl['other']:.1f}")
+                print(f"speed-up {sp['speedup_episodes_per_s']:.2f}x; same rewards: {sp['same_rewards']}")
+            if "shared" in sections:
+                shared = res["shared_memory"] = shared_memory_comparison(init, a.groups, a.group_size, a.steps,
+                                                                         a.task, Path(t))
+                step = res["grpo_step"] = shared["shared"]
+                pr = shared["per_request"]
+                print(f"GRPO step (K={a.group_size}, B={a.groups}): {step['time_step_s']:.1f}s = env "
+                      f"{step['time_env_s']:.1f}s + generate {step['time_generate_s']:.1f}s + learn "
+                      f"{step['time_learn_s']:.1f}s")
+                print(f"  memory once per request: {pr['time_step_s']:.1f}s: shared {shared['speedup_step']:.2f}x; "
+                      f"same rewards: {shared['same_rewards']}")
+            if "cache" in sections:
+                cache = res["frame_cache"] = frame_cache_comparison(init, a.groups, a.group_size, a.steps, a.task,
+                                                                    Path(t))
+                for name, row in cache.items():
+                    c, r = row["cached"], row["rebuild"]
+                    print(f"  {name}, temperature 0.7: frames cached {c['time_step_s']:.1f}s vs rebuilt "
+                          f"{r['time_step_s']:.1f}s: {row['speedup_step']:.2f}x; same rewards: {row['same_rewards']}")
+            if "driver" in sections:
+                drv = res["driver"] = driver_comparison(init, a.episodes, a.task)
+                print(f"driver, {a.episodes} sampled episodes: batched {drv['batched']['wall_s']:.1f}s vs one call "
+                      f"per episode {drv['per_episode']['wall_s']:.1f}s: {drv['speedup']:.1f}x; same outcomes: "
+                      f"{drv['same_outcomes']}")
+        finally:
+            subprocess.run(["git", "-C", str(REPO), "worktree", "prune"], capture_output=True)
+    if "downsample" in sections:
+        pool = res["downsample"] = downsample_comparison()
+        print(f"frame pooling 256->64: {pool['plain']['ms_per_frame']:.2f} ms -> {pool['strided']['ms_per_frame']:.2f}"
+              f" ms ({pool['speedup']:.1f}x), same pixels: {pool['same']}")
     if a.json:
         p = Path(a.json)
         p.parent.mkdir(parents=True, exist_ok=True)

@@ -206,3 +206,34 @@ def test_frame_caches_change_no_output_and_expire_with_the_weights(monkeypatch):
     assert rows  # rebuilt
     ref = cached.reference()  # a copy of the weights is its own cache owner
     assert ref._token is not cached._token
+
+
+@pytest.mark.parametrize("mode", ["greedy", "seeded", "unseeded", "constrained"])
+def test_fast_decode_loop_gives_the_plain_loops_tokens_and_logprobs(reqs, mode):
+    """The fast decode loop (caches written in place, one noise kernel per step, ended rows leaving the batch)
+    against the plain loop: the same tokens, log-probabilities within float tolerance, on a batch mixing
+    distinct and duplicated requests whose outputs end at different lengths."""
+    import copy
+
+    from robosteer.planners.tokenizer import EOS
+
+    p = TinyPlanner(TinyConfig(**SMALL, seed=9, constrained=mode == "constrained"))
+    with torch.no_grad():  # an end token likely at some steps and not others: outputs of many lengths
+        p.model.head.weight[EOS] = torch.randn(p.cfg.d_model, generator=torch.Generator().manual_seed(2)) * 3.0
+    batch = [reqs[0], copy.deepcopy(reqs[0])] + list(reqs) + [copy.deepcopy(reqs[1])] * 3
+    kw = {"sample": mode != "greedy", "temperature": 1.4}
+    if mode in ("seeded", "constrained"):
+        kw["seeds"] = list(range(30, 30 + len(batch)))
+    out = {}
+    for fast in (False, True):
+        p.fast_decode = fast
+        p._gen.manual_seed(11)
+        out[fast] = p.generate(batch, **kw)
+    del p.fast_decode
+    plain, fast = out[False], out[True]
+    lengths = sorted(len(c.token_ids) for c in plain)
+    assert lengths[0] < lengths[len(lengths) // 2] < lengths[-1] or mode == "greedy"  # rows left the batch
+    assert [c.token_ids for c in fast] == [c.token_ids for c in plain]
+    assert [c.text for c in fast] == [c.text for c in plain]
+    np.testing.assert_allclose([x for c in fast for x in c.logprobs], [x for c in plain for x in c.logprobs],
+                               rtol=0, atol=1e-5)

@@ -163,6 +163,12 @@ def rl_step(planner: Any, ref: Any | None, value: ValueHead | None, opt: torch.o
     if not seq_req:
         return {"optimizer_stepped": 0, "loss": 0.0, "grad_norm": 0.0, "kl": 0.0, "entropy": 0.0,
                 "clip_frac": 0.0, "value_loss": 0.0}
+    # minibatches of like sequences: a chunk is padded to its longest prompt, completion and frame list, so
+    # sorting by those leaves little padding (the gradient is the same sum in another order)
+    order = sorted(range(len(seq_req)), key=lambda i: (len(seq_req[i].keyframes) + len(seq_req[i].window),
+                                                        len(seq_req[i].instruction), len(seq_comp[i].token_ids)))
+    seq_req, seq_comp, seq_ep, seq_bad, seq_stage = ([xs[i] for i in order]
+                                                     for xs in (seq_req, seq_comp, seq_ep, seq_bad, seq_stage))
     ep_r = rewards.flatten()
     dev = planner.device
     bad = torch.tensor(seq_bad)

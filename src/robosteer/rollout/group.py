@@ -69,8 +69,11 @@ class EpisodeGroup:
     env does (in this process, or in a Ray worker: :mod:`robosteer.rollout.ray_pool`).
 
     ``requests()`` steps every episode that wants to act until each pending episode waits for the planner (or
-    is done) and returns those requests; ``answer()`` hands back completions. Round for round this is the loop
-    :func:`rollout` always ran: answer every pending request, else step every pending command together.
+    is done) and returns those requests; ``answer()`` hands back completions. An episode that reaches the
+    planner early waits for the others' subgoals to finish, so each round asks the planner about every episode
+    at once (a few large batches rather than a long tail of small ones). Episodes are independent and a
+    sampled call's seed is a function of its episode and decision only, so when a request is answered changes
+    no episode.
     """
 
     def __init__(self, task: str, seeds: list[int], cfg: RolloutConfig, difficulty: str | None = None,
@@ -107,15 +110,13 @@ class EpisodeGroup:
 
     def requests(self) -> dict[int, PlannerRequest]:
         """Pending planner requests (episode index -> request); empty when every episode is done."""
-        while self.pending:
-            reqs = {i: p for i, p in self.pending.items() if isinstance(p, PlannerRequest)}
-            if reqs:
-                return reqs
+        while True:
             cmds = {i: p.subgoal for i, p in self.pending.items() if isinstance(p, SubgoalCommand)}
+            if not cmds:
+                return {i: p for i, p in self.pending.items() if isinstance(p, PlannerRequest)}
             new = self.env.step(cmds)
             for i, frames in new.items():
                 self._advance(i, frames)
-        return {}
 
     def answer(self, completions: dict[int, Any]) -> None:
         for i, c in completions.items():
