@@ -182,3 +182,18 @@ def test_sft_init_continues_from_a_checkpoint(data, tmp_path):
     assert again[0]["train/loss"] < np.mean([x["train/loss"] for x in first[:3]])  # it did not start from scratch
     with pytest.raises(RobosteerError, match="checkpoint not found"):
         train_sft(preset("quick", data=str(data), steps=2, init="ckpt:/nonexistent"), tmp_path / "c")
+
+
+def test_the_seed_is_a_training_seed_initialization_and_batch_order():
+    """``--seed`` makes an independent run of the recipe: another initialization and another batch order;
+    ``--tiny seed=`` still sets the initialization apart."""
+    from robosteer.sft.config import preset
+    from robosteer.sft.trainer import batch_indices, new_planner
+
+    a, b = preset("quick"), preset("quick", seed=3)
+    assert (a.seed, a.tiny.seed) == (0, 0) and (b.seed, b.tiny.seed) == (3, 3)
+    assert preset("quick", seed=3, tiny={"seed": 7}).tiny.seed == 7
+    wa, wb = (new_planner(c).model.head.weight for c in (a, b))
+    assert not torch.equal(wa, wb)
+    assert torch.equal(wa, new_planner(preset("quick")).model.head.weight)  # the same seed, the same start
+    assert not np.array_equal(batch_indices(1000, 16, a.seed, 0), batch_indices(1000, 16, b.seed, 0))

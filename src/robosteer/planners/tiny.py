@@ -253,11 +253,14 @@ class TinyVLM(nn.Module):
 
 
 class _decode_threads:
-    """One intra-op thread for the token-by-token loop on CPU: its matrices are tiny, and extra threads only
-    add wake-up latency (badly so when another process shares the cores). Restores the setting after."""
+    """One intra-op thread for the token-by-token loop of a small batch on CPU: its matrices are tiny, and extra
+    threads only add wake-up latency. From ``SMALL_BATCH`` rows up the cross-attention over every row's memory
+    is large enough to share (2 threads: 1.4-1.5x on 16-128 rows here). Restores the setting after."""
 
-    def __init__(self, device: torch.device):
-        self.active = device.type == "cpu"
+    SMALL_BATCH = 4
+
+    def __init__(self, device: torch.device, rows: int = 1):
+        self.active = device.type == "cpu" and rows < self.SMALL_BATCH
 
     def __enter__(self) -> None:
         if self.active:
@@ -537,7 +540,7 @@ class TinyPlanner(TeacherForced, Planner):
         pos = positions[:, -1]
         states = [self.grammar.start() for _ in range(b)] if self.cfg.constrained else None
         loop = self._fast_decode_loop if fast else self._decode_loop
-        with _decode_threads(self.device):
+        with _decode_threads(self.device, b):
             return loop(b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, states, budget, sample, temperature,
                         gens, share)
 

@@ -46,7 +46,7 @@ class RLConfig:
     eval_every: int = 10  # steps between greedy evaluations on val seeds (0: never)
     eval_episodes: int = 64  # val episodes per evaluation
     save_every: int = 10  # steps between checkpoints (and at the end)
-    seed: int = 0  # train seeds and sampling seeds of every step
+    seed: int = 0  # training seed: the train seeds and sampling seeds of every step, the PPO value head's init
     device: str = "auto"  # auto (cuda when available) | cpu | cuda[:N]
     threads: int = 0  # torch threads (0: torch's default)
     workers: int = 0  # envs in this many Ray workers (0: in this process); the planner stays here

@@ -289,7 +289,9 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
     opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     value = vopt = None
     if cfg.algo == "ppo":
-        value = ValueHead(planner.feature_dim).to(device)
+        with torch.random.fork_rng(devices=[]):  # the training seed initializes the value head
+            torch.manual_seed(cfg.seed)
+            value = ValueHead(planner.feature_dim).to(device)
         vopt = torch.optim.Adam(value.parameters(), lr=cfg.value_lr)
     start = 0
     if resume:

@@ -24,7 +24,7 @@ class SFTConfig:
     max_rows: int = 0  # use only the first N training rows (0: all), for the rows-vs-success curve
     balance_tasks: bool = False  # each epoch draws every task's rows equally often (a suite with uneven rows)
     init: str = ""  # start from this checkpoint's weights (its model config wins over ``tiny``), e.g. a curriculum
-    seed: int = 0  # batch order
+    seed: int = 0  # training seed: batch order and the new model's initialization (tiny / LoRA), see preset()
     threads: int = 0  # torch threads (0: torch's default)
     device: str = "auto"  # "auto" (cuda when available), "cpu", "cuda", "cuda:1", ...
     planner: str = "tiny"  # backend trained from scratch: tiny | hf (a Qwen-VL checkpoint + LoRA)
@@ -52,15 +52,21 @@ SFT_PRESETS: dict[str, SFTConfig] = {
 
 def preset(name: str, **overrides: Any) -> SFTConfig:
     """The named preset with ``overrides`` (fields of SFTConfig; None values are ignored; ``tiny`` is a dict of
-    TinyConfig fields merged into the preset's, ``hf`` a dict of HFConfig fields)."""
+    TinyConfig fields merged into the preset's, ``hf`` a dict of HFConfig fields). A given ``seed`` is the
+    training seed: it orders the batches and initializes the new model (``tiny.seed`` / ``hf.seed``, unless
+    those are given themselves), so two seeds are two independent runs of the recipe."""
     from robosteer.config import apply
     from robosteer.registry import did_you_mean
 
     if name not in SFT_PRESETS:
         raise RobosteerError(f"unknown preset {name!r}{did_you_mean(name, list(SFT_PRESETS))}")
     given = {k: v for k, v in overrides.items() if v is not None and k not in ("tiny", "hf")}
-    cfg = apply(SFT_PRESETS[name], {**given, "tiny": dict(overrides.get("tiny") or {}),
-                                    "hf": dict(overrides.get("hf") or {})})
+    tiny, hf = dict(overrides.get("tiny") or {}), dict(overrides.get("hf") or {})
+    if "seed" in given:  # one training seed: the batch order and the initialization (unless set apart)
+        tiny.setdefault("seed", given["seed"])
+        if hf:  # the hf planner's settings (empty for the tiny planner)
+            hf.setdefault("seed", given["seed"])
+    cfg = apply(SFT_PRESETS[name], {**given, "tiny": tiny, "hf": hf})
     if cfg.planner not in ("tiny", "hf"):
         raise RobosteerError(f"sft trains the tiny or the hf planner, not {cfg.planner!r}")
     return cfg
