@@ -2,6 +2,9 @@
 
 import json
 
+import pytest
+
+from robosteer.errors import RobosteerError
 from robosteer.study import StudyPreset, eval_seed_sets, run_study
 
 MICRO = StudyPreset("micro", sft_episodes=6, sft_preset="quick", sft_steps=12, rl_steps=1, group_size=2, groups=1,
@@ -35,6 +38,7 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     assert all(len(c["outcomes"]) == 4 for c in study["conditions"])
     assert sum(by["grpo"]["outcomes"].values()) == round(by["grpo"]["pooled_success_all"] * 4)
     assert "Paired on the same seeds" in md and "grpo vs sft" in md
+    assert "This preset trains one seed (0)" in md and study["train_seeds"] == [0]
     page = (out / "report.html").read_text()  # a light page: figures are files beside it, each one there
     import re
 
@@ -65,6 +69,37 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     assert any("timings.json is unreadable" in m for m in logs) and third["invocations"] == 1
     assert [c["pooled_success"] for c in third["conditions"]] == [c["pooled_success"] for c in study["conditions"]]
     assert json.loads(old.read_text())["outcomes"] == kept
+
+
+def test_training_seeds_give_each_seed_its_sft_run_grpo_runs_and_paired_tests(tmp_path):
+    """With two training seeds every learned row exists per seed (its own SFT initialization and batch order,
+    GRPO runs from that warm start with their own groups), the report holds each seed's value and the mean and
+    std, and each GRPO run is paired with its own warm start."""
+    import dataclasses
+
+    import numpy as np
+    from safetensors.numpy import load_file
+
+    two = dataclasses.replace(MICRO, train_seeds=(0, 1), ablations=("reset",))
+    study = run_study(two, tmp_path / "demo", log=lambda m: None)
+    names = [c["name"] for c in study["conditions"]]
+    assert names == ["oracle", "memoryless", "none", "sft", "grpo", "grpo-reset", "sft-s1", "grpo-s1",
+                     "grpo-reset-s1"]
+    out = tmp_path / "demo"
+    w0, w1 = (load_file(str(out / d / "last" / "model.safetensors")) for d in ("sft", "sft-s1"))
+    assert any(not np.array_equal(w0[k], w1[k]) for k in w0)
+    cfg = json.loads((out / "grpo-s1" / "config.json").read_text())
+    assert cfg["seed"] == 1 and cfg["init"].endswith("sft-s1/checkpoints/000012")
+    ts = study["training_seeds"]
+    assert set(ts["conditions"]["grpo"]["per_seed"]) == {"0", "1"} and ts["conditions"]["grpo"]["std"] is not None
+    assert set(ts["pairs"]["grpo vs sft"]) == {"0", "1"} and "grpo-reset vs grpo" in ts["pairs"]
+    md = (out / "report.md").read_text()
+    assert "Paired within each training seed" in md and "seed 1" in md
+    one = MICRO  # one seed: the report says the spread over training seeds is not measured
+    assert one.train_seeds == (0,)
+    with pytest.raises(RobosteerError, match="train_seeds must be distinct"):
+        run_study(dataclasses.replace(MICRO, train_seeds=(1, 1)), tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()
 
 
 def test_rl_from_an_sft_checkpoint_that_is_never_saved_is_refused_before_any_work(tmp_path):

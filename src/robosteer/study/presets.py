@@ -32,6 +32,7 @@ class StudyPreset:
     rl_temperature: float = 1.0
     rl_freeze: str = "none"  # none | encoder | memory (RL trains the decoder only)
     rl_max_groups_drawn: int = 0  # DAPO budget per step (0: 3 x groups)
+    train_seeds: tuple[int, ...] = (0,)  # one SFT warm start, and GRPO conditions from it, per training seed
 
 
 STUDY_PRESETS: dict[str, StudyPreset] = {
@@ -51,7 +52,7 @@ STUDY_PRESETS: dict[str, StudyPreset] = {
     # condition, 5 x 200 test episodes. Hours on a 2-core CPU.
     "study": StudyPreset("study", sft_episodes=2000, sft_preset="default", sft_steps=1250, rl_steps=160,
                          group_size=8, groups=16, eval_sets=5, eval_episodes=200, rl_lr=1e-4, rl_init_step=1000,
-                         rl_temperature=0.7, rl_freeze="memory", rl_max_groups_drawn=48),
+                         rl_temperature=0.7, rl_freeze="memory", rl_max_groups_drawn=48, train_seeds=(0, 1, 2)),
 }
 
 BASELINES = ("oracle", "memoryless", "none")
@@ -77,10 +78,16 @@ def eval_seed_sets(n_sets: int, per_set: int) -> list[list[int]]:
     return [list(range(lo + j * per_set, lo + (j + 1) * per_set)) for j in range(n_sets)]
 
 
-def condition_name(memory: str) -> str:
-    """The study's name for the GRPO condition trained with buffer condition ``memory``."""
-    return "grpo" if memory == "standard" else f"grpo-{memory.replace('_', '-')}"
+def condition_name(memory: str, seed: int = 0) -> str:
+    """The study's name for the GRPO condition trained with buffer condition ``memory`` (training seed
+    ``seed``)."""
+    return seeded("grpo" if memory == "standard" else f"grpo-{memory.replace('_', '-')}", seed)
+
+
+def seeded(name: str, seed: int) -> str:
+    """A learned condition's name (and run folder) for training seed ``seed``: seed 0 keeps the plain name."""
+    return name if seed == 0 else f"{name}-s{seed}"
 
 
 __all__ = ["BASELINES", "LABELS", "MEMORY_SEES", "STUDY_PRESETS", "StudyPreset", "condition_name",
-           "eval_seed_sets", "get_preset"]
+           "eval_seed_sets", "get_preset", "seeded"]

@@ -290,6 +290,31 @@ def write_page(out: Path, title: str, intro: list[str], sections: list[Section])
     (out / "report.html").write_text(_html(title, intro, sections, out))
 
 
+def training_seeds_sections(study: dict[str, Any]) -> list[Section]:
+    """The learned rows over training seeds (each seed its own SFT run and GRPO runs from it), and the paired
+    tests made within each training seed."""
+    seeds = study.get("train_seeds", [0])
+    summary = study.get("training_seeds") or {"conditions": {}, "pairs": {}}
+    title = "Training seeds"
+    if len(seeds) < 2:
+        return [Section(title, [f"This preset trains one seed ({seeds[0]}): every learned row above is one SFT run "
+                               "and GRPO runs from it, and their spread over training seeds is not measured here "
+                               "(it can exceed the evaluation spread: `--preset study` trains 3 seeds)."])]
+    head = ["condition"] + [f"seed {t}" for t in seeds] + ["mean ± std over training seeds"]
+    body = [[name] + [f"{c['per_seed'][str(t)]:.3f}" if str(t) in c["per_seed"] else "-" for t in seeds]
+            + [_fmt(c["mean"], c["std"] or 0.0)] for name, c in summary["conditions"].items()]
+    pairs = [[comp, t, r["n"], r["only_a"], r["only_b"], f"{r['difference']:+.3f}", _p(r["p_mcnemar"])]
+             for comp, per in summary["pairs"].items() for t, r in per.items()]
+    return [Section(title, ["Each training seed is its own SFT run (initialization and batch order) and GRPO "
+                            "runs from it (their groups and samples); success over all test episodes."],
+                    md_table(head, body)),
+            Section("Paired within each training seed", ["Each GRPO run against its own warm start (and each "
+                                                         "ablation against the standard run of its seed), on the "
+                                                         "same test seeds."],
+                    md_table(["comparison (A vs B)", "training seed", "seeds", "A only", "B only", "A - B",
+                              "exact McNemar p"], pairs))]
+
+
 def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset: StudyPreset) -> None:
     """The memory-planner study's page: main result, buffer ablation, paired tests, stage funnel, RL training,
     episodes, every task's baselines and the stage timings."""
@@ -304,7 +329,8 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
              f"oracle episodes per Permanence task, {preset.sft_steps} steps; RL from SFT step "
              f"{preset.rl_init_step or preset.sft_steps} (the `sft` row), {preset.rl_steps} steps of "
              f"{preset.groups} groups x {preset.group_size} episodes, lr {preset.rl_lr:g}, temperature "
-             f"{preset.rl_temperature:g}, frozen: {preset.rl_freeze}."]
+             f"{preset.rl_temperature:g}, frozen: {preset.rl_freeze}; training seeds "
+             f"{', '.join(map(str, study.get('train_seeds', [0])))}."]
     success = plot_success(rows, out / "success.png", f"{study['task']}: held-out test seeds")
     sections = [Section(f"Main result ({MEMORY_PAPER}, tables 4 and 6)", table=conditions_table_md(rows),
                         figures=[("success per condition: bars are means over seed sets, dots the sets", success)]),
@@ -316,6 +342,7 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
             "Each comparison runs both planners on the same held-out seeds; the counts are the episodes that "
             "succeed under one only (success over all episodes). The exact McNemar test asks whether those two "
             "counts differ by more than chance."], pairs))
+    sections += training_seeds_sections(study)
     sections.append(Section("Where episodes end (stages passed / reached, pooled)", table=funnel_md(rows)))
     training = plot_training(runs, out / "training.png")
     sections.append(Section("RL training", table=rl_table_md(runs),

@@ -25,7 +25,7 @@ from typing import Any, Callable
 from robosteer.envs.registry import get_task
 from robosteer.errors import RobosteerError
 from robosteer.runs import train_or_resume
-from robosteer.study.presets import BASELINES, StudyPreset, condition_name, eval_seed_sets, get_preset
+from robosteer.study.presets import BASELINES, StudyPreset, condition_name, eval_seed_sets, get_preset, seeded
 from robosteer.study.results import Condition, cached_eval, evaluate_condition
 from robosteer.study.stages import StageLedger, run_jobs
 
@@ -53,6 +53,8 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
     p = get_preset(preset)
     if workers < 1:
         raise RobosteerError(f"--workers must be >= 1, got {workers}")
+    if not p.train_seeds or len(set(p.train_seeds)) != len(p.train_seeds) or min(p.train_seeds) < 0:
+        raise RobosteerError(f"train_seeds must be distinct seeds >= 0, got {p.train_seeds}")
     save_every = sft_preset(p.sft_preset).save_every
     saved_steps = (p.sft_steps,) + tuple(range(save_every, p.sft_steps, save_every))
     if p.rl_init_step and p.rl_init_step not in saved_steps:
@@ -63,8 +65,10 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
         raise RobosteerError(f"--out {out} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     saved = out / "preset.json"
-    if saved.exists() and json.loads(saved.read_text()) != json.loads(json.dumps(asdict(p))):
-        raise RobosteerError(f"{out} holds a study with another preset; choose a new --out or delete it")
+    if saved.exists():
+        before = {**json.loads(json.dumps(asdict(p))), **json.loads(saved.read_text())}  # fields added since: as now
+        if before != json.loads(json.dumps(asdict(p))):
+            raise RobosteerError(f"{out} holds a study with another preset; choose a new --out or delete it")
     saved.write_text(json.dumps(asdict(p), indent=2) + "\n")
     if threads:
         torch.set_num_threads(threads)
@@ -101,30 +105,33 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
             shutil.rmtree(data)
         perm = tuple(resolve_tasks("suite:permanence"))  # the embedded four (not their ManiSkill versions)
         stages.run("sft dataset", lambda: build_dataset(data, perm, p.sft_episodes, 16, swap_free=p.swap_free))
-    sft_run = out / "sft"
-    sft_cfg = sft_preset(p.sft_preset, data=str(data), steps=p.sft_steps, threads=threads)
-    stages.run("sft", lambda: train_or_resume(train_sft, sft_cfg, sft_run, p.sft_steps))
-    warm = sft_run / "last" if not p.rl_init_step else sft_run / "checkpoints" / f"{p.rl_init_step:06d}"
-
-    jobs = [{"condition": Condition("sft", f"ckpt:{warm}"), "task": p.task, "sets": sets, "out": str(out)}]
+    jobs = []
     rl_runs = {}
-    for memory in ("standard",) + tuple(p.ablations):
-        name = condition_name(memory)
-        run = out / name
-        # the budget written out (not 0): each condition's saved config names the number it ran with
-        cfg = RLConfig(algo="grpo", init=f"ckpt:{warm}", task=p.task, memory=memory, steps=p.rl_steps,
-                       group_size=p.group_size, groups_per_step=p.groups,
-                       max_groups_drawn=p.rl_max_groups_drawn or 3 * p.groups, temperature=p.rl_temperature,
-                       freeze=p.rl_freeze, lr=p.rl_lr, epochs=p.rl_epochs, eval_every=0,
-                       save_every=max(1, min(10, p.rl_steps // 4)), threads=threads)
-        rl_runs[name] = run
-        jobs.append({"condition": Condition(name, f"ckpt:{run / 'last'}", memory), "task": p.task, "sets": sets,
-                     "out": str(out), "rl": asdict(cfg), "run": str(run), "steps": p.rl_steps})
+    for ts in p.train_seeds:
+        sft_run = out / seeded("sft", ts)
+        sft_cfg = sft_preset(p.sft_preset, data=str(data), steps=p.sft_steps, threads=threads, seed=ts)
+        stages.run(seeded("sft", ts), lambda c=sft_cfg, r=sft_run: train_or_resume(train_sft, c, r, p.sft_steps))
+        warm = sft_run / "last" if not p.rl_init_step else sft_run / "checkpoints" / f"{p.rl_init_step:06d}"
+        jobs.append({"condition": Condition(seeded("sft", ts), f"ckpt:{warm}"), "task": p.task, "sets": sets,
+                     "out": str(out)})
+        for memory in ("standard",) + tuple(p.ablations):
+            name = condition_name(memory, ts)
+            run = out / name
+            # the budget written out (not 0): each condition's saved config names the number it ran with
+            cfg = RLConfig(algo="grpo", init=f"ckpt:{warm}", task=p.task, memory=memory, steps=p.rl_steps,
+                           group_size=p.group_size, groups_per_step=p.groups,
+                           max_groups_drawn=p.rl_max_groups_drawn or 3 * p.groups, temperature=p.rl_temperature,
+                           freeze=p.rl_freeze, lr=p.rl_lr, epochs=p.rl_epochs, eval_every=0,
+                           save_every=max(1, min(10, p.rl_steps // 4)), threads=threads, seed=ts)
+            rl_runs[name] = run
+            jobs.append({"condition": Condition(name, f"ckpt:{run / 'last'}", memory), "task": p.task, "sets": sets,
+                         "out": str(out), "rl": asdict(cfg), "run": str(run), "steps": p.rl_steps})
     conditions += run_jobs(condition_job, jobs, workers, threads, stages, first=lambda j: bool(j.get("rl")))
 
     rows = [c.aggregate() for c in conditions]
     study = {"preset": asdict(p), "task": p.task, "eval_seed_sets": [[s[0], s[-1]] for s in sets],
-             "conditions": rows, "rl_runs": {k: str(v) for k, v in rl_runs.items()}, "suite": suite_rows,
+             "conditions": rows, "train_seeds": list(p.train_seeds),
+             "training_seeds": training_seed_summary(rows, p.train_seeds), "rl_runs": {k: str(v) for k, v in rl_runs.items()}, "suite": suite_rows,
              "stage_seconds": stages.times, "wall_s": time.perf_counter() - t_all,
              "stage_seconds_total": stages.total, "wall_s_total": stages.wall_total,
              "invocations": stages.invocations,
@@ -134,6 +141,34 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
     stages.save()
     write_json(out / "study.json", study)
     return study
+
+
+LEARNED = ("sft", "grpo", "grpo-reset", "grpo-no-fifo")
+SEED_PAIRS = (("grpo", "sft"), ("grpo-reset", "grpo"), ("grpo-no-fifo", "grpo"))
+
+
+def training_seed_summary(rows: list[dict[str, Any]], train_seeds: tuple[int, ...]) -> dict[str, Any]:
+    """Each learned condition over the training seeds (success over all test episodes: every seed's value,
+    mean and std) and each paired test run within one training seed (GRPO against its own warm start)."""
+    from robosteer.eval.stats import mean_std, paired
+
+    by = {r["name"]: r for r in rows}
+    out: dict[str, Any] = {"conditions": {}, "pairs": {}}
+    for base in LEARNED:
+        vals = {ts: by[seeded(base, ts)]["pooled_success_all"] for ts in train_seeds if seeded(base, ts) in by}
+        if vals:
+            m, sd = mean_std(list(vals.values()))
+            out["conditions"][base] = {"per_seed": {str(k): v for k, v in vals.items()}, "mean": m,
+                                       "std": sd if len(vals) > 1 else None}
+    for a, b in SEED_PAIRS:
+        per = {}
+        for ts in train_seeds:
+            ra, rb = by.get(seeded(a, ts)), by.get(seeded(b, ts))
+            if ra and rb and ra.get("outcomes") and rb.get("outcomes"):
+                per[str(ts)] = paired(ra["outcomes"], rb["outcomes"])
+        if per:
+            out["pairs"][f"{a} vs {b}"] = per
+    return out
 
 
 def condition_job(job: dict[str, Any], threads: int = 0,
@@ -157,4 +192,4 @@ def condition_job(job: dict[str, Any], threads: int = 0,
     return c, stages.times
 
 
-__all__ = ["condition_job", "run_study"]
+__all__ = ["condition_job", "run_study", "training_seed_summary"]
