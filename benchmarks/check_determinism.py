@@ -75,7 +75,7 @@ def _check(a: argparse.Namespace) -> None:
     data = a.out / "sft-data"
     build_dataset(data, tuple(resolve_tasks("suite:permanence")), a.episodes, 16, swap_free=0.5)
     result: dict = {"threads": a.threads, "episodes": a.episodes, "data_sha256_16": _digest(data)}
-    train_sft(preset("default", data=str(data), steps=1250, threads=a.threads), a.out / "sft",
+    train_sft(preset("demo", data=str(data), steps=1250, threads=a.threads), a.out / "sft",
               stop_after=a.sft_steps)
     result["sft"] = _metrics(a.out / "sft", ("train/loss", "train/grad_norm"))[-1]
     if a.init:

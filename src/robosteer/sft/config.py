@@ -12,8 +12,8 @@ from robosteer.planners.tiny_config import TinyConfig
 @dataclass
 class SFTConfig:
     data: str = "runs/sft-data"  # dataset folder from `robosteer sft build`
-    steps: int = 1250  # optimizer steps (the default preset: ~9.5 min on a 2-core CPU)
-    batch_size: int = 32  # rows per step
+    steps: int = 2500  # optimizer steps (the default recipe: about 70 min on a 2-core CPU, minutes on a GPU)
+    batch_size: int = 64  # rows per step
     lr: float = 2e-3  # peak learning rate (AdamW)
     weight_decay: float = 0.01  # AdamW weight decay
     warmup: int = 100  # linear warm-up steps, then cosine decay to 10%
@@ -45,8 +45,11 @@ SFT_PRESETS: dict[str, SFTConfig] = {
     # CI and first contact: a smaller model through the same code path, in seconds
     "quick": SFTConfig(steps=120, batch_size=16, warmup=20, eval_every=60, eval_rows=48, save_every=60,
                        tiny=TinyConfig(d_model=64, n_layers=2)),
-    # the recipe of docs/results/sft.md: about 10 minutes on a 2-core CPU
+    # the recipe of docs/results/sft.md: 2,500 steps of 64 rows. Across training seeds it gives the same model
+    # (ButtonUnmaskSwap 0.737 +- 0.029 over 4 seeds); 1,250 steps of 32 rows swung from 0.22 to 0.42
     "default": SFTConfig(),
+    # the SFT stage of `robosteer demo` (a quarter of the recipe's compute, about 17 minutes on 2 cores)
+    "demo": SFTConfig(steps=1250, batch_size=32),
 }
 
 

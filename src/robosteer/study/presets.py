@@ -40,17 +40,17 @@ STUDY_PRESETS: dict[str, StudyPreset] = {
     "quick": StudyPreset("quick", sft_episodes=24, sft_preset="quick", sft_steps=120, rl_steps=2, group_size=4,
                          groups=1, eval_sets=5, eval_episodes=4, videos=1, suite_episodes=4),
     # the main job: at most about 20 minutes on a 2-core CPU
-    "default": StudyPreset("default", sft_episodes=1000, sft_preset="default", sft_steps=1250, rl_steps=20,
+    "default": StudyPreset("default", sft_episodes=1000, sft_preset="demo", sft_steps=1250, rl_steps=20,
                            group_size=8, groups=4, eval_sets=5, eval_episodes=100, rl_lr=1e-4, rl_epochs=1),
     # all SFT data and the study's RL settings at the default preset's RL size (about 23 minutes); its SFT
     # checkpoints drive the hf rollout benchmark (benchmarks/bench_hf_rollout.py)
-    "lite": StudyPreset("lite", sft_episodes=2000, sft_preset="default", sft_steps=1250, rl_steps=20,
+    "lite": StudyPreset("lite", sft_episodes=2000, sft_preset="demo", sft_steps=1250, rl_steps=20,
                         group_size=8, groups=8, eval_sets=5, eval_episodes=100, rl_init_step=1000,
                         rl_temperature=0.7, rl_freeze="memory", rl_max_groups_drawn=24),
     # the configuration in which GRPO beats its warm start: all SFT data, RL from SFT step 1,000 (room left
     # below the final checkpoint), 16 groups a step, temperature 0.7, the frame memory frozen, 160 steps per
     # condition, 5 x 200 test episodes. Hours on a 2-core CPU.
-    "study": StudyPreset("study", sft_episodes=2000, sft_preset="default", sft_steps=1250, rl_steps=160,
+    "study": StudyPreset("study", sft_episodes=2000, sft_preset="demo", sft_steps=1250, rl_steps=160,
                          group_size=8, groups=16, eval_sets=5, eval_episodes=200, rl_lr=1e-4, rl_init_step=1000,
                          rl_temperature=0.7, rl_freeze="memory", rl_max_groups_drawn=48, train_seeds=(0, 1, 2)),
 }
