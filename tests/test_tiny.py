@@ -210,9 +210,10 @@ def test_frame_caches_change_no_output_and_expire_with_the_weights(monkeypatch):
 
 @pytest.mark.parametrize("mode", ["greedy", "seeded", "unseeded", "constrained"])
 def test_fast_decode_loop_gives_the_plain_loops_tokens_and_logprobs(reqs, mode):
-    """The fast decode loop (caches written in place, one noise kernel per step, ended rows leaving the batch)
-    against the plain loop: the same tokens, log-probabilities within float tolerance, on a batch mixing
-    distinct and duplicated requests whose outputs end at different lengths."""
+    """The fast decode loop (grammar-forced drafts checked against the model's own samples, caches written in
+    place, ended rows leaving the batch) against the plain loop: the same tokens, log-probabilities within
+    float tolerance, on a batch mixing distinct and duplicated requests whose outputs end at different lengths
+    (a random model, whose drafts are mostly refused, and the constrained one, whose drafts always hold)."""
     import copy
 
     from robosteer.planners.tokenizer import EOS
@@ -236,4 +237,20 @@ def test_fast_decode_loop_gives_the_plain_loops_tokens_and_logprobs(reqs, mode):
     assert [c.token_ids for c in fast] == [c.token_ids for c in plain]
     assert [c.text for c in fast] == [c.text for c in plain]
     np.testing.assert_allclose([x for c in fast for x in c.logprobs], [x for c in plain for x in c.logprobs],
-                               rtol=0, atol=1e-5)
+                               rtol=0, atol=1e-4)  # several tokens a pass: other float sums, same values
+
+
+def test_grammar_drafts_are_the_forced_tokens_only():
+    from robosteer.planners.grammar import OutputGrammar
+    from robosteer.planners.tokenizer import EOS, SKELETON, Tokenizer
+
+    tok = Tokenizer()
+    g = OutputGrammar(tok)
+    st = g.start()
+    assert g.forced(st) == [tok.ids[SKELETON[0]]]  # the opening is forced; the verb after it is a choice
+    for piece in (SKELETON[0], "pick", " container"):
+        st = g.advance(st, tok.ids[piece])
+    assert g.forced(st) == [tok.ids[" at"], tok.ids[" <"]]  # the first digit is a choice
+    assert g.forced(st, most=1) == [tok.ids[" at"]]
+    end = g.advance(st, EOS)  # off the grammar: only the end is left
+    assert g.forced(end) == [EOS]

@@ -40,6 +40,7 @@ class OutputGrammar:
             13: {EOS},
         }
         self._cache: dict[tuple[int, int], torch.Tensor] = {}
+        self._forced: dict[tuple, list[int]] = {}
 
     def start(self) -> tuple[int, int]:
         return (0, 0)
@@ -87,6 +88,25 @@ class OutputGrammar:
         if s == 11:
             return (12, 0) if token == self.comma else (13, 0)
         return (13, 0)
+
+    def forced(self, state: tuple[int, int], most: int = 2) -> list[int]:
+        """The tokens the grammar leaves no choice about from ``state`` on (at most ``most``; through EOS at
+        the latest): a draft for the decode loop to check against the model's own samples."""
+        key = (state, most)
+        got = self._forced.get(key)
+        if got is None:
+            got = []
+            while len(got) < most:
+                allowed = self.allowed(state)
+                if len(allowed) != 1:
+                    break
+                (tok,) = allowed
+                got.append(tok)
+                if tok == EOS:
+                    break
+                state = self.advance(state, tok)
+            self._forced[key] = got
+        return got
 
     def mask(self, states: list[tuple[int, int]]) -> torch.Tensor:
         """[B, V] additive mask: 0 where allowed, -inf elsewhere."""
