@@ -316,7 +316,8 @@ class TinyPlanner(TeacherForced, Planner):
 
     share_memory = True  # build the frame memory once per distinct request (False: per request; benchmarks)
     cache_frames = True  # reuse frame encodings / frozen frame memories while their weights are unchanged
-    fast_decode = True  # the decode loop of _fast_decode_loop (False: the plain loop; benchmarks, agreement tests)
+    fast_decode = True  # _fast_decode_loop, and prompts run once per distinct request (False: the plain path, for
+    # benchmarks and agreement tests)
 
     def __init__(self, cfg: TinyConfig | None = None, **overrides: Any):
         self.cfg = cfg or TinyConfig(**overrides)
@@ -535,15 +536,40 @@ class TinyPlanner(TeacherForced, Planner):
         caches: list[dict] = [{"cap": ids.shape[1] + budget * (1 + self.DRAFT)} if fast else {}
                               for _ in self.model.blocks]
         positions = (key_mask.cumsum(1) - 1).clamp(min=0)
-        logits = self.model.decode(ids, positions, self._self_mask(key_mask, ids.shape[1]), mem_kv, mem_mask, caches,
-                                   share=share)
-        last = logits[:, -1]
+        if fast:
+            last = self._prompt_pass(ids, key_mask, positions, mem_kv, mem_mask, caches, share)
+        else:
+            logits = self.model.decode(ids, positions, self._self_mask(key_mask, ids.shape[1]), mem_kv, mem_mask,
+                                       caches, share=share)
+            last = logits[:, -1]
         pos = positions[:, -1]
         states = [self.grammar.start() for _ in range(b)] if self.cfg.constrained else None
         loop = self._fast_decode_loop if fast else self._decode_loop
         with _decode_threads(self.device, b):
             return loop(b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, states, budget, sample, temperature,
                         gens, share)
+
+    @staticmethod
+    def _readers(share: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+        """For a ``share`` layout: the first row reading each memory [R], and each row's memory [B]."""
+        groups, where = share
+        return groups[:, 0], torch.div(where, groups.shape[1], rounding_mode="floor")
+
+    def _prompt_pass(self, ids: Tensor, key_mask: Tensor, positions: Tensor, mem_kv: list, mem_mask: Tensor,
+                     caches: list[dict], share: tuple[Tensor, Tensor] | None, logits: bool = True) -> Tensor:
+        """The prompt through the decoder once per distinct request (rows that share a memory share the prompt
+        too: same instruction, same frames), the caches then copied to every row. Returns the last position's
+        logits [B, V] (``logits``) or every position's hidden state of the distinct requests [R, P, d]."""
+        if share is None:
+            h = self.model.decode(ids, positions, self._self_mask(key_mask, ids.shape[1]), mem_kv, mem_mask, caches,
+                                  hidden=True)
+            return self.model.head(h[:, -1]) if logits else h
+        reps, kinds = self._readers(share)
+        h = self.model.decode(ids[reps], positions[reps], self._self_mask(key_mask[reps], ids.shape[1]), mem_kv,
+                              mem_mask, caches, hidden=True)
+        for c in caches:
+            c["k"], c["v"] = c["k"].index_select(0, kinds), c["v"].index_select(0, kinds)
+        return self.model.head(h[:, -1]).index_select(0, kinds) if logits else h
 
     def _decode_loop(self, b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, states, budget, sample,
                      temperature, gens, share=None) -> list[Completion]:
@@ -605,7 +631,7 @@ class TinyPlanner(TeacherForced, Planner):
         live = list(range(b))  # original row of each row in the batch
         ended = [False] * b  # per row in the batch
         gst = [g.start() for _ in range(b)]  # grammar state after each original row's tokens
-        inverse = list(range(b)) if share is None else (share[1] // share[0].shape[1]).tolist()  # row -> memory
+        inverse = list(range(b)) if share is None else self._readers(share)[1].tolist()  # row -> memory
         exact = not sample or gens is not None  # every row's draws its own: drafts and compaction are safe
         div = temperature if sample else 1.0
         logits = last[:, None]  # [B, L, V]: the distributions of this pass's positions
@@ -714,10 +740,21 @@ class TinyPlanner(TeacherForced, Planner):
             comp[i, : len(s)] = torch.tensor(s[:t], dtype=torch.long)
             cmask[i, : len(s)] = True
         comp, cmask = comp.to(self.device), cmask.to(self.device)
-        # inputs: prompt + completion[:-1]; the prediction at prompt end is completion[0]
-        full = torch.cat([ids, comp[:, :-1]], 1)
         key_mask = torch.cat([pmask, torch.ones(b, t - 1, dtype=torch.bool, device=self.device)], 1)
         positions = (key_mask.cumsum(1) - 1).clamp(min=0)
+        if share is not None and self.fast_decode:
+            # rows that share a memory share the prompt: it runs once per distinct request, and each row's
+            # completion attends to its request's prompt keys and values (their gradients add up)
+            caches: list[dict] = [{} for _ in self.model.blocks]
+            h = self._prompt_pass(ids, pmask, positions[:, :p], mem_kv, mem_mask, caches, share, logits=False)
+            first = self.model.head(h[:, -1:]).index_select(0, self._readers(share)[1])  # predicts completion[0]
+            if t == 1:
+                return first, cmask.float()
+            rest = self.model.decode(comp[:, :-1], positions[:, p:], self._self_mask(key_mask, t - 1), mem_kv,
+                                     mem_mask, caches, share=share)
+            return torch.cat([first, rest], 1), cmask.float()
+        # inputs: prompt + completion[:-1]; the prediction at prompt end is completion[0]
+        full = torch.cat([ids, comp[:, :-1]], 1)
         logits = self.model.decode(full, positions, self._self_mask(key_mask, full.shape[1]), mem_kv, mem_mask,
                                    share=share)
         return logits[:, p - 1 :], cmask.float()
