@@ -283,8 +283,10 @@ def main() -> None:
                 print(f"driver, {a.episodes} sampled episodes: batched {drv['batched']['wall_s']:.1f}s vs one call "
                       f"per episode {drv['per_episode']['wall_s']:.1f}s: {drv['speedup']:.1f}x; same outcomes: "
                       f"{drv['same_outcomes']}")
-        finally:
-            subprocess.run(["git", "-C", str(REPO), "worktree", "prune"], capture_output=True)
+        finally:  # the reference worktree goes with the temporary folder
+            for tree in Path(t).glob("ref-*"):
+                subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)],
+                               capture_output=True)
     if "downsample" in sections:
         pool = res["downsample"] = downsample_comparison()
         print(f"frame pooling 256->64: {pool['plain']['ms_per_frame']:.2f} ms -> {pool['strided']['ms_per_frame']:.2f}"
