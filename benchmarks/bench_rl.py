@@ -72,8 +72,10 @@ def _planner_path(spec: str | None, tmp: Path) -> str:
 
 def _reference_tree(ref: str, tmp: Path) -> Path:
     tree = tmp / f"ref-{ref}"
-    subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-f", str(tree), ref], check=True,
-                   capture_output=True)
+    made = subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-f", str(tree), ref],
+                          capture_output=True, text=True)
+    if made.returncode != 0:
+        raise SystemExit(f"--against {ref}: cannot check it out ({made.stderr.strip().splitlines()[-1]})")
     return tree
 
 
@@ -112,10 +114,17 @@ def speed_comparison(init: str, against: str, rounds: int, steps: int, groups: i
                      "split_s_per_step": {"env": env / len(ms), "generate": gen / len(ms), "learn": learn / len(ms),
                                           "other": (t - env - gen - learn) / len(ms)},
                      "planner_calls_per_step": sum(m["planner_calls"] for m in ms) / len(ms),
-                     "rewards": [m["rewards"] for m in ms]}
+                     "rewards_sha256": _digest([m["rewards"] for m in ms])}
     out["speedup_episodes_per_s"] = out["current"]["episodes_per_s"] / out["reference"]["episodes_per_s"]
-    out["same_rewards"] = out["current"]["rewards"] == out["reference"]["rewards"]
+    out["same_rewards"] = out["current"]["rewards_sha256"] == out["reference"]["rewards_sha256"]
     return out
+
+
+def _digest(rewards: list[list[float]]) -> str:
+    """Every episode's reward of every step, as one digest (equal digests: the same rollouts)."""
+    import hashlib
+
+    return hashlib.sha256(json.dumps(rewards).encode()).hexdigest()
 
 
 def shared_memory_comparison(init: str, groups: int, k: int, steps: int, task: str, tmp: Path) -> dict:

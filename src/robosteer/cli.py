@@ -378,7 +378,8 @@ def _train_with_progress(label: str, total: int, info: Callable[[dict], str], ru
 @config_options(SFTConfig, skip=("threads", "eval_rows", "warmup", "weight_decay", "grad_clip"))
 def sft_train(
     out: Path = typer.Option(..., "--out", help="Run folder, e.g. runs/sft."),
-    preset_: str = typer.Option("default", "--preset", help="quick | default | demo (robosteer.sft.config.SFT_PRESETS)"),
+    preset_: str = typer.Option("default", "--preset",
+                                help="quick | default | demo (robosteer.sft.config.SFT_PRESETS)"),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
     tiny: Optional[list[str]] = typer.Option(None, "--tiny", help="Model setting KEY=VALUE (TinyConfig), repeatable."),
     model: Optional[str] = typer.Option(None, "--model", help="With --planner hf: a local Qwen2.5-VL / Qwen3-VL folder."),

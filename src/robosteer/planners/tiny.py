@@ -255,7 +255,7 @@ class TinyVLM(nn.Module):
 class _decode_threads:
     """One intra-op thread for the token-by-token loop of a small batch on CPU: its matrices are tiny, and extra
     threads only add wake-up latency. From ``SMALL_BATCH`` rows up the cross-attention over every row's memory
-    is large enough to share (2 threads: 1.4-1.5x on 16-128 rows here). Restores the setting after."""
+    is large enough to share (2 threads: 1.4-1.5x on 16-128 rows on a 2-core CPU). Restores the setting after."""
 
     SMALL_BATCH = 4
 
@@ -556,20 +556,20 @@ class TinyPlanner(TeacherForced, Planner):
         return groups[:, 0], torch.div(where, groups.shape[1], rounding_mode="floor")
 
     def _prompt_pass(self, ids: Tensor, key_mask: Tensor, positions: Tensor, mem_kv: list, mem_mask: Tensor,
-                     caches: list[dict], share: tuple[Tensor, Tensor] | None, logits: bool = True) -> Tensor:
+                     caches: list[dict], share: tuple[Tensor, Tensor] | None) -> Tensor:
         """The prompt through the decoder once per distinct request (rows that share a memory share the prompt
-        too: same instruction, same frames), the caches then copied to every row. Returns the last position's
-        logits [B, V] (``logits``) or every position's hidden state of the distinct requests [R, P, d]."""
+        too: same instruction, same frames), the caches then copied to every row. Returns every row's logits at
+        the prompt's last position [B, V] (what predicts the first completion token)."""
         if share is None:
             h = self.model.decode(ids, positions, self._self_mask(key_mask, ids.shape[1]), mem_kv, mem_mask, caches,
                                   hidden=True)
-            return self.model.head(h[:, -1]) if logits else h
+            return self.model.head(h[:, -1])
         reps, kinds = self._readers(share)
         h = self.model.decode(ids[reps], positions[reps], self._self_mask(key_mask[reps], ids.shape[1]), mem_kv,
                               mem_mask, caches, hidden=True)
         for c in caches:
             c["k"], c["v"] = c["k"].index_select(0, kinds), c["v"].index_select(0, kinds)
-        return self.model.head(h[:, -1]).index_select(0, kinds) if logits else h
+        return self.model.head(h[:, -1]).index_select(0, kinds)
 
     def _decode_loop(self, b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, states, budget, sample,
                      temperature, gens, share=None) -> list[Completion]:
@@ -746,8 +746,7 @@ class TinyPlanner(TeacherForced, Planner):
             # rows that share a memory share the prompt: it runs once per distinct request, and each row's
             # completion attends to its request's prompt keys and values (their gradients add up)
             caches: list[dict] = [{} for _ in self.model.blocks]
-            h = self._prompt_pass(ids, pmask, positions[:, :p], mem_kv, mem_mask, caches, share, logits=False)
-            first = self.model.head(h[:, -1:]).index_select(0, self._readers(share)[1])  # predicts completion[0]
+            first = self._prompt_pass(ids, pmask, positions[:, :p], mem_kv, mem_mask, caches, share)[:, None]
             if t == 1:
                 return first, cmask.float()
             rest = self.model.decode(comp[:, :-1], positions[:, p:], self._self_mask(key_mask, t - 1), mem_kv,

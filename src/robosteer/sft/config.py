@@ -46,7 +46,7 @@ SFT_PRESETS: dict[str, SFTConfig] = {
     "quick": SFTConfig(steps=120, batch_size=16, warmup=20, eval_every=60, eval_rows=48, save_every=60,
                        tiny=TinyConfig(d_model=64, n_layers=2)),
     # the recipe of docs/results/sft.md: 2,500 steps of 64 rows. Across training seeds it gives the same model
-    # (ButtonUnmaskSwap 0.737 +- 0.029 over 4 seeds); 1,250 steps of 32 rows swung from 0.22 to 0.42
+    # (ButtonUnmaskSwap 0.737 +- 0.030 over 4 seeds); 1,250 steps of 32 rows swung from 0.22 to 0.42
     "default": SFTConfig(),
     # the SFT stage of `robosteer demo` (a quarter of the recipe's compute, about 17 minutes on 2 cores)
     "demo": SFTConfig(steps=1250, batch_size=32),

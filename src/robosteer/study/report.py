@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from robosteer.study.presets import LABELS, MEMORY_SEES, StudyPreset
+from robosteer.study.presets import LABELS, MEMORY_SEES, StudyPreset, condition_name, seeded
 
 MEMORY_PAPER = "Memory-Augmented VLM Planners for Long-Horizon VLA Control via RL"
 
@@ -88,6 +88,35 @@ def paired_md(rows: list[dict[str, Any]], pairs: tuple[tuple[str, str, str], ...
                      _p(r["p_mcnemar"])])
     return md_table(["comparison (A vs B)", "question", "seeds", "A only", "B only", "A - B", "exact McNemar p"],
                     body) if body else ""
+
+
+def training_seed_summary(rows: list[dict[str, Any]], preset: StudyPreset) -> dict[str, Any]:
+    """Each learned condition over the preset's training seeds (success over all test episodes: every seed's
+    value, mean and std) and the paired comparisons of :data:`MEMORY_PAIRS` between learned conditions, each
+    made within one training seed (GRPO against its own warm start)."""
+    from robosteer.eval.stats import mean_std, paired
+
+    learned = ["sft"] + [condition_name(m) for m in ("standard",) + tuple(preset.ablations)]
+    by = {r["name"]: r for r in rows}
+    out: dict[str, Any] = {"conditions": {}, "pairs": {}}
+    for base in learned:
+        vals = {ts: by[seeded(base, ts)]["pooled_success_all"] for ts in preset.train_seeds
+                if seeded(base, ts) in by}
+        if vals:
+            m, sd = mean_std(list(vals.values()))
+            out["conditions"][base] = {"per_seed": {str(k): v for k, v in vals.items()}, "mean": m,
+                                       "std": sd if len(vals) > 1 else None}
+    for a, b, _ in MEMORY_PAIRS:
+        if a not in learned or b not in learned:
+            continue
+        per = {}
+        for ts in preset.train_seeds:
+            ra, rb = by.get(seeded(a, ts)), by.get(seeded(b, ts))
+            if ra and rb and ra.get("outcomes") and rb.get("outcomes"):
+                per[str(ts)] = paired(ra["outcomes"], rb["outcomes"])
+        if per:
+            out["pairs"][f"{a} vs {b}"] = per
+    return out
 
 
 def funnel_md(rows: list[dict[str, Any]]) -> str:
@@ -368,4 +397,5 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
 
 
 __all__ = ["Section", "ablation_table_md", "md_table", "conditions_table_md", "funnel_md", "paired_md", "plot_success",
-           "plot_training", "rl_table_md", "suite_table_md", "wall_text", "write_page", "write_report"]
+           "plot_training", "rl_table_md", "suite_table_md", "training_seed_summary", "wall_text", "write_page",
+           "write_report"]

@@ -48,7 +48,7 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
     from robosteer.sft.dataset import build_dataset
     from robosteer.sft.config import preset as sft_preset
     from robosteer.sft.trainer import train_sft
-    from robosteer.study.report import write_report
+    from robosteer.study.report import training_seed_summary, write_report
 
     p = get_preset(preset)
     if workers < 1:
@@ -65,11 +65,10 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
         raise RobosteerError(f"--out {out} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     saved = out / "preset.json"
-    if saved.exists():
-        before = {**json.loads(json.dumps(asdict(p))), **json.loads(saved.read_text())}  # fields added since: as now
-        if before != json.loads(json.dumps(asdict(p))):
-            raise RobosteerError(f"{out} holds a study with another preset; choose a new --out or delete it")
-    saved.write_text(json.dumps(asdict(p), indent=2) + "\n")
+    now = json.loads(json.dumps(asdict(p)))
+    if saved.exists() and {**now, **json.loads(saved.read_text())} != now:  # a field added since reads as now
+        raise RobosteerError(f"{out} holds a study with another preset; choose a new --out or delete it")
+    saved.write_text(json.dumps(now, indent=2) + "\n")
     if threads:
         torch.set_num_threads(threads)
     stages = StageLedger(log, out / "timings.json")
@@ -131,7 +130,8 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
     rows = [c.aggregate() for c in conditions]
     study = {"preset": asdict(p), "task": p.task, "eval_seed_sets": [[s[0], s[-1]] for s in sets],
              "conditions": rows, "train_seeds": list(p.train_seeds),
-             "training_seeds": training_seed_summary(rows, p.train_seeds), "rl_runs": {k: str(v) for k, v in rl_runs.items()}, "suite": suite_rows,
+             "training_seeds": training_seed_summary(rows, p), "rl_runs": {k: str(v) for k, v in rl_runs.items()},
+             "suite": suite_rows,
              "stage_seconds": stages.times, "wall_s": time.perf_counter() - t_all,
              "stage_seconds_total": stages.total, "wall_s_total": stages.wall_total,
              "invocations": stages.invocations,
@@ -141,34 +141,6 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
     stages.save()
     write_json(out / "study.json", study)
     return study
-
-
-LEARNED = ("sft", "grpo", "grpo-reset", "grpo-no-fifo")
-SEED_PAIRS = (("grpo", "sft"), ("grpo-reset", "grpo"), ("grpo-no-fifo", "grpo"))
-
-
-def training_seed_summary(rows: list[dict[str, Any]], train_seeds: tuple[int, ...]) -> dict[str, Any]:
-    """Each learned condition over the training seeds (success over all test episodes: every seed's value,
-    mean and std) and each paired test run within one training seed (GRPO against its own warm start)."""
-    from robosteer.eval.stats import mean_std, paired
-
-    by = {r["name"]: r for r in rows}
-    out: dict[str, Any] = {"conditions": {}, "pairs": {}}
-    for base in LEARNED:
-        vals = {ts: by[seeded(base, ts)]["pooled_success_all"] for ts in train_seeds if seeded(base, ts) in by}
-        if vals:
-            m, sd = mean_std(list(vals.values()))
-            out["conditions"][base] = {"per_seed": {str(k): v for k, v in vals.items()}, "mean": m,
-                                       "std": sd if len(vals) > 1 else None}
-    for a, b in SEED_PAIRS:
-        per = {}
-        for ts in train_seeds:
-            ra, rb = by.get(seeded(a, ts)), by.get(seeded(b, ts))
-            if ra and rb and ra.get("outcomes") and rb.get("outcomes"):
-                per[str(ts)] = paired(ra["outcomes"], rb["outcomes"])
-        if per:
-            out["pairs"][f"{a} vs {b}"] = per
-    return out
 
 
 def condition_job(job: dict[str, Any], threads: int = 0,
@@ -192,4 +164,4 @@ def condition_job(job: dict[str, Any], threads: int = 0,
     return c, stages.times
 
 
-__all__ = ["condition_job", "run_study", "training_seed_summary"]
+__all__ = ["condition_job", "run_study"]
