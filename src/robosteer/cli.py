@@ -357,10 +357,38 @@ def sft_build(
                   f"{c['val']['rows']} val rows, {man['build_s']:.1f}s")
 
 
+DEVICES_HELP = ("Processes to train with (torchrun on this host: gloo on CPU, one GPU each with --device cuda); "
+                "the global batch stays the same. See docs/distributed.md.")
+
+
+def _launch(devices: int, out: Path) -> None:
+    """``--devices N`` (N > 1) outside torchrun: run this same command in N processes and exit with their code."""
+    from robosteer import dist
+
+    if devices < 1:
+        raise RobosteerError(f"--devices must be >= 1, got {devices}")
+    if devices == 1 or dist.env_size() > 1:
+        return
+    raise typer.Exit(dist.launch(devices, dist.strip_devices(sys.argv[1:]), out))
+
+
+def _say(text: str) -> None:
+    """Print on rank 0 only (every line once under torchrun)."""
+    from robosteer import dist
+
+    if dist.env_rank() == 0:
+        console.print(text)
+
+
 def _train_with_progress(label: str, total: int, info: Callable[[dict], str], run: Callable[[Any], dict],
                          log_every_step: bool = False) -> dict:
     """Run ``run(progress)`` under a progress bar whose text is ``info(metrics)``; off a terminal, each step's
-    line (``log_every_step``) or the steps with validation metrics (``eval/...``) are printed instead."""
+    line (``log_every_step``) or the steps with validation metrics (``eval/...``) are printed instead. Under
+    torchrun only rank 0 shows it."""
+    from robosteer import dist
+
+    if dist.env_rank() != 0:
+        return run(None)
     with Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.fields[info]}"), console=console, disable=not console.is_terminal) as bar:
         job = bar.add_task("steps", total=total, info="")
@@ -385,10 +413,12 @@ def sft_train(
     model: Optional[str] = typer.Option(None, "--model", help="With --planner hf: a local Qwen2.5-VL / Qwen3-VL folder."),
     hf: Optional[list[str]] = typer.Option(None, "--hf", help="With --planner hf: a setting KEY=VALUE (HFConfig: "
                                                                  "lora_rank, image_size, ...), repeatable."),
+    devices: int = typer.Option(1, "--devices", help=DEVICES_HELP),
     overrides: dict = None,
 ) -> None:
     """Train a planner (tiny, or hf + LoRA) on oracle rows; checkpoints, metrics.jsonl, TensorBoard; --resume
     continues. Every SFTConfig field is an option; given ones override the preset."""
+    _launch(devices, out)
     from robosteer.config import apply, parse_overrides
     from robosteer.planners.tiny_config import TinyConfig
     from robosteer.runs import read_config
@@ -412,7 +442,7 @@ def sft_train(
         return text
 
     res = _train_with_progress("sft", cfg.steps, info, lambda p: train_sft(cfg, out, resume=resume, progress=p))
-    console.print(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; checkpoint {out / 'last'}")
+    _say(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; checkpoint {out / 'last'}")
 
 
 def _hf_settings(planner: str, model: Optional[str], items: Optional[list[str]]) -> dict:
@@ -453,11 +483,13 @@ def train(
     hf: Optional[list[str]] = typer.Option(None, "--hf", help="With --planner hf: a setting KEY=VALUE (HFConfig: "
                                                                  "lora_rank, image_size, ...), repeatable."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
+    devices: int = typer.Option(1, "--devices", help=DEVICES_HELP),
     overrides: dict = None,
 ) -> None:
     """Streaming GRPO / RLOO / PPO on simulator reward from an SFT warm start; metrics.jsonl, TensorBoard,
     checkpoints; --resume continues a killed run exactly. Every RLConfig field is an option; given ones
     override the preset."""
+    _launch(devices, out)
     from robosteer.config import apply
     from robosteer.rl.config import rl_preset
     from robosteer.rl.trainer import train_rl
@@ -486,7 +518,7 @@ def train(
 
     res = _train_with_progress(cfg.algo, cfg.steps, info, lambda p: train_rl(cfg, out, resume=resume, progress=p),
                                log_every_step=True)
-    console.print(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; checkpoint {out / 'last'}")
+    _say(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; checkpoint {out / 'last'}")
 
 
 @app.command()
@@ -684,10 +716,12 @@ def vla_train(
     policy: Optional[Path] = typer.Option(None, "--policy", help="Frozen policy folder (`vla bc`)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
     threads: int = typer.Option(0, "--threads", min=0, help="Torch threads (0: torch's default)."),
+    devices: int = typer.Option(1, "--devices", help=DEVICES_HELP),
     overrides: dict = None,
 ) -> None:
     """GRPO with binary reward on a soft prompt or an attention prefix of a frozen VLA (training states
     only); metrics.jsonl, checkpoints, exact --resume. Every VLATrainConfig field is an option."""
+    _launch(devices, out)
     from robosteer.config import apply
     from robosteer.runs import read_config
     from robosteer.vla.trainer import PLACEMENT, train_vla
@@ -709,7 +743,7 @@ def vla_train(
 
     res = _train_with_progress(f"vla {cfg.module}", cfg.steps, info,
                                lambda p: train_vla(cfg, out, resume=resume, progress=p), log_every_step=True)
-    console.print(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; module {out / 'last'}")
+    _say(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; module {out / 'last'}")
 
 
 @vla_app.command("eval")
@@ -831,6 +865,7 @@ def video_train(
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
     threads: int = typer.Option(0, "--threads", min=0, help="Torch threads (0: torch's default)."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda | auto (default: the preset's)."),
+    devices: int = typer.Option(1, "--devices", help=DEVICES_HELP),
     overrides: dict = None,
 ) -> None:
     """Train the video planner on expert videos (MemTable-Goal, or MetaWorld's scripted experts on three
@@ -840,6 +875,8 @@ def video_train(
     from robosteer.diffusion.config import video_preset
     from robosteer.diffusion.train import train_video
     from robosteer.runs import PLACEMENT_FIELDS, read_config
+
+    _launch(devices, out)
 
     over = {k: v for k, v in (overrides or {}).items() if v is not None}
     place = {"threads": threads, **({"device": device} if device else {})}
@@ -856,7 +893,7 @@ def video_train(
     res = _train_with_progress("video", cfg.steps, info,
                                lambda p: train_video(cfg, out, resume=resume, progress=p,
                                                      show_collect=console.is_terminal))
-    console.print(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; model {res['model']}")
+    _say(f"{out}: step {res['step']} in {res['wall_s']:.0f}s; model {res['model']}")
 
 
 
@@ -1048,11 +1085,17 @@ def video_sweep(
 
 
 def main() -> None:
+    from robosteer import dist
+
     try:
         app()
     except RobosteerError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+        line = dist.report(e)
+        if line:
+            print(line, file=sys.stderr)
+        sys.exit(e.exit_code)
+    finally:
+        dist.shutdown()
 
 
 if __name__ == "__main__":

@@ -3,3 +3,5 @@
 
 class RobosteerError(Exception):
     """A user-facing error: unknown name, bad value, missing file. The message names the fix."""
+
+    exit_code = 2

@@ -9,6 +9,9 @@
 Checkpoints are written to a temporary folder and renamed, and ``last`` is repointed atomically, so a run killed
 at any moment leaves a loadable last checkpoint. A resumed run drops the metrics logged after that checkpoint;
 the trainers recompute them identically.
+
+Under torchrun (:mod:`robosteer.dist`) only rank 0 writes: on the other ranks the logger, the config writer
+and the checkpoint writer do nothing, and every rank reads the same checkpoint to resume.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from typing import Any, Callable, Iterable
 
 import torch
 
+from robosteer import dist
 from robosteer.errors import RobosteerError
 
 # config fields that say where a run executes, not what it computes: they may change on resume
@@ -31,11 +35,14 @@ PLACEMENT_FIELDS = ("steps", "threads", "device", "workers")
 
 class MetricsLogger:
     """Appends ``{"step": s, **metrics}`` to ``metrics.jsonl`` and the finite scalars to TensorBoard (when
-    installed)."""
+    installed); on ranks other than 0, nothing."""
 
     def __init__(self, run: Path):
         self.path = run / "metrics.jsonl"
         self.tb = None
+        self.on = dist.world().main
+        if not self.on:
+            return
         try:
             from torch.utils.tensorboard import SummaryWriter
 
@@ -44,6 +51,8 @@ class MetricsLogger:
             self.tb = None
 
     def log(self, step: int, metrics: dict[str, Any]) -> None:
+        if not self.on:
+            return
         with open(self.path, "a") as fh:
             fh.write(json.dumps({"step": step, **metrics}) + "\n")
         if self.tb is not None:
@@ -80,7 +89,8 @@ def open_run(run: Path, resume: bool, threads: int = 0) -> None:
 
 
 def write_config(run: Path, cfg: Any) -> None:
-    (run / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+    if dist.world().main:
+        (run / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
 
 
 def read_config(run: Path) -> dict[str, Any]:
@@ -101,8 +111,10 @@ def check_resume(run: Path, saved: Any, cfg: Any, placement: Iterable[str] = PLA
 def save_checkpoint(run: Path, planner: Any, opt: torch.optim.Optimizer, step: int,
                     extra: dict[str, Any] | None = None) -> Path:
     """``run/checkpoints/NNNNNN`` (a loadable planner + train_state.pt), written to a temp folder and renamed;
-    then ``run/last`` is repointed atomically."""
+    then ``run/last`` is repointed atomically. Rank 0 alone writes (the ranks' models are identical)."""
     ckpt = run / "checkpoints" / f"{step:06d}"
+    if not dist.world().main:
+        return ckpt
     tmp = ckpt.with_name(ckpt.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -148,7 +160,7 @@ def restore_train_state(run: Path, opt: torch.optim.Optimizer) -> tuple[int, dic
 def truncate_metrics(run: Path, step: int) -> None:
     """Drop metrics logged after the checkpoint being resumed (the killed tail is recomputed identically)."""
     mpath = run / "metrics.jsonl"
-    if mpath.exists():
+    if mpath.exists() and dist.world().main:
         keep = [ln for ln in mpath.read_text().splitlines() if ln and json.loads(ln)["step"] <= step]
         mpath.write_text("".join(ln + "\n" for ln in keep))
 

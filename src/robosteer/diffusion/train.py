@@ -11,6 +11,9 @@ uniform weights left more noise in the generated frames, measured). The second t
 appended at sampling time (eq. 4) lives in the text's space. Every random draw of step ``s`` comes from
 generators seeded by ``(seed, s)``, so a resumed run repeats exactly what an uninterrupted one does.
 
+Under torchrun (``--devices N``, :mod:`robosteer.dist`) each rank computes its share of every step's clips,
+with the noise the whole batch draws, and the gradients are summed over ranks.
+
 The run folder (``runs.py`` conventions): ``config.json``, ``videos.npz`` / ``val_videos.npz`` (the expert
 videos, collected once), ``metrics.jsonl``, ``tb/``, ``checkpoints/N`` (a loadable model folder), ``last``,
 and ``samples.png`` (validation clips: condition, expert, generated) at the end.
@@ -20,12 +23,14 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 import torch
 
+from robosteer import dist
 from robosteer.diffusion.config import VideoTrainConfig
 from robosteer.diffusion.data import Videos, collect_videos
 from robosteer.diffusion.model import VideoPlanner, VideoSpec
@@ -81,15 +86,24 @@ def to_video(frames: np.ndarray) -> torch.Tensor:
 
 def losses(model: VideoPlanner, sched: Any, videos: Videos, episodes: np.ndarray, rows: np.ndarray,
            gen: torch.Generator, drop: np.ndarray, goal_token: np.ndarray, task_pos: np.ndarray,
-           device: torch.device, snr_gamma: float = 0.0) -> dict[str, torch.Tensor]:
+           device: torch.device, snr_gamma: float = 0.0, part: list[int] | None = None) -> dict[str, torch.Tensor]:
     """The two losses of one batch (see the module docstring); ``task_pos``: each clip's index among the
-    model's instructions."""
+    model's instructions. ``part``: the clips this rank computes (torchrun): the timesteps and noise are drawn
+    for the whole batch and sliced, and the means stay over the whole batch, so the ranks' losses add up to it
+    (their ``align_acc`` too)."""
     spec = model.spec
+    n = len(episodes)
+    t_all = torch.randint(0, spec.train_steps, (n,), generator=gen)
+    shape = (n, rows.shape[1] - 1, 3, *videos.frames.shape[1:3])  # the batch's future frames [B, F, 3, S, S]
+    eps_all = torch.randn(shape, generator=gen)
+    if part is not None:
+        episodes, rows, drop, goal_token, task_pos = (x[part] for x in (episodes, rows, drop, goal_token, task_pos))
+        t_all, eps_all = t_all[part], eps_all[part]
     cond_f, future, goal = batch_of(videos, rows, episodes)
     x0 = to_video(future).to(device)
     b = x0.shape[0]
-    t = torch.randint(0, spec.train_steps, (b,), generator=gen)
-    eps = torch.randn(x0.shape, generator=gen).to(device)
+    t = t_all
+    eps = eps_all.to(device)
     abar = sched.alphas_cumprod[t].to(device).view(b, 1, 1, 1, 1)
     x_t = add_noise(x0, eps, abar)
     instr = [spec.instructions[int(k)] for k in task_pos]
@@ -101,14 +115,14 @@ def losses(model: VideoPlanner, sched: Any, videos: Videos, episodes: np.ndarray
     cond = Cond(model.check_frames(cond_f).to(device), tokens, mask.to(device), torch.from_numpy(drop).to(device))
     v = model(x_t, t.to(device), cond)
     w = min_snr_weight(abar.flatten(), snr_gamma) if snr_gamma > 0 else torch.ones(b, device=device)
-    v_loss = (w * ((v - v_target(x0, eps, abar)) ** 2).mean(dim=(1, 2, 3, 4))).mean()
+    v_loss = (w * ((v - v_target(x0, eps, abar)) ** 2).mean(dim=(1, 2, 3, 4))).sum() / n
     out = {"v": v_loss}
     if len(spec.instructions) > 1:
         all_text = model.text(spec.instructions)
         logits = model.logit_scale.exp().clamp(max=100.0) * g_emb @ all_text.T
         target = torch.from_numpy(task_pos).to(device)
-        out["align"] = torch.nn.functional.cross_entropy(logits, target)
-        out["align_acc"] = (logits.argmax(1) == target).float().mean()
+        out["align"] = torch.nn.functional.cross_entropy(logits, target, reduction="sum") / n
+        out["align_acc"] = (logits.argmax(1) == target).float().sum() / n
     return out
 
 
@@ -151,8 +165,11 @@ def train_video(cfg: VideoTrainConfig, run: str | Path, resume: bool = False,
                 show_collect: bool = False) -> dict[str, Any]:
     """Train (or resume) the video planner in ``run``; returns ``{"step", "wall_s", "model"}``."""
     run = Path(run)
-    open_run(run, resume, cfg.threads)
     device = resolve_device(cfg.device)
+    world = dist.init(device)
+    open_run(run, resume, dist.threads(cfg.threads))
+    dist.need(cfg.batch, "clips per step (--batch)")
+    dist.agree("settings", {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device")})
     suite = cfg.make_suite()
     tasks = suite.parse_tasks(cfg.tasks if cfg.env == "memtable" else "")
     run.mkdir(parents=True, exist_ok=True)
@@ -160,7 +177,12 @@ def train_video(cfg: VideoTrainConfig, run: str | Path, resume: bool = False,
         check_resume(run, VideoTrainConfig(**read_config(run)), cfg)
     write_config(run, cfg)
     t0 = time.time()
-    train, val = _videos(cfg, run, suite, tasks, show_collect)
+    if world.main:  # rank 0 collects the expert videos once; the other ranks read its files
+        train, val = _videos(cfg, run, suite, tasks, show_collect)
+    dist.barrier()
+    if not world.main:
+        train, val = _videos(cfg, run, suite, tasks, False)
+    part = world.shard(cfg.batch) if world.size > 1 else None
     task_pos_of = {t: i for i, t in enumerate(tasks)}
     if resume:
         model = VideoPlanner.load((run / "last").resolve())
@@ -182,30 +204,34 @@ def train_video(cfg: VideoTrainConfig, run: str | Path, resume: bool = False,
             pos = np.array([task_pos_of[int(train.task[e])] for e in episodes])
             for g in opt.param_groups:
                 g["lr"] = _lr(cfg, step)
-            out = losses(model, sched, train, episodes, rows, gen, drop, goal_token, pos, device, cfg.snr_gamma)
+            out = losses(model, sched, train, episodes, rows, gen, drop, goal_token, pos, device, cfg.snr_gamma,
+                         part)
             loss = out["v"] + cfg.align_weight * out.get("align", torch.zeros(()))
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            dist.sync_grads(params)
             gn = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             opt.step()
             done = step + 1
-            out = {k: v.detach() for k, v in out.items()}
-            m = {"loss/v": float(out["v"]), "loss/total": float(loss.detach()), "train/grad_norm": float(gn),
+            names = sorted(out)
+            out = dict(zip(names + ["total"], dist.sum_([float(out[k].detach()) for k in names]
+                                                         + [float(loss.detach())])))
+            m = {"loss/v": out["v"], "loss/total": out["total"], "train/grad_norm": float(gn),
                  "train/lr": opt.param_groups[0]["lr"], "time/step_s": time.time() - ts}
             if "align" in out:
-                m["loss/align"] = float(out["align"])
-                m["train/align_acc"] = float(out["align_acc"])
-            if val is not None and (due(done, cfg.eval_every, cfg.steps) or (not cfg.eval_every and done == cfg.steps)):
+                m["loss/align"] = out["align"]
+                m["train/align_acc"] = out["align_acc"]
+            if world.main and val is not None and (due(done, cfg.eval_every, cfg.steps) or (not cfg.eval_every and done == cfg.steps)):
                 m["eval/v_loss"] = validation_loss(model, sched, cfg, val, task_pos_of, device)
             log.log(done, m)
             if due(done, cfg.save_every, cfg.steps) or done == cfg.steps:
                 save_checkpoint(run, model, opt, done)
-            if progress is not None:
+            if progress is not None and world.main:
                 progress(done, m)
             step = done
     finally:
         log.close()
-    if step >= cfg.steps and val is not None and not (run / "samples.png").exists():
+    if world.main and step >= cfg.steps and val is not None and not (run / "samples.png").exists():
         from robosteer.diffusion.sample import sample_sheet
 
         sample_sheet(model.eval(), val, task_pos_of, run / "samples.png", seed=cfg.seed)

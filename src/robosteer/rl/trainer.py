@@ -17,13 +17,17 @@ One optimizer step:
 Run folder: ``config.json``, ``metrics.jsonl`` (one line per step, with each episode's reward), ``tb/``,
 ``checkpoints/NNNNNN`` + ``last``. ``--resume`` restores model, optimizer, value head and sampler state; the
 groups of step ``s`` are a pure function of ``(seed, s)``, so a resumed run continues as if never stopped.
+
+Under torchrun (``--devices N``, :mod:`robosteer.dist`) each rank rolls out its share of every draw's groups
+(the episodes' sampling seeds are drawn per episode, so they do not depend on N) and learns on its kept
+groups with the global Dr.GRPO constant; the gradients are summed over ranks.
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -31,6 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from robosteer import dist
 from robosteer.envs.registry import SPLITS, resolve_tasks, split_seeds
 from robosteer.errors import RobosteerError
 from robosteer.eval.diagnostics import coordinate_spread
@@ -80,59 +85,75 @@ class _Group:
         return [[p.valid for p in ps] for ps in self.parsed]
 
 
+def _summary(g: _Group) -> dict[str, Any]:
+    """What every rank needs to know of a group another rank rolled out (DAPO's decision, the metrics)."""
+    ps = [p for eps in g.parsed for p in eps]
+    return {"rewards": g.rewards, "success": [bool(r.success) for r in g.results], "valid": [p.valid for p in ps],
+            "coords": [(p.subgoal.a, p.subgoal.b) for p in ps if p.valid]}
+
+
 def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group], dict[str, Any]]:
-    """Draw groups for optimizer step ``step`` (deterministic in ``(cfg.seed, step)``); DAPO filtering."""
+    """Draw groups for optimizer step ``step`` (deterministic in ``(cfg.seed, step)``); DAPO filtering.
+
+    Under torchrun every rank draws the same seeds, rolls out its share of each draw's groups
+    (:meth:`robosteer.dist.World.shard`) and learns what the others drew (rewards, validity), so all ranks keep
+    the same groups and stop drawing together; the groups returned are this rank's kept ones and
+    ``info["groups_kept"]`` counts every rank's."""
     rng = np.random.default_rng([cfg.seed, step])
     rcfg = RolloutConfig(memory=MemoryMode.parse(cfg.memory), sample=True, temperature=cfg.temperature,
                          workers=cfg.workers)
+    world = dist.world()
     kept: list[_Group] = []
-    drawn: list[_Group] = []
+    drawn: list[dict[str, Any]] = []  # summaries of every rank's groups, in draw order
+    n_kept = 0
     stats = RolloutStats()
     t0 = time.perf_counter()
     dropping = cfg.dynamic_sampling and cfg.algo in ("grpo", "rloo")
     tasks = resolve_tasks(cfg.task)
-    while len(kept) < cfg.groups_per_step and len(drawn) < cfg.groups_budget:
-        n_new = cfg.groups_per_step - len(kept) if not drawn else min(
-            cfg.groups_per_step - len(kept), cfg.groups_budget - len(drawn))
+    while n_kept < cfg.groups_per_step and len(drawn) < cfg.groups_budget:
+        n_new = cfg.groups_per_step - n_kept if not drawn else min(
+            cfg.groups_per_step - n_kept, cfg.groups_budget - len(drawn))
         seeds = [_train_seed(rng) for _ in range(n_new)]
         sample_seeds = [int(x) for x in rng.integers(2**62, size=n_new * cfg.group_size)]
         # a suite: one task per group (drawn after the seeds, so a one-task run's stream is unchanged)
         group_tasks = [tasks[int(j)] for j in rng.integers(len(tasks), size=n_new)] if len(tasks) > 1 else tasks * n_new
         k = cfg.group_size
-        res, record = [None] * (n_new * k), [None] * (n_new * k)
-        for task in dict.fromkeys(group_tasks):  # one lock-step rollout per task of this draw
-            gs = [g for g in range(n_new) if group_tasks[g] == task]
-            eps = [g * k + j for g in gs for j in range(k)]
+        mine = world.shard(n_new)
+        res: dict[int, Any] = {}
+        record: dict[int, Any] = {}
+        for task in dict.fromkeys(group_tasks[g] for g in mine):  # one lock-step rollout per task of this draw
+            eps = [g * k + j for g in mine if group_tasks[g] == task for j in range(k)]
             rec: list = []
             out = rollout(task, [seeds[e // k] for e in eps], planner, rcfg, cfg.difficulty, stats=stats,
                           record=rec, sample_seeds=[sample_seeds[e] for e in eps])
             for e, r, rc in zip(eps, out, rec):
                 res[e], record[e] = r, rc
-        for g, s in enumerate(seeds):
-            rs = res[g * k : (g + 1) * k]
+        local: dict[int, _Group] = {}
+        for g in mine:
+            rs = [res[g * k + j] for j in range(k)]
             rewards = [float(r.success) if cfg.reward == "binary" else float(r.progress) for r in rs]
-            recs = record[g * k : (g + 1) * k]
+            recs = [record[g * k + j] for j in range(k)]
             parsed = [[parse_output(c.text, len(req.window)) for req, c in rec] for rec in recs]
-            grp = _Group(s, rs, recs, rewards, parsed)
-            drawn.append(grp)
-            if not dropping or not bool(zero_variance(torch.tensor([rewards]))[0]):
-                kept.append(grp)
+            local[g] = _Group(seeds[g], rs, recs, rewards, parsed)
+        for g, summ in enumerate(dist.gather_shards([_summary(local[g]) for g in mine], n_new)):
+            drawn.append(summ)
+            if not dropping or not bool(zero_variance(torch.tensor([summ["rewards"]]))[0]):
+                n_kept += 1
+                if g in local:
+                    kept.append(local[g])
     rollout_s = time.perf_counter() - t0
-    all_r = [r for g in drawn for r in g.rewards]
-    calls = [(req, c) for g in drawn for rec in g.records for req, c in rec]
-    outs = [p for g in drawn for ps in g.parsed for p in ps]
-    valid = [p.valid for p in outs]
-    coords = [(p.subgoal.a, p.subgoal.b) for p in outs if p.valid]
-    spread = coordinate_spread(coords)
+    all_r = [r for g in drawn for r in g["rewards"]]
+    valid = [v for g in drawn for v in g["valid"]]
+    spread = coordinate_spread([xy for g in drawn for xy in g["coords"]])
     info = {
         "reward_mean": float(np.mean(all_r)), "reward_std": float(np.std(all_r)),
-        "group_reward_std": float(np.mean([np.std(g.rewards) for g in drawn])),
-        "success": float(np.mean([r.success for g in drawn for r in g.results])),
-        "groups_drawn": len(drawn), "groups_kept": len(kept),
-        "zero_variance_frac": float(np.mean([bool(zero_variance(torch.tensor([g.rewards]))[0]) for g in drawn])),
+        "group_reward_std": float(np.mean([np.std(g["rewards"]) for g in drawn])),
+        "success": float(np.mean([s for g in drawn for s in g["success"]])),
+        "groups_drawn": len(drawn), "groups_kept": n_kept,
+        "zero_variance_frac": float(np.mean([bool(zero_variance(torch.tensor([g["rewards"]]))[0]) for g in drawn])),
         "invalid_rate": float(np.mean([not v for v in valid])) if valid else 0.0,
         "coord_std_x": spread["std_x"], "coord_std_y": spread["std_y"], "coord_collapsed": spread["collapsed"],
-        "planner_calls": len(calls),
+        "planner_calls": len(valid),
         "time_generate_s": stats.generate_s, "time_env_s": rollout_s - stats.generate_s,
         "rewards": [round(r, 4) for r in all_r],
     }
@@ -146,13 +167,18 @@ def _pad(lists: list[list[float]], t: int, device: torch.device) -> torch.Tensor
     return out.to(device)
 
 
+_NO_STEP = {"optimizer_stepped": 0, "loss": 0.0, "grad_norm": 0.0, "kl": 0.0, "entropy": 0.0, "clip_frac": 0.0,
+            "value_loss": 0.0}
+
+
 def rl_step(planner: Any, ref: Any | None, value: ValueHead | None, opt: torch.optim.Optimizer,
-            vopt: torch.optim.Optimizer | None, groups: list[_Group], cfg: RLConfig) -> dict[str, Any]:
-    """The losses and one optimizer step on the kept groups."""
-    if not groups:
-        return {"optimizer_stepped": 0, "loss": 0.0, "grad_norm": 0.0, "kl": 0.0, "entropy": 0.0,
-                "clip_frac": 0.0, "value_loss": 0.0}
-    rewards = torch.tensor([g.rewards for g in groups])  # [G, K]
+            vopt: torch.optim.Optimizer | None, groups: list[_Group], cfg: RLConfig,
+            n_episodes: int | None = None) -> dict[str, Any]:
+    """The losses and one optimizer step on the kept groups. ``n_episodes``: the kept episodes of every rank
+    (under torchrun ``groups`` are this rank's; default: these groups' episodes), the Dr.GRPO constant."""
+    n_eps = sum(len(g.rewards) for g in groups) if n_episodes is None else n_episodes
+    if not n_eps:
+        return dict(_NO_STEP)
     seq_req, seq_comp, seq_ep, seq_bad, seq_stage = [], [], [], [], []
     for gi, g in enumerate(groups):
         for k, (rec, valid) in enumerate(zip(g.records, g.valid)):
@@ -160,19 +186,21 @@ def rl_step(planner: Any, ref: Any | None, value: ValueHead | None, opt: torch.o
                 if c.token_ids:
                     seq_req.append(req), seq_comp.append(c), seq_ep.append(gi * len(g.records) + k)
                     seq_bad.append(not ok), seq_stage.append(int(req.aux.get("stage", 0)))
-    if not seq_req:
-        return {"optimizer_stepped": 0, "loss": 0.0, "grad_norm": 0.0, "kl": 0.0, "entropy": 0.0,
-                "clip_frac": 0.0, "value_loss": 0.0}
+    n_seq = int(dist.sum_([len(seq_req)])[0])
+    if not n_seq:
+        return dict(_NO_STEP)
     # minibatches of like sequences: a chunk is padded to its longest prompt, completion and frame list, so
     # sorting by those leaves little padding (the gradient is the same sum in another order)
     order = sorted(range(len(seq_req)), key=lambda i: (len(seq_req[i].keyframes) + len(seq_req[i].window),
                                                         len(seq_req[i].instruction), len(seq_comp[i].token_ids)))
     seq_req, seq_comp, seq_ep, seq_bad, seq_stage = ([xs[i] for i in order]
                                                      for xs in (seq_req, seq_comp, seq_ep, seq_bad, seq_stage))
+    rewards = torch.tensor([g.rewards for g in groups]) if groups else torch.zeros(0, cfg.group_size)  # [G, K] here
     ep_r = rewards.flatten()
     dev = planner.device
-    bad = torch.tensor(seq_bad)
-    if cfg.algo in ("grpo", "rloo"):
+    bad = torch.tensor(seq_bad, dtype=torch.bool)
+    adv = torch.zeros(len(seq_req))
+    if cfg.algo in ("grpo", "rloo") and seq_req:
         a = grpo_advantages(rewards, cfg.scale_std) if cfg.algo == "grpo" else rloo_advantages(rewards)
         k_size = a.shape[1]
         if cfg.credit == "stage":
@@ -184,20 +212,22 @@ def rl_step(planner: Any, ref: Any | None, value: ValueHead | None, opt: torch.o
         else:
             per_call = a.flatten()[seq_ep]
         adv = _invalid_gets_the_worst(per_call, a.min(dim=1).values[[e // k_size for e in seq_ep]], bad)
-    n_eps = rewards.numel()
     norm = float(n_eps * planner.cfg.max_new_tokens)  # Dr.GRPO: a constant, not each sequence's length
     kl_w = cfg.kl_weight
-    t = max(len(c.token_ids) for c in seq_comp)
+    t = max((len(c.token_ids) for c in seq_comp), default=1)
     old = _pad([c.logprobs for c in seq_comp], t, dev)
-    totals = {"kl": 0.0, "entropy": 0.0, "clip": 0.0, "tokens": 0, "vloss": 0.0}
+    totals = {"loss": 0.0, "kl": 0.0, "entropy": 0.0, "clip": 0.0, "tokens": 0.0, "vloss": 0.0}
     gn = torch.tensor(0.0)
+    params = planner.trainable_parameters()
     for _epoch in range(cfg.epochs):
         if cfg.algo == "ppo":
             with torch.no_grad():
                 v_all = torch.cat([value(planner.features(seq_req[i : i + cfg.minibatch]))
-                                   for i in range(0, len(seq_req), cfg.minibatch)]).cpu()
+                                   for i in range(0, len(seq_req), cfg.minibatch)] or [torch.zeros(0)]).cpu()
             adv = ppo_bandit_advantages(ep_r[seq_ep], v_all)
-            adv = _invalid_gets_the_worst(adv, torch.minimum(adv.min(), torch.zeros(())).expand_as(adv), bad)
+            # the worst advantage of the whole batch (every rank's), never positive
+            worst = -dist.max_([-float(adv.min()) if len(adv) else float("-inf")])[0]
+            adv = _invalid_gets_the_worst(adv, torch.full_like(adv, min(worst, 0.0)), bad)
         opt.zero_grad(set_to_none=True)
         for lo in range(0, len(seq_req), cfg.minibatch):
             sl = slice(lo, lo + cfg.minibatch)
@@ -218,24 +248,28 @@ def rl_step(planner: Any, ref: Any | None, value: ValueHead | None, opt: torch.o
             loss.backward()
             with torch.no_grad():
                 totals["entropy"] += float(token_entropy(logits.detach() / cfg.temperature, mask)) * ls.tokens
+            totals["loss"] += float(loss.detach())
             totals["clip"] += ls.clip_fraction * ls.tokens
             totals["tokens"] += ls.tokens
-        gn = torch.nn.utils.clip_grad_norm_(planner.trainable_parameters(), cfg.grad_clip)
+        dist.sync_grads(params)
+        gn = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
         if cfg.algo == "ppo":
             vopt.zero_grad(set_to_none=True)
             for lo in range(0, len(seq_req), cfg.minibatch):
                 sl = slice(lo, lo + cfg.minibatch)
                 v = value(planner.features(seq_req[sl]))
-                vl = value_loss(v, ep_r[seq_ep][sl].to(dev)) * (len(seq_req[sl]) / len(seq_req))
+                vl = value_loss(v, ep_r[seq_ep][sl].to(dev)) * (len(seq_req[sl]) / n_seq)
                 vl.backward()
                 totals["vloss"] += float(vl.detach())
+            dist.sync_grads(value.parameters())
             vopt.step()
-    n_tok = max(1, totals["tokens"])
-    return {"optimizer_stepped": 1, "loss": float(loss.detach()), "grad_norm": float(gn),
+    keys = ("loss", "kl", "entropy", "clip", "tokens", "vloss")
+    totals = dict(zip(keys + ("adv",), dist.sum_([totals[k] for k in keys] + [float(adv.abs().sum())])))
+    n_tok = max(1.0, totals["tokens"])
+    return {"optimizer_stepped": 1, "loss": totals["loss"] / cfg.epochs, "grad_norm": float(gn),
             "kl": totals["kl"] / n_tok, "entropy": totals["entropy"] / n_tok, "clip_frac": totals["clip"] / n_tok,
-            "value_loss": totals["vloss"] / cfg.epochs, "sequences": len(seq_req),
-            "adv_abs_mean": float(adv.abs().mean())}
+            "value_loss": totals["vloss"] / cfg.epochs, "sequences": n_seq, "adv_abs_mean": totals["adv"] / n_seq}
 
 
 def _invalid_gets_the_worst(adv: torch.Tensor, worst: torch.Tensor, bad: torch.Tensor) -> torch.Tensor:
@@ -251,9 +285,12 @@ def evaluate_planner(planner: Any, cfg: RLConfig, episodes: int, split: str = "v
 
     tasks = resolve_tasks(cfg.task)
     per = max(1, episodes // len(tasks))  # a suite: the episodes shared among its tasks
-    res = [r for t in tasks for r in rollout(t, split_seeds(split, per), planner,
-                                             RolloutConfig(memory=MemoryMode.parse(cfg.memory), workers=cfg.workers),
-                                             cfg.difficulty)]
+    rcfg = RolloutConfig(memory=MemoryMode.parse(cfg.memory), workers=cfg.workers)
+    res = []
+    for t in tasks:  # under torchrun each rank runs its share of the seeds
+        seeds = split_seeds(split, per)
+        mine = [seeds[i] for i in dist.world().shard(len(seeds))]
+        res += dist.gather_shards(rollout(t, mine, planner, rcfg, cfg.difficulty) if mine else [], len(seeds))
     s = summarize(res)
     return {"success": s["success_rate_all"], "success_valid": s["success_rate"], "progress": s["mean_progress"],
             "valid_episodes": s["valid_episodes"]}
@@ -269,7 +306,10 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
                              "--planner hf --model PATH to start from a base checkpoint")
     run = Path(out)
     device = resolve_device(cfg.device)
-    open_run(run, resume, cfg.threads)
+    world = dist.init(device)
+    open_run(run, resume, dist.threads(cfg.threads))
+    dist.need(cfg.groups_per_step, "groups per step (--groups)")
+    dist.agree("settings", {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device", "workers")})
     init = cfg.init
     if resume:
         check_resume(run, RLConfig(**read_config(run)), cfg)
@@ -320,7 +360,7 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
             groups, info = collect_groups(planner, cfg, step)
             t1 = time.perf_counter()
             planner.model.train()
-            upd = rl_step(planner, ref, value, opt, vopt, groups, cfg)
+            upd = rl_step(planner, ref, value, opt, vopt, groups, cfg, info["groups_kept"] * cfg.group_size)
             t2 = time.perf_counter()
             done = step + 1
             cum_stepped += upd["optimizer_stepped"]
@@ -335,7 +375,7 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
                 if value is not None:
                     extra.update(value=value.state_dict(), value_opt=vopt.state_dict())
                 save_checkpoint(run, planner, opt, done, extra)
-            if progress:
+            if progress and world.main:
                 progress(done, last)
     finally:
         logger.close()

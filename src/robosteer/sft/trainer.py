@@ -5,6 +5,9 @@ The run folder is :mod:`robosteer.runs`'s (``config.json`` holds the SFTConfig; 
 
 Batch order is a pure function of ``(seed, step)`` and the model has no dropout, so a killed run resumed from
 its last checkpoint continues exactly as if it had not stopped.
+
+Under torchrun (``--devices N``) each rank takes its share of every step's rows (:mod:`robosteer.dist`); the
+loss is divided by the tokens of the whole batch, so the summed gradients are the one-process gradients.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from robosteer import dist
 from robosteer.errors import RobosteerError
 from robosteer.eval.diagnostics import coord_error, coordinate_spread, jaccard
 from robosteer.planners.contract import parse_output
@@ -68,47 +72,55 @@ def balanced_indices(tasks: np.ndarray, batch: int, seed: int, step: int) -> np.
 
 
 def sft_loss(planner: Any, split: SFTSplit, idx: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
+    """Mean token cross-entropy of rows ``idx``. Under torchrun ``idx`` is this rank's share of the batch and
+    the mean is over the tokens of every rank's share (the metrics too), so the ranks' gradients add up to the
+    whole batch's."""
     rows = [split.rows[i] for i in idx]
     reqs = [split.request(r) for r in rows]
     seqs = [planner.completion_ids(r.target) for r in rows]
     st = planner.token_stats(reqs, seqs)
     logits, tgt, mask = st["logits"], st["targets"], st["mask"]
     loss = F.cross_entropy(logits.flatten(0, 1), tgt.flatten().clamp(min=0), reduction="none")
-    loss = (loss * mask.flatten()).sum() / mask.sum()
-    acc = ((logits.argmax(-1) == tgt).float() * mask).sum() / mask.sum()
-    return loss, {"loss": float(loss.detach()), "token_acc": float(acc)}
+    total = (loss * mask.flatten()).sum()
+    right = ((logits.argmax(-1) == tgt).float() * mask).sum()
+    tokens, total_all, right_all = dist.sum_([float(mask.sum()), float(total.detach()), float(right)])
+    return total / tokens, {"loss": total_all / tokens, "token_acc": right_all / tokens}
 
 
 @torch.no_grad()
 def evaluate_rows(planner: Any, split: SFTSplit, n: int, batch: int = 64) -> dict[str, float]:
-    """Greedy decode on the first ``n`` rows: validity, coordinate error (Qwen units), keyframe Jaccard."""
+    """Greedy decode on the first ``n`` rows: validity, coordinate error (Qwen units), keyframe Jaccard. Under
+    torchrun each rank decodes its share of the rows and every rank returns the whole set's figures."""
     rows = split.rows[: n or len(split.rows)]
-    errs, jac, coords, valid, empty, exact = [], [], [], 0, 0, 0
-    kinds: dict[str, int] = {}
-    for lo in range(0, len(rows), batch):
-        chunk = rows[lo : lo + batch]
+    mine = [rows[i] for i in dist.world().shard(len(rows))]
+    local = []  # per row: None (valid) or the invalid kind, and for valid rows (xy, err, jaccard, empty, exact)
+    for lo in range(0, len(mine), batch):
+        chunk = mine[lo : lo + batch]
         outs = planner.generate([split.request(r) for r in chunk])
         for r, c in zip(chunk, outs):
             p = parse_output(c.text, len(r.window))
             if not p.valid:
-                kinds[p.kind] = kinds.get(p.kind, 0) + 1
+                local.append((p.kind, None))
                 continue
-            valid += 1
             xy = (p.subgoal.a, p.subgoal.b)
-            coords.append(xy)
-            errs.append(coord_error(xy, tuple(r.qwen_xy)))
-            jac.append(jaccard(p.positions, r.positions))
-            empty += not p.positions
-            exact += c.text == r.target
+            local.append((None, (xy, coord_error(xy, tuple(r.qwen_xy)), jaccard(p.positions, r.positions),
+                                 not p.positions, c.text == r.target)))
+    per_row = dist.gather_shards(local, len(rows))
+    kinds: dict[str, int] = {}
+    for kind, _ in per_row:
+        if kind is not None:
+            kinds[kind] = kinds.get(kind, 0) + 1
+    ok = [v for kind, v in per_row if kind is None]
+    errs, jac = [v[1] for v in ok], [v[2] for v in ok]
     m = len(rows)
-    spread = coordinate_spread(coords)
+    spread = coordinate_spread([v[0] for v in ok])
     return {
-        "valid_rate": valid / m if m else 0.0,
+        "valid_rate": len(ok) / m if m else 0.0,
         "coord_err_qwen": float(np.mean(errs)) if errs else float("nan"),
         "coord_err_px": float(np.mean(errs)) * 0.256 if errs else float("nan"),
         "keyframe_jaccard": float(np.mean(jac)) if jac else float("nan"),
-        "empty_selections": empty,
-        "exact_match": exact / m if m else 0.0,
+        "empty_selections": sum(v[3] for v in ok),
+        "exact_match": sum(v[4] for v in ok) / m if m else 0.0,
         "coord_std_x": spread["std_x"], "coord_std_y": spread["std_y"], "coord_collapsed": spread["collapsed"],
         **{f"invalid_{k}": v for k, v in kinds.items()},
     }
@@ -119,7 +131,10 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
     """Train (or resume) a tiny or hf planner. ``stop_after``: return after this many steps of this call (tests)."""
     run = Path(out)
     device = resolve_device(cfg.device)
-    open_run(run, resume, cfg.threads)
+    world = dist.init(device)
+    open_run(run, resume, dist.threads(cfg.threads))
+    dist.need(cfg.batch_size, "rows per step (--batch-size)")
+    dist.agree("settings", {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device")})
     ds = load_dataset(cfg.data)
     if cfg.planner == "tiny" and not cfg.init and cfg.tiny.image_size != ds.manifest["image_size"]:
         raise RobosteerError(f"dataset frames are {ds.manifest['image_size']}px but the planner takes "
@@ -163,9 +178,10 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
                 g["lr"] = _lr(cfg, step)
             idx = (balanced_indices(task_of_row, cfg.batch_size, cfg.seed, step) if cfg.balance_tasks
                    else batch_indices(len(train), cfg.batch_size, cfg.seed, step))
-            loss, m = sft_loss(planner, train, idx)
+            loss, m = sft_loss(planner, train, idx[world.shard(len(idx))])
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            dist.sync_grads(planner.trainable_parameters())
             gn = torch.nn.utils.clip_grad_norm_(planner.trainable_parameters(), cfg.grad_clip)
             opt.step()
             done = step + 1
@@ -179,7 +195,7 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
             logger.log(done, last)
             if due(done, cfg.save_every, cfg.steps):
                 save_checkpoint(run, planner, opt, done)
-            if progress:
+            if progress and world.main:
                 progress(done, last)
     finally:
         logger.close()

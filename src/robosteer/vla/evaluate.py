@@ -26,11 +26,15 @@ def episode_key(task: int, state: int, trial: int, suite: Suite = MEMTABLE) -> s
 
 def evaluate_policy(policy: Any, tasks: list[int], states: list[int], trials: int = 1, sample: bool = True,
                     temperature: float = 1.0, batch: int | None = None, progress: bool = False,
-                    suite: Suite = MEMTABLE) -> dict[str, Any]:
+                    suite: Suite = MEMTABLE, distributed: bool = False) -> dict[str, Any]:
     """Outcomes of ``tasks x states x trials`` episodes, in batches of ``batch`` episodes stepped together
-    (default: the suite's)."""
+    (default: the suite's). ``distributed``: called by every rank of a torchrun job, each running its share of
+    the episodes (an episode's seed is its own, so the outcomes are those of one process)."""
+    from robosteer import dist
+
     batch = batch or suite.batch
-    triples = [(t, s, k) for t in tasks for s in states for k in range(trials)]
+    every = [(t, s, k) for t in tasks for s in states for k in range(trials)]
+    triples = [every[i] for i in dist.world().shard(len(every))] if distributed else every
     outcomes: dict[str, bool] = {}
     steps: dict[str, int] = {}
     bar = None
@@ -53,6 +57,11 @@ def evaluate_policy(policy: Any, tasks: list[int], states: list[int], trials: in
             bar.update(len(chunk))
     if bar is not None:
         bar.close()
+    if distributed:  # every rank's outcomes, in the order one process finds them
+        merged_o = {k: v for part in dist.gather(outcomes) for k, v in part.items()}
+        merged_s = {k: v for part in dist.gather(steps) for k, v in part.items()}
+        keys = [episode_key(*c, suite=suite) for c in every]
+        outcomes, steps = {k: merged_o[k] for k in keys}, {k: merged_s[k] for k in keys}
     return summarize(outcomes, {"suite": suite.name, "task_ids": tasks, "states": states, "trials": trials,
                                 "sample": sample, "temperature": temperature}, steps, suite)
 

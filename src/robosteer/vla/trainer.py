@@ -21,6 +21,9 @@ curriculum restricts them to those whose success in a ``vla states --split train
 ``curriculum_min`` (0.6, section 4.3.4). ``bc_steps`` trains the module by behaviour cloning on expert
 demonstrations first (BC warm start, section 4.3.5).
 
+Under torchrun (``--devices N``, :mod:`robosteer.dist`) each rank runs its share of every draw's episodes and
+the gradients are summed over ranks; the episodes and the update are those of one process.
+
 Run folder (:mod:`robosteer.runs`): ``config.json``, ``metrics.jsonl``, ``checkpoints/NNNNNN`` (a module folder
 + ``train_state.pt``) and ``last``. The episodes of step ``s`` are a pure function of ``(seed, s)``, so a
 resumed run ends identical to an uninterrupted one.
@@ -32,18 +35,19 @@ import functools
 import json
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
 
+from robosteer import dist
 from robosteer.errors import RobosteerError
 from robosteer.rl.advantages import grpo_advantages, zero_variance
 from robosteer.rl.losses import clipped_pg_loss, kl_k3
-from robosteer.runs import (MetricsLogger, check_resume, due, open_run, read_config, restore_train_state,
-                            save_checkpoint, step_range, write_config)
+from robosteer.runs import (MetricsLogger, check_resume, due, open_run, read_config, resolve_device,
+                            restore_train_state, save_checkpoint, step_range, write_config)
 from robosteer.vla.config import VLATrainConfig
 from robosteer.vla.modules import attach, load_module, make_module, save_module
 from robosteer.vla.policy import VLAPolicy
@@ -119,9 +123,14 @@ def draw_episodes(cfg: VLATrainConfig, pool: list[tuple[int, int]], rng: np.rand
 
 def collect(policy: VLAPolicy, cfg: VLATrainConfig, step: int, pool: list[tuple[int, int]],
             timings: dict[str, float]) -> tuple[list[Group], dict[str, Any]]:
-    """The kept groups of one step and what was drawn (a pure function of ``(cfg.seed, step)``)."""
+    """The kept groups of one step and what was drawn (a pure function of ``(cfg.seed, step)``).
+
+    Under torchrun every rank draws the same episodes and runs its share of them (an episode's seed is drawn
+    with it, so its actions do not depend on N); the rewards are gathered, so every rank keeps the same groups,
+    each holding all of its episodes' rewards and this rank's rows."""
     rng = np.random.default_rng([cfg.seed, step, 7])
     suite = _suite(cfg)
+    world = dist.world()
     kept: list[Group] = []
     want = cfg.rollouts // (cfg.rollouts if cfg.group_by == "batch" else cfg.per_state)
     drawn = successes = 0
@@ -130,20 +139,23 @@ def collect(policy: VLAPolicy, cfg: VLATrainConfig, step: int, pool: list[tuple[
     for d in range(cfg.max_draws):
         triples = draw_episodes(cfg, pool, rng)
         seeds = [int(suite.state_seed(t, s)) * 1000 + int(rng.integers(0, 1000)) for t, s, _ in triples]
-        env = suite.make_env([t for t, _, _ in triples], [s for _, s, _ in triples], noise_seeds=seeds)
+        mine = world.shard(len(triples))
+        env = suite.make_env([triples[i][0] for i in mine], [triples[i][1] for i in mine],
+                             noise_seeds=[seeds[i] for i in mine])
         try:
-            ep = run_policy(env, policy, seeds, sample=True, temperature=cfg.temperature, record=True,
-                            timings=timings)
+            ep = run_policy(env, policy, [seeds[i] for i in mine], sample=True, temperature=cfg.temperature,
+                            record=True, timings=timings)
         finally:
             env.close()
-        ok = ep.success.astype(float)
+        ok = np.array(dist.gather_shards(ep.success.astype(float).tolist(), len(triples)), dtype=float)
         drawn += len(triples)
         successes += int(ok.sum())
         if first_rate is None:
             first_rate = float(ok.mean())
         states += [s for _, s, _ in triples]
         gids = np.array([g for _, _, g in triples])
-        rows_ep = np.array(ep.row_episode)
+        rows_local = np.array(ep.row_episode, dtype=int)  # per row: its episode in this rank's env
+        rows_ep = np.array(mine, dtype=int)[rows_local] if len(rows_local) else rows_local  # ... in the draw
         for g in np.unique(gids):
             members = np.nonzero(gids == g)[0]
             r = torch.tensor(ok[members])[None]
@@ -152,7 +164,7 @@ def collect(policy: VLAPolicy, cfg: VLATrainConfig, step: int, pool: list[tuple[
             pos = {int(e): j for j, e in enumerate(members)}
             rows = [i for i, e in enumerate(rows_ep) if int(e) in pos]
             kept.append(Group(ok[members].tolist(), [ep.frames[i] for i in rows],
-                              [env.instructions[rows_ep[i]] for i in rows], [ep.tokens[i] for i in rows],
+                              [env.instructions[rows_local[i]] for i in rows], [ep.tokens[i] for i in rows],
                               [ep.logps[i] for i in rows], [pos[int(rows_ep[i])] for i in rows],
                               [s for k, (_, s, _) in enumerate(triples) if k in pos]))
             if len(kept) == want:
@@ -178,7 +190,9 @@ def module_off(module: Any, policy: VLAPolicy) -> Iterator[None]:
 
 def grpo_update(policy: VLAPolicy, module: Any, opt: torch.optim.Optimizer, groups: list[Group],
                 cfg: VLATrainConfig) -> dict[str, Any]:
-    """Eq. 7 on the kept groups (advantages of eq. 6 per group) and one optimizer step."""
+    """Eq. 7 on the kept groups (advantages of eq. 6 per group) and one optimizer step. Under torchrun the
+    groups hold this rank's rows and every episode's reward: the loss is divided by all kept episodes and the
+    gradients are summed over ranks."""
     if not groups:
         return {"optimizer_stepped": 0, "loss": 0.0, "grad_norm": 0.0, "kl": 0.0, "clip_frac": 0.0}
     adv_rows: list[float] = []
@@ -191,16 +205,17 @@ def grpo_update(policy: VLAPolicy, module: Any, opt: torch.optim.Optimizer, grou
         tokens += g.tokens
         old += g.logps
     n_eps = sum(len(g.rewards) for g in groups)
-    tok = torch.from_numpy(np.stack(tokens))
-    old_t = torch.from_numpy(np.stack(old)).float()
     adv = torch.tensor(adv_rows, dtype=torch.float32)
-    frames_a = np.stack(frames)
+    if tokens:
+        tok = torch.from_numpy(np.stack(tokens))
+        old_t = torch.from_numpy(np.stack(old)).float()
+        frames_a = np.stack(frames)
     params = [p for p in module.parameters() if p.requires_grad]
     totals = {"loss": 0.0, "kl": 0.0, "clip": 0.0, "tokens": 0}
     gn = torch.tensor(0.0)
     for _ in range(cfg.epochs):
         opt.zero_grad(set_to_none=True)
-        for lo in range(0, len(tok), cfg.minibatch):
+        for lo in range(0, len(tokens), cfg.minibatch):
             sl = slice(lo, lo + cfg.minibatch)
             batch = policy.encode(frames_a[sl], instr[sl])
             logp = policy.logprobs(batch, tok[sl], cfg.temperature)
@@ -217,12 +232,15 @@ def grpo_update(policy: VLAPolicy, module: Any, opt: torch.optim.Optimizer, grou
             totals["loss"] += float(loss.detach())
             totals["clip"] += ls.clip_fraction * ls.tokens
             totals["tokens"] += ls.tokens
+        dist.sync_grads(params)
         gn = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
-    n_tok = max(1, totals["tokens"])
-    return {"optimizer_stepped": 1, "loss": totals["loss"] / cfg.epochs, "grad_norm": float(gn),
-            "kl": totals["kl"] / n_tok, "clip_frac": totals["clip"] / n_tok, "policy_steps": len(tok),
-            "adv_abs_mean": float(adv.abs().mean())}
+    loss_t, kl_t, clip_t, tok_t, rows_t, adv_t = dist.sum_([totals["loss"], totals["kl"], totals["clip"],
+                                                            totals["tokens"], len(tokens), float(adv.abs().sum())])
+    n_tok = max(1.0, tok_t)
+    return {"optimizer_stepped": 1, "loss": loss_t / cfg.epochs, "grad_norm": float(gn),
+            "kl": kl_t / n_tok, "clip_frac": clip_t / n_tok, "policy_steps": int(rows_t),
+            "adv_abs_mean": adv_t / max(1.0, rows_t)}
 
 
 # ---------------------------------------------------------------------------------------------------- BC warm start
@@ -236,16 +254,21 @@ def bc_warm_start(policy: VLAPolicy, module: Any, cfg: VLATrainConfig) -> dict[s
     params = [p for p in module.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.bc_lr)
     rng = np.random.default_rng([cfg.seed, 11])
+    world = dist.world()
     losses = []
     for _ in range(cfg.bc_steps):
         rows = rng.integers(0, len(tokens), size=min(64, len(tokens)))
-        batch = policy.encode(demos.frames[rows], [suite.instructions[t] for t in demos.task[rows]])
-        loss = -policy.logprobs(batch, tokens[rows]).mean()
+        dist.need(len(rows), "demonstration rows per step")
+        rows_mine = rows[world.shard(len(rows))]  # under torchrun: this rank's share of the batch
+        batch = policy.encode(demos.frames[rows_mine], [suite.instructions[t] for t in demos.task[rows_mine]])
+        lp = policy.logprobs(batch, tokens[rows_mine])  # [rows, D]
+        loss = -lp.sum() / (len(rows) * lp.shape[1])
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        dist.sync_grads(params)
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
-        losses.append(float(loss.detach()))
+        losses.append(dist.sum_([float(loss.detach())])[0])
     return {"bc_loss_first": losses[0], "bc_loss_last": float(np.mean(losses[-10:])), "bc_rows": int(len(tokens))}
 
 
@@ -263,7 +286,8 @@ def evaluate_module(policy: VLAPolicy, cfg: VLATrainConfig) -> dict[str, float]:
     from robosteer.vla.evaluate import evaluate_policy
 
     suite = _suite(cfg)
-    res = evaluate_policy(policy, suite.parse_tasks(cfg.tasks), list(range(cfg.eval_states)), 1, suite=suite)
+    res = evaluate_policy(policy, suite.parse_tasks(cfg.tasks), list(range(cfg.eval_states)), 1, suite=suite,
+                          distributed=True)
     return {"rate": res["rate"], "episodes": res["episodes"]}
 
 
@@ -274,7 +298,10 @@ def train_vla(cfg: VLATrainConfig, out: str | Path, resume: bool = False,
     if not cfg.policy:
         raise RobosteerError("--policy is required (a folder written by `robosteer vla bc`)")
     run = Path(out)
-    open_run(run, resume, cfg.threads)
+    world = dist.init(resolve_device(cfg.device))
+    open_run(run, resume, dist.threads(cfg.threads))
+    dist.need(cfg.rollouts, "rollouts per step (--rollouts)")
+    dist.agree("settings", {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device")})
     pool = train_pool(cfg)
     policy = VLAPolicy.load(cfg.policy, device=cfg.device)
     start = 0
@@ -317,7 +344,7 @@ def train_vla(cfg: VLATrainConfig, out: str | Path, resume: bool = False,
             logger.log(done, last)
             if due(done, cfg.save_every, cfg.steps):
                 save_checkpoint(run, _ModuleSaver(module), opt, done)
-            if progress:
+            if progress and world.main:
                 progress(done, last)
     finally:
         logger.close()
