@@ -253,3 +253,30 @@ def test_too_many_processes_and_differing_settings_are_one_line_errors(sft_data,
     assert e0.strip().count("\n") == 0 and "rank 1 differs from rank 0 in lr" in e0, e0
     assert e1.strip() == ""  # one line in all
     assert not (tmp_path / "c").exists()
+
+
+# ------------------------------------------------------------------------------------------ with Ray
+def test_ranks_drive_their_own_workers_on_one_ray_cluster(warm, tmp_path):
+    """Learners on two ranks, rollout workers on one Ray cluster (ROBOSTEER_RAY_ADDRESS): the same steps as one
+    process with the local driver."""
+    pytest.importorskip("ray")
+    ray = Path(sys.executable).with_name("ray")
+    port = 20000 + os.getpid() % 20000
+    head = subprocess.Popen([str(ray), "start", "--head", "--block", "--num-cpus", "2", "--port", str(port),
+                             "--include-dashboard=false", "--disable-usage-stats"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+    try:
+        common = ("train", "--init", f"ckpt:{warm}", "--task", "ButtonUnmaskSwap", "--algo", "ppo", "--steps", 1,
+                  "-k", 2, "--groups", 2, "--max-groups-drawn", 2, "--eval-every", 0, "--save-every", 1,
+                  "--device", "cpu", "--lr", 1e-3)
+        ok(cli(*common, "--out", tmp_path / "local"))
+        ok(cli(*common, "--out", tmp_path / "ray", "--devices", 2, "--ray-workers", 1,
+               env={"ROBOSTEER_RAY_ADDRESS": f"127.0.0.1:{port}"}, timeout=600))
+    finally:
+        head.terminate()
+        head.wait(timeout=60)
+    a, b = metrics(tmp_path / "local"), metrics(tmp_path / "ray")
+    assert [m["rewards"] for m in a] == [m["rewards"] for m in b]
+    close_metrics(a, b)
+    assert max_diff(planner_state(tmp_path / "local"), planner_state(tmp_path / "ray")) < 1e-5

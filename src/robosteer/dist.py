@@ -136,10 +136,12 @@ def init(device: torch.device | None = None) -> World:
 
 
 def threads(configured: int) -> int:
-    """Torch threads for this rank: the configured number, or (0) the host's cores shared among its ranks."""
+    """Torch threads for this rank: the configured number, or (0) ``OMP_NUM_THREADS`` (``--devices`` sets it
+    to the host's cores shared among its ranks), or those cores shared; 0 (torch's default) in one process."""
     if configured or _WORLD.size == 1:
         return configured
-    return max(1, (os.cpu_count() or 1) // _WORLD.local_size)
+    env = os.environ.get("OMP_NUM_THREADS", "")
+    return int(env) if env.isdigit() and int(env) > 0 else max(1, (os.cpu_count() or 1) // _WORLD.local_size)
 
 
 # -------------------------------------------------------------------------------------------- collectives

@@ -178,6 +178,7 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
                 g["lr"] = _lr(cfg, step)
             idx = (balanced_indices(task_of_row, cfg.batch_size, cfg.seed, step) if cfg.balance_tasks
                    else batch_indices(len(train), cfg.batch_size, cfg.seed, step))
+            t_step = time.perf_counter()
             loss, m = sft_loss(planner, train, idx[world.shard(len(idx))])
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -186,7 +187,7 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
             opt.step()
             done = step + 1
             last = {"train/loss": m["loss"], "train/token_acc": m["token_acc"], "train/grad_norm": float(gn),
-                    "train/lr": _lr(cfg, step), "train/rows_per_s": cfg.batch_size * (done - start)
+                    "train/lr": _lr(cfg, step), "time/step_s": time.perf_counter() - t_step, "train/rows_per_s": cfg.batch_size * (done - start)
                     / max(1e-9, time.perf_counter() - t0)}
             if due(done, cfg.eval_every, cfg.steps):
                 ev = evaluate_rows(planner, ds.val, cfg.eval_rows)
