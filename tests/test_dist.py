@@ -167,9 +167,10 @@ def test_two_process_vla_and_video_training_equal_one_process(bc_policy, tmp_pat
 
     from robosteer.diffusion.model import VideoPlanner
 
-    vla = ("vla", "train", "--policy", bc_policy, "--tasks", "press_button", "--rollouts", 8, "--per-state", 4,
-           "--group-by", "state", "--steps", 2, "--save-every", 1, "--max-draws", 2, "--lr", 0.05, "--seed", 3,
-           "--eval-every", 2, "--eval-states", 4, "--bc-steps", 2, "--bc-demos", 2)
+    # one group of 8 episodes from 8 states a draw (the paper's grouping): mixed rewards in a few draws
+    vla = ("vla", "train", "--policy", bc_policy, "--tasks", "press_button", "--rollouts", 8, "--group-by", "batch",
+           "--steps", 2, "--save-every", 1, "--max-draws", 4, "--lr", 0.05, "--seed", 3, "--eval-every", 2,
+           "--eval-states", 4, "--bc-steps", 2, "--bc-demos", 2)
     ok(cli(*vla, "--out", tmp_path / "vla1"))
     ok(cli(*vla, "--out", tmp_path / "vla2", "--devices", 2))
     a, b = metrics(tmp_path / "vla1"), metrics(tmp_path / "vla2")
@@ -236,10 +237,13 @@ def test_a_rank_that_dies_stops_the_run_in_one_line_and_resume_gives_the_uninter
 
 
 # ------------------------------------------------------------------------------------------ bad input
-def test_too_many_processes_and_differing_settings_are_one_line_errors(sft_data, tmp_path):
+def test_too_many_processes_and_differing_settings_are_one_line_errors(sft_data, warm, tmp_path):
     r = cli(*_sft(sft_data, tmp_path / "a", "--steps", 2, "--batch-size", 1, "--devices", 2))
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr
     assert "2 processes but 1 rows per step" in r.stderr and not (tmp_path / "a").exists()
+    r = cli("train", "--init", f"ckpt:{warm}", "--out", tmp_path / "r", "--groups", 2, "--ray-workers", 1,
+            "--devices", 2, env={"ROBOSTEER_RAY_ADDRESS": ""})
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "ray start --head" in r.stderr, r.stderr
     r = cli(*_sft(sft_data, tmp_path / "b", "--devices", 0))
     assert r.returncode == 2 and "--devices must be >= 1" in r.stderr
     # two ranks started by hand (as on two hosts), with different learning rates
@@ -260,10 +264,16 @@ def test_ranks_drive_their_own_workers_on_one_ray_cluster(warm, tmp_path):
     """Learners on two ranks, rollout workers on one Ray cluster (ROBOSTEER_RAY_ADDRESS): the same steps as one
     process with the local driver."""
     pytest.importorskip("ray")
+    import shutil
+    import tempfile
+
     ray = Path(sys.executable).with_name("ray")
     port = 20000 + os.getpid() % 20000
+    # its own (short: unix sockets live there) temp dir, so the cluster's address file does not make a later
+    # ray.init() in another test try to join this cluster once it is gone
+    temp = tempfile.mkdtemp(prefix="rs-ray-", dir="/tmp")
     head = subprocess.Popen([str(ray), "start", "--head", "--block", "--num-cpus", "2", "--port", str(port),
-                             "--include-dashboard=false", "--disable-usage-stats"],
+                             "--include-dashboard=false", "--disable-usage-stats", f"--temp-dir={temp}"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
     try:
@@ -276,6 +286,7 @@ def test_ranks_drive_their_own_workers_on_one_ray_cluster(warm, tmp_path):
     finally:
         head.terminate()
         head.wait(timeout=60)
+        shutil.rmtree(temp, ignore_errors=True)
     a, b = metrics(tmp_path / "local"), metrics(tmp_path / "ray")
     assert [m["rewards"] for m in a] == [m["rewards"] for m in b]
     close_metrics(a, b)

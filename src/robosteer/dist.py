@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import signal
 import sys
 from dataclasses import dataclass
 from datetime import timedelta
@@ -307,12 +308,16 @@ def launch(n: int, argv: list[str], out: Path | None = None) -> int:
         run(args)
     except ChildFailedError as e:
         fails = sorted(e.failures.items(), key=lambda kv: kv[1].timestamp)
-        roots = [(r, f) for r, f in fails if f.exitcode not in (RobosteerError.exit_code, PeerLost.exit_code)]
-        if not roots:  # user-facing errors, printed by the ranks (or ranks that only lost each other)
-            if all(f.exitcode == PeerLost.exit_code for _, f in fails):
-                print("error: the ranks lost contact with each other", file=sys.stderr)
+        ours = (RobosteerError.exit_code, PeerLost.exit_code)
+        # SIGTERM is how the agent stops the other ranks once one failed: a cause only when nothing else is
+        hard = [(r, f) for r, f in fails if f.exitcode not in ours and f.exitcode != -signal.SIGTERM]
+        stopped = [(r, f) for r, f in fails if f.exitcode == -signal.SIGTERM]
+        if not hard and any(f.exitcode == RobosteerError.exit_code for _, f in fails):
+            return 2  # a user-facing error, printed by the rank(s) that found it
+        if not hard and not stopped:
+            print("error: the ranks lost contact with each other", file=sys.stderr)
             return 2
-        rank, failure = roots[0]
+        rank, failure = (hard or stopped)[0]
         how = (f"was killed by {failure.signal_name()}" if failure.exitcode < 0
                else f"exited with code {failure.exitcode}")
         where = ""

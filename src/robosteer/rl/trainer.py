@@ -26,6 +26,7 @@ groups with the global Dr.GRPO constant; the gradients are summed over ranks.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -309,6 +310,9 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
     world = dist.init(device)
     open_run(run, resume, dist.threads(cfg.threads))
     dist.need(cfg.groups_per_step, "groups per step (--groups)")
+    if world.size > 1 and cfg.workers and not os.environ.get("ROBOSTEER_RAY_ADDRESS"):
+        raise dist.RankError("--ray-workers with several processes needs one Ray cluster for all of them: start "
+                             "one (ray start --head) and set ROBOSTEER_RAY_ADDRESS (docs/distributed.md)")
     dist.agree("settings", {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device", "workers")})
     init = cfg.init
     if resume:
