@@ -39,7 +39,8 @@ sys.path.insert(0, str(REPO / "src"))
 
 
 def _run(args: list[str], procs: int, threads: int) -> float:
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONPATH": str(REPO / "src")}
+    path = os.pathsep.join(x for x in (str(REPO / "src"), os.environ.get("PYTHONPATH", "")) if x)
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONPATH": path}
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "robosteer", *args, "--devices", str(procs)], capture_output=True,
                        text=True, env=env)
