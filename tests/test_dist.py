@@ -108,6 +108,20 @@ def test_two_process_sft_equals_one_process_with_the_same_global_batch(sft_data,
     assert sorted(p.name for p in (tmp_path / "two" / "checkpoints").iterdir()) == ["000003", "000006"]
 
 
+def test_two_process_lora_sft_of_an_hf_checkpoint_equals_one_process(sft_data, tmp_path):
+    """The hf backend (a random tiny Qwen2.5-VL, LoRA) through the same share-and-sum path."""
+    pytest.importorskip("peft")
+    from safetensors.torch import load_file
+
+    ok(cli("hf", "tiny-model", "--out", tmp_path / "qwen"))
+    common = ("--planner", "hf", "--model", tmp_path / "qwen", "--steps", 3, "--eval-every", 3, "--save-every", 3)
+    ok(cli(*_sft(sft_data, tmp_path / "one", *common)))
+    ok(cli(*_sft(sft_data, tmp_path / "two", *common, "--devices", 2)))
+    a, b = (load_file(str(tmp_path / r / "last" / "adapter" / "adapter_model.safetensors")) for r in ("one", "two"))
+    assert max_diff(a, b) < 1e-5 and max(float(v.abs().max()) for v in a.values()) > 0
+    close_metrics(metrics(tmp_path / "one"), metrics(tmp_path / "two"), rel=1e-5)
+
+
 @pytest.mark.parametrize("algo", ["ppo", "grpo"])
 def test_two_process_rl_equals_one_process(warm, tmp_path, algo):
     # PPO's value baseline gives every call an advantage with a random planner; GRPO's groups are all equal
