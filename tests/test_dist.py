@@ -260,6 +260,8 @@ def test_too_many_processes_and_differing_settings_are_one_line_errors(sft_data,
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "ray start --head" in r.stderr, r.stderr
     r = cli(*_sft(sft_data, tmp_path / "b", "--devices", 0))
     assert r.returncode == 2 and "--devices must be >= 1" in r.stderr
+    r = cli("demo", "--preset", "quick", "--out", tmp_path / "demo", env={"WORLD_SIZE": "2"})
+    assert r.returncode == 2 and "without torchrun" in r.stderr and not (tmp_path / "demo").exists()
     # two ranks started by hand (as on two hosts), with different learning rates
     env = {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(29500 + os.getpid() % 1000), "WORLD_SIZE": "2"}
     args = [sys.executable, "-m", "robosteer", *map(str, _sft(sft_data, tmp_path / "c", "--steps", 2))]

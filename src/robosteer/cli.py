@@ -257,6 +257,11 @@ def demo(
 
     from rich.table import Table
 
+    from robosteer import dist
+
+    if dist.env_size() > 1:  # its stages run in worker processes of their own, which must not join the group
+        raise RobosteerError("robosteer demo runs as one process (its GRPO conditions train side by side in "
+                             "--workers processes); start it without torchrun")
     if study_ == "prompt":
         _demo_prompt(preset, out or Path("runs/demo-prompt"), threads)
         return
