@@ -122,23 +122,35 @@ def test_two_process_lora_sft_of_an_hf_checkpoint_equals_one_process(sft_data, t
     close_metrics(metrics(tmp_path / "one"), metrics(tmp_path / "two"), rel=1e-5)
 
 
-@pytest.mark.parametrize("algo", ["ppo", "grpo"])
-def test_two_process_rl_equals_one_process(warm, tmp_path, algo):
-    # PPO's value baseline gives every call an advantage with a random planner; GRPO's groups are all equal
-    # here, so this checks that both ranks drop the same groups and stop drawing together
-    steps = 2 if algo == "ppo" else 1
-    common = ("train", "--init", f"ckpt:{warm}", "--task", "ButtonUnmaskSwap", "--algo", algo, "--steps", steps,
-              "-k", 2, "--groups", 2, "--max-groups-drawn", 4, "--eval-every", steps, "--eval-episodes", 3,
-              "--save-every", 1, "--device", "cpu", "--lr", 1e-3)
+# PPO's value baseline gives every call an advantage with a random planner. GRPO's groups on ButtonUnmaskSwap
+# are all equal (every episode ends at the same progress), so both ranks must drop the same groups and stop
+# drawing together; on easy PatternLock at temperature 1.5 a random planner sometimes presses the first button,
+# so some groups have mixed rewards: the ranks keep the same ones, and their advantages move the weights.
+RL_CASES = {
+    "ppo": ("--algo", "ppo", "--task", "ButtonUnmaskSwap", "--steps", 2, "--max-groups-drawn", 4),
+    "grpo-equal-groups": ("--algo", "grpo", "--task", "ButtonUnmaskSwap", "--steps", 1, "--max-groups-drawn", 4),
+    "grpo-mixed-groups": ("--algo", "grpo", "--task", "PatternLock", "--difficulty", "easy", "--temperature", 1.5,
+                          "--steps", 1, "--max-groups-drawn", 6),
+}
+
+
+@pytest.mark.parametrize("case", list(RL_CASES))
+def test_two_process_rl_equals_one_process(warm, tmp_path, case):
+    steps = RL_CASES[case][RL_CASES[case].index("--steps") + 1]
+    common = ("train", "--init", f"ckpt:{warm}", *RL_CASES[case], "-k", 2 if case != "grpo-mixed-groups" else 4,
+              "--groups", 2, "--eval-every", steps, "--eval-episodes", 3, "--save-every", 1, "--device", "cpu",
+              "--lr", 1e-3)
     ok(cli(*common, "--out", tmp_path / "one"))
     ok(cli(*common, "--out", tmp_path / "two", "--devices", 2))
     a, b = metrics(tmp_path / "one"), metrics(tmp_path / "two")
     assert [m.get("rewards") for m in a] == [m.get("rewards") for m in b]  # the same episodes
     close_metrics(a, b)
     assert max_diff(planner_state(tmp_path / "one"), planner_state(tmp_path / "two")) < 1e-5
-    if algo == "ppo":
+    if case != "grpo-equal-groups":
         assert all(m["optimizer_stepped"] == 1 for m in a[1:])
         assert max_diff(planner_state(tmp_path / "one"), load_init(warm)) > 1e-4  # it did train
+    if case == "grpo-mixed-groups":
+        assert 0 < a[-1]["groups_kept"] < a[-1]["groups_drawn"]  # some groups kept, some dropped
 
 
 def load_init(warm):
