@@ -4,6 +4,7 @@ processes, ranks started differently, a rank that dies) stops in one line."""
 
 import json
 import os
+import secrets
 import signal
 import subprocess
 import sys
@@ -263,6 +264,14 @@ def test_a_rank_that_dies_stops_the_run_in_one_line_and_resume_gives_the_uninter
 
 
 # ------------------------------------------------------------------------------------------ bad input
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def test_too_many_processes_and_differing_settings_are_one_line_errors(sft_data, warm, tmp_path):
     r = cli(*_sft(sft_data, tmp_path / "a", "--steps", 2, "--batch-size", 1, "--devices", 2))
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr
@@ -270,6 +279,9 @@ def test_too_many_processes_and_differing_settings_are_one_line_errors(sft_data,
     r = cli("train", "--init", f"ckpt:{warm}", "--out", tmp_path / "r", "--groups", 2, "--ray-workers", 1,
             "--devices", 2, env={"ROBOSTEER_RAY_ADDRESS": ""})
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "ray start --head" in r.stderr, r.stderr
+    r = cli("train", "--init", f"ckpt:{warm}", "--out", tmp_path / "r", "--groups", 2, "--ray-workers", 1,
+            env={"ROBOSTEER_RAY_ADDRESS": f"127.0.0.1:{_free_port()}"})  # nothing listens there
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "no Ray cluster answers" in r.stderr
     r = cli(*_sft(sft_data, tmp_path / "b", "--devices", 0))
     assert r.returncode == 2 and "--devices must be >= 1" in r.stderr
     r = cli("demo", "--preset", "quick", "--out", tmp_path / "demo", env={"WORLD_SIZE": "2"})
@@ -295,22 +307,34 @@ def test_ranks_drive_their_own_workers_on_one_ray_cluster(warm, tmp_path):
     import shutil
     import tempfile
 
-    ray = Path(sys.executable).with_name("ray")
+    ray_cli = Path(sys.executable).with_name("ray")
     port = 20000 + os.getpid() % 20000
     # its own (short: unix sockets live there) temp dir, so the cluster's address file does not make a later
     # ray.init() in another test try to join this cluster once it is gone
     temp = tempfile.mkdtemp(prefix="rs-ray-", dir="/tmp")
-    head = subprocess.Popen([str(ray), "start", "--head", "--block", "--num-cpus", "2", "--port", str(port),
+    # Ray with token authentication (the default from 2.5x) needs one token on the head and every client
+    token = Path(temp) / "token"
+    token.write_text(secrets.token_hex(32))
+    address = {"ROBOSTEER_RAY_ADDRESS": f"127.0.0.1:{port}", "RAY_AUTH_TOKEN_PATH": str(token)}
+    head = subprocess.Popen([str(ray_cli), "start", "--head", "--block", "--num-cpus", "2", "--port", str(port),
                              "--include-dashboard=false", "--disable-usage-stats", f"--temp-dir={temp}"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+                            env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0", **address})
     try:
         common = ("train", "--init", f"ckpt:{warm}", "--task", "ButtonUnmaskSwap", "--algo", "ppo", "--steps", 1,
                   "-k", 2, "--groups", 2, "--max-groups-drawn", 2, "--eval-every", 0, "--save-every", 1,
                   "--device", "cpu", "--lr", 1e-3)
         ok(cli(*common, "--out", tmp_path / "local"))
-        ok(cli(*common, "--out", tmp_path / "ray", "--devices", 2, "--ray-workers", 1,
-               env={"ROBOSTEER_RAY_ADDRESS": f"127.0.0.1:{port}"}, timeout=600))
+        ok(cli(*common, "--out", tmp_path / "ray", "--devices", 2, "--ray-workers", 1, env=address, timeout=600))
+        from ray import exceptions as ray_errors
+
+        if hasattr(ray_errors, "AuthenticationError"):  # a client without the cluster's token: one line
+            other = Path(temp) / "other-token"
+            other.write_text("0" * 64)
+            r = cli(*common, "--out", tmp_path / "no-token", "--ray-workers", 1,
+                    env={**address, "RAY_AUTH_TOKEN_PATH": str(other)})
+            assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr[-2000:]
+            assert "cannot join the Ray cluster" in r.stderr
     finally:
         head.terminate()
         head.wait(timeout=60)

@@ -14,8 +14,11 @@ CPUs as workers; the planner stays in the calling process (the GPU, in real use)
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
-from typing import Any, Callable
+import sys
+from typing import Any, Callable, Iterator
 
 from robosteer.errors import RobosteerError
 from robosteer.planners.base import Planner, PlannerRequest
@@ -54,11 +57,72 @@ def _ray(workers: int) -> Any:
     if not ray.is_initialized():
         address = os.environ.get("ROBOSTEER_RAY_ADDRESS")
         kw: dict[str, Any] = {"address": address} if address else {"num_cpus": max(workers, os.cpu_count() or 1)}
-        ray.init(include_dashboard=False, log_to_driver=False, ignore_reinit_error=True, **kw)
+        if address:
+            _reachable(address)
+        try:
+            with _stderr_kept_on_success(bool(address)):
+                ray.init(include_dashboard=False, log_to_driver=False, ignore_reinit_error=True,
+                         logging_level=logging.ERROR, **kw)
+        except ConnectionError as e:  # no cluster at the address, or one this client may not join
+            if not address:
+                raise
+            hint = ""
+            if type(e).__name__ == "AuthenticationError":
+                hint = (" (copy the head's token, `ray get-auth-token` there, to ~/.ray/auth_token here or name its "
+                        "file in RAY_AUTH_TOKEN_PATH)")
+            raise RobosteerError(f"cannot join the Ray cluster at ROBOSTEER_RAY_ADDRESS={address}: "
+                                 f"{_first_sentence(e)}{hint}") from None
     cpus = ray.cluster_resources().get("CPU", 0)
     if workers > cpus:  # an actor that can never be placed would wait forever
         raise RobosteerError(f"--ray-workers {workers} needs {workers} CPUs; the Ray cluster has {cpus:g}")
     return ray
+
+
+@contextlib.contextmanager
+def _stderr_kept_on_success(active: bool) -> Iterator[None]:
+    """Hold back what is written to file descriptor 2 inside the block (Ray's C++ client logs each failed
+    connection attempt there whatever the log level); write it out if the block succeeds, drop it if it raises
+    (the error is then reported in one line)."""
+    if not active:
+        yield
+        return
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            yield
+        except BaseException:
+            os.dup2(saved, 2)
+            raise
+        else:
+            os.dup2(saved, 2)
+            held.seek(0)
+            os.write(2, held.read())
+        finally:
+            os.close(saved)
+
+
+def _reachable(address: str, timeout: float = 10.0) -> None:
+    """Fail in one line when nothing listens at ``host:port`` (Ray itself retries for minutes)."""
+    import socket
+
+    hostport = address.split("://", 1)[-1]
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        return  # "auto", "local": Ray resolves those itself
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as e:
+        raise RobosteerError(f"no Ray cluster answers at ROBOSTEER_RAY_ADDRESS={address} ({e.strerror or e}); "
+                             "start one with `ray start --head`") from None
+
+
+def _first_sentence(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    return text.split(". ")[0].rstrip(".") or type(e).__name__
 
 
 def workers(n: int) -> list[Any]:
