@@ -370,11 +370,8 @@ def _launch(devices: int, out: Path) -> None:
     """``--devices N`` (N > 1) outside torchrun: run this same command in N processes and exit with their code."""
     from robosteer import dist
 
-    if devices < 1:
-        raise RobosteerError(f"--devices must be >= 1, got {devices}")
-    if devices == 1 or dist.env_size() > 1:
-        return
-    raise typer.Exit(dist.launch(devices, dist.strip_devices(sys.argv[1:]), out))
+    if devices != 1 and dist.env_size() == 1:  # dist.launch refuses N < 1
+        raise typer.Exit(dist.launch(devices, dist.strip_devices(sys.argv[1:]), out))
 
 
 def _say(text: str) -> None:
@@ -876,12 +873,11 @@ def video_train(
     """Train the video planner on expert videos (MemTable-Goal, or MetaWorld's scripted experts on three
     cameras with --env metaworld); metrics.jsonl, checkpoints, samples.png; --resume continues exactly. Every
     VideoTrainConfig field is an option; given ones override the preset."""
+    _launch(devices, out)
     from robosteer.config import apply
     from robosteer.diffusion.config import video_preset
     from robosteer.diffusion.train import train_video
     from robosteer.runs import PLACEMENT_FIELDS, read_config
-
-    _launch(devices, out)
 
     over = {k: v for k, v in (overrides or {}).items() if v is not None}
     place = {"threads": threads, **({"device": device} if device else {})}

@@ -241,16 +241,24 @@ def need(items: int, what: str) -> None:
                         f"{items} (--devices {items})")
 
 
-def agree(what: str, fields: dict[str, Any]) -> None:
-    """Refuse to train when the ranks were started with different settings (``fields``: name -> value)."""
+# config fields that say where a rank runs (they may differ between ranks and hosts), not what it computes
+HOST_FIELDS = ("threads", "device", "workers")
+
+
+def agree(cfg: Any) -> None:
+    """Refuse to train when the ranks were started with different settings (``cfg``: a config dataclass; its
+    :data:`HOST_FIELDS` may differ)."""
     if _WORLD.size == 1:
         return
+    from dataclasses import asdict
+
+    fields = {k: v for k, v in asdict(cfg).items() if k not in HOST_FIELDS}
     mine = json.loads(json.dumps(fields, sort_keys=True, default=str))
     every = gather(mine)
     for r, other in enumerate(every):
         diff = sorted(k for k in set(other) | set(every[0]) if other.get(k) != every[0].get(k))
         if diff:
-            raise RankError(f"the ranks were started with different {what}: rank {r} differs from rank 0 in "
+            raise RankError(f"the ranks were started with different settings: rank {r} differs from rank 0 in "
                             f"{', '.join(diff)}")
 
 
@@ -328,5 +336,5 @@ def launch(n: int, argv: list[str], out: Path | None = None) -> int:
     return 0
 
 
-__all__ = ["PeerLost", "RankError", "World", "agree", "barrier", "env_rank", "env_size", "gather", "gather_shards", "init", "interleave", "launch",
+__all__ = ["HOST_FIELDS", "PeerLost", "RankError", "World", "agree", "barrier", "env_rank", "env_size", "gather", "gather_shards", "init", "interleave", "launch",
            "max_", "need", "report", "shutdown", "strip_devices", "sum_", "sync_grads", "threads", "world"]

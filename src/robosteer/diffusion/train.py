@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
@@ -169,7 +168,7 @@ def train_video(cfg: VideoTrainConfig, run: str | Path, resume: bool = False,
     world = dist.init(device)
     open_run(run, resume, dist.threads(cfg.threads))
     dist.need(cfg.batch, "clips per step (--batch)")
-    dist.agree("settings", {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device")})
+    dist.agree(cfg)
     suite = cfg.make_suite()
     tasks = suite.parse_tasks(cfg.tasks if cfg.env == "memtable" else "")
     run.mkdir(parents=True, exist_ok=True)
@@ -221,7 +220,8 @@ def train_video(cfg: VideoTrainConfig, run: str | Path, resume: bool = False,
             if "align" in out:
                 m["loss/align"] = out["align"]
                 m["train/align_acc"] = out["align_acc"]
-            if world.main and val is not None and (due(done, cfg.eval_every, cfg.steps) or (not cfg.eval_every and done == cfg.steps)):
+            eval_due = due(done, cfg.eval_every, cfg.steps) or (not cfg.eval_every and done == cfg.steps)
+            if world.main and val is not None and eval_due:
                 m["eval/v_loss"] = validation_loss(model, sched, cfg, val, task_pos_of, device)
             log.log(done, m)
             if due(done, cfg.save_every, cfg.steps) or done == cfg.steps:

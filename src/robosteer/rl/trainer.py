@@ -28,7 +28,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -313,7 +313,7 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
     if world.size > 1 and cfg.workers and not os.environ.get("ROBOSTEER_RAY_ADDRESS"):
         raise dist.RankError("--ray-workers with several processes needs one Ray cluster for all of them: start "
                              "one (ray start --head) and set ROBOSTEER_RAY_ADDRESS (docs/distributed.md)")
-    dist.agree("settings", {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device", "workers")})
+    dist.agree(cfg)
     init = cfg.init
     if resume:
         check_resume(run, RLConfig(**read_config(run)), cfg)

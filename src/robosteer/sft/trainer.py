@@ -134,7 +134,7 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
     world = dist.init(device)
     open_run(run, resume, dist.threads(cfg.threads))
     dist.need(cfg.batch_size, "rows per step (--batch-size)")
-    dist.agree("settings", {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device")})
+    dist.agree(cfg)
     ds = load_dataset(cfg.data)
     if cfg.planner == "tiny" and not cfg.init and cfg.tiny.image_size != ds.manifest["image_size"]:
         raise RobosteerError(f"dataset frames are {ds.manifest['image_size']}px but the planner takes "
@@ -187,8 +187,8 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
             opt.step()
             done = step + 1
             last = {"train/loss": m["loss"], "train/token_acc": m["token_acc"], "train/grad_norm": float(gn),
-                    "train/lr": _lr(cfg, step), "time/step_s": time.perf_counter() - t_step, "train/rows_per_s": cfg.batch_size * (done - start)
-                    / max(1e-9, time.perf_counter() - t0)}
+                    "train/lr": _lr(cfg, step), "time/step_s": time.perf_counter() - t_step,
+                    "train/rows_per_s": cfg.batch_size * (done - start) / max(1e-9, time.perf_counter() - t0)}
             if due(done, cfg.eval_every, cfg.steps):
                 ev = evaluate_rows(planner, ds.val, cfg.eval_rows)
                 planner.model.train()

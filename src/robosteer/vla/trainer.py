@@ -35,7 +35,7 @@ import functools
 import json
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -301,7 +301,7 @@ def train_vla(cfg: VLATrainConfig, out: str | Path, resume: bool = False,
     world = dist.init(resolve_device(cfg.device))
     open_run(run, resume, dist.threads(cfg.threads))
     dist.need(cfg.rollouts, "rollouts per step (--rollouts)")
-    dist.agree("settings", {k: v for k, v in asdict(cfg).items() if k not in ("threads", "device")})
+    dist.agree(cfg)
     pool = train_pool(cfg)
     policy = VLAPolicy.load(cfg.policy, device=cfg.device)
     start = 0
