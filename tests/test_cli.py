@@ -3,6 +3,7 @@ import subprocess
 import sys
 
 import pytest
+from checks import mcnemar_by_hand, wilson_by_hand
 from PIL import Image
 
 
@@ -29,10 +30,13 @@ def test_eval_writes_the_promised_json(tmp_path):
                 "mean_progress", "env_steps", "wall_s"):
         assert key in r
     assert r["episodes"] == 20 and r["split"] == "test" and r["seeds"] == "20260601-20260620"
-    lo, hi = r["success_ci95"]
-    assert lo <= r["success_rate"] <= hi
+    eps = r["per_episode"]
+    assert len(eps) == 20 and [e["seed"] for e in eps] == list(range(20260601, 20260621))
+    k, n = sum(e["success"] for e in eps if e["valid"]), sum(e["valid"] for e in eps)
+    assert n == r["valid_episodes"] and 0 < k < n  # the oracle wins most episodes, slips lose some
+    assert r["success_rate"] == k / n
+    assert r["success_ci95"] == pytest.approx(wilson_by_hand(k, n), abs=1e-12)
     assert r["env_steps"] > 20 * 50 and r["planner_stages"] == ["pick"]
-    assert len(r["per_episode"]) == 20
 
 
 def test_seeds_override_split_and_memoryless_runs(tmp_path):
@@ -127,7 +131,7 @@ def test_compare_pairs_two_evaluations_seed_by_seed(tmp_path):
     assert r["n"] == 20 and r["only_a"] == sum(ea[s] and not eb[s] for s in common)
     assert r["only_b"] == sum(eb[s] and not ea[s] for s in common)
     assert r["a"]["successes"] == sum(ea[s] for s in common) and r["only_a"] > r["only_b"]  # the oracle remembers
-    assert 0.0 < r["p_mcnemar"] <= 1.0
+    assert r["p_mcnemar"] == pytest.approx(mcnemar_by_hand(r["only_a"], r["only_b"]), rel=1e-9)
 
 
 @pytest.mark.parametrize("content,needle", [(None, "no such evaluation file"), ("{oops", "not JSON"),

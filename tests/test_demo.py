@@ -3,6 +3,7 @@
 import json
 
 import pytest
+from checks import wilson_by_hand
 
 from robosteer.errors import RobosteerError
 from robosteer.study import StudyPreset, eval_seed_sets, run_study
@@ -25,8 +26,11 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     names = [c["name"] for c in study["conditions"]]
     assert names == ["oracle", "memoryless", "none", "sft", "grpo", "grpo-reset", "grpo-no-fifo"]
     for c in study["conditions"]:
-        assert c["episodes"] == 4 and len(c["per_set"]) == 2
-        assert 0.0 <= c["success_mean"] <= 1.0 and len(c["pooled_ci95"]) == 2
+        assert c["episodes"] == 4 and len(c["per_set"]) == 2 and len(c["outcomes"]) == 4
+        k = sum(c["outcomes"].values())  # the per-seed outcomes behind the summary figures
+        assert c["pooled_success_all"] == k / 4
+        assert c["pooled_ci95_all"] == pytest.approx(wilson_by_hand(k, 4), abs=1e-12)
+        assert c["success_mean"] == pytest.approx(sum(c["per_set"]) / 2, abs=1e-12)
     assert {c["name"]: c["memory"] for c in study["conditions"]}["grpo-reset"] == "reset"
     for f in ("report.md", "report.html", "study.json", "training.png", "success.png"):
         assert (out / f).stat().st_size > 0, f

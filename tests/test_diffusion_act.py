@@ -79,13 +79,17 @@ def test_full_replanning_recovers_from_a_still_first_video():
     assert sum(r["success"] for r in full) >= 1
 
 
-@pytest.mark.parametrize("bad", ["nope", "generator:only"])
-def test_unknown_goal_source_is_one_line(bad):
+@pytest.mark.parametrize("bad,fix", [("nope", "sim, none, generator:MODULE:FUNCTION or command:CMD"),
+                                     ("generator:only", "write generator:MODULE:FUNCTION")])
+def test_unknown_goal_source_is_one_line(bad, fix):
     from robosteer.diffusion.goals import check_source
     from robosteer.errors import RobosteerError
 
-    with pytest.raises(RobosteerError):
+    with pytest.raises(RobosteerError) as e:
         check_source(bad)
+    msg = str(e.value)
+    assert repr(bad) in msg and msg.endswith(fix) and "\n" not in msg
+    assert [check_source(ok) for ok in ("sim", "none", "generator:m:f")] == ["sim", "none", "generator:m:f"]
 
 
 def test_chains_are_feasible_and_goal_frames_carry_them():

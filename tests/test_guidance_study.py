@@ -5,6 +5,7 @@ it, the report written, and a rerun that finds every stage done."""
 import json
 
 import pytest
+from checks import mcnemar_by_hand
 
 pytest.importorskip("diffusers")
 
@@ -26,11 +27,14 @@ def test_guidance_study_pairs_every_row_and_resumes(tmp_path):
     out = tmp_path / "study"
     study = run_guidance_study(_preset(), out, log=lambda m: None)
     n = 2 * 3 * 2  # tasks x states x trials
+    bases = {"table1": study["table1"][0], "table2": study["table2"][0], "table3": study["table3"][-1]}
     for table in ("table1", "table2", "table3"):
         for r in study[table]:
             assert r["episodes"] == n and len(r["per_set"]) == 2
-            if "paired" in r:
-                assert r["paired"]["n"] == n and 0 <= r["paired"]["p_mcnemar"] <= 1
+            if "paired" in r:  # the discordant counts agree with the two rows' own success counts
+                pr, base = r["paired"], bases[table]
+                assert pr["n"] == n and r["successes"] - base["successes"] == pr["only_row"] - pr["only_base"]
+                assert pr["p_mcnemar"] == pytest.approx(mcnemar_by_hand(pr["only_base"], pr["only_row"]), rel=1e-9)
     assert [r["name"] for r in study["table1"]][0] == "nr-ddim"
     assert all(r["replan"] == "full" for r in study["table2"])
     assert [r["name"] for r in study["table3"]] == ["lambda 0.3", "lambda 0.7", "lambda 1 (plain DDIM)"]

@@ -132,12 +132,25 @@ def _metrics(run):
     return [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
 
 
+# A random planner on ButtonUnmaskSwap ends every episode at the same progress (every group has zero variance,
+# GRPO keeps none); on easy PatternLock at temperature 1.5 it sometimes presses the first button of the
+# pattern, so some groups have mixed rewards and GRPO / RLOO take optimizer steps.
+MIXED = dict(task="PatternLock", difficulty="easy", temperature=1.5, group_size=4, max_groups_drawn=6)
+DECODER = {"tok", "pos", "blocks", "ln_f", "head"}
+MEMORY = {"encoder", "role", "slot", "recency", "cond", "temporal"}  # what --freeze memory freezes
+
+
+def _moved(a, b):
+    """Top-level modules of the planner whose weights differ between two state dicts."""
+    return {k.split(".")[0] for k in a if not torch.equal(a[k], b[k])}
+
+
 @pytest.mark.parametrize("algo", ["grpo", "rloo", "ppo"])
 def test_rl_trainer_runs_and_logs(warm, tmp_path, algo):
     from robosteer.planners.base import load_planner
     from robosteer.rl.trainer import train_rl
 
-    out = train_rl(_cfg(warm, algo=algo), tmp_path / algo)
+    out = train_rl(_cfg(warm, algo=algo, **MIXED), tmp_path / algo)
     assert out["step"] == 2
     ms = _metrics(tmp_path / algo)
     assert [m["step"] for m in ms] == [1, 2]
@@ -146,30 +159,37 @@ def test_rl_trainer_runs_and_logs(warm, tmp_path, algo):
                     "kl", "entropy", "clip_frac", "invalid_rate", "coord_std_x", "time_env_s",
                     "time_generate_s", "time_learn_s", "cum_optimizer_steps"):
             assert key in m, key
-        assert len(m["rewards"]) == m["groups_drawn"] * 2
-        assert 0.0 <= m["reward_mean"] <= 1.0 and m["invalid_rate"] == 0.0  # constrained decoding
+        assert len(m["rewards"]) == m["groups_drawn"] * 4
+        assert m["reward_mean"] == pytest.approx(sum(m["rewards"]) / len(m["rewards"]))
+    steps = [m["optimizer_stepped"] for m in ms]
+    assert steps == [1, 1] and ms[-1]["cum_optimizer_steps"] == 2, steps  # mixed groups: both steps learn
+    assert all(m["grad_norm"] > 0 for m in ms)
     if algo == "ppo":
-        assert all(m["optimizer_stepped"] == 1 for m in ms)  # PPO never drops a group
-        assert ms[-1]["kl"] >= 0.0
+        assert ms[-1]["kl"] > 0.0  # PPO's KL to the warm start, after the first step moved the policy
+    else:
+        assert all(0 < m["groups_kept"] < m["groups_drawn"] for m in ms)  # DAPO dropped the equal-reward groups
     before = load_planner(str(warm)).model.state_dict()
     after = load_planner(str(tmp_path / algo / "last")).model.state_dict()
-    moved = any(not torch.equal(before[k], after[k]) for k in before)
-    assert moved == any(m["optimizer_stepped"] for m in ms)
+    assert _moved(before, after)
 
 
 def test_stage_credit_and_frozen_memory_train_only_the_decoder(warm, tmp_path):
     from robosteer.planners.base import load_planner
     from robosteer.rl.trainer import train_rl
 
-    train_rl(_cfg(warm, credit="stage", freeze="memory", steps=2), tmp_path / "st")
+    train_rl(_cfg(warm, credit="stage", freeze="memory", steps=1, **MIXED), tmp_path / "st")
+    train_rl(_cfg(warm, credit="episode", freeze="memory", steps=1, **MIXED), tmp_path / "ep")
+    st, ep = _metrics(tmp_path / "st"), _metrics(tmp_path / "ep")
+    assert st[0]["optimizer_stepped"] == ep[0]["optimizer_stepped"] == 1
+    assert st[0]["rewards"] == ep[0]["rewards"]  # the same episodes ...
     before = load_planner(str(warm)).model.state_dict()
     after = load_planner(str(tmp_path / "st" / "last")).model.state_dict()
-    moved = {k.split(".")[0] for k in before if not torch.equal(before[k], after[k])}
-    ms = _metrics(tmp_path / "st")
-    if any(m["optimizer_stepped"] for m in ms):
-        assert moved and moved <= {"tok", "pos", "blocks", "ln_f", "head"}, moved
-    else:
-        assert not moved
+    moved = _moved(before, after)
+    assert moved and moved <= DECODER and not moved & MEMORY, moved
+    assert MEMORY & set(k.split(".")[0] for k in before)  # the frozen parts exist and stayed put
+    # ... credited differently: a member alone at its second press gets advantage 0 there under stage credit
+    by_episode = load_planner(str(tmp_path / "ep" / "last")).model.state_dict()
+    assert _moved(after, by_episode)
 
 
 def test_rl_resume_reproduces_the_uninterrupted_run(warm, tmp_path):
@@ -182,8 +202,10 @@ def test_rl_resume_reproduces_the_uninterrupted_run(warm, tmp_path):
     train_rl(_cfg(warm, algo="ppo", steps=2), tmp_path / "cut", resume=True)
     a = load_planner(str(tmp_path / "full" / "last")).model.state_dict()
     b = load_planner(str(tmp_path / "cut" / "last")).model.state_dict()
-    assert all(torch.equal(a[k], b[k]) for k in a)
     ma, mb = _metrics(tmp_path / "full"), _metrics(tmp_path / "cut")
+    assert [m["optimizer_stepped"] for m in ma] == [1, 1]  # PPO's value baseline: every step learns
+    assert _moved(load_planner(str(warm)).model.state_dict(), a)
+    assert all(torch.equal(a[k], b[k]) for k in a)
     assert [m["rewards"] for m in ma] == [m["rewards"] for m in mb]
 
 
@@ -239,8 +261,9 @@ def test_sigkilled_run_resumes_to_the_uninterrupted_result(warm, tmp_path):
 
     from robosteer.planners.base import load_planner
 
-    args = ["train", "--algo", "grpo", "--init", f"ckpt:{warm}", "--steps", "4", "--group-size", "2", "--groups",
-            "2", "--save-every", "1", "--eval-every", "0", "--device", "cpu", "--lr", "1e-3"]
+    args = ["train", "--algo", "grpo", "--init", f"ckpt:{warm}", "--task", "PatternLock", "--difficulty", "easy",
+            "--temperature", "1.5", "--steps", "3", "--group-size", "4", "--groups", "2", "--max-groups-drawn", "6",
+            "--save-every", "1", "--eval-every", "0", "--device", "cpu", "--lr", "1e-3"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     full, cut = tmp_path / "full", tmp_path / "cut"
     subprocess.run([sys.executable, "-m", "robosteer", *args, "--out", str(full)], check=True, env=env,
@@ -257,10 +280,12 @@ def test_sigkilled_run_resumes_to_the_uninterrupted_result(warm, tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     a = load_planner(str(full / "last")).model.state_dict()
     b = load_planner(str(cut / "last")).model.state_dict()
-    assert all(torch.equal(a[k], b[k]) for k in a)
     ma = [json.loads(x) for x in (full / "metrics.jsonl").read_text().splitlines()]
     mb = [json.loads(x) for x in (cut / "metrics.jsonl").read_text().splitlines()]
-    assert [m["step"] for m in mb] == [1, 2, 3, 4]
+    # the run learned after the kill point (a step after step 1 kept a mixed group), so equality means something
+    assert sum(m["optimizer_stepped"] for m in ma[1:]) >= 1 and _moved(load_planner(str(warm)).model.state_dict(), a)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert [m["step"] for m in mb] == [1, 2, 3]
     assert [m["rewards"] for m in ma] == [m["rewards"] for m in mb]
 
 

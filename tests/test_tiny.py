@@ -103,8 +103,9 @@ def test_constrained_decoding_keeps_the_skeleton(reqs):
 def test_untrained_output_is_counted_not_raised():
     p = TinyPlanner(TinyConfig(**SMALL))
     res = rollout("ButtonUnmask", [20260601, 20260602], p)
-    assert all(not r.valid and sum(r.invalid_kinds.values()) > 0 for r in res)
-    assert all(r.status in ("stalled", "invalid", "fail", "timeout", "success") for r in res)
+    # without retries the episode ends at the first malformed output, counted by kind, and is not a success
+    assert all(not r.valid and sum(r.invalid_kinds.values()) == 1 for r in res)
+    assert all(r.status == "invalid" and not r.success and r.calls[-1].valid is False for r in res)
 
 
 def test_checkpoints_without_the_conditioner_field_still_load(tmp_path, reqs):

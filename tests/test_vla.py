@@ -43,7 +43,10 @@ def test_unnormalisation_uses_q01_q99_on_masked_dimensions_only(tmp_path):
         ActionStats.load(tmp_path / "nope")
     data = np.random.default_rng(1).normal(size=(10_000, 2))
     got = ActionStats.from_actions(data)
-    np.testing.assert_allclose(got.q01, np.quantile(data, 0.01, axis=0)) and got.mask == [True, True]
+    np.testing.assert_allclose(got.q01, np.quantile(data, 0.01, axis=0))
+    np.testing.assert_allclose(got.q99, np.quantile(data, 0.99, axis=0))
+    assert got.q01[0] < -2.0 < 2.0 < got.q99[0]  # N(0, 1): the 1% and 99% quantiles are -+2.33
+    assert list(got.mask) == [True, True]
 
 
 def test_gripper_is_binarised_to_its_sign():

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from checks import icc1_by_hand
 import torch
 
 from robosteer.envs.memtable.goal import (GOAL_TASKS, N_EVAL_STATES, TRAIN_STATES_START, GoalEnv, GoalExpert,
@@ -239,13 +240,25 @@ def test_bc_writes_a_loadable_policy_with_its_table(tmp_path):
     info = train_bc(cfg, tmp_path / "bc", progress=False)
     assert info["demos"] >= 15 and np.isfinite(info["final_loss"])
     nll = info["heldout_nll_per_dim"]
-    assert len(nll) == 3 and all(0 < v < 8 for v in nll)  # nats; log(256) = 5.55 for uniform logits
+    assert len(nll) == 3 and nll == json.loads((tmp_path / "bc" / "bc_config.json").read_text())["heldout_nll_per_dim"]
     pol = VLAPolicy.load(tmp_path / "bc")
     stats = json.loads((tmp_path / "bc" / "action_stats.json").read_text())
     assert stats["mask"] == [True, True, False]
     assert pol.action_dim == 3
     with pytest.raises(RobosteerError, match="already holds a policy"):
         train_bc(cfg, tmp_path / "bc", progress=False)
+
+
+@pytest.mark.slow
+def test_bc_drives_the_held_out_nll_well_below_uniform(bc_policy):
+    """The shared fixture: 16 press_button demonstrations, 300 steps. Held-out demonstrations come from
+    training states the cloning data never used; uniform logits over the 256 bins give log 256 = 5.55 nats."""
+    import math
+
+    nll = json.loads((bc_policy / "bc_config.json").read_text())["heldout_nll_per_dim"]
+    uniform = math.log(256)
+    assert sum(nll) / 3 < 0.5 * uniform and max(nll) < 0.8 * uniform, nll  # 2.87, 4.14, 0.08 here
+    assert nll[2] < 0.05 * uniform  # the gripper's bin is read from the image and the instruction
 
 
 def test_evaluation_pairs_with_robosteer_compare(policy, tmp_path):
@@ -270,7 +283,13 @@ def test_state_diagnostic_writes_json_and_plot(policy, tmp_path):
     res = write_state_diagnostic(policy, 6, [0, 1, 2, 3], 3, 8, 1.0, tmp_path)
     assert len(res["states"]) == 4 and res["episodes"] == 12
     assert (tmp_path / "states.png").stat().st_size > 1000
-    assert -1.0 <= res["variance"]["icc"] <= 1.0
+    rows = res["states"]  # ICC(1) by hand from the per-state counts (binary trials)
+    assert sum(r["trials"] for r in rows) == 12 and all(r["trials"] == 3 for r in rows)
+    trials = [[1.0] * r["successes"] + [0.0] * (r["trials"] - r["successes"]) for r in rows]
+    if len({r["successes"] for r in rows}) > 1 or 0 < rows[0]["successes"] < 3:
+        assert res["variance"]["icc"] == pytest.approx(icc1_by_hand(trials), abs=1e-9)
+    else:  # every trial alike: no variance to split, reported as 0
+        assert res["variance"]["icc"] == 0.0
 
 
 # ---------------------------------------------------------------------------------------------- remote code

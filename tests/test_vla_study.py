@@ -4,6 +4,7 @@ as vanilla and paired with it; the report and its plots written; a rerun resumes
 import json
 
 import pytest
+from checks import mcnemar_by_hand
 
 from robosteer.errors import RobosteerError
 
@@ -28,7 +29,10 @@ def test_prompt_study_runs_every_row_paired_with_vanilla_and_resumes(tmp_path):
     assert not set(study["skipped"]) - {"prefix-curriculum"}  # only the curriculum may lack states
     for r in study["rows"][1:]:
         assert r["paired"]["n"] == 6 * 2 == r["episodes"]  # the same (state, trial) episodes as vanilla
-        assert 0 <= r["paired"]["p_mcnemar"] <= 1 and r["train"]["steps"] == 2
+        pr, base = r["paired"], study["rows"][0]
+        assert r["successes"] - base["successes"] == pr["only_row"] - pr["only_vanilla"]
+        assert pr["p_mcnemar"] == pytest.approx(mcnemar_by_hand(pr["only_vanilla"], pr["only_row"]), rel=1e-9)
+        assert r["train"]["steps"] == 2
         assert len(r["per_set"]) == 2
     by = {r["name"]: r for r in study["rows"]}
     assert by["soft_prompt-batch"]["train"]["parameters"] == 4 * 32  # K x d

@@ -83,11 +83,14 @@ def test_dynamic_sampling_keeps_only_groups_with_mixed_rewards(bc_policy, tmp_pa
     from robosteer.vla.trainer import collect, train_pool
 
     pol = VLAPolicy.load(bc_policy)
-    cfg = _cfg(bc_policy, group_by="state", max_draws=3)
+    # at temperature 1.5 the cloned policy succeeds on a few training states in some trials: mixed groups
+    cfg = _cfg(bc_policy, group_by="state", max_draws=3, temperature=1.5)
     groups, info = collect(pol, cfg, 0, train_pool(cfg), {})
+    assert groups, "no draw had a group with mixed rewards"
     assert all(0 < np.mean(g.rewards) < 1 for g in groups)
     assert all(len(set(g.states)) == 1 and not is_eval_state(g.states[0]) for g in groups)
-    assert info["groups_kept"] == len(groups) <= 2 and info["episodes_drawn"] % 8 == 0
+    assert 1 <= info["groups_kept"] == len(groups) <= 2 and info["episodes_drawn"] % 8 == 0
+    assert info["episodes_kept"] == 4 * len(groups) < info["episodes_drawn"]  # equal-reward groups dropped
     off, info_off = collect(pol, _cfg(bc_policy, group_by="state", dynamic_sampling=False), 0, train_pool(cfg), {})
     assert len(off) == 2 and info_off["draws"] == 1
 
@@ -109,11 +112,32 @@ def test_curriculum_reads_training_states_and_refuses_evaluation_ones(tmp_path):
 
 
 def test_bc_warm_start_lowers_the_modules_demonstration_loss(bc_policy, tmp_path):
-    from robosteer.vla.trainer import read_metrics, train_vla
+    from robosteer.vla.bc import collect_demos
+    from robosteer.vla.modules import make_module
+    from robosteer.vla.policy import VLAPolicy
+    from robosteer.vla.trainer import _suite, bc_warm_start, read_metrics, train_vla
 
-    train_vla(_cfg(bc_policy, module="prefix", k=4, steps=1, bc_steps=15, bc_demos=2), tmp_path / "w")
+    train_vla(_cfg(bc_policy, module="prefix", k=4, steps=1, bc_steps=3, bc_demos=2), tmp_path / "w")
     head = read_metrics(tmp_path / "w")[0]
-    assert head["bc_loss_last"] < head["bc_loss_first"] and head["parameters"] == 1 * 2 * 2 * 4 * 16 + 1  # K, V and the gate
+    assert head["parameters"] == 1 * 2 * 2 * 4 * 16 + 1  # K, V and the gate
+    # the loss on every demonstration row, before and after the warm start (not one minibatch against others)
+    pol = VLAPolicy.load(bc_policy)
+    cfg = _cfg(bc_policy, module="prefix", k=4, bc_steps=100, bc_demos=2)
+    suite = _suite(cfg)
+    demos = collect_demos(2, suite.parse_tasks("press_button"), suite=suite)
+    tokens = torch.from_numpy(pol.action_tokens(demos.actions))
+
+    def nll():
+        with torch.no_grad():
+            batch = pol.encode(demos.frames, [suite.instructions[t] for t in demos.task])
+            return float(-pol.logprobs(batch, tokens).mean())
+
+    frozen = nll()
+    mod = make_module("prefix", pol, k=4)
+    assert nll() == frozen  # the gated prefix is transparent at initialisation
+    bc_warm_start(pol, mod, cfg)
+    assert nll() < 0.95 * frozen  # 0.348 -> 0.306 nats a token here
+    mod.detach()
 
 
 def test_bad_train_configs_are_one_line_errors(bc_policy, tmp_path):
