@@ -214,7 +214,19 @@ def test_two_process_vla_and_video_training_equal_one_process(bc_policy, tmp_pat
     ok(cli(*video, "--out", tmp_path / "v2", "--devices", 2))
     close_metrics(metrics(tmp_path / "v1"), metrics(tmp_path / "v2"))
     va, vb = (VideoPlanner.load(tmp_path / r / "last").trainable_state() for r in ("v1", "v2"))
-    assert max_diff(va, vb) < PARAM_ATOL
+    # Adam turns float-order differences in near-zero gradients into steps of ~lr on a few weights, so the
+    # largest difference says little; the two runs' distance against how far training moved the weights does
+    # (0.0017 against 0.63 here)
+    from robosteer.diffusion.train import build_model, config_of
+
+    vcfg = config_of(tmp_path / "v1")
+    suite = vcfg.make_suite()
+    init = build_model(vcfg, suite, suite.parse_tasks(vcfg.tasks)).trainable_state()
+
+    def dist_(a, b):
+        return float(sum(((a[k].double() - b[k].double()) ** 2).sum() for k in a)) ** 0.5
+
+    assert dist_(va, init) > 0.1 and dist_(va, vb) < 0.02 * dist_(va, init)
     assert (tmp_path / "v2" / "samples.png").exists()
 
 

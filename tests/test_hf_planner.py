@@ -212,9 +212,13 @@ def test_graph_decode_loop_decodes_what_generate_does(models, arch):
     assert loop._loop._state["tok"].shape[0] == 4
     assert [c.token_ids for c in three] == [c.token_ids for c in hf.generate(reqs[1:4], sample=True, seeds=[7, 8, 9])]
     with loop.adapter(None), hf.adapter(None):
-        assert [c.token_ids for c in loop.generate(reqs)] == [c.token_ids for c in hf.generate(reqs)]
+        off = loop.generate(reqs)
+        assert [c.token_ids for c in off] == [c.token_ids for c in hf.generate(reqs)]
     # a gradient pass frees the decode buffers; the next call rebuilds them and still decodes the same
     comps = loop.generate(reqs)
+    # the perturbed adapter, switched back on, changes what the model emits (the graph kept no adapter-off state)
+    assert [c.token_ids for c in comps] != [c.token_ids for c in off]
+    assert [c.token_ids for c in comps] == [c.token_ids for c in hf.generate(reqs)]
     assert loop._loop._state is not None
     loop.logprobs(reqs, comps).sum().backward()
     assert loop._loop._state is None

@@ -173,7 +173,16 @@ def test_the_frozen_vla_lever_clones_evaluates_and_steers_on_metaworld(tmp_path)
     assert all(t == 0 and 50 <= s <= 949 for t, s, _ in drawn)
     train_vla(tc, tmp_path / "run")
     m = read_metrics(tmp_path / "run")[-1]
-    assert m["episodes_drawn"] == 2 and "grad_norm" in m
+    assert m["episodes_drawn"] == 2 and m["optimizer_stepped"] == 1  # dynamic sampling off: the group is kept
+    from safetensors.torch import load_file
+
+    (rewards,) = m["rewards"]  # one group of the two episodes
+    prompt = load_file(str(tmp_path / "run" / "last" / "module.safetensors"))
+    moved = any(float(v.abs().max()) > 0 for v in prompt.values())  # the soft prompt starts at zero
+    if len(set(rewards)) == 1:  # equal rewards: zero advantages, a zero gradient, the prompt stays at zero
+        assert m["grad_norm"] == 0.0 and not moved, (rewards, m["grad_norm"])
+    else:
+        assert m["grad_norm"] > 0 and moved
     assert json.loads((tmp_path / "pol" / "suite.json").read_text())["camera"] == "corner"
 
 
