@@ -39,7 +39,9 @@ def test_guidance_study_pairs_every_row_and_resumes(tmp_path):
     assert all(r["replan"] == "full" for r in study["table2"])
     assert [r["name"] for r in study["table3"]] == ["lambda 0.3", "lambda 0.7", "lambda 1 (plain DDIM)"]
     assert [r["name"] for r in study["chains"]] == ["chains-ddim", "chains-bidir-goal", "chains-vibid-goal"]
-    assert all(r["chains"] == 2 and 0 <= r["avg_seq_len"] <= 5 for r in study["chains"])
+    for r in study["chains"]:  # the mean tasks done in a row is the sum of the shares doing at least k
+        assert r["chains"] == 2 and [a["k"] for a in r["at_least"]] == list(range(1, len(r["at_least"]) + 1))
+        assert r["avg_seq_len"] == pytest.approx(sum(a["share"] for a in r["at_least"]), abs=1e-12)
     assert all(s >= 1000 for s in study["selection"]["states"])  # chosen on training states only
     ch = study["selection"]["chosen"]
     opt = next(r for r in study["table2"] if r["name"] == "full-bidir-goal-opt")

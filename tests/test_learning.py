@@ -27,7 +27,7 @@ def _rl(init, algo, steps, **kw):
     # rewards and the reward can rise within a minute of training.
     base = dict(init=f"ckpt:{init}", task="RouteStick", difficulty="easy", temperature=1.0, algo=algo, steps=steps,
                 group_size=8, groups_per_step=4, max_groups_drawn=8, eval_every=0, save_every=steps, device="cpu",
-                lr=1e-2, seed=3)
+                lr=1e-2, seed=3, threads=1)
     return RLConfig(**{**base, **kw})
 
 
@@ -62,6 +62,7 @@ def test_grpo_raises_the_reward_on_held_out_seeds(random_planner, tmp_path):
     assert after > before + 0.06, (before, after)  # 0.328 -> 0.458 here
 
 
+@pytest.mark.slow
 def test_ppo_value_loss_falls_against_a_frozen_value_head(random_planner, tmp_path):
     """The same episodes (policy learning rate 1e-9) with the value head learning and with it frozen (its
     learning rate 1e-9): only the learning head's squared error falls."""
@@ -87,7 +88,7 @@ def test_video_training_lowers_the_held_out_v_loss(tmp_path):
 
     cfg = VideoTrainConfig(tasks="press_button,red_in_bin", episodes_per_task=4, val_episodes=2, size=16,
                            channels="8,16", embed_dim=16, frames=3, steps=150, batch=8, warmup=5, lr=3e-3,
-                           eval_every=150, save_every=150)
+                           eval_every=150, save_every=150, threads=1)
     train_video(cfg, tmp_path / "v")
     suite = cfg.make_suite()
     tasks = suite.parse_tasks(cfg.tasks)
