@@ -189,3 +189,23 @@ def test_bench_env_runs_from_the_installed_package_outside_a_checkout(tmp_path):
     got = json.loads(out.read_text())
     assert got["vectorized"]["env_steps_per_s"] > 0 and got["single"]["episodes"] > 0
     assert got["suite"]["tasks"] == 16 and got["simulators"] == {} and "skipped" in got["maniskill"]
+
+
+@pytest.mark.parametrize("args,needle", [
+    (("eval", "--task", "ButtonUnmask", "--epsiodes", "3"), "No such option: --epsiodes (Possible options: --episodes)"),
+    (("eval", "--task", "ButtonUnmask", "--ray-workers", "-1"), "Invalid value for '--ray-workers'"),
+    (("eval", "--task", "ButtonUnmask", "--episodes", "many"), "Invalid value for '--episodes'"),
+    (("eval",), "Missing option '--task'"),
+    (("evl",), "No such command 'evl'. Did you mean 'eval'"),
+    (("vla", "train", "--polcy", "x"), "No such option: --polcy"),
+])
+def test_usage_errors_of_the_parser_are_one_line(args, needle):
+    p = run(*args, check=False)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), p.stderr
+    assert needle in lines[0] and "--help" in lines[0] and not p.stdout
+
+
+def test_a_group_without_a_command_prints_its_help():
+    p = run("vla", check=False)
+    assert p.returncode == 2 and "Commands" in p.stdout and "train" in p.stdout
