@@ -37,6 +37,9 @@ def test_eval_writes_the_promised_json(tmp_path):
     assert r["success_rate"] == k / n
     assert r["success_ci95"] == pytest.approx(wilson_by_hand(k, n), abs=1e-12)
     assert r["env_steps"] > 20 * 50 and r["planner_stages"] == ["pick"]
+    prov = r["provenance"]  # how the figure was made
+    assert prov["command"] == f"robosteer eval --task ButtonUnmaskSwap --planner oracle --episodes 20 --json {path}"
+    assert prov["device"] == "cpu" and prov["world_size"] == 1 and "torch" in prov["libraries"]
 
 
 def test_seeds_override_split_and_memoryless_runs(tmp_path):

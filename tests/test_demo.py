@@ -3,6 +3,7 @@
 import json
 
 import pytest
+import torch
 from checks import wilson_by_hand
 
 from robosteer.errors import RobosteerError
@@ -42,6 +43,8 @@ def test_demo_runs_every_stage_and_resumes(tmp_path):
     assert all(len(c["outcomes"]) == 4 for c in study["conditions"])
     assert sum(by["grpo"]["outcomes"].values()) == round(by["grpo"]["pooled_success_all"] * 4)
     assert "Paired on the same seeds" in md and "grpo vs sft" in md
+    prov = md[md.index("## How the runs were made"):]  # each trained run's record, from its run.json
+    assert "| grpo |" in prov and torch.__version__ in prov and "1 x " in prov
     assert "This preset trains one seed (0)" in md and study["train_seeds"] == [0]
     page = (out / "report.html").read_text()  # a light page: figures are files beside it, each one there
     import re

@@ -164,3 +164,18 @@ def test_cond_cat_pads_tokens_and_masks_them():
     assert both.mask.tolist() == [[True, False], [True, True], [True, True]]
     assert both.with_token(torch.ones(3, 5)).mask.shape == (3, 3)
     assert math.isclose(float(both.unconditional().drop.float().mean()), 1.0)
+
+
+def test_unknown_sampler_and_goal_task_list_their_choices_once():
+    from robosteer.diffusion.sample import SamplerSpec
+    from robosteer.envs.memtable.goal import task_id
+    from robosteer.errors import RobosteerError
+
+    with pytest.raises(RobosteerError) as e:
+        SamplerSpec("nope")
+    assert str(e.value) == "unknown sampler 'nope'; choose from bidir, ddim, vibid"
+    with pytest.raises(RobosteerError) as e:
+        task_id("nope")
+    assert str(e.value).count("press_button") == 1 and str(e.value).endswith("(or an index 0..9)")
+    with pytest.raises(RobosteerError, match="did you mean 'press_button'"):
+        task_id("press_buton")

@@ -1,6 +1,8 @@
 """Run folders, shared by every trainer (conventions of LeRobot and openpi)::
 
     runs/NAME/config.json                 the trainer's config (a resumed run must match it)
+    runs/NAME/run.json                    how it was made: one entry per invocation (command line, commit,
+                                          library versions, device, processes, threads, start and end)
     runs/NAME/metrics.jsonl               one JSON object per logged step
     runs/NAME/tb/                         TensorBoard events
     runs/NAME/checkpoints/000500/         a loadable planner + train_state.pt (optimizer, step, RNG state)
@@ -19,7 +21,12 @@ from __future__ import annotations
 import json
 import math
 import os
+import platform
+import shlex
 import shutil
+import subprocess
+import sys
+import time
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -38,6 +45,7 @@ class MetricsLogger:
     installed); on ranks other than 0, nothing."""
 
     def __init__(self, run: Path):
+        self.run = run
         self.path = run / "metrics.jsonl"
         self.tb = None
         self.on = dist.world().main
@@ -61,8 +69,11 @@ class MetricsLogger:
                     self.tb.add_scalar(k, v, step)
 
     def close(self) -> None:
+        """Flush TensorBoard and close this invocation's entry in ``run.json`` (:func:`record_end`)."""
         if self.tb is not None:
             self.tb.close()
+        if self.on:
+            record_end(self.run)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -88,9 +99,140 @@ def open_run(run: Path, resume: bool, threads: int = 0) -> None:
         raise RobosteerError(f"nothing to resume in {run} (no {run / 'last'})")
 
 
-def write_config(run: Path, cfg: Any) -> None:
+def write_config(run: Path, cfg: Any, device: torch.device | None = None) -> None:
+    """Write the config, and start this invocation's entry in ``run.json`` (:func:`record_start`)."""
     if dist.world().main:
         (run / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+        record_start(run, device)
+
+
+# ------------------------------------------------------------------------------------------------ provenance
+RUN_RECORD = "run.json"
+# the libraries whose versions decide a figure (those installed are recorded)
+LIBRARIES = ("torch", "numpy", "transformers", "peft", "tokenizers", "diffusers", "safetensors", "gymnasium",
+             "mani_skill", "metaworld", "mujoco", "ray")
+
+
+def command_line() -> str:
+    """The command as the user typed it (``robosteer ...`` for the entry point and ``python -m robosteer``)."""
+    argv = list(sys.argv)
+    head = Path(argv[0]).name if argv else ""
+    if head in ("robosteer", "__main__.py") or argv[0].endswith(os.path.join("robosteer", "__main__.py")):
+        return shlex.join(["robosteer", *argv[1:]])
+    return shlex.join([sys.executable, *argv])
+
+
+def git_state() -> dict[str, Any] | None:
+    """The commit of the checkout robosteer runs from and whether its tracked files differ from it (None when
+    robosteer is not running from a git checkout, or git is missing)."""
+    src = Path(__file__).resolve().parent
+    try:
+        top = subprocess.run(["git", "-C", str(src), "rev-parse", "--show-toplevel"], capture_output=True,
+                             text=True, timeout=5)
+        if top.returncode != 0 or not (Path(top.stdout.strip()) / "src" / "robosteer").is_dir():
+            return None
+        head = subprocess.run(["git", "-C", str(src), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(src), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return {"commit": head, "dirty": bool(dirty)} if head else None
+
+
+def library_versions() -> dict[str, str]:
+    from importlib import metadata
+
+    out = {}
+    for name in LIBRARIES:
+        for dist_name in (name, name.replace("_", "-")):
+            try:
+                out[name] = metadata.version(dist_name)
+                break
+            except metadata.PackageNotFoundError:
+                continue
+    return out
+
+
+def device_name(device: torch.device | None) -> str:
+    """The GPU's name, or the CPU model."""
+    if device is not None and device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def environment(device: torch.device | None = None) -> dict[str, Any]:
+    """What decides whether a figure can be reproduced: the command, the code version, the library versions,
+    the device, the number of processes and the torch threads (results are deterministic per machine and
+    thread count)."""
+    from robosteer import __version__
+
+    dev = device if device is not None else torch.device("cpu")
+    return {"command": command_line(), "robosteer": __version__, "git": git_state(),
+            "python": platform.python_version(), "libraries": library_versions(), "platform": platform.platform(),
+            "device": str(dev), "device_name": device_name(dev), "world_size": dist.world().size,
+            "threads": torch.get_num_threads()}
+
+
+def read_record(run: Path) -> list[dict[str, Any]]:
+    """The invocations recorded in ``run/run.json`` (oldest first; [] when there is none or it is damaged)."""
+    try:
+        rows = json.loads((Path(run) / RUN_RECORD).read_text())["invocations"]
+        return rows if isinstance(rows, list) else []
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+
+
+def _write_record(run: Path, rows: list[dict[str, Any]]) -> None:
+    tmp = Path(run) / (RUN_RECORD + ".tmp")
+    tmp.write_text(json.dumps({"invocations": rows}, indent=1) + "\n")
+    os.replace(tmp, Path(run) / RUN_RECORD)
+
+
+def record_start(run: Path, device: torch.device | None = None, say: Callable[[str], None] | None = None) -> None:
+    """Append this invocation to ``run.json``. Continuing a run with another number of processes or other
+    library versions is allowed (the tests say where the result stays exact); it is said in one line."""
+    rows = read_record(run)
+    now = environment(device)
+    if rows:
+        before = rows[-1]
+        changed = []
+        if before.get("world_size") != now["world_size"]:
+            n = now["world_size"]
+            changed.append(f"{n} process{'es' if n != 1 else ''} (it ran with {before.get('world_size')})")
+        if before.get("robosteer") != now["robosteer"]:
+            changed.append(f"robosteer {now['robosteer']} (it ran with {before.get('robosteer')})")
+        libs = before.get("libraries") or {}
+        changed += [f"{k} {v} (it ran with {libs[k]})" for k, v in now["libraries"].items() if k in libs and libs[k] != v]
+        if changed:
+            (say or (lambda m: print(m, file=sys.stderr)))(f"note: {run} continues with " + ", ".join(changed))
+    rows.append({**now, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "started_unix": time.time(),
+                 "start_step": _checkpoint_step(run)})
+    _write_record(run, rows)
+
+
+def record_end(run: Path) -> None:
+    """Close this invocation's entry: the end time, the wall time and the step of the last checkpoint (a
+    killed run's entry has no end)."""
+    if not dist.world().main:
+        return
+    rows = read_record(run)
+    if rows and "ended" not in rows[-1]:
+        rows[-1].update(ended=time.strftime("%Y-%m-%dT%H:%M:%S%z"), end_step=_checkpoint_step(run),
+                        wall_s=round(time.time() - float(rows[-1].get("started_unix", time.time())), 3))
+        _write_record(run, rows)
+
+
+def _checkpoint_step(run: Path) -> int:
+    """The step of ``run/last`` from its folder name (checkpoints/NNNNNN), 0 when there is none."""
+    name = (Path(run) / "last").resolve().name if (Path(run) / "last").exists() else ""
+    return int(name) if name.isdigit() else 0
 
 
 def read_config(run: Path) -> dict[str, Any]:

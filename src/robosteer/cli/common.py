@@ -8,7 +8,6 @@ from typing import Any, Callable, Optional
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from robosteer.errors import RobosteerError
 
@@ -81,22 +80,22 @@ def _say(text: str) -> None:
 
 def _train_with_progress(label: str, total: int, info: Callable[[dict], str], run: Callable[[Any], dict],
                          log_every_step: bool = False) -> dict:
-    """Run ``run(progress)`` under a progress bar whose text is ``info(metrics)``; off a terminal, each step's
-    line (``log_every_step``) or the steps with validation metrics (``eval/...``) are printed instead. Under
-    torchrun only rank 0 shows it."""
+    """Run ``run(progress)`` under a progress bar (:class:`robosteer.progress.Bar`) whose text is
+    ``info(metrics)``; off a terminal, each step's line (``log_every_step``) or the steps with validation metrics
+    (``eval/...``) are printed instead, and a summary line at the end. Under torchrun only rank 0 shows it."""
     from robosteer import dist
+    from robosteer.progress import Bar
 
     if dist.env_rank() != 0:
         return run(None)
-    with Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TextColumn("{task.fields[info]}"), console=console, disable=not console.is_terminal) as bar:
-        job = bar.add_task("steps", total=total, info="")
+    with Bar(total, label, "steps", terminal=console.is_terminal) as bar:
 
         def on_step(step: int, m: dict) -> None:
             text = info(m)
             if not console.is_terminal and (log_every_step or any(k.startswith("eval/") for k in m)):
                 console.print(f"step {step}: {text}")
-            bar.update(job, completed=step, info=text)
+            bar.describe(text)
+            bar.update(step - bar.done)
 
         return run(on_step)
 

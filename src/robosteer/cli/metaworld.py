@@ -6,10 +6,10 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.progress import Progress
 from rich.table import Table
 
 from robosteer.cli.common import _out_path, console, mw_app
+from robosteer.progress import Bar
 
 
 @mw_app.command("grid")
@@ -28,10 +28,8 @@ def metaworld_grid(
     names = [t for t in tasks_.split(",") if t]
     cams = tuple(c for c in cameras.split(",") if c)
     out = _out_path(json_path)
-    with Progress(console=console, transient=True) as bar:
-        job = bar.add_task("metaworld", total=len(names) * len(cams) * seeds)
-        res = evaluate_grid(names, cams, list(range(seeds)), image_size, render,
-                            progress=lambda n: bar.advance(job, n))
+    with Bar(len(names) * len(cams) * seeds, "metaworld", "ep", terminal=console.is_terminal) as bar:
+        res = evaluate_grid(names, cams, list(range(seeds)), image_size, render, progress=bar.update)
     table = Table(title=f"MetaWorld experts, cameras {','.join(cams)}, seeds 0-{seeds - 1}")
     for col in ("task", "episodes", "success", "95% CI"):
         table.add_column(col)

@@ -6,13 +6,13 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from robosteer.cli.common import (DEVICES_HELP, _hf_settings, _launch, _make_planner, _oracle_stages, _out_path, _say,
                                   _train_with_progress, app, console)
 from robosteer.config import config_options
 from robosteer.errors import RobosteerError
+from robosteer.progress import Bar
 from robosteer.rl.config import RLConfig
 
 
@@ -76,12 +76,10 @@ def eval_cmd(
                         actor="" if actor == "grounded" else actor, workers=ray_workers)
     out = _out_path(json_path)
     rows = []
-    with Progress(TextColumn(f"eval {task} / {planner}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console, transient=True, disable=not console.is_terminal) as bar:
-        job = bar.add_task("episodes", total=len(seed_list) * len(tasks))
+    with Bar(len(seed_list) * len(tasks), f"eval {task} / {planner}", "episodes", terminal=console.is_terminal) as bar:
         for t in tasks:
             spec = EvalSpec(t, planner, seed_list, split_name, diffs[t], batch_size)
-            rows.append(evaluate(spec, pl, cfg, progress=lambda k: bar.advance(job, k)))
+            rows.append(evaluate(spec, pl, cfg, progress=bar.update))
     _print_eval(rows)
     res = rows[0]
     if len(tasks) > 1:

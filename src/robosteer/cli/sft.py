@@ -6,11 +6,12 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from robosteer.cli.common import DEVICES_HELP, _hf_settings, _launch, _say, _train_with_progress, console, sft_app
+from robosteer.cli.common import (DEVICES_HELP, _hf_settings, _launch, _say, _train_with_progress, console,
+                                  sft_app)
 from robosteer.config import config_options
 from robosteer.errors import RobosteerError
+from robosteer.progress import Bar
 from robosteer.sft.config import SFTConfig
 
 
@@ -33,11 +34,9 @@ def sft_build(
     names = resolve_tasks(tasks_)
     if image_size not in (32, 64, 128, 256):
         raise RobosteerError(f"--image-size must divide 256 into a power of two (32, 64, 128, 256), got {image_size}")
-    with Progress(TextColumn("oracle episodes"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console, transient=True, disable=not console.is_terminal) as bar:
-        job = bar.add_task("ep", total=len(names) * (episodes + val_episodes))
-        man = build_dataset(out, tuple(names), episodes, val_episodes, difficulty, image_size,
-                            progress=lambda k: bar.advance(job, k), swap_free=swap_free)
+    with Bar(len(names) * (episodes + val_episodes), "oracle episodes", "ep", terminal=console.is_terminal) as bar:
+        man = build_dataset(out, tuple(names), episodes, val_episodes, difficulty, image_size, progress=bar.update,
+                            swap_free=swap_free)
     c = man["counts"]
     console.print(f"wrote {out}: {c['train']['rows']} train rows ({c['train']['frames']} frames), "
                   f"{c['val']['rows']} val rows, {man['build_s']:.1f}s")

@@ -68,9 +68,9 @@ def collect_videos(suite: Suite, tasks: list[int], episodes_per_task: int, size:
     row = 0
     bar = None
     if progress:
-        from tqdm import tqdm
+        from robosteer.progress import Bar
 
-        bar = tqdm(total=len(tasks) * len(cams) * episodes_per_task, desc="expert videos", unit="ep", leave=False)
+        bar = Bar(len(tasks) * len(cams) * episodes_per_task, "expert videos", "ep")
     for ci, cam in enumerate(cams):
         for t in tasks:
             todo = list(range(start, start + episodes_per_task))

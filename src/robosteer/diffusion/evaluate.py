@@ -334,9 +334,9 @@ def evaluate_video_metaworld(model: Any, tasks: list[str], seeds: list[int], spe
     t0 = time.time()
     bar = None
     if progress:
-        from tqdm import tqdm
+        from robosteer.progress import Bar
 
-        bar = tqdm(total=len(tasks) * len(seeds) * len(cameras), desc="video eval metaworld", unit="ep", leave=False)
+        bar = Bar(len(tasks) * len(seeds) * len(cameras), "video eval metaworld", "ep")
     records = []
     ep_tasks = [t for t in tasks for _ in seeds]
     ep_seeds = [s for _ in tasks for s in seeds]
@@ -448,9 +448,9 @@ def evaluate_video(model: Any, tasks: list[int], states: list[int], spec: Sample
             goals = generated_goals(goal, env_frames, [GOAL_TASKS[t].instruction for t in ep_tasks])
     bar = None
     if progress:
-        from tqdm import tqdm
+        from robosteer.progress import Bar
 
-        bar = tqdm(total=len(ep_tasks), desc=f"video eval {spec.label()}", unit="ep", leave=False)
+        bar = Bar(len(ep_tasks), f"video eval {spec.label()}", "ep")
     fn = goal_videos(model.spec.frames) if goal_only else model_videos(model, spec)
     records = run_memtable(fn, ep_tasks, ep_states, size, goals, replan,
                            progress=bar.update if bar is not None else None, trials=ep_trials, record=record)
@@ -505,9 +505,9 @@ def evaluate_chains(model: Any, n_chains: int, spec: SamplerSpec, goal: str = "n
     goals = sim_chain_goals(chains, model.spec.size) if goal == "sim" and spec.needs_goal else None
     bar = None
     if progress:
-        from tqdm import tqdm
+        from robosteer.progress import Bar
 
-        bar = tqdm(total=len(chains), desc=f"chains {spec.label()}", unit="chain", leave=False)
+        bar = Bar(len(chains), f"chains {spec.label()}", "chain")
     records = run_memtable(model_videos(model, spec), [], [], model.spec.size, goals, replan,
                            progress=bar.update if bar is not None else None,
                            trials=[j for _ in range(n_chains) for j in range(trials)], chains=chains)
@@ -521,8 +521,9 @@ def evaluate_chains(model: Any, n_chains: int, spec: SamplerSpec, goal: str = "n
 def write_eval(res: dict[str, Any], path: str | Path) -> Path:
     """The evaluation JSON, written atomically (:func:`robosteer.eval.evaluator.write_json`)."""
     from robosteer.eval.evaluator import write_json
+    from robosteer.runs import environment
 
-    write_json(path, res)
+    write_json(path, {**res, "provenance": res.get("provenance") or environment()})
     return Path(path)
 
 

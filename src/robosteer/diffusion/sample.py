@@ -37,8 +37,7 @@ class SamplerSpec:
         if self.sampler not in SAMPLERS:
             from robosteer.registry import did_you_mean
 
-            raise RobosteerError(f"unknown sampler {self.sampler!r}{did_you_mean(self.sampler, list(SAMPLERS))} "
-                                 f"(choose {', '.join(SAMPLERS)})")
+            raise RobosteerError(f"unknown sampler {self.sampler!r}{did_you_mean(self.sampler, list(SAMPLERS))}")
         if self.goal_embed not in GOAL_EMBED:
             raise RobosteerError(f"--goal-embed must be one of {', '.join(GOAL_EMBED)}, got {self.goal_embed!r}")
         check_unit("lambda", self.lam)

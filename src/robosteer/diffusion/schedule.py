@@ -74,8 +74,9 @@ def min_snr_weight(abar: torch.Tensor, gamma: float = 5.0) -> torch.Tensor:
 
 
 def abars(sched: Any, t: int) -> tuple[float, float]:
-    """``(abar_t, abar_prev)`` of sampling time ``t`` on ``sched`` (prev is the next time in the sampling
-    order; the final step's prev is 1, the clean video)."""
+    """``(abar_t, abar_prev)`` of sampling time ``t`` on ``sched``. ``prev = t - num_train_timesteps // steps``,
+    as diffusers' DDIM step computes it: the next time in the sampling order when the step count divides the
+    training timesteps (100 by default), a time off that grid otherwise. ``prev < 0`` is the clean video (abar 1)."""
     prev = t - sched.config.num_train_timesteps // sched.num_inference_steps
     a = float(sched.alphas_cumprod[t])
     ap = float(sched.alphas_cumprod[prev]) if prev >= 0 else float(sched.final_alpha_cumprod)

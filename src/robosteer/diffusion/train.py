@@ -174,7 +174,7 @@ def train_video(cfg: VideoTrainConfig, run: str | Path, resume: bool = False,
     run.mkdir(parents=True, exist_ok=True)
     if resume:
         check_resume(run, VideoTrainConfig(**read_config(run)), cfg)
-    write_config(run, cfg)
+    write_config(run, cfg, device)
     t0 = time.time()
     if world.main:  # rank 0 collects the expert videos once; the other ranks read its files
         train, val = _videos(cfg, run, suite, tasks, show_collect)

@@ -122,7 +122,7 @@ class Suite:
             from robosteer.registry import did_you_mean
 
             raise RobosteerError(f"task {task!r} is not in this suite{did_you_mean(str(task), list(self.tasks))} "
-                                 f"(tasks: {', '.join(self.tasks)})")
+                                 f"(or an index 0..{len(self.tasks) - 1})")
         return self.tasks.index(task)
 
     def parse_tasks(self, text: str) -> list[int]:

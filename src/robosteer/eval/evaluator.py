@@ -16,6 +16,7 @@ from robosteer.eval.stats import wilson
 from robosteer.planners.base import Planner
 from robosteer.rollout import RolloutConfig, RolloutStats, oracle_stages_for, rollout
 from robosteer.rollout.episode import EpisodeResult
+from robosteer.runs import environment
 
 
 @dataclass
@@ -123,6 +124,7 @@ def evaluate(
         "wall_s": wall,
         "env_steps_per_s": stats.env_steps / wall if wall > 0 else 0.0,
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
+        "provenance": environment(getattr(planner, "device", None)),
     }
     verbs = [st.verb for st in task.spec(spec.seeds[0], difficulty).stages] if spec.seeds else []
     for row in out["stage_funnel"]:

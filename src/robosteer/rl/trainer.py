@@ -346,7 +346,7 @@ def train_rl(cfg: RLConfig, out: str | Path, resume: bool = False,
             vopt.load_state_dict(state["value_opt"])
     else:
         run.mkdir(parents=True, exist_ok=True)
-    write_config(run, cfg)
+    write_config(run, cfg, device)
     logger = MetricsLogger(run)
     t_start = time.perf_counter()
     last: dict[str, Any] = {}

@@ -167,7 +167,7 @@ def train_sft(cfg: SFTConfig, out: str | Path, resume: bool = False,
             planner = new_planner(cfg).to(device)
         run.mkdir(parents=True, exist_ok=True)
         opt = torch.optim.AdamW(planner.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    write_config(run, cfg)
+    write_config(run, cfg, device)
     logger = MetricsLogger(run)
     planner.model.train()
     t0 = time.perf_counter()

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from robosteer.study.report import Section, md_table, plot_success, write_page
+from robosteer.study.report import Section, md_table, plot_success, provenance_section, write_page
 
 
 def _ci(c: list[float]) -> str:
@@ -138,6 +138,9 @@ def write_guidance_report(out: Path, study: dict[str, Any]) -> None:
             "", [("held-out samples", samples)]))
     sections.append(Section("Stage timings", [], md_table(
         ["stage", "seconds, all runs"], [[k, f"{v_:.0f}"] for k, v_ in study["stage_seconds_total"].items()])))
+    prov = provenance_section(out)
+    if prov is not None:
+        sections.append(prov)
     write_page(out, "Inference-time guidance of a frozen video planner", intro, sections)
 
 

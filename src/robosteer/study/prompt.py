@@ -250,11 +250,9 @@ def run_prompt_study(preset: str | PromptPreset, out: str | Path, log: Callable[
 
 
 def _bar(total: int, name: str) -> Any:
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover
-        return None
-    return tqdm(total=total, desc=f"grpo {name}", unit="step", leave=False)
+    from robosteer.progress import Bar
+
+    return Bar(total, f"grpo {name}", "step")
 
 
 __all__ = ["LABELS", "PROMPT_PRESETS", "PromptPreset", "ROWS", "get_prompt_preset", "per_set_rates",

@@ -8,7 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from robosteer.study.report import Section, faded_rollouts, md_table, plot_success, write_page
+from robosteer.study.report import (Section, faded_rollouts, md_table, plot_success, provenance_section,
+                                    write_page)
 
 
 def rows_table_md(rows: list[dict[str, Any]]) -> str:
@@ -119,6 +120,9 @@ def write_prompt_report(out: Path, study: dict[str, Any]) -> None:
                                                                            bc["eval"]["per_task"].items()])))
     sections.append(Section("Stage timings", [], md_table(
         ["stage", "seconds, all runs"], [[k, f"{v:.0f}"] for k, v in study["stage_seconds_total"].items()])))
+    prov = provenance_section(out)
+    if prov is not None:
+        sections.append(prov)
     write_page(out, f"Prompt steering of a frozen VLA: {study['task']}", intro, sections)
 
 

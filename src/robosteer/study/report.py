@@ -181,6 +181,33 @@ def timings_section(study: dict[str, Any]) -> Section:
         [[k, f"{v:.0f}", f"{study['stage_seconds'].get(k, 0.0):.0f}"] for k, v in study["stage_seconds_total"].items()]))
 
 
+def provenance_section(out: Path) -> Section | None:
+    """How each run folder under ``out`` was made (its ``run.json``): the commit, robosteer's and torch's
+    versions, the device, the processes and threads, and the wall time over the invocations that worked on it."""
+    from robosteer.runs import RUN_RECORD, read_record
+
+    rows = []
+    for rec in sorted(Path(out).rglob(RUN_RECORD)):
+        inv = read_record(rec.parent)
+        if not inv:
+            continue
+        last = inv[-1]
+        git = last.get("git") or {}
+        commit = (git.get("commit", "")[:10] + (" (dirty)" if git.get("dirty") else "")) if git else "no checkout"
+        kinds = sorted({f"{i.get('world_size')} x {i.get('threads')}" for i in inv})
+        rows.append([str(rec.parent.relative_to(out)), commit, last.get("robosteer", ""),
+                     (last.get("libraries") or {}).get("torch", ""), last.get("device_name", ""),
+                     ", ".join(kinds), str(len(inv)), f"{sum(float(i.get('wall_s', 0.0)) for i in inv) / 60:.1f}",
+                     last.get("started", "")])
+    if not rows:
+        return None
+    return Section("How the runs were made", [
+        "From each run folder's `run.json` (one entry per invocation, with the full command line and library "
+        "versions). Results are deterministic for one machine and thread count; a killed invocation has no wall "
+        "time."], md_table(["run", "commit", "robosteer", "torch", "device", "processes x threads", "invocations",
+                            "minutes", "last started"], rows))
+
+
 # ---------------------------------------------------------------- plots and videos
 
 
@@ -393,9 +420,12 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
             f"frame, so the gap is what a memory has to close. One oracle episode per task below."],
             suite_table_md(study["suite"]), task_vids))
     sections.append(timings_section(study))
+    prov = provenance_section(out)
+    if prov is not None:
+        sections.append(prov)
     write_page(out, "robosteer demo: streaming GRPO for a memory-augmented planner", intro, sections)
 
 
 __all__ = ["Section", "ablation_table_md", "md_table", "conditions_table_md", "funnel_md", "paired_md", "plot_success",
-           "plot_training", "rl_table_md", "suite_table_md", "training_seed_summary", "wall_text", "write_page",
+           "plot_training", "provenance_section", "rl_table_md", "suite_table_md", "training_seed_summary", "wall_text", "write_page",
            "write_report"]

@@ -50,9 +50,9 @@ def collect_demos(demos_per_task: int, tasks: list[int] | None = None, start: in
     kept = total = 0
     bar = None
     if progress:
-        from tqdm import tqdm
+        from robosteer.progress import Bar
 
-        bar = tqdm(total=len(tasks) * demos_per_task, desc="expert demos", unit="ep", leave=False)
+        bar = Bar(len(tasks) * demos_per_task, "expert demos", "ep")
     for t in tasks:
         states = list(range(start, start + demos_per_task))
         ep = None
@@ -172,9 +172,9 @@ def train_bc(cfg: BCConfig, out: str | Path, progress: bool = True) -> dict[str,
     losses = []
     bar = None
     if progress:
-        from tqdm import tqdm
+        from robosteer.progress import Bar
 
-        bar = tqdm(total=cfg.steps, desc="vla bc", unit="step", leave=False)
+        bar = Bar(cfg.steps, "vla bc", "step")
     model.train()
     for step in range(cfg.steps):
         rows = rng.integers(0, len(tokens), size=cfg.batch)

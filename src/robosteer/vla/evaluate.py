@@ -39,9 +39,9 @@ def evaluate_policy(policy: Any, tasks: list[int], states: list[int], trials: in
     steps: dict[str, int] = {}
     bar = None
     if progress:
-        from tqdm import tqdm
+        from robosteer.progress import Bar
 
-        bar = tqdm(total=len(triples), desc="vla eval", unit="ep", leave=False)
+        bar = Bar(len(triples), "vla eval", "ep")
     for lo in range(0, len(triples), batch):
         chunk = triples[lo: lo + batch]
         seeds = [trial_seed(*c, suite=suite) for c in chunk]
@@ -103,9 +103,11 @@ def task_table(result: dict[str, Any]) -> str:
 
 def write_eval(result: dict[str, Any], path: str | Path) -> Path:
     """``path`` (JSON) in the layout ``robosteer compare`` reads (``outcomes``: key -> bool)."""
+    from robosteer.runs import environment
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=1) + "\n")
+    path.write_text(json.dumps({**result, "provenance": result.get("provenance") or environment()}, indent=1) + "\n")
     return path
 
 

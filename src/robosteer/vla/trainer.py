@@ -298,7 +298,8 @@ def train_vla(cfg: VLATrainConfig, out: str | Path, resume: bool = False,
     if not cfg.policy:
         raise RobosteerError("--policy is required (a folder written by `robosteer vla bc`)")
     run = Path(out)
-    world = dist.init(resolve_device(cfg.device))
+    device = resolve_device(cfg.device)
+    world = dist.init(device)
     open_run(run, resume, dist.threads(cfg.threads))
     dist.need(cfg.rollouts, "rollouts per step (--rollouts)")
     dist.agree(cfg)
@@ -316,7 +317,7 @@ def train_vla(cfg: VLATrainConfig, out: str | Path, resume: bool = False,
         start, _ = restore_train_state(run, opt)
     else:
         run.mkdir(parents=True, exist_ok=True)
-    write_config(run, cfg)
+    write_config(run, cfg, device)
     logger = MetricsLogger(run)
     last: dict[str, Any] = {}
     t_start = time.perf_counter()

@@ -79,7 +79,7 @@ def task_id(task: "int | str") -> int:
         from robosteer.registry import did_you_mean
 
         raise RobosteerError(f"unknown goal task {task!r}{did_you_mean(str(task), list(TASK_NAMES))} "
-                             f"(tasks: 0..9 or {', '.join(TASK_NAMES)})")
+                             f"(or an index 0..{len(GOAL_TASKS) - 1})")
     return TASK_NAMES.index(task)
 
 
