@@ -102,3 +102,18 @@ def test_no_module_imports_tqdm():
 
     src = Path(__file__).resolve().parents[1] / "src" / "robosteer"
     assert not [p for p in src.rglob("*.py") if "tqdm" in p.read_text()]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the machine without CUDA")
+@pytest.mark.parametrize("args", [("train", "--init", "ckpt:x"), ("sft", "train", "--data", "x"),
+                                  ("video", "train", "--preset", "quick")])
+def test_cuda_asked_for_without_cuda_is_one_line_and_writes_nothing(tmp_path, args):
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    p = subprocess.run([sys.executable, "-m", "robosteer", *args, "--out", str(out), "--device", "cuda"],
+                       capture_output=True, text=True, timeout=120)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "no CUDA device; use --device cpu" in lines[0], p.stderr
+    assert not out.exists()

@@ -85,7 +85,8 @@ def resolve_device(name: str) -> torch.device:
     except RuntimeError:
         raise RobosteerError(f"unknown device {name!r} (use auto, cpu, cuda or cuda:N)") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise RobosteerError(f"device {name!r} asked for but torch sees no CUDA device")
+        raise RobosteerError(f"device {name!r} asked for but torch sees no CUDA device; use --device cpu (or auto, "
+                             f"which picks CUDA where there is one)")
     return dev
 
 
