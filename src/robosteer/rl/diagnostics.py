@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from robosteer.errors import RobosteerError
+from robosteer.errors import RobosteerError, one_line
 from robosteer.rl.config import RLConfig
 from robosteer.rl.trainer import collect_groups, rl_step
 
@@ -157,10 +157,7 @@ def sft_gradient_cosines(planner: Any, data: str, task: str, rows: int, n: int =
 
 
 def main() -> None:
-    try:
-        _main()
-    except RobosteerError as e:  # one line, no traceback
-        raise SystemExit(f"error: {e}") from None
+    one_line(_main)
 
 
 def _main() -> None:

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from robosteer.errors import RobosteerError
+from robosteer.errors import RobosteerError, one_line
 
 
 def pass_at_k(n: int, c: int, k: int) -> float:
@@ -121,10 +121,7 @@ def table(res: dict[str, Any]) -> str:
 
 
 def main() -> None:
-    try:
-        _main()
-    except RobosteerError as e:  # one line, no traceback
-        raise SystemExit(f"error: {e}") from None
+    one_line(_main)
 
 
 def _main() -> None:
