@@ -19,7 +19,6 @@ Usage: python -m robosteer.rl.headroom --planner ckpt:runs/sft/last [--task Butt
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 from typing import Any
