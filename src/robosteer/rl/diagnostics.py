@@ -175,6 +175,7 @@ def _main() -> None:
     ap.add_argument("--sft-data", default="", help="also: SFT gradient cosines on this dataset's rows")
     ap.add_argument("--sft-rows", default="32,8")
     ap.add_argument("--by-module", action="store_true", help="also: the RL cosines of each module's gradient")
+    ap.add_argument("--json", default=None, help="write the figures (and how they were made) here")
     a = ap.parse_args()
     cfg = RLConfig(init=a.planner, task=a.task, group_size=a.group_size, groups_per_step=a.groups,
                    temperature=a.temperature)
@@ -194,10 +195,20 @@ def _main() -> None:
         for mod, r in sorted(out["by_module"].items(), key=lambda kv: -kv[1]["mean_cosine"]):
             print(f"  {mod:<18} {r['params']:>8} params  mean cosine {r['mean_cosine']:+.3f}  "
                   f"mean |g| {r['grad_norm']:.4f}")
+    sft = {}
     for rows in sizes:
         s = sft_gradient_cosines(planner, a.sft_data, a.task, int(rows), a.n)
+        sft[rows] = {"pairwise_cosine": s["pairwise_cosine"], "mean_cosine": s["mean_cosine"]}
         print(f"SFT ({rows} rows) pairwise gradient cosines:", " ".join(f"{c:+.3f}" for c in s["pairwise_cosine"]),
               f"(mean {s['mean_cosine']:+.3f})")
+    if a.json:
+        from robosteer.eval.evaluator import write_json
+        from robosteer.runs import environment
+
+        write_json(a.json, {"planner": a.planner, "task": a.task, "groups": a.groups, "group_size": a.group_size,
+                            "n": a.n, "temperature": a.temperature, "freeze": a.freeze, "tokens": a.tokens,
+                            **out, "sft": sft, "provenance": environment()})
+        print(f"wrote {a.json}")
 
 
 if __name__ == "__main__":
