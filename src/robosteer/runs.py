@@ -18,6 +18,7 @@ and the checkpoint writer do nothing, and every rank reads the same checkpoint t
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -123,9 +124,11 @@ def command_line() -> str:
     return shlex.join([sys.executable, *argv])
 
 
+@functools.lru_cache(maxsize=1)
 def git_state() -> dict[str, Any] | None:
     """The commit of the checkout robosteer runs from and whether its tracked files differ from it (None when
-    robosteer is not running from a git checkout, or git is missing)."""
+    robosteer is not running from a git checkout, or git is missing). Read once per process: every evaluation
+    records it, and a study runs hundreds."""
     src = Path(__file__).resolve().parent
     try:
         top = subprocess.run(["git", "-C", str(src), "rev-parse", "--show-toplevel"], capture_output=True,
@@ -141,6 +144,7 @@ def git_state() -> dict[str, Any] | None:
     return {"commit": head, "dirty": bool(dirty)} if head else None
 
 
+@functools.lru_cache(maxsize=1)
 def library_versions() -> dict[str, str]:
     from importlib import metadata
 
@@ -175,8 +179,9 @@ def environment(device: torch.device | None = None) -> dict[str, Any]:
     from robosteer import __version__
 
     dev = device if device is not None else torch.device("cpu")
-    return {"command": command_line(), "robosteer": __version__, "git": git_state(),
-            "python": platform.python_version(), "libraries": library_versions(), "platform": platform.platform(),
+    git = git_state()
+    return {"command": command_line(), "robosteer": __version__, "git": dict(git) if git else None,
+            "python": platform.python_version(), "libraries": dict(library_versions()), "platform": platform.platform(),
             "device": str(dev), "device_name": device_name(dev), "world_size": dist.world().size,
             "threads": torch.get_num_threads()}
 
@@ -210,7 +215,8 @@ def record_start(run: Path, device: torch.device | None = None, say: Callable[[s
         if before.get("robosteer") != now["robosteer"]:
             changed.append(f"robosteer {now['robosteer']} (it ran with {before.get('robosteer')})")
         libs = before.get("libraries") or {}
-        changed += [f"{k} {v} (it ran with {libs[k]})" for k, v in now["libraries"].items() if k in libs and libs[k] != v]
+        changed += [f"{k} {v} (it ran with {libs[k]})" for k, v in now["libraries"].items()
+                    if k in libs and libs[k] != v]
         if changed:
             (say or (lambda m: print(m, file=sys.stderr)))(f"note: {run} continues with " + ", ".join(changed))
     rows.append({**now, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "started_unix": time.time(),
