@@ -50,9 +50,15 @@ from robosteer.rl.config import RLConfig
 from robosteer.rl.trainer import train_rl
 a = json.loads(sys.argv[1])
 torch.set_num_threads(a["threads"])
+lv = a.get("levers") or {}
+kw = {k: lv[k] for k in ("draw_all", "procs") if k in lv}
+if "graph" in lv:
+    from robosteer.planners.tiny import TinyPlanner
+    TinyPlanner.graph_decode = lv["graph"]
 cfg = RLConfig(algo="grpo", init="ckpt:" + a["init"], task=a["task"], steps=a["steps"], group_size=a["k"],
                groups_per_step=a["groups"], max_groups_drawn=3 * a["groups"], temperature=0.7, freeze="memory",
-               eval_every=0, save_every=a["steps"], device="cpu", threads=a["threads"], seed=a["seed"])
+               eval_every=0, save_every=a["steps"], device=a.get("device", "cpu"), threads=a["threads"],
+               seed=a["seed"], **kw)
 t0 = time.perf_counter()
 train_rl(cfg, a["out"])
 ms = [json.loads(x) for x in open(a["out"] + "/metrics.jsonl").read().splitlines()]
@@ -88,19 +94,28 @@ def _child_steps(src: Path, args: dict) -> dict:
     return json.loads(line[len("RESULT "):])
 
 
+LEVERS_OFF = {"graph": "never", "draw_all": False, "procs": 0}  # the GPU loop's levers, all off
+
+
 def speed_comparison(init: str, against: str, rounds: int, steps: int, groups: int, k: int, threads: int,
-                     task: str, tmp: Path) -> dict:
-    """Episodes per second of this tree against ``against``, alternating child runs (``rounds`` each)."""
-    trees = {"reference": _reference_tree(against, tmp) / "src", "current": REPO / "src"}
+                     task: str, tmp: Path, device: str = "cpu", levers: dict | None = None) -> dict:
+    """Episodes per second of this tree against ``against``, alternating child runs (``rounds`` each).
+    ``against="off"``: this tree with the GPU loop's levers off (``LEVERS_OFF``) is the reference; the current
+    runs use ``levers``."""
+    if against == "off":
+        trees = {"reference": (REPO / "src", LEVERS_OFF), "current": (REPO / "src", levers or {})}
+    else:
+        trees = {"reference": (_reference_tree(against, tmp) / "src", {}), "current": (REPO / "src", levers or {})}
     runs: dict[str, list] = {"reference": [], "current": []}
     for r in range(rounds):
-        for name, src in trees.items():
+        for name, (src, lv) in trees.items():
             args = {"init": init, "task": task, "steps": steps, "k": k, "groups": groups, "threads": threads,
-                    "seed": 0, "out": str(tmp / f"speed-{name}-{r}")}
+                    "seed": 0, "out": str(tmp / f"speed-{name}-{r}"), "device": device, "levers": lv}
             runs[name].append(_child_steps(src, args))
             print(f"  {name} round {r + 1}: {runs[name][-1]['wall_s']:.1f}s", flush=True)
     out: dict = {"against": against, "rounds": rounds, "steps_per_run": steps, "groups": groups, "group_size": k,
-                 "threads": threads, "settings": "temperature 0.7, --freeze memory, at most 3 x groups drawn"}
+                 "threads": threads, "device": device, "levers": {n: lv for n, (_, lv) in trees.items()},
+                 "settings": "temperature 0.7, --freeze memory, at most 3 x groups drawn"}
     for name, rs in runs.items():
         ms = [m for r in rs for m in r["steps"]]
         t = sum(m["time_step_s"] for m in ms)
@@ -230,6 +245,41 @@ def driver_comparison(init: str, n: int, task: str) -> dict:
     return out
 
 
+def decode_comparison(init: str, n: int, task: str, device: str, temperature: float = 0.7) -> dict:
+    """The tiny planner's on-device decode (``graph_decode``) against the host loop on the same requests (every
+    call of ``n`` sampled episodes, one batch): tokens, log-probabilities and time per batch, greedy and seeded
+    sampling."""
+    import torch
+
+    from robosteer.planners.base import load_planner
+    from robosteer.rollout import RolloutConfig, rollout
+
+    planner = load_planner(init).to(device)
+    rec: list = []
+    rollout(task, list(range(n)), planner, RolloutConfig(sample=True, temperature=temperature), record=rec,
+            sample_seeds=[7000 + s for s in range(n)])
+    reqs = [r for ep in rec for r, _ in ep]
+    out: dict = {"requests": len(reqs), "device": device}
+    for sample in (False, True):
+        seeds = list(range(len(reqs))) if sample else None
+        got, times = {}, {}
+        for mode in ("never", "always" if device == "cpu" else "cuda") * 2:  # the second pass is timed
+            planner.graph_decode = mode
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            got[mode] = planner.generate(reqs, sample=sample, temperature=temperature, seeds=seeds)
+            times[mode] = time.perf_counter() - t0
+        host, dev = got["never"], got["always" if device == "cpu" else "cuda"]
+        same = [a.token_ids == b.token_ids for a, b in zip(host, dev)]
+        diffs = [abs(x - y) for a, b, s_ in zip(host, dev, same) if s_ for x, y in zip(a.logprobs, b.logprobs)]
+        out["sampled" if sample else "greedy"] = {
+            "same_tokens": sum(same), "of": len(same), "max_logprob_diff": max(diffs, default=0.0),
+            "host_loop_s": times["never"], "graph_s": times["always" if device == "cpu" else "cuda"],
+            "speedup": times["never"] / times["always" if device == "cpu" else "cuda"]}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--planner", default=None)
@@ -238,18 +288,22 @@ def main() -> None:
     ap.add_argument("--group-size", type=int, default=8)
     ap.add_argument("--steps", type=int, default=2, help="GRPO steps per run (the older sections)")
     ap.add_argument("--episodes", type=int, default=64, help="episodes for the driver comparison")
-    ap.add_argument("--sections", default="speed", help="comma-separated: speed, shared, cache, downsample, driver")
-    ap.add_argument("--against", default=REFERENCE, help="git ref of the reference code (speed)")
+    ap.add_argument("--sections", default="speed", help="comma-separated: speed, shared, cache, downsample, driver, decode")
+    ap.add_argument("--against", default=REFERENCE, help="git ref of the reference code, or off: this tree with "
+                                                        "the GPU loop's levers off (speed)")
     ap.add_argument("--rounds", type=int, default=2, help="alternating runs per tree (speed)")
     ap.add_argument("--speed-steps", type=int, default=2, help="GRPO steps per run (speed)")
     ap.add_argument("--speed-groups", type=int, default=16, help="groups per step (speed; the study's 16)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads (speed)")
+    ap.add_argument("--device", default="cpu", help="cpu | cuda (speed)")
+    ap.add_argument("--procs", type=int, default=0, help="env worker processes of the current runs (speed)")
+    ap.add_argument("--draw-all", action="store_true", help="the current runs draw the DAPO budget at once (speed)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     import torch
 
     sections = set(a.sections.split(","))
-    unknown = sections - {"speed", "shared", "cache", "downsample", "driver"}
+    unknown = sections - {"speed", "shared", "cache", "downsample", "driver", "decode"}
     if unknown:
         raise SystemExit(f"unknown --sections {sorted(unknown)}")
     res: dict = {"benchmark": "rl", "planner": a.planner or "fresh tiny (constrained)", "task": a.task,
@@ -261,7 +315,8 @@ def main() -> None:
         try:
             if "speed" in sections:
                 sp = res["speed"] = speed_comparison(init, a.against, a.rounds, a.speed_steps, a.speed_groups,
-                                                     a.group_size, a.threads, a.task, Path(t))
+                                                     a.group_size, a.threads, a.task, Path(t), a.device,
+                                                     {"graph": "cuda", "draw_all": a.draw_all, "procs": a.procs})
                 for name in ("reference", "current"):
                     r = sp[name]
                     sl = r["split_s_per_step"]
@@ -287,6 +342,13 @@ def main() -> None:
                     c, r = row["cached"], row["rebuild"]
                     print(f"  {name}, temperature 0.7: frames cached {c['time_step_s']:.1f}s vs rebuilt "
                           f"{r['time_step_s']:.1f}s: {row['speedup_step']:.2f}x; same rewards: {row['same_rewards']}")
+            if "decode" in sections:
+                dec = res["decode"] = decode_comparison(init, a.episodes, a.task, a.device)
+                for kind in ("greedy", "sampled"):
+                    d = dec[kind]
+                    print(f"decode {kind}, {dec['requests']} requests: same tokens {d['same_tokens']}/{d['of']}, "
+                          f"max logprob diff {d['max_logprob_diff']:.1e}; host loop {d['host_loop_s']:.3f}s, "
+                          f"graph {d['graph_s']:.3f}s ({d['speedup']:.1f}x)")
             if "driver" in sections:
                 drv = res["driver"] = driver_comparison(init, a.episodes, a.task)
                 print(f"driver, {a.episodes} sampled episodes: batched {drv['batched']['wall_s']:.1f}s vs one call "

@@ -38,7 +38,7 @@ from robosteer import dist
 from robosteer.errors import RobosteerError
 
 # config fields that say where a run executes, not what it computes: they may change on resume
-PLACEMENT_FIELDS = ("steps", "threads", "device", "workers")
+PLACEMENT_FIELDS = ("steps", "threads", "device", "workers", "procs")
 
 
 class MetricsLogger:

@@ -39,6 +39,8 @@ class Planner:
 
     name = "planner"
     grounded = True
+    frame_size: int | None = None  # the frame size (px) the planner reads, if it pools every frame to one: env
+    # worker processes send frames at that size (None: as rendered)
 
     def generate(self, requests: list[PlannerRequest], sample: bool = False, temperature: float = 1.0,
                  seeds: list[int] | None = None) -> list[Completion]:

@@ -108,6 +108,15 @@ class OutputGrammar:
             self._forced[key] = got
         return got
 
+    def tables(self) -> tuple[dict[tuple[int, int], int], torch.Tensor, torch.Tensor]:
+        """The automaton as tables for a decode loop that stays on the device: every state's index, the
+        additive masks ``[S, V]`` (as :meth:`mask`) and the transitions ``[S, V]`` (as :meth:`advance`)."""
+        states = [(s, n) for s in range(14) for n in range(MAX_DIGITS + 1)]
+        index = {st: i for i, st in enumerate(states)}
+        masks = self.mask(states)
+        trans = torch.tensor([[index[self.advance(st, t)] for t in range(self.vocab)] for st in states])
+        return index, masks, trans
+
     def mask(self, states: list[tuple[int, int]]) -> torch.Tensor:
         """[B, V] additive mask: 0 where allowed, -inf elsewhere."""
         rows = []

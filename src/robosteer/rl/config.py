@@ -29,6 +29,7 @@ class RLConfig:
     max_groups_drawn: int = 0  # DAPO budget: groups sampled per step, dropped ones included (0: 3 x
     # groups_per_step)
     dynamic_sampling: bool = True  # drop zero-variance groups (GRPO / RLOO)
+    draw_all: bool = False  # DAPO: draw the whole budget at once and keep the first informative groups
     reward: str = "progress"  # progress (dense, default) | binary
     temperature: float = 1.0  # sampling temperature of the rollouts (and of the log-probabilities)
     lr: float = 1e-4  # AdamW learning rate
@@ -50,6 +51,7 @@ class RLConfig:
     device: str = "auto"  # auto (cuda when available) | cpu | cuda[:N]
     threads: int = 0  # torch threads (0: torch's default)
     workers: int = 0  # envs in this many Ray workers (0: in this process); the planner stays here
+    procs: int = 0  # envs in this many worker processes of this host (0: in this process)
 
     @property
     def groups_budget(self) -> int:
@@ -81,6 +83,10 @@ class RLConfig:
             raise RobosteerError(f"--group-size must be >= 2 for {self.algo}, got {self.group_size}")
         if self.max_groups_drawn < 0:
             raise RobosteerError(f"--max-groups-drawn must be >= 0 (0: 3 x --groups), got {self.max_groups_drawn}")
+        if self.procs < 0 or self.workers < 0:
+            raise RobosteerError("--procs and --ray-workers must be >= 0")
+        if self.procs and self.workers:
+            raise RobosteerError("give --ray-workers or --procs, not both")
         for name in ("steps", "groups_per_step", "epochs", "minibatch"):
             if getattr(self, name) < 1:
                 flag = "--groups" if name == "groups_per_step" else f"--{name.replace('_', '-')}"

@@ -7,7 +7,9 @@ One optimizer step:
    every episode of the step together, one batched ``generate`` per round;
 2. reward each episode (dense progress in [0, 1] by default, or binary success); DAPO dynamic sampling drops
    groups whose rewards are all equal (no signal) and keeps drawing until ``groups_per_step`` groups are kept
-   or ``max_groups_drawn`` is spent (GRPO and RLOO; PPO keeps every group);
+   or ``max_groups_drawn`` is spent (GRPO and RLOO; PPO keeps every group). ``draw_all`` rolls the whole
+   budget out in one lock-step batch instead and keeps the first ``groups_per_step`` informative groups in draw
+   order: on a GPU a round costs about the same for 128 episodes as for 384, so one long batch beats three;
 3. advantages: GRPO ``r - mean`` (optionally / std), RLOO leave-one-out, PPO ``r - V(state)`` per call from
    a scalar value head on the planner's pooled features;
 4. the clipped surrogate (asymmetric clip) on every planner call of every kept episode, subgoal and keyframe
@@ -102,7 +104,7 @@ def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group]
     ``info["groups_kept"]`` counts every rank's."""
     rng = np.random.default_rng([cfg.seed, step])
     rcfg = RolloutConfig(memory=MemoryMode.parse(cfg.memory), sample=True, temperature=cfg.temperature,
-                         workers=cfg.workers)
+                         workers=cfg.workers, procs=cfg.procs)
     world = dist.world()
     kept: list[_Group] = []
     drawn: list[dict[str, Any]] = []  # summaries of every rank's groups, in draw order
@@ -112,8 +114,10 @@ def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group]
     dropping = cfg.dynamic_sampling and cfg.algo in ("grpo", "rloo")
     tasks = resolve_tasks(cfg.task)
     while n_kept < cfg.groups_per_step and len(drawn) < cfg.groups_budget:
-        n_new = cfg.groups_per_step - n_kept if not drawn else min(
-            cfg.groups_per_step - n_kept, cfg.groups_budget - len(drawn))
+        if not drawn:  # the first draw: what is needed, or (draw_all) the whole budget in one lock-step batch
+            n_new = cfg.groups_budget if cfg.draw_all and dropping else cfg.groups_per_step
+        else:
+            n_new = min(cfg.groups_per_step - n_kept, cfg.groups_budget - len(drawn))
         seeds = [_train_seed(rng) for _ in range(n_new)]
         sample_seeds = [int(x) for x in rng.integers(2**62, size=n_new * cfg.group_size)]
         # a suite: one task per group (drawn after the seeds, so a one-task run's stream is unchanged)
@@ -138,7 +142,8 @@ def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group]
             local[g] = _Group(seeds[g], rs, recs, rewards, parsed)
         for g, summ in enumerate(dist.gather_shards([_summary(local[g]) for g in mine], n_new)):
             drawn.append(summ)
-            if not dropping or not bool(zero_variance(torch.tensor([summ["rewards"]]))[0]):
+            if n_kept < cfg.groups_per_step and (
+                    not dropping or not bool(zero_variance(torch.tensor([summ["rewards"]]))[0])):
                 n_kept += 1
                 if g in local:
                     kept.append(local[g])
@@ -286,7 +291,7 @@ def evaluate_planner(planner: Any, cfg: RLConfig, episodes: int, split: str = "v
 
     tasks = resolve_tasks(cfg.task)
     per = max(1, episodes // len(tasks))  # a suite: the episodes shared among its tasks
-    rcfg = RolloutConfig(memory=MemoryMode.parse(cfg.memory), workers=cfg.workers)
+    rcfg = RolloutConfig(memory=MemoryMode.parse(cfg.memory), workers=cfg.workers, procs=cfg.procs)
     res = []
     for t in tasks:  # under torchrun each rank runs its share of the seeds
         seeds = split_seeds(split, per)

@@ -7,7 +7,9 @@ from typing import Any, Callable
 from robosteer.planners.base import Planner, PlannerRequest
 from robosteer.rollout.episode import EpisodeResult
 from robosteer.rollout.group import EpisodeGroup, RolloutConfig, RolloutStats, answer_round
+from robosteer.rollout.pool import process_rollout
 from robosteer.rollout.ray_pool import ray_rollout
+from robosteer.errors import RobosteerError
 
 
 def rollout(
@@ -34,7 +36,8 @@ def rollout(
     share its batch (batched equals sequential).
 
     ``cfg.workers > 0`` runs the envs in that many Ray workers (:mod:`robosteer.rollout.ray_pool`) with the
-    planner batched here: the same episodes, by test.
+    planner batched here, ``cfg.procs > 0`` in that many processes of this host (:mod:`robosteer.rollout.pool`):
+    the same episodes, by test.
     """
     if sample_seeds is not None and len(sample_seeds) != len(seeds):
         raise ValueError(f"{len(sample_seeds)} sample seeds for {len(seeds)} episodes")
@@ -42,6 +45,11 @@ def rollout(
         record[:] = [[] for _ in seeds]
     cfg = cfg or RolloutConfig()
     stats = stats if stats is not None else RolloutStats()
+    if cfg.workers > 0 and cfg.procs > 0:
+        raise RobosteerError("give --ray-workers or --procs, not both")
+    if cfg.procs > 0:
+        return process_rollout(task, seeds, planner, cfg, difficulty, keep_frames, record_every, stats, on_done,
+                               spec_transform, record, sample_seeds)
     if cfg.workers > 0:
         return ray_rollout(task, seeds, planner, cfg, difficulty, keep_frames, record_every, stats, on_done,
                            spec_transform, record, sample_seeds)

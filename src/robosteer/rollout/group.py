@@ -25,6 +25,7 @@ class RolloutConfig:
     oracle_stages: frozenset[str] | None = None  # stage verbs the oracle drives; None: the task's default
     actor: str = ""  # "" (the in-process grounded actor) or an actor server's URL, e.g. ws://127.0.0.1:8000
     workers: int = 0  # 0: envs in this process; N: in N Ray workers (ROBOSTEER_RAY_ADDRESS names a cluster)
+    procs: int = 0  # 0: envs in this process; N: in N worker processes of this host (rollout/pool.py)
     sample: bool = False  # greedy decode for evaluation
     temperature: float = 1.0
 

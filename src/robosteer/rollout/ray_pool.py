@@ -3,8 +3,9 @@
 ``rollout(..., cfg=RolloutConfig(workers=N))`` (or ``--ray-workers N`` on the CLI) splits the episodes over N
 Ray actors, each an :class:`~robosteer.rollout.driver.EpisodeGroup` (env, grounded actor, episode logic). A
 round asks every worker, in parallel, to step its episodes until each waits for the planner; the requests of
-all workers go to one ``generate`` call here; the completions go back. Finished episodes stream back with
-each round (``on_done`` fires as they arrive). The episodes are the ones the local driver runs for the same
+all workers go to one ``generate`` call here; the completions go back (the loop is
+:func:`robosteer.rollout.pool.drive`, shared with the local worker processes). Finished episodes stream back
+with each round (``on_done`` fires as they arrive). The episodes are the ones the local driver runs for the same
 seeds and sampling seeds (a test compares them), so the trainer and the evaluator switch by configuration
 alone.
 
@@ -22,7 +23,8 @@ from typing import Any, Callable, Iterator
 
 from robosteer.errors import RobosteerError
 from robosteer.planners.base import Planner, PlannerRequest
-from robosteer.rollout.group import EpisodeGroup, RolloutConfig, RolloutStats, answer_round
+from robosteer.rollout.group import EpisodeGroup, RolloutConfig, RolloutStats
+from robosteer.rollout.pool import chunks_of, drive
 from robosteer.rollout.episode import EpisodeResult
 
 
@@ -141,34 +143,15 @@ def ray_rollout(task: str, seeds: list[int], planner: Planner, cfg: RolloutConfi
     n = min(cfg.workers, len(seeds))
     ray = _ray(n)
     pool = workers(n)
-    chunks = [list(range(len(seeds)))[w::n] for w in range(n)]  # episode indices of each worker
+    chunks = chunks_of(len(seeds), n)
     ray.get([a.start.remote(task, [seeds[i] for i in c], cfg, difficulty, keep_frames, record_every,
                             spec_transform, planner.grounded) for a, c in zip(pool, chunks)])
-    results: list[EpisodeResult | None] = [None] * len(seeds)
-    seed_of = None if sample_seeds is None else dict(enumerate(sample_seeds))
-    answers: list[dict[int, Any]] = [{} for _ in pool]
-    local = [dict(enumerate(c)) for c in chunks]  # worker-local index -> episode index
-    while True:
-        rounds = ray.get([a.step.remote(ans) for a, ans in zip(pool, answers)])
-        reqs: dict[int, PlannerRequest] = {}
-        for c, (worker_reqs, finished) in zip(chunks, rounds):
-            for j, res in finished:
-                results[c[j]] = res
-                if on_done is not None:
-                    on_done(res)
-            for j, r in worker_reqs.items():
-                reqs[c[j]] = r
-        if not reqs:
-            break
-        outs = answer_round(planner, reqs, cfg, stats, seed_of)
-        if record is not None:
-            for i, comp in outs.items():
-                record[i].append((reqs[i], comp))
-        answers = [{j: outs[i] for j, i in loc.items() if i in outs} for loc in local]
+    res = drive(lambda answers: ray.get([a.step.remote(ans) for a, ans in zip(pool, answers)]), chunks, planner,
+                cfg, stats, on_done, record, sample_seeds)
     for steps, frames in ray.get([a.close.remote() for a in pool]):
         stats.env_steps += steps
         stats.frames_rendered += frames
-    return [r for r in results if r is not None]
+    return res
 
 
 __all__ = ["ray_rollout", "workers"]

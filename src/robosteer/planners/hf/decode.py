@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import contextlib
 import inspect
-from collections import OrderedDict
 from typing import Any, Callable, Iterator
 
 import torch
@@ -36,6 +35,7 @@ from torch import Tensor
 
 from robosteer.errors import RobosteerError
 from robosteer.planners.base import PlannerRequest
+from robosteer.planners.graphs import GraphSteps, batch_bucket
 from robosteer.planners.hf.compile import _compile_forwards, _swapped_forwards
 
 
@@ -103,7 +103,7 @@ def _layer_kv(cache: Any, i: int) -> tuple[Tensor, Tensor]:
     return cache.key_cache[i], cache.value_cache[i]
 
 
-class DecodeLoop:
+class DecodeLoop(GraphSteps):
     """Greedy / sampled decoding of a batch over a static KV cache, CUDA-graph captured on CUDA.
 
     ``prepare(last_tokens, prefix_mask, cache, rows, positions, max_new)`` then ``decode(pick, eos)``:
@@ -120,6 +120,8 @@ class DecodeLoop:
     and are never passed to ``pick``.
     """
 
+    name = "hf decode=graph"
+
     def __init__(self, model: Any, language_model: Any, lm_head: Any, use_graph: bool):
         self.model, self.lm, self.lm_head = model, language_model, lm_head
         self.layers = list(language_model.layers)
@@ -131,16 +133,9 @@ class DecodeLoop:
         params = inspect.signature(self.layers[0].forward).parameters
         self.cache_kw = "cache" if "cache" in params else "past_key_values"
         self._lora = [m for m in model.modules() if hasattr(m, "lora_A")]  # their adapter state keys a graph
-        self.use_graph = use_graph
-        self.graph_error: str | None = None
-        self._state: dict[str, Any] | None = None  # buffers (+ graph) of the current call
-        self._states: "OrderedDict[tuple, dict[str, Any]]" = OrderedDict()  # kept for reuse, least recent first
-        self.keep_bytes = 16 * 2**30  # the kept states' static KV buffers may hold this much (the current: always)
-        self.step_context: Callable[[], Any] = contextlib.nullcontext  # entered around every step run or captured
+        super().__init__(use_graph)
         self.variant: tuple = ()  # what step_context makes of a step (e.g. compiled or not): part of a graph's key
         self.check_every = 4  # decode steps between checks whether every row has ended
-        self.captures = 0  # CUDA graphs captured (a count for benchmarks and tests)
-        self.allocations = 0  # sets of static buffers built
 
     # ------------------------------------------------------------------ one step
     def _step(self, st: dict[str, Any]) -> Tensor:
@@ -163,49 +158,15 @@ class DecodeLoop:
         ``keep_bytes``. A rollout's calls cycle through a few batch buckets and prompt lengths, so after the
         first of each they replay a graph instead of capturing one."""
         slack = max(need // 4, 64)
-        fits = [k for k, st in self._states.items()
-                if k[0] == b and k[2:] == ident and need <= k[1] <= need + slack]
+        fits = [k for k in self._states if k[0] == b and k[2:] == ident and need <= k[1] <= need + slack]
         if fits:
-            key = min(fits, key=lambda k: k[1])
-            self._state = self._states.pop(key)  # out while trimming (never dropped), back in as the most recent
-            self._trim(self._state["bytes"])
-            self._states[key] = self._state
-            return self._state
-        key = (b, need) + ident
+            return self._reuse(min(fits, key=lambda k: k[1]))
         size = 2 * len(self.layers) * b * self.kv_heads * need * self.head_dim * torch.empty((), dtype=dtype).element_size()
-        self._state = None
-        self._trim(size)  # free before allocating
-        st = {"key": key, "bytes": size,
-              "kv": StaticKV(len(self.layers), (b, self.kv_heads, need, self.head_dim), dtype, device),
-              "tok": torch.zeros(b, dtype=torch.long, device=device),
-              "pos3": torch.zeros((3, b, 1), dtype=torch.long, device=device),
-              "mask": torch.zeros((b, 1, 1, need), dtype=dtype, device=device), "graph": None}
-        self.allocations += 1
-        self._states[key] = st
-        self._state = st
-        return st
-
-    def _trim(self, extra: int) -> None:
-        """Drop the least recently used kept states until they and ``extra`` more bytes fit ``keep_bytes``."""
-        while self._states and sum(st["bytes"] for st in self._states.values()) + extra > self.keep_bytes:
-            self._states.popitem(last=False)
-
-    def release(self) -> None:
-        """Free every kept state's static buffers and graph (training needs the memory; later calls rebuild)."""
-        self._state = None
-        self._states.clear()
-
-    def _capture(self, st: dict[str, Any]) -> None:
-        stream = torch.cuda.Stream()
-        stream.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(stream), self.step_context():  # warm-up (and compilation): recomputes step 0
-            self._step(st)  # exactly (idempotent writes)
-        torch.cuda.current_stream().wait_stream(stream)
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph), self.step_context():
-            self._step(st)
-        st["graph"] = graph
-        self.captures += 1
+        return self._keep_state((b, need) + ident, size, lambda: {
+            "kv": StaticKV(len(self.layers), (b, self.kv_heads, need, self.head_dim), dtype, device),
+            "tok": torch.zeros(b, dtype=torch.long, device=device),
+            "pos3": torch.zeros((3, b, 1), dtype=torch.long, device=device),
+            "mask": torch.zeros((b, 1, 1, need), dtype=dtype, device=device)})
 
     # ------------------------------------------------------------------ the loop
     @torch.no_grad()
@@ -262,28 +223,14 @@ class DecodeLoop:
             raise RuntimeError("DecodeLoop.decode before prepare")
         kv: StaticKV = st["kv"]
         device = st["tok"].device
-        use_graph = self.use_graph and device.type == "cuda"
-        if use_graph and st["graph"] is None:
-            try:
-                self._capture(st)
-            except Exception as e:  # a model whose step cannot be captured still decodes, eagerly; said once
-                import warnings
-
-                torch.cuda.synchronize()
-                self.use_graph, use_graph = False, False
-                self.graph_error = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
-                warnings.warn(f"hf decode=graph: CUDA graph capture failed, decoding eagerly ({self.graph_error})")
+        use_graph = self.graphed(st)
         eos_t = torch.tensor(eos, dtype=torch.long, device=device)
         n = st["rows_used"]  # the requests' rows; any after them only pad the batch to its bucket
         done = torch.zeros(n, dtype=torch.bool, device=device)
         max_new, steps = st.pop("steps_left"), 0
         for t in range(max_new):
-            if use_graph:
-                st["graph"].replay()
-                logits = st["logits"]
-            else:
-                with self.step_context():
-                    logits = self._step(st)
+            self.run(st, use_graph)
+            logits = st["logits"]
             nxt = pick(logits[:n])
             steps += 1
             done |= torch.isin(nxt, eos_t)
@@ -296,14 +243,6 @@ class DecodeLoop:
             kv.pos.add_(1)
             st["mask"].index_fill_(3, kv.pos, 0.0)
         return steps
-
-
-def batch_bucket(n: int) -> int:
-    """The batch size a decode graph is built for: the next power of two up to 64, then multiples of 64 (a
-    rollout's calls shrink as episodes end: 64, 57, 15, 9, 7, 6, ... become four shapes, not ten)."""
-    if n <= 64:
-        return 1 << max(0, (n - 1).bit_length())
-    return -(-n // 64) * 64
 
 
 def rope_positions(inner: Any, ids: list[int], image_token_id: int, grids: list[tuple[int, int, int]]) -> Any:

@@ -142,7 +142,11 @@ class Block(nn.Module):
         q, k, v = self.qkv(self.ln1(x)).chunk(3, dim=-1)
         q, k, v = self._split(q), self._split(k), self._split(v)
         if cache is not None:
-            if "cap" in cache:  # preallocated for ``cap`` positions: each step writes its slice, nothing is copied
+            if "slot" in cache:  # static buffers (the graph decode): one token written at a device-held index
+                cache["k"].index_copy_(2, cache["slot"], k)
+                cache["v"].index_copy_(2, cache["slot"], v)
+                k, v = cache["k"], cache["v"]
+            elif "cap" in cache:  # preallocated for ``cap`` positions: each step writes its slice, nothing is copied
                 n = cache.get("n", 0)
                 if "k" not in cache:
                     cache["k"] = k.new_empty(b, self.heads, cache["cap"], d // self.heads)

@@ -72,6 +72,8 @@ class TinyPlanner(TeacherForced, Planner):
     cache_frames = True  # reuse frame encodings / frozen frame memories while their weights are unchanged
     fast_decode = True  # _fast_decode_loop, and prompts run once per distinct request (False: the plain path, for
     # benchmarks and agreement tests)
+    graph_decode = "cuda"  # the on-device decode (planners/tiny/graph.py): "cuda" on CUDA devices, "always" (also
+    # eagerly elsewhere: tests), "never" (the host loops, for benchmarks and agreement tests)
 
     def __init__(self, cfg: TinyConfig | None = None, **overrides: Any):
         self.cfg = cfg or TinyConfig(**overrides)
@@ -85,6 +87,11 @@ class TinyPlanner(TeacherForced, Planner):
         self._gen = torch.Generator().manual_seed(self.cfg.seed + 1)
         self.device = torch.device("cpu")
         self._token = object()  # names this planner's weights in the frame caches (see _cache_tag)
+
+    @property
+    def frame_size(self) -> int:
+        """Frames are pooled to this size before the encoder (env worker processes send them pooled)."""
+        return self.cfg.image_size
 
     def to(self, device: str | torch.device) -> "TinyPlanner":
         """Move the weights (and every tensor built from now on) to ``device``; returns self."""
@@ -286,6 +293,13 @@ class TinyPlanner(TeacherForced, Planner):
         ids, key_mask = self._prompts(requests)
         mem_kv, mem_mask, share = self._memory_kv(requests, ids, key_mask)
         budget = min(self.cfg.max_new_tokens, self.cfg.max_len - ids.shape[1])
+        if self._use_graph(sample, gens):
+            caches: list[dict] = [{} for _ in self.model.blocks]
+            positions = (key_mask.cumsum(1) - 1).clamp(min=0)
+            last = self._prompt_pass(ids, key_mask, positions, mem_kv, mem_mask, caches, share)
+            rows = None if share is None else self._readers(share)[1]
+            return self._graph().decode(key_mask, mem_kv, mem_mask, caches, last, positions[:, -1], rows, budget,
+                                        sample, temperature, gens)
         fast = self.fast_decode
         caches: list[dict] = [{"cap": ids.shape[1] + budget * (1 + self.DRAFT)} if fast else {}
                               for _ in self.model.blocks]
@@ -302,6 +316,25 @@ class TinyPlanner(TeacherForced, Planner):
         with _decode_threads(self.device, b):
             return loop(b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, states, budget, sample, temperature,
                         gens, share)
+
+    def _use_graph(self, sample: bool, gens: list | None) -> bool:
+        """Whether this call decodes on the device: greedy or seeded sampling (an unseeded draw shares one
+        generator across the batch, which only the host loop reproduces), on CUDA unless told otherwise."""
+        mode = self.graph_decode
+        if mode not in ("cuda", "always", "never"):
+            raise RobosteerError(f"TinyPlanner.graph_decode must be cuda, always or never, got {mode!r}")
+        if (sample and gens is None) or not self.fast_decode or mode == "never":
+            return False
+        return mode == "always" or self.device.type == "cuda"
+
+    def _graph(self) -> Any:
+        """The device decode (built on first use; its kept buffers and graphs live with this planner)."""
+        g = self.__dict__.get("_graph_decode")
+        if g is None:
+            from robosteer.planners.tiny.graph import TinyDecodeGraph
+
+            g = self.__dict__["_graph_decode"] = TinyDecodeGraph(self)
+        return g
 
     @staticmethod
     def _readers(share: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
@@ -402,7 +435,12 @@ class TinyPlanner(TeacherForced, Planner):
 
     def reference(self) -> "TinyPlanner":
         """A frozen copy (for the KL term of the RL losses)."""
-        ref = copy.deepcopy(self)
+        graph = self.__dict__.pop("_graph_decode", None)  # its buffers and CUDA graphs are this planner's own
+        try:
+            ref = copy.deepcopy(self)
+        finally:
+            if graph is not None:
+                self._graph_decode = graph
         ref._token = object()  # its own weights: never served the policy's cached frame memories
         for p in ref.model.parameters():
             p.requires_grad_(False)

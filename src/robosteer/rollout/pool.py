@@ -1,0 +1,269 @@
+"""Rollouts with the envs in worker processes on this host and the planner batched in this process.
+
+:func:`drive` is the loop both kinds of workers share (Ray actors, :mod:`robosteer.rollout.ray_pool`, and the
+local processes here): a round asks every worker to apply its episodes' answers and step them until each waits
+for the planner; every worker's requests go to one ``generate``; the completions go back. Finished episodes
+stream back with each round. The episodes are the ones the local driver runs for the same seeds and sampling
+seeds (tests compare them).
+
+``RolloutConfig(procs=N)`` (``robosteer train --procs N``) runs the envs in N processes of this host, each an
+:class:`~robosteer.rollout.group.EpisodeGroup` with its share of the episodes. Each frame crosses the pipe once:
+a request names the frames it shows, and the frames this process has not yet seen travel with it, pooled to the
+planner's own input size when the planner has one (``Planner.frame_size``: the tiny planner reads 64 px). The
+processes (fresh interpreters) are started once and kept for the process. A worker that dies stops the rollout with a
+one-line error; the run's last checkpoint is left as it was.
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import socket
+import subprocess
+import sys
+import traceback
+from dataclasses import replace
+from multiprocessing.connection import Connection, wait
+from typing import Any, Callable
+
+from robosteer.errors import RobosteerError
+from robosteer.planners.base import Planner, PlannerRequest
+from robosteer.rollout.episode import EpisodeResult
+from robosteer.rollout.group import EpisodeGroup, RolloutConfig, RolloutStats, answer_round
+
+StepAll = Callable[[list[dict[int, Any]]], list[tuple[dict[int, PlannerRequest], list[tuple[int, EpisodeResult]]]]]
+
+
+def chunks_of(n_episodes: int, n_workers: int) -> list[list[int]]:
+    """The episode indices each worker runs (round-robin)."""
+    return [list(range(n_episodes))[w::n_workers] for w in range(n_workers)]
+
+
+def drive(step_all: StepAll, chunks: list[list[int]], planner: Planner, cfg: RolloutConfig, stats: RolloutStats,
+          on_done: Callable[[EpisodeResult], None] | None, record: list | None,
+          sample_seeds: list[int] | None) -> list[EpisodeResult]:
+    """Rounds until every worker's episodes are done; results in episode order. ``step_all(answers)`` hands
+    each worker its answers and returns each worker's ``(requests, finished)`` by worker-local index."""
+    results: list[EpisodeResult | None] = [None] * sum(len(c) for c in chunks)
+    seed_of = None if sample_seeds is None else dict(enumerate(sample_seeds))
+    answers: list[dict[int, Any]] = [{} for _ in chunks]
+    while True:
+        reqs: dict[int, PlannerRequest] = {}
+        for c, (worker_reqs, finished) in zip(chunks, step_all(answers)):
+            for j, res in finished:
+                results[c[j]] = res
+                if on_done is not None:
+                    on_done(res)
+            for j, r in worker_reqs.items():
+                reqs[c[j]] = r
+        if not reqs:
+            break
+        outs = answer_round(planner, reqs, cfg, stats, seed_of)
+        if record is not None:
+            for i, comp in outs.items():
+                record[i].append((reqs[i], comp))
+        answers = [{j: outs[i] for j, i in enumerate(c) if i in outs} for c in chunks]
+    return [r for r in results if r is not None]
+
+
+# ---------------------------------------------------------------------- the worker process
+class _Packer:
+    """Worker side: requests with their frames named by id; each frame sent once per rollout, pooled to
+    ``size`` px when given."""
+
+    def __init__(self, size: int | None):
+        self.size = size
+        self.ids: dict[int, int] = {}  # id(frame) -> frame id
+        self.alive: list[Any] = []  # the frames named, kept alive so their ids stay unique
+
+    def _frame(self, f: Any, new: dict[int, Any]) -> int:
+        k = self.ids.get(id(f))
+        if k is None:
+            k = self.ids[id(f)] = len(self.alive)
+            self.alive.append(f)
+            if self.size is not None and hasattr(f, "image") and f.image.shape[0] != self.size:
+                from robosteer.planners.prompt import downsample
+
+                f = replace(f, image=downsample(f.image, self.size))
+            new[k] = f
+        return k
+
+    def pack(self, reqs: dict[int, PlannerRequest]) -> tuple[dict[int, Any], dict[int, Any]]:
+        new: dict[int, Any] = {}
+        packed = {i: replace(r, window=[self._frame(f, new) for f in r.window],
+                             keyframes=[self._frame(f, new) for f in r.keyframes]) for i, r in reqs.items()}
+        return packed, new
+
+
+def _serve(fd: int) -> None:
+    """A worker process's main loop (started by :class:`EnvProcesses`)."""
+    conn = Connection(fd)
+    group: EpisodeGroup | None = None
+    packer = _Packer(None)
+    while True:
+        try:
+            msg, arg = conn.recv()
+        except EOFError:
+            return
+        try:
+            if msg == "start":
+                task, seeds, cfg, difficulty, keep_frames, record_every, spec_transform, grounded, size = arg
+                group = EpisodeGroup(task, seeds, cfg, difficulty, keep_frames, record_every, spec_transform,
+                                     grounded)
+                packer = _Packer(size)
+                reply: Any = None
+            elif msg == "step":
+                group.answer(arg)
+                reply = (packer.pack(group.requests()), group.take_finished())
+            elif msg == "close":
+                reply = group.close()
+                group, packer = None, _Packer(None)
+            else:  # "exit"
+                conn.send(("ok", None))
+                return
+            conn.send(("ok", reply))
+        except BaseException as e:  # said in one line by the parent
+            last = traceback.extract_tb(e.__traceback__)[-1]
+            conn.send(("error", f"{type(e).__name__}: {e} ({os.path.basename(last.filename)}:{last.lineno})"))
+
+
+# ---------------------------------------------------------------------- this process's side
+def _child_env() -> dict[str, str]:
+    """This process's environment, with this robosteer first on the path and one thread per worker."""
+    import robosteer
+
+    src = os.path.dirname(os.path.dirname(os.path.abspath(robosteer.__file__)))
+    path = os.pathsep.join(p for p in (src, os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1"}
+
+
+class EnvProcesses:
+    """``n`` worker processes, each holding one EpisodeGroup per rollout."""
+
+    def __init__(self, n: int):
+        # fresh interpreters (not fork: this process may hold a CUDA context and torch's thread pools), each
+        # reading its messages from one end of a socket pair
+        self.conns, self.procs = [], []
+        for _ in range(n):
+            mine, theirs = socket.socketpair()
+            fd = theirs.fileno()
+            p = subprocess.Popen([sys.executable, "-c", f"from robosteer.rollout.pool import _serve; _serve({fd})"],
+                                 pass_fds=(fd,), env=_child_env())
+            theirs.close()
+            self.conns.append(Connection(mine.detach()))
+            self.procs.append(p)
+        self.frames: list[dict[int, Any]] = [{} for _ in range(n)]
+        self.broken = False
+
+    def __len__(self) -> int:
+        return len(self.procs)
+
+    def _ask(self, messages: list[tuple[str, Any]]) -> list[Any]:
+        """Send each worker its message, then collect every reply (waiting on all at once); a worker that dies
+        or fails raises in one line."""
+        for c, m in zip(self.conns, messages):
+            try:
+                c.send(m)
+            except (BrokenPipeError, OSError):
+                self._died(self.conns.index(c))
+        replies: dict[int, Any] = {}
+        pending = {c: w for w, c in enumerate(self.conns[: len(messages)])}
+        while pending:
+            for c in wait(list(pending), timeout=1.0):
+                w = pending.pop(c)
+                try:
+                    kind, value = c.recv()
+                except (EOFError, OSError):
+                    self._died(w)
+                if kind == "error":
+                    self.broken = True
+                    raise RobosteerError(f"env worker {w}: {value}")
+                replies[w] = value
+            for c, w in list(pending.items()):
+                if self.procs[w].poll() is not None and not c.poll():
+                    self._died(w)
+        return [replies[w] for w in range(len(messages))]
+
+    def _died(self, w: int) -> None:
+        self.broken = True
+        p = self.procs[w]
+        try:
+            code = p.wait(timeout=1.0)
+        except subprocess.TimeoutExpired:
+            code = None
+        raise RobosteerError(f"env worker process {w} (pid {p.pid}) died (exit code {code}); the rollout "
+                             "stopped, the run's last checkpoint is intact (--resume continues it)")
+
+    def start(self, chunks: list[list[int]], task: str, seeds: list[int], cfg: RolloutConfig,
+              difficulty: str | None, keep_frames: bool, record_every: int | None, spec_transform: Any,
+              grounded: bool, size: int | None) -> None:
+        local = replace(cfg, procs=0)
+        self.frames = [{} for _ in self.conns]
+        self._ask([("start", (task, [seeds[i] for i in c], local, difficulty, keep_frames, record_every,
+                              spec_transform, grounded, size)) for c in chunks])
+
+    def step(self, answers: list[dict[int, Any]]):
+        out = []
+        for w, ((packed, new), finished) in enumerate(self._ask([("step", a) for a in answers])):
+            frames = self.frames[w]
+            frames.update(new)
+            reqs = {j: replace(r, window=[frames[k] for k in r.window], keyframes=[frames[k] for k in r.keyframes])
+                    for j, r in packed.items()}
+            out.append((reqs, finished))
+        return out
+
+    def close(self, n: int) -> list[tuple[int, int]]:
+        self.frames = [{} for _ in self.conns]
+        return self._ask([("close", None)] * n)
+
+    def shutdown(self) -> None:
+        for c in self.conns:
+            try:
+                c.send(("exit", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self.procs:
+            try:
+                p.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+_POOL: EnvProcesses | None = None
+
+
+def env_processes(n: int) -> EnvProcesses:
+    """``n`` worker processes, kept for this process (starting one costs about a second)."""
+    global _POOL
+    if _POOL is not None and (_POOL.broken or len(_POOL) < n):
+        _POOL.shutdown()
+        _POOL = None
+    if _POOL is None:
+        _POOL = EnvProcesses(n)
+    return _POOL
+
+
+@atexit.register
+def _shutdown() -> None:
+    if _POOL is not None:
+        _POOL.shutdown()
+
+
+def process_rollout(task: str, seeds: list[int], planner: Planner, cfg: RolloutConfig, difficulty: str | None,
+                    keep_frames: bool, record_every: int | None, stats: RolloutStats,
+                    on_done: Callable[[EpisodeResult], None] | None, spec_transform: Callable[[Any], Any] | None,
+                    record: list | None, sample_seeds: list[int] | None) -> list[EpisodeResult]:
+    n = min(cfg.procs, len(seeds))
+    pool = env_processes(n)
+    chunks = chunks_of(len(seeds), n)
+    size = None if keep_frames else getattr(planner, "frame_size", None)  # kept frames go into videos: full size
+    pool.start(chunks, task, seeds, cfg, difficulty, keep_frames, record_every, spec_transform, planner.grounded,
+               size)
+    res = drive(pool.step, chunks, planner, cfg, stats, on_done, record, sample_seeds)  # (only n workers asked)
+    for steps, frames in pool.close(n):
+        stats.env_steps += steps
+        stats.frames_rendered += frames
+    return res
+
+
+__all__ = ["EnvProcesses", "chunks_of", "drive", "env_processes", "process_rollout"]
