@@ -190,3 +190,44 @@ def test_determinism_check_refuses_bad_input_in_one_line_and_keeps_files(tmp_pat
     r = run("--out", str(keep))
     assert r.returncode == 2 and "holds other files" in r.stderr and r.stderr.strip().count("\n") == 0
     assert [p.name for p in keep.iterdir()] == ["results.json"]
+
+
+def test_the_gpu_presets_shape_on_the_cpu(tmp_path):
+    """The gpu preset's layout through the same code on the CPU: one shared SFT warm start, GRPO for every
+    training seed paired with it, the ablations for the first seed only, envs in worker processes, the DAPO
+    budget drawn at once."""
+    import dataclasses
+
+    p = dataclasses.replace(MICRO, name="micro-gpu", train_seeds=(0, 1), shared_sft=True, ablation_seeds=(0,),
+                            procs=2, rl_draw_all=True, rl_max_groups_drawn=2)
+    study = run_study(p, tmp_path / "g", log=lambda m: None, threads=1)
+    names = [c["name"] for c in study["conditions"]]
+    assert names == ["oracle", "memoryless", "none", "sft", "grpo", "grpo-reset", "grpo-no-fifo", "grpo-s1"]
+    assert not (tmp_path / "g" / "sft-s1").exists()
+    pairs = study["training_seeds"]["pairs"]["grpo vs sft"]
+    assert set(pairs) == {"0", "1"}  # both seeds' GRPO against the one warm start
+    cfg = json.loads((tmp_path / "g" / "grpo-s1" / "config.json").read_text())
+    assert cfg["init"].endswith("sft/checkpoints/000012") and cfg["procs"] == 2 and cfg["draw_all"] is True
+    ms = [json.loads(x) for x in (tmp_path / "g" / "grpo-s1" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["groups_drawn"] for m in ms if "groups_drawn" in m] == [2]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
+def test_gpu_preset_without_cuda_is_one_line_and_writes_nothing(tmp_path):
+    import subprocess
+    import sys
+
+    from robosteer.study.presets import auto_preset
+
+    assert auto_preset()[0] == "default"
+    out = tmp_path / "demo"
+    r = subprocess.run([sys.executable, "-m", "robosteer", "demo", "--preset", "gpu", "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "CUDA" in lines[0] and "--preset default" in lines[0], r.stderr
+    assert not out.exists()
+    r = subprocess.run([sys.executable, "-m", "robosteer", "train", "--preset", "gpu", "--init", "ckpt:x", "--out",
+                        str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "CUDA" in r.stderr
+    assert not out.exists()

@@ -53,6 +53,9 @@ def eval_cmd(
     actor: str = typer.Option("grounded", "--actor",
                               help="grounded (in process) or an actor server, e.g. ws://127.0.0.1:8000."),
     ray_workers: int = typer.Option(0, "--ray-workers", min=0, help="Run the envs in N Ray workers (0: here)."),
+    procs: int = typer.Option(0, "--procs", min=0, help="Run the envs in N worker processes of this host (0: here)."),
+    device: str = typer.Option("auto", "--device", help="Where a learned planner runs: auto (cuda when available) "
+                                                        "| cpu | cuda[:N]."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write the full result here."),
 ) -> None:
     """Evaluate a planner on held-out seeds; prints a table and writes JSON."""
@@ -69,11 +72,18 @@ def eval_cmd(
         seed_list, split_name = parse_seed_range(seeds), "custom"
     else:
         seed_list, split_name = split_seeds(split, episodes), split
+    from robosteer.runs import resolve_device
+
+    dev = resolve_device(device)
+    if ray_workers and procs:
+        raise RobosteerError("give --ray-workers or --procs, not both")
     pl = _make_planner(planner, model, hf)
+    if hasattr(pl, "to") and planner != "hf":  # an hf planner is placed by its own settings
+        pl.to(dev)
     if actor != "grounded" and not actor.startswith(("ws://", "wss://")):
         raise RobosteerError(f"--actor must be 'grounded' or a ws:// URL, got {actor!r}")
     cfg = RolloutConfig(memory=MemoryMode.parse(memory), oracle_stages=_oracle_stages(oracle_stages),
-                        actor="" if actor == "grounded" else actor, workers=ray_workers)
+                        actor="" if actor == "grounded" else actor, workers=ray_workers, procs=procs)
     out = _out_path(json_path)
     rows = []
     with Bar(len(seed_list) * len(tasks), f"eval {task} / {planner}", "episodes", terminal=console.is_terminal) as bar:
@@ -185,10 +195,12 @@ def demo(
     study_: str = typer.Option("memory", "--study",
                                help="memory: the memory-planner study | prompt: soft prompt and attention prefix "
                                     "GRPO on the frozen tiny VLA | guidance: samplers of a frozen video planner"),
-    preset: str = typer.Option("default", "--preset",
-                               help="memory: quick (about 3 min, CI) | default (at most 20 min) | lite (all SFT "
-                                    "data, about 23 min) | study (GRPO at 16 groups a step from SFT step 1,000: "
-                                    "hours). prompt: quick (about 3 min) | default (at most 25 min). guidance: quick | default"),
+    preset: str = typer.Option("auto", "--preset",
+                               help="memory: auto (gpu where CUDA is present, else default) | quick (about 3 min, "
+                                    "CI) | default (the CPU preset, at most 20 min) | gpu (one GPU, at most 10 "
+                                    "min) | lite (all SFT data, about 23 min) | study (GRPO at 16 groups a step "
+                                    "from SFT step 1,000: hours). prompt: quick (about 3 min) | default (at most "
+                                    "25 min). guidance: quick | default"),
     out: Optional[Path] = typer.Option(None, "--out", help="Study folder (a rerun resumes it; default "
                                                            "runs/demo, runs/demo-prompt or runs/demo-guidance)."),
     threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: torch's default)."),
@@ -210,6 +222,8 @@ def demo(
     if dist.env_size() > 1:  # its stages run in worker processes of their own, which must not join the group
         raise RobosteerError("robosteer demo runs as one process (its GRPO conditions train side by side in "
                              "--workers processes); start it without torchrun")
+    if study_ != "memory" and preset == "auto":
+        preset = "default"
     if study_ == "prompt":
         _demo_prompt(preset, out or Path("runs/demo-prompt"), threads)
         return
@@ -220,9 +234,17 @@ def demo(
         raise RobosteerError(f"unknown --study {study_!r}; choose memory, prompt or guidance")
     out = out or Path("runs/demo")
     from robosteer.study import run_study
+    from robosteer.study.presets import auto_preset, check_device, get_preset
     from robosteer.study.report import wall_text
 
-    study = run_study(preset, out, log=lambda m: console.print(m, markup=False, highlight=False), threads=threads,
+    if preset == "auto":
+        preset, why = auto_preset()
+        _say(f"preset {preset}: {why}")
+    p = get_preset(preset)
+    check_device(p)
+    if p.device != "cpu":  # the conditions share the GPU one after another; the envs use the cores
+        workers = workers or 1
+    study = run_study(p, out, log=lambda m: console.print(m, markup=False, highlight=False), threads=threads,
                      workers=workers or max(1, min(4, os.cpu_count() or 1)))
     table = Table(title=f"{study['task']}: held-out test seeds, {len(study['eval_seed_sets'])} seed sets")
     for col in ("condition", "memory", "success (mean ± std)", "pooled 95% CI", "valid/episodes", "progress"):

@@ -33,6 +33,14 @@ class StudyPreset:
     rl_freeze: str = "none"  # none | encoder | memory (RL trains the decoder only)
     rl_max_groups_drawn: int = 0  # DAPO budget per step (0: 3 x groups)
     train_seeds: tuple[int, ...] = (0,)  # one SFT warm start, and GRPO conditions from it, per training seed
+    device: str = "cpu"  # where the study's models train and evaluate (the gpu preset: cuda)
+    procs: int = 0  # env worker processes of RL and evaluation (-1: the host's cores less two, at most 12)
+    rl_draw_all: bool = False  # DAPO draws its whole budget in one batch (RLConfig.draw_all)
+    rl_beta_kl: float = -1.0  # RLConfig.beta_kl (< 0: the algorithm's default)
+    rl_scale_std: bool = False
+    rl_reward: str = "progress"
+    shared_sft: bool = False  # one SFT warm start (training seed 0's) for the GRPO conditions of every training seed
+    ablation_seeds: tuple[int, ...] | None = None  # training seeds that train the buffer ablations (None: all)
 
 
 STUDY_PRESETS: dict[str, StudyPreset] = {
@@ -53,6 +61,12 @@ STUDY_PRESETS: dict[str, StudyPreset] = {
     "study": StudyPreset("study", sft_episodes=2000, sft_preset="demo", sft_steps=1250, rl_steps=160,
                          group_size=8, groups=16, eval_sets=5, eval_episodes=200, rl_lr=1e-4, rl_init_step=1000,
                          rl_temperature=0.7, rl_freeze="memory", rl_max_groups_drawn=48, train_seeds=(0, 1, 2)),
+    # the main job on one GPU (chosen by itself where CUDA is present): the README's SFT recipe, GRPO from it with
+    # three training seeds and the buffer ablations, every row on 1,000 test seeds; at most 10 minutes on an H100
+    "gpu": StudyPreset("gpu", sft_episodes=2000, sft_preset="default", sft_steps=2500, rl_steps=40,
+                       group_size=8, groups=64, eval_sets=5, eval_episodes=200, rl_lr=1e-4, rl_init_step=2000,
+                       rl_temperature=1.0, rl_freeze="memory", rl_max_groups_drawn=192, train_seeds=(0, 1, 2),
+                       device="cuda", procs=-1, rl_draw_all=True, shared_sft=True, ablation_seeds=(0,)),
 }
 
 BASELINES = ("oracle", "memoryless", "none")
@@ -72,6 +86,32 @@ def get_preset(preset: str | StudyPreset) -> StudyPreset:
     return STUDY_PRESETS[preset]
 
 
+def env_procs(p: StudyPreset) -> int:
+    """The preset's env worker processes on this host."""
+    import os
+
+    return p.procs if p.procs >= 0 else max(0, min(12, (os.cpu_count() or 1) - 2))
+
+
+def auto_preset() -> tuple[str, str]:
+    """The memory study's preset when none is named, and why: ``gpu`` where torch sees CUDA, else ``default``."""
+    import torch
+
+    if torch.cuda.is_available():
+        return "gpu", f"CUDA is available ({torch.cuda.get_device_name(0)})"
+    return "default", "no CUDA device (the CPU preset; --preset gpu needs one)"
+
+
+def check_device(p: StudyPreset) -> None:
+    """A preset that needs CUDA, without it: one line naming the fix."""
+    if p.device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise RobosteerError(f"--preset {p.name} trains on CUDA, but torch sees no CUDA device; run it on a GPU "
+                                 "machine, or use --preset default (the CPU preset)")
+
+
 def eval_seed_sets(n_sets: int, per_set: int) -> list[list[int]]:
     """Disjoint consecutive blocks of the test split's first ``n_sets * per_set`` seeds."""
     lo = SPLITS["test"][0]
@@ -89,5 +129,5 @@ def seeded(name: str, seed: int) -> str:
     return name if seed == 0 else f"{name}-s{seed}"
 
 
-__all__ = ["BASELINES", "LABELS", "MEMORY_SEES", "STUDY_PRESETS", "StudyPreset", "condition_name",
-           "eval_seed_sets", "get_preset", "seeded"]
+__all__ = ["BASELINES", "LABELS", "MEMORY_SEES", "STUDY_PRESETS", "StudyPreset", "auto_preset", "check_device",
+           "condition_name", "env_procs", "eval_seed_sets", "get_preset", "seeded"]

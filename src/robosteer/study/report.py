@@ -111,7 +111,9 @@ def training_seed_summary(rows: list[dict[str, Any]], preset: StudyPreset) -> di
             continue
         per = {}
         for ts in preset.train_seeds:
-            ra, rb = by.get(seeded(a, ts)), by.get(seeded(b, ts))
+            # with one shared warm start every training seed's GRPO is paired with that one SFT row
+            ra, rb = (by.get(seeded(x, preset.train_seeds[0] if x == "sft" and preset.shared_sft else ts))
+                      for x in (a, b))
             if ra and rb and ra.get("outcomes") and rb.get("outcomes"):
                 per[str(ts)] = paired(ra["outcomes"], rb["outcomes"])
         if per:

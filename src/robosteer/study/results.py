@@ -76,15 +76,19 @@ def cached_eval(path: Path, spec: Any, planner: Any, cfg: Any) -> dict[str, Any]
     return res
 
 
-def evaluate_condition(c: Condition, task: str, sets: list[list[int]], out: Path) -> Condition:
-    """Evaluate ``c`` greedily on every seed set (a set already written under ``out/evals`` is read back)."""
+def evaluate_condition(c: Condition, task: str, sets: list[list[int]], out: Path, device: str = "cpu",
+                       procs: int = 0) -> Condition:
+    """Evaluate ``c`` greedily on every seed set (a set already written under ``out/evals`` is read back); a
+    learned planner runs on ``device``, the envs in ``procs`` worker processes (0: here)."""
     from robosteer.eval.evaluator import EvalSpec
     from robosteer.memory.window import MemoryMode
     from robosteer.planners import make_planner
     from robosteer.rollout import RolloutConfig
 
     planner = make_planner(c.planner)
-    cfg = RolloutConfig(memory=MemoryMode.parse(c.memory))
+    if device != "cpu" and hasattr(planner, "to"):
+        planner.to(device)
+    cfg = RolloutConfig(memory=MemoryMode.parse(c.memory), procs=procs)
     for j, seeds in enumerate(sets):
         c.sets.append(cached_eval(out / "evals" / f"{c.name}-set{j}.json", EvalSpec(task, c.planner, seeds, "test"),
                                   planner, cfg))

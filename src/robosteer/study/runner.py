@@ -25,7 +25,8 @@ from typing import Any, Callable
 from robosteer.envs.registry import get_task
 from robosteer.errors import RobosteerError
 from robosteer.runs import train_or_resume
-from robosteer.study.presets import BASELINES, StudyPreset, condition_name, eval_seed_sets, get_preset, seeded
+from robosteer.study.presets import (BASELINES, StudyPreset, check_device, condition_name, env_procs,
+                                     eval_seed_sets, get_preset, seeded)
 from robosteer.study.results import Condition, cached_eval, evaluate_condition
 from robosteer.study.stages import StageLedger, run_jobs
 
@@ -51,6 +52,7 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
     from robosteer.study.report import training_seed_summary, write_report
 
     p = get_preset(preset)
+    check_device(p)  # before anything is written
     if workers < 1:
         raise RobosteerError(f"--workers must be >= 1, got {workers}")
     if not p.train_seeds or len(set(p.train_seeds)) != len(p.train_seeds) or min(p.train_seeds) < 0:
@@ -76,10 +78,11 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
     sets = eval_seed_sets(p.eval_sets, p.eval_episodes)
     get_task(p.task)
 
+    procs = env_procs(p)
     conditions: list[Condition] = []
     for b in BASELINES:
         conditions.append(stages.run(f"baseline {b}", lambda b=b: evaluate_condition(Condition(b, b), p.task, sets,
-                                                                                     out)))
+                                                                                     out, procs=procs)))
 
     def suite_baselines() -> list[dict[str, Any]]:
         rows = []
@@ -106,14 +109,20 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
         stages.run("sft dataset", lambda: build_dataset(data, perm, p.sft_episodes, 16, swap_free=p.swap_free))
     jobs = []
     rl_runs = {}
+    place = {"device": p.device, "procs": procs}  # where a job's evaluation runs
     for ts in p.train_seeds:
-        sft_run = out / seeded("sft", ts)
-        sft_cfg = sft_preset(p.sft_preset, data=str(data), steps=p.sft_steps, threads=threads, seed=ts)
-        stages.run(seeded("sft", ts), lambda c=sft_cfg, r=sft_run: train_or_resume(train_sft, c, r, p.sft_steps))
+        sft_seed = p.train_seeds[0] if p.shared_sft else ts
+        sft_run = out / seeded("sft", sft_seed)
+        if sft_seed == ts:
+            sft_cfg = sft_preset(p.sft_preset, data=str(data), steps=p.sft_steps, threads=threads, seed=ts,
+                                 device=p.device)
+            stages.run(seeded("sft", ts), lambda c=sft_cfg, r=sft_run: train_or_resume(train_sft, c, r, p.sft_steps))
         warm = sft_run / "last" if not p.rl_init_step else sft_run / "checkpoints" / f"{p.rl_init_step:06d}"
-        jobs.append({"condition": Condition(seeded("sft", ts), f"ckpt:{warm}"), "task": p.task, "sets": sets,
-                     "out": str(out)})
-        for memory in ("standard",) + tuple(p.ablations):
+        if sft_seed == ts:
+            jobs.append({"condition": Condition(seeded("sft", ts), f"ckpt:{warm}"), "task": p.task, "sets": sets,
+                         "out": str(out), **place})
+        ablations = tuple(p.ablations) if p.ablation_seeds is None or ts in p.ablation_seeds else ()
+        for memory in ("standard",) + ablations:
             name = condition_name(memory, ts)
             run = out / name
             # the budget written out (not 0): each condition's saved config names the number it ran with
@@ -121,10 +130,12 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
                            group_size=p.group_size, groups_per_step=p.groups,
                            max_groups_drawn=p.rl_max_groups_drawn or 3 * p.groups, temperature=p.rl_temperature,
                            freeze=p.rl_freeze, lr=p.rl_lr, epochs=p.rl_epochs, eval_every=0,
-                           save_every=max(1, min(10, p.rl_steps // 4)), threads=threads, seed=ts)
+                           save_every=max(1, min(10, p.rl_steps // 4)), threads=threads, seed=ts,
+                           device=p.device, procs=procs, draw_all=p.rl_draw_all, beta_kl=p.rl_beta_kl,
+                           scale_std=p.rl_scale_std, reward=p.rl_reward)
             rl_runs[name] = run
             jobs.append({"condition": Condition(name, f"ckpt:{run / 'last'}", memory), "task": p.task, "sets": sets,
-                         "out": str(out), "rl": asdict(cfg), "run": str(run), "steps": p.rl_steps})
+                         "out": str(out), "rl": asdict(cfg), "run": str(run), "steps": p.rl_steps, **place})
     conditions += run_jobs(condition_job, jobs, workers, threads, stages, first=lambda j: bool(j.get("rl")))
 
     rows = [c.aggregate() for c in conditions]
@@ -160,7 +171,8 @@ def condition_job(job: dict[str, Any], threads: int = 0,
     if job.get("rl"):
         cfg = RLConfig(**{**job["rl"], "threads": threads or job["rl"]["threads"]})
         stages.run(f"train {c.name}", lambda: train_or_resume(train_rl, cfg, Path(job["run"]), job["steps"]))
-    c = stages.run(f"eval {c.name}", lambda: evaluate_condition(c, job["task"], job["sets"], Path(job["out"])))
+    c = stages.run(f"eval {c.name}", lambda: evaluate_condition(c, job["task"], job["sets"], Path(job["out"]),
+                                                                job.get("device", "cpu"), job.get("procs", 0)))
     return c, stages.times
 
 
