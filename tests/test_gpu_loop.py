@@ -178,3 +178,12 @@ def test_a_run_with_every_lever_resumes_to_the_uninterrupted_result(warm, tmp_pa
     assert any(not torch.equal(a[k], w[k]) for k in a)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert [m["rewards"] for m in ma] == [m["rewards"] for m in mb]
+
+
+def test_the_sft_build_in_worker_processes_writes_the_same_dataset(tmp_path):
+    from robosteer.sft.dataset import build_dataset
+
+    a = build_dataset(tmp_path / "here", episodes_per_task=6, val_episodes_per_task=2)
+    b = build_dataset(tmp_path / "procs", episodes_per_task=6, val_episodes_per_task=2, procs=2)
+    assert a["counts"]["train"]["swap_free_rows"] > 0  # the curriculum's transform travelled to the workers
+    assert a["sha256"] == b["sha256"] and a["counts"] == b["counts"]

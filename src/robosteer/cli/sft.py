@@ -25,6 +25,8 @@ def sft_build(
     image_size: int = typer.Option(64, "--image-size", help="Frames are pooled to this size."),
     swap_free: float = typer.Option(0.5, "--swap-free", help="Curriculum: fraction of training episodes of "
                                     "swap tasks run with the swaps replaced by waits (validation untouched)."),
+    procs: int = typer.Option(0, "--procs", min=0, help="Run the oracle's envs in N worker processes (0: here; "
+                                                       "the same dataset)."),
 ) -> None:
     """Run the oracle on train seeds and write a versioned SFT dataset (rows.jsonl + frames.npz + manifest)."""
     from robosteer.sft.dataset import build_dataset
@@ -36,7 +38,7 @@ def sft_build(
         raise RobosteerError(f"--image-size must divide 256 into a power of two (32, 64, 128, 256), got {image_size}")
     with Bar(len(names) * (episodes + val_episodes), "oracle episodes", "ep", terminal=console.is_terminal) as bar:
         man = build_dataset(out, tuple(names), episodes, val_episodes, difficulty, image_size, progress=bar.update,
-                            swap_free=swap_free)
+                            swap_free=swap_free, procs=procs)
     c = man["counts"]
     console.print(f"wrote {out}: {c['train']['rows']} train rows ({c['train']['frames']} frames), "
                   f"{c['val']['rows']} val rows, {man['build_s']:.1f}s")

@@ -26,6 +26,8 @@ class RolloutConfig:
     actor: str = ""  # "" (the in-process grounded actor) or an actor server's URL, e.g. ws://127.0.0.1:8000
     workers: int = 0  # 0: envs in this process; N: in N Ray workers (ROBOSTEER_RAY_ADDRESS names a cluster)
     procs: int = 0  # 0: envs in this process; N: in N worker processes of this host (rollout/pool.py)
+    frame_size: int | None = None  # worker processes pool every frame they send to this size (None: as the
+    # planner reads them; kept frames full size)
     sample: bool = False  # greedy decode for evaluation
     temperature: float = 1.0
 

@@ -9,7 +9,8 @@ seeds (tests compare them).
 ``RolloutConfig(procs=N)`` (``robosteer train --procs N``) runs the envs in N processes of this host, each an
 :class:`~robosteer.rollout.group.EpisodeGroup` with its share of the episodes. Each frame crosses the pipe once:
 a request names the frames it shows, and the frames this process has not yet seen travel with it, pooled to the
-planner's own input size when the planner has one (``Planner.frame_size``: the tiny planner reads 64 px). The
+planner's own input size when the planner has one (``Planner.frame_size``: the tiny planner reads 64 px), or
+to ``RolloutConfig.frame_size`` when that is set (kept frames too: the SFT dataset build stores 64 px frames). The
 processes (fresh interpreters) are started once and kept for the process. A worker that dies stops the rollout with a
 one-line error; the run's last checkpoint is left as it was.
 """
@@ -81,12 +82,24 @@ class _Packer:
         if k is None:
             k = self.ids[id(f)] = len(self.alive)
             self.alive.append(f)
-            if self.size is not None and hasattr(f, "image") and f.image.shape[0] != self.size:
-                from robosteer.planners.prompt import downsample
-
-                f = replace(f, image=downsample(f.image, self.size))
-            new[k] = f
+            new[k] = self.pooled(f)
         return k
+
+    def pooled(self, f: Any) -> Any:
+        if self.size is None or not hasattr(f, "image") or f.image.shape[0] == self.size:
+            return f
+        from robosteer.planners.prompt import downsample
+
+        return replace(f, image=downsample(f.image, self.size))
+
+    def results(self, finished: list[tuple[int, EpisodeResult]]) -> list[tuple[int, EpisodeResult]]:
+        """Finished episodes, their kept frames pooled like the requests' (``size`` given for them)."""
+        out = []
+        for j, r in finished:
+            if r.frames and self.size is not None:
+                r = replace(r, frames={k: self.pooled(f) for k, f in r.frames.items()})
+            out.append((j, r))
+        return out
 
     def pack(self, reqs: dict[int, PlannerRequest]) -> tuple[dict[int, Any], dict[int, Any]]:
         new: dict[int, Any] = {}
@@ -114,7 +127,7 @@ def _serve(fd: int) -> None:
                 reply: Any = None
             elif msg == "step":
                 group.answer(arg)
-                reply = (packer.pack(group.requests()), group.take_finished())
+                reply = (packer.pack(group.requests()), packer.results(group.take_finished()))
             elif msg == "close":
                 reply = group.close()
                 group, packer = None, _Packer(None)
@@ -256,7 +269,9 @@ def process_rollout(task: str, seeds: list[int], planner: Planner, cfg: RolloutC
     n = min(cfg.procs, len(seeds))
     pool = env_processes(n)
     chunks = chunks_of(len(seeds), n)
-    size = None if keep_frames else getattr(planner, "frame_size", None)  # kept frames go into videos: full size
+    # the frames sent: cfg.frame_size when given (then kept frames too), else the planner's own size for the
+    # requests (kept frames go into videos: full size)
+    size = cfg.frame_size or (None if keep_frames else getattr(planner, "frame_size", None))
     pool.start(chunks, task, seeds, cfg, difficulty, keep_frames, record_every, spec_transform, planner.grounded,
                size)
     res = drive(pool.step, chunks, planner, cfg, stats, on_done, record, sample_seeds)  # (only n workers asked)

@@ -19,7 +19,7 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -93,6 +93,17 @@ def swap_free_seed(seed: int, fraction: float) -> bool:
     return fraction > 0 and float(episode_rng(seed, "curriculum").random()) < fraction
 
 
+class _SwapFree:
+    """The curriculum's spec transform: the seeds in ``seeds`` run with every swap replaced by a wait (a class,
+    not a closure, so it travels to env worker processes)."""
+
+    def __init__(self, seeds: frozenset[int]):
+        self.seeds = seeds
+
+    def __call__(self, spec: Any) -> Any:
+        return without_swaps(spec) if spec.seed in self.seeds else spec
+
+
 def _collect(task: str, seeds: list[int], difficulty: str | None, size: int, cfg: RolloutConfig,
              frames: list[np.ndarray], progress: Callable[[int], None] | None,
              swap_free: float = 0.0) -> list[SFTRow]:
@@ -100,14 +111,12 @@ def _collect(task: str, seeds: list[int], difficulty: str | None, size: int, cfg
     results = []
     still = {s for s in seeds if swap_free_seed(s, swap_free) and _has_swaps(get_task(task).spec(s, difficulty))}
 
-    def transform(spec: Any) -> Any:
-        return without_swaps(spec) if spec.seed in still else spec
-
-    for lo in range(0, len(seeds), 64):
-        results += rollout(task, seeds[lo : lo + 64], OraclePlanner(), cfg, difficulty, keep_frames=True,
-                           spec_transform=transform if still else None)
+    batch = 64 * max(1, cfg.procs)  # worker processes: a batch of 64 episodes each
+    for lo in range(0, len(seeds), batch):
+        results += rollout(task, seeds[lo : lo + batch], OraclePlanner(), replace(cfg, frame_size=size), difficulty,
+                           keep_frames=True, spec_transform=_SwapFree(frozenset(still)) if still else None)
         if progress:
-            progress(len(seeds[lo : lo + 64]))
+            progress(len(seeds[lo : lo + batch]))
     for res in results:
         ids: dict[int, int] = {}
 
@@ -156,12 +165,14 @@ def _write_split(d: Path, rows: list[SFTRow], frames: list[np.ndarray], size: in
 def build_dataset(out: str | Path, tasks: tuple[str, ...] = PERMANENCE, episodes_per_task: int = 2000,
                   val_episodes_per_task: int = 32, difficulty: str | None = None, image_size: int = 64,
                   oracle_stages: frozenset[str] | None = None, first_seed: int | None = None,
-                  progress: Callable[[int], None] | None = None, swap_free: float = 0.5) -> dict[str, Any]:
+                  progress: Callable[[int], None] | None = None, swap_free: float = 0.5,
+                  procs: int = 0) -> dict[str, Any]:
     """Run the oracle on train (and val) seeds of ``tasks`` and write the dataset folder.
 
     ``swap_free``: the fraction of *training* episodes of tasks with swaps that run with every swap replaced
     by a wait (a curriculum: there the target never moves, so reading the buffer pays off before swap
-    tracking is learned). Validation rows always come from the task as evaluated.
+    tracking is learned). Validation rows always come from the task as evaluated. ``procs``: the oracle's
+    episodes run in that many env worker processes (the same dataset, checksums included).
     """
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -173,7 +184,9 @@ def build_dataset(out: str | Path, tasks: tuple[str, ...] = PERMANENCE, episodes
     if not 0.0 <= swap_free <= 1.0:
         raise RobosteerError(f"--swap-free must be in [0, 1], got {swap_free}")
     t0 = time.perf_counter()
-    cfg = RolloutConfig(oracle_stages=oracle_stages)
+    if procs < 0:
+        raise RobosteerError(f"--procs must be >= 0, got {procs}")
+    cfg = RolloutConfig(oracle_stages=oracle_stages, procs=procs)
     lo_train = SPLITS["train"][0] if first_seed is None else first_seed
     parts, counts, seeds_info = {}, {}, {}
     for split, n, lo in (("train", episodes_per_task, lo_train), ("val", val_episodes_per_task, SPLITS["val"][0])):

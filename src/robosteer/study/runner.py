@@ -106,7 +106,8 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
 
             shutil.rmtree(data)
         perm = tuple(resolve_tasks("suite:permanence"))  # the embedded four (not their ManiSkill versions)
-        stages.run("sft dataset", lambda: build_dataset(data, perm, p.sft_episodes, 16, swap_free=p.swap_free))
+        stages.run("sft dataset", lambda: build_dataset(data, perm, p.sft_episodes, 16, swap_free=p.swap_free,
+                                                        procs=procs))
     jobs = []
     rl_runs = {}
     place = {"device": p.device, "procs": procs}  # where a job's evaluation runs
