@@ -62,7 +62,9 @@ cfg = RLConfig(algo="grpo", init="ckpt:" + a["init"], task=a["task"], steps=a["s
 t0 = time.perf_counter()
 train_rl(cfg, a["out"])
 ms = [json.loads(x) for x in open(a["out"] + "/metrics.jsonl").read().splitlines()]
-print("RESULT " + json.dumps({"wall_s": time.perf_counter() - t0, "steps": [m for m in ms if "reward_mean" in m]}))
+from robosteer.planners.graphs import GraphSteps
+print("RESULT " + json.dumps({"wall_s": time.perf_counter() - t0, "steps": [m for m in ms if "reward_mean" in m],
+                              "graph_captures": GraphSteps.total_captures}))
 """
 
 
@@ -86,7 +88,7 @@ def _reference_tree(ref: str, tmp: Path) -> Path:
 
 
 def _child_steps(src: Path, args: dict) -> dict:
-    env = {**os.environ, "PYTHONPATH": str(src)}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(src), os.environ.get("PYTHONPATH", "")) if p)}
     out = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(args)], env=env, capture_output=True, text=True)
     if out.returncode != 0:
         raise SystemExit(f"the GRPO run under {src} failed:\n{out.stderr[-2000:]}")
@@ -98,15 +100,17 @@ LEVERS_OFF = {"graph": "never", "draw_all": False, "procs": 0}  # the GPU loop's
 
 
 def speed_comparison(init: str, against: str, rounds: int, steps: int, groups: int, k: int, threads: int,
-                     task: str, tmp: Path, device: str = "cpu", levers: dict | None = None) -> dict:
+                     task: str, tmp: Path, device: str = "cpu", levers: dict | None = None, skip: int = 0) -> dict:
     """Episodes per second of this tree against ``against``, alternating child runs (``rounds`` each).
     ``against="off"``: this tree with the GPU loop's levers off (``LEVERS_OFF``) is the reference; the current
-    runs use ``levers``."""
-    if against == "off":
+    runs use ``levers``. ``skip``: leave each run's first steps out of the figures (start-up)."""
+    if against == "off":  # also: the current levers on the reference's draws (the same episodes: same rewards)
         trees = {"reference": (REPO / "src", LEVERS_OFF), "current": (REPO / "src", levers or {})}
+        if (levers or {}).get("draw_all"):
+            trees["same_draws"] = (REPO / "src", {**levers, "draw_all": False})
     else:
         trees = {"reference": (_reference_tree(against, tmp) / "src", {}), "current": (REPO / "src", levers or {})}
-    runs: dict[str, list] = {"reference": [], "current": []}
+    runs: dict[str, list] = {name: [] for name in trees}
     for r in range(rounds):
         for name, (src, lv) in trees.items():
             args = {"init": init, "task": task, "steps": steps, "k": k, "groups": groups, "threads": threads,
@@ -116,8 +120,9 @@ def speed_comparison(init: str, against: str, rounds: int, steps: int, groups: i
     out: dict = {"against": against, "rounds": rounds, "steps_per_run": steps, "groups": groups, "group_size": k,
                  "threads": threads, "device": device, "levers": {n: lv for n, (_, lv) in trees.items()},
                  "settings": "temperature 0.7, --freeze memory, at most 3 x groups drawn"}
+    out["skipped_first_steps"] = skip
     for name, rs in runs.items():
-        ms = [m for r in rs for m in r["steps"]]
+        ms = [m for r in rs for m in r["steps"][skip:]]  # the first steps pay for start-up (workers, graphs)
         t = sum(m["time_step_s"] for m in ms)
         gen = sum(m["time_generate_s"] for m in ms)
         env = sum(m["time_env_s"] for m in ms)
@@ -129,9 +134,13 @@ def speed_comparison(init: str, against: str, rounds: int, steps: int, groups: i
                      "split_s_per_step": {"env": env / len(ms), "generate": gen / len(ms), "learn": learn / len(ms),
                                           "other": (t - env - gen - learn) / len(ms)},
                      "planner_calls_per_step": sum(m["planner_calls"] for m in ms) / len(ms),
-                     "rewards_sha256": _digest([m["rewards"] for m in ms])}
+                     "rewards_sha256": _digest([m["rewards"] for m in ms]),
+                     "graph_captures": [r.get("graph_captures", 0) for r in rs]}
     out["speedup_episodes_per_s"] = out["current"]["episodes_per_s"] / out["reference"]["episodes_per_s"]
     out["same_rewards"] = out["current"]["rewards_sha256"] == out["reference"]["rewards_sha256"]
+    if "same_draws" in out:
+        out["same_draws_same_rewards"] = out["same_draws"]["rewards_sha256"] == out["reference"]["rewards_sha256"]
+        out["speedup_same_draws"] = out["same_draws"]["episodes_per_s"] / out["reference"]["episodes_per_s"]
     return out
 
 
@@ -298,6 +307,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", help="cpu | cuda (speed)")
     ap.add_argument("--procs", type=int, default=0, help="env worker processes of the current runs (speed)")
     ap.add_argument("--draw-all", action="store_true", help="the current runs draw the DAPO budget at once (speed)")
+    ap.add_argument("--skip-steps", type=int, default=0, help="first steps of each run left out (start-up; speed)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     import torch
@@ -316,15 +326,19 @@ def main() -> None:
             if "speed" in sections:
                 sp = res["speed"] = speed_comparison(init, a.against, a.rounds, a.speed_steps, a.speed_groups,
                                                      a.group_size, a.threads, a.task, Path(t), a.device,
-                                                     {"graph": "cuda", "draw_all": a.draw_all, "procs": a.procs})
-                for name in ("reference", "current"):
+                                                     {"graph": "cuda", "draw_all": a.draw_all, "procs": a.procs},
+                                                     a.skip_steps)
+                for name in [n for n in ("reference", "current", "same_draws") if n in sp]:
                     r = sp[name]
                     sl = r["split_s_per_step"]
-                    print(f"{name:9s} ({a.against if name == 'reference' else 'this tree'}): "
+                    print(f"{name:10s} ({a.against if name == 'reference' else 'this tree'}): "
                           f"{r['episodes_per_s']:.2f} episodes/s ({r['kept_episodes_per_s']:.2f} kept); a step "
                           f"{r['time_s'] / r['steps']:.1f}s = env {sl['env']:.1f} + generate {sl['generate']:.1f} + "
                           f"learn {sl['learn']:.1f} + other {sl['other']:.1f}")
                 print(f"speed-up {sp['speedup_episodes_per_s']:.2f}x; same rewards: {sp['same_rewards']}")
+                if "same_draws" in sp:
+                    print(f"the levers on the reference's draws: {sp['speedup_same_draws']:.2f}x; same rewards: "
+                          f"{sp['same_draws_same_rewards']}")
             if "shared" in sections:
                 shared = res["shared_memory"] = shared_memory_comparison(init, a.groups, a.group_size, a.steps,
                                                                          a.task, Path(t))

@@ -24,6 +24,12 @@ from typing import Any, Callable
 import torch
 
 
+def pow2_bucket(n: int) -> int:
+    """The next power of two (a coarser bucket than :func:`batch_bucket`: for a small model the padded rows cost
+    less than capturing another graph)."""
+    return 1 << max(0, (n - 1).bit_length())
+
+
 def batch_bucket(n: int) -> int:
     """The batch size a decode graph is built for: the next power of two up to 64, then multiples of 64 (a
     rollout's calls shrink as episodes end: 64, 57, 15, 9, 7, 6, ... become four shapes, not ten)."""
@@ -36,6 +42,7 @@ class GraphSteps:
     """Kept static states (and their CUDA graphs) by key, and running one step of a state."""
 
     name = "decode"  # in the warning of a failed capture
+    total_captures = 0  # graphs captured by every instance in this process (benchmarks)
 
     def __init__(self, use_graph: bool, keep_bytes: int = 16 * 2**30):
         self.use_graph = use_graph
@@ -95,6 +102,7 @@ class GraphSteps:
             self._step(st)
         st["graph"] = graph
         self.captures += 1
+        GraphSteps.total_captures += 1
 
     def graphed(self, st: dict[str, Any]) -> bool:
         """Whether ``st``'s steps replay a graph (capturing it now if needed). A step that cannot be captured
@@ -125,4 +133,4 @@ class GraphSteps:
             return self._step(st)
 
 
-__all__ = ["GraphSteps", "batch_bucket"]
+__all__ = ["GraphSteps", "batch_bucket", "pow2_bucket"]

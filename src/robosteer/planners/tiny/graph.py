@@ -16,8 +16,8 @@ decode loop uses):
 * record the token and its log-probability in ``[B, budget]`` buffers.
 
 The host reads the outputs once at the end (and checks every ``check_every`` steps whether every row has
-emitted EOS). Batches are padded to :func:`~robosteer.planners.graphs.batch_bucket` rows, memories to a multiple
-of ``FRAME_BUCKET`` frames and the cache to a multiple of 16 slots, so a rollout's calls replay a few graphs.
+emitted EOS). Batches are padded to a power of two of rows, memories to 4, 8 or 16 frames and the cache to a multiple of 32
+slots, so a rollout's calls replay a few graphs (a capture costs more than the padded rows).
 Unseeded sampling (one generator for the batch) keeps the host loop.
 """
 
@@ -30,10 +30,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from robosteer.planners.base import Completion
-from robosteer.planners.graphs import GraphSteps, batch_bucket
+from robosteer.planners.graphs import GraphSteps, pow2_bucket
 from robosteer.planners.tokenizer import EOS
 
-FRAME_BUCKET = 4  # frame memories are padded to a multiple of this many frames (64 tokens each)
+FRAME_BUCKET = 4  # frame memories are padded to at least this many frames (64 tokens each), then powers of two
 
 
 class TinyDecodeGraph(GraphSteps):
@@ -130,10 +130,10 @@ class TinyDecodeGraph(GraphSteps):
         (None: row order). ``gens``: one CPU generator per row (seeded sampling), None for greedy."""
         n, p = key_mask.shape
         dev = last.device
-        b = batch_bucket(n)
+        b = pow2_bucket(n)
         m = mem_mask.shape[-1]
-        mem = -(-m // (64 * FRAME_BUCKET)) * 64 * FRAME_BUCKET
-        length = -(-(p + budget) // 16) * 16
+        mem = 64 * max(FRAME_BUCKET, pow2_bucket(-(-m // 64)))  # 4, 8 or 16 frames
+        length = -(-(p + budget) // 32) * 32
         dtype = mem_kv[0][0].dtype
         constrained = bool(self.pl.cfg.constrained)
         st = self._buffers(b, length, mem, budget, sample, constrained, dtype, dev)
