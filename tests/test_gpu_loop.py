@@ -88,7 +88,8 @@ def test_the_reference_copy_leaves_the_decode_state_behind(warm, requests):
         pl.generate(requests[:1])
 
 
-def test_process_rollout_equals_the_local_one_with_pooled_frames(warm):
+@pytest.mark.parametrize("cohorts", [1, 2])
+def test_process_rollout_equals_the_local_one_with_pooled_frames(warm, cohorts):
     from robosteer.planners.base import load_planner
     from robosteer.rollout import RolloutConfig, RolloutStats, rollout
 
@@ -98,11 +99,14 @@ def test_process_rollout_equals_the_local_one_with_pooled_frames(warm):
     for procs in (0, 2):
         rec: list = []
         stats = RolloutStats()
-        res = rollout("PatternLock", seeds, pl, RolloutConfig(sample=True, temperature=1.5, procs=procs), "easy",
+        res = rollout("PatternLock", seeds, pl, RolloutConfig(sample=True, temperature=1.5, procs=procs,
+                                                                cohorts=cohorts), "easy",
                       stats=stats, record=rec, sample_seeds=ss)
         out[procs] = ([(r.seed, r.progress, r.success, r.steps, r.status) for r in res],
                       [[c.token_ids for _, c in ep] for ep in rec], stats.env_steps, rec)
     assert out[0][:3] == out[2][:3]
+    if cohorts == 2:  # the halves took turns: more, smaller planner calls than rounds of the whole batch
+        assert stats.planner_calls > max(len(ep) for ep in out[2][3])
     assert out[2][2] > 0
     local_frame, sent_frame = out[0][3][0][1][0].window[-1], out[2][3][0][1][0].window[-1]
     assert local_frame.image.shape[0] == 256 and sent_frame.image.shape[0] == 64  # pooled in the worker

@@ -28,6 +28,7 @@ class RolloutConfig:
     procs: int = 0  # 0: envs in this process; N: in N worker processes of this host (rollout/pool.py)
     frame_size: int | None = None  # worker processes pool every frame they send to this size (None: as the
     # planner reads them; kept frames full size)
+    cohorts: int = 0  # env workers in this many halves taking turns with the planner (0: 2 with a CUDA planner)
     sample: bool = False  # greedy decode for evaluation
     temperature: float = 1.0
 

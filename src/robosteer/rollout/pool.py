@@ -25,14 +25,23 @@ import sys
 import traceback
 from dataclasses import replace
 from multiprocessing.connection import Connection, wait
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
 from robosteer.errors import RobosteerError
 from robosteer.planners.base import Planner, PlannerRequest
 from robosteer.rollout.episode import EpisodeResult
 from robosteer.rollout.group import EpisodeGroup, RolloutConfig, RolloutStats, answer_round
 
-StepAll = Callable[[list[dict[int, Any]]], list[tuple[dict[int, PlannerRequest], list[tuple[int, EpisodeResult]]]]]
+Reply = tuple[dict[int, PlannerRequest], list[tuple[int, EpisodeResult]]]  # a worker's requests and finished
+
+
+class Workers(Protocol):
+    """What :func:`drive` needs of a set of workers: hand worker ``w`` its answers (and let it step), and collect
+    the ``(requests, finished)`` of workers ``ws`` by worker-local index."""
+
+    def send(self, w: int, answers: dict[int, Any]) -> None: ...
+
+    def recv(self, ws: list[int]) -> list[Reply]: ...
 
 
 def chunks_of(n_episodes: int, n_workers: int) -> list[list[int]]:
@@ -40,30 +49,41 @@ def chunks_of(n_episodes: int, n_workers: int) -> list[list[int]]:
     return [list(range(n_episodes))[w::n_workers] for w in range(n_workers)]
 
 
-def drive(step_all: StepAll, chunks: list[list[int]], planner: Planner, cfg: RolloutConfig, stats: RolloutStats,
+def drive(workers: Workers, chunks: list[list[int]], planner: Planner, cfg: RolloutConfig, stats: RolloutStats,
           on_done: Callable[[EpisodeResult], None] | None, record: list | None,
-          sample_seeds: list[int] | None) -> list[EpisodeResult]:
-    """Rounds until every worker's episodes are done; results in episode order. ``step_all(answers)`` hands
-    each worker its answers and returns each worker's ``(requests, finished)`` by worker-local index."""
+          sample_seeds: list[int] | None, cohorts: int = 1) -> list[EpisodeResult]:
+    """Rounds until every worker's episodes are done; results in episode order.
+
+    ``cohorts = 2`` splits the workers in two halves that take turns: while the planner answers one half's
+    requests the other half's envs step, so env time hides behind planner time (worth it where the planner runs
+    on a GPU; on a CPU the two compete for the cores). Each episode's requests are the same either way."""
     results: list[EpisodeResult | None] = [None] * sum(len(c) for c in chunks)
     seed_of = None if sample_seeds is None else dict(enumerate(sample_seeds))
-    answers: list[dict[int, Any]] = [{} for _ in chunks]
-    while True:
-        reqs: dict[int, PlannerRequest] = {}
-        for c, (worker_reqs, finished) in zip(chunks, step_all(answers)):
-            for j, res in finished:
-                results[c[j]] = res
-                if on_done is not None:
-                    on_done(res)
-            for j, r in worker_reqs.items():
-                reqs[c[j]] = r
-        if not reqs:
-            break
-        outs = answer_round(planner, reqs, cfg, stats, seed_of)
-        if record is not None:
-            for i, comp in outs.items():
-                record[i].append((reqs[i], comp))
-        answers = [{j: outs[i] for j, i in enumerate(c) if i in outs} for c in chunks]
+    ws = list(range(len(chunks)))
+    groups = [g for g in (ws[k::cohorts] for k in range(max(1, min(cohorts, len(ws))))) if g]
+    for w in ws:
+        workers.send(w, {})
+    live = list(groups)
+    while live:
+        for co in list(live):
+            reqs: dict[int, PlannerRequest] = {}
+            for w, (worker_reqs, finished) in zip(co, workers.recv(co)):
+                c = chunks[w]
+                for j, res in finished:
+                    results[c[j]] = res
+                    if on_done is not None:
+                        on_done(res)
+                for j, r in worker_reqs.items():
+                    reqs[c[j]] = r
+            if not reqs:
+                live.remove(co)
+                continue
+            outs = answer_round(planner, reqs, cfg, stats, seed_of)
+            if record is not None:
+                for i, comp in outs.items():
+                    record[i].append((reqs[i], comp))
+            for w in co:
+                workers.send(w, {j: outs[i] for j, i in enumerate(chunks[w]) if i in outs})
     return [r for r in results if r is not None]
 
 
@@ -171,16 +191,17 @@ class EnvProcesses:
     def __len__(self) -> int:
         return len(self.procs)
 
-    def _ask(self, messages: list[tuple[str, Any]]) -> list[Any]:
-        """Send each worker its message, then collect every reply (waiting on all at once); a worker that dies
-        or fails raises in one line."""
-        for c, m in zip(self.conns, messages):
-            try:
-                c.send(m)
-            except (BrokenPipeError, OSError):
-                self._died(self.conns.index(c))
+    def _post(self, w: int, message: tuple[str, Any]) -> None:
+        try:
+            self.conns[w].send(message)
+        except (BrokenPipeError, OSError):
+            self._died(w)
+
+    def _collect(self, ws: list[int]) -> list[Any]:
+        """The replies of workers ``ws`` (waiting on all at once); a worker that dies or fails raises in one
+        line."""
         replies: dict[int, Any] = {}
-        pending = {c: w for w, c in enumerate(self.conns[: len(messages)])}
+        pending = {self.conns[w]: w for w in ws}
         while pending:
             for c in wait(list(pending), timeout=1.0):
                 w = pending.pop(c)
@@ -195,7 +216,13 @@ class EnvProcesses:
             for c, w in list(pending.items()):
                 if self.procs[w].poll() is not None and not c.poll():
                     self._died(w)
-        return [replies[w] for w in range(len(messages))]
+        return [replies[w] for w in ws]
+
+    def _ask(self, messages: list[tuple[str, Any]]) -> list[Any]:
+        """Send worker ``w`` message ``w``, then collect every reply."""
+        for w, m in enumerate(messages):
+            self._post(w, m)
+        return self._collect(list(range(len(messages))))
 
     def _died(self, w: int) -> None:
         self.broken = True
@@ -215,9 +242,12 @@ class EnvProcesses:
         self._ask([("start", (task, [seeds[i] for i in c], local, difficulty, keep_frames, record_every,
                               spec_transform, grounded, size)) for c in chunks])
 
-    def step(self, answers: list[dict[int, Any]]):
+    def send(self, w: int, answers: dict[int, Any]) -> None:
+        self._post(w, ("step", answers))
+
+    def recv(self, ws: list[int]) -> list[Reply]:
         out = []
-        for w, ((packed, new), finished) in enumerate(self._ask([("step", a) for a in answers])):
+        for w, ((packed, new), finished) in zip(ws, self._collect(ws)):
             frames = self.frames[w]
             frames.update(new)
             reqs = {j: replace(r, window=[frames[k] for k in r.window], keyframes=[frames[k] for k in r.keyframes])
@@ -262,6 +292,15 @@ def _shutdown() -> None:
         _POOL.shutdown()
 
 
+def cohorts_for(cfg: RolloutConfig, planner: Planner, n_workers: int) -> int:
+    """``cfg.cohorts``, or by itself (0): two where the planner runs on a GPU and there are two workers or more
+    (env time then hides behind planner time), else one."""
+    if cfg.cohorts:
+        return cfg.cohorts
+    dev = getattr(planner, "device", None)
+    return 2 if n_workers >= 2 and getattr(dev, "type", "cpu") == "cuda" else 1
+
+
 def process_rollout(task: str, seeds: list[int], planner: Planner, cfg: RolloutConfig, difficulty: str | None,
                     keep_frames: bool, record_every: int | None, stats: RolloutStats,
                     on_done: Callable[[EpisodeResult], None] | None, spec_transform: Callable[[Any], Any] | None,
@@ -274,11 +313,11 @@ def process_rollout(task: str, seeds: list[int], planner: Planner, cfg: RolloutC
     size = cfg.frame_size or (None if keep_frames else getattr(planner, "frame_size", None))
     pool.start(chunks, task, seeds, cfg, difficulty, keep_frames, record_every, spec_transform, planner.grounded,
                size)
-    res = drive(pool.step, chunks, planner, cfg, stats, on_done, record, sample_seeds)  # (only n workers asked)
+    res = drive(pool, chunks, planner, cfg, stats, on_done, record, sample_seeds, cohorts_for(cfg, planner, n))
     for steps, frames in pool.close(n):
         stats.env_steps += steps
         stats.frames_rendered += frames
     return res
 
 
-__all__ = ["EnvProcesses", "chunks_of", "drive", "env_processes", "process_rollout"]
+__all__ = ["EnvProcesses", "Workers", "chunks_of", "cohorts_for", "drive", "env_processes", "process_rollout"]

@@ -24,7 +24,7 @@ from typing import Any, Callable, Iterator
 from robosteer.errors import RobosteerError
 from robosteer.planners.base import Planner, PlannerRequest
 from robosteer.rollout.group import EpisodeGroup, RolloutConfig, RolloutStats
-from robosteer.rollout.pool import chunks_of, drive
+from robosteer.rollout.pool import chunks_of, cohorts_for, drive
 from robosteer.rollout.episode import EpisodeResult
 
 
@@ -136,6 +136,19 @@ def workers(n: int) -> list[Any]:
     return _ACTORS[:n]
 
 
+class _RayWorkers:
+    """:class:`robosteer.rollout.pool.Workers` over Ray actors: a send is a remote call, a receive waits for it."""
+
+    def __init__(self, ray: Any, pool: list[Any]):
+        self.ray, self.pool, self.pending = ray, pool, {}
+
+    def send(self, w: int, answers: dict[int, Any]) -> None:
+        self.pending[w] = self.pool[w].step.remote(answers)
+
+    def recv(self, ws: list[int]) -> list[Any]:
+        return self.ray.get([self.pending.pop(w) for w in ws])
+
+
 def ray_rollout(task: str, seeds: list[int], planner: Planner, cfg: RolloutConfig, difficulty: str | None,
                 keep_frames: bool, record_every: int | None, stats: RolloutStats,
                 on_done: Callable[[EpisodeResult], None] | None, spec_transform: Callable[[Any], Any] | None,
@@ -146,8 +159,8 @@ def ray_rollout(task: str, seeds: list[int], planner: Planner, cfg: RolloutConfi
     chunks = chunks_of(len(seeds), n)
     ray.get([a.start.remote(task, [seeds[i] for i in c], cfg, difficulty, keep_frames, record_every,
                             spec_transform, planner.grounded) for a, c in zip(pool, chunks)])
-    res = drive(lambda answers: ray.get([a.step.remote(ans) for a, ans in zip(pool, answers)]), chunks, planner,
-                cfg, stats, on_done, record, sample_seeds)
+    res = drive(_RayWorkers(ray, pool), chunks, planner, cfg, stats, on_done, record, sample_seeds,
+                cohorts_for(cfg, planner, n))
     for steps, frames in ray.get([a.close.remote() for a in pool]):
         stats.env_steps += steps
         stats.frames_rendered += frames
