@@ -51,7 +51,7 @@ from robosteer.rl.trainer import train_rl
 a = json.loads(sys.argv[1])
 torch.set_num_threads(a["threads"])
 lv = a.get("levers") or {}
-kw = {k: lv[k] for k in ("draw_all", "procs") if k in lv}
+kw = {k: lv[k] for k in ("draw_all", "procs", "minibatch") if k in lv}
 if "graph" in lv:
     from robosteer.planners.tiny import TinyPlanner
     TinyPlanner.graph_decode = lv["graph"]
@@ -96,7 +96,7 @@ def _child_steps(src: Path, args: dict) -> dict:
     return json.loads(line[len("RESULT "):])
 
 
-LEVERS_OFF = {"graph": "never", "draw_all": False, "procs": 0}  # the GPU loop's levers, all off
+LEVERS_OFF = {"graph": "never", "draw_all": False, "procs": 0, "minibatch": 64}  # the GPU loop's levers, all off
 
 
 def speed_comparison(init: str, against: str, rounds: int, steps: int, groups: int, k: int, threads: int,
@@ -107,7 +107,7 @@ def speed_comparison(init: str, against: str, rounds: int, steps: int, groups: i
     if against == "off":  # also: the current levers on the reference's draws (the same episodes: same rewards)
         trees = {"reference": (REPO / "src", LEVERS_OFF), "current": (REPO / "src", levers or {})}
         if (levers or {}).get("draw_all"):
-            trees["same_draws"] = (REPO / "src", {**levers, "draw_all": False})
+            trees["same_draws"] = (REPO / "src", {**levers, "draw_all": False, "minibatch": LEVERS_OFF["minibatch"]})
     else:
         trees = {"reference": (_reference_tree(against, tmp) / "src", {}), "current": (REPO / "src", levers or {})}
     runs: dict[str, list] = {name: [] for name in trees}
@@ -307,6 +307,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", help="cpu | cuda (speed)")
     ap.add_argument("--procs", type=int, default=0, help="env worker processes of the current runs (speed)")
     ap.add_argument("--draw-all", action="store_true", help="the current runs draw the DAPO budget at once (speed)")
+    ap.add_argument("--minibatch", type=int, default=64, help="the current runs' learner chunk (speed)")
     ap.add_argument("--skip-steps", type=int, default=0, help="first steps of each run left out (start-up; speed)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
@@ -326,7 +327,8 @@ def main() -> None:
             if "speed" in sections:
                 sp = res["speed"] = speed_comparison(init, a.against, a.rounds, a.speed_steps, a.speed_groups,
                                                      a.group_size, a.threads, a.task, Path(t), a.device,
-                                                     {"graph": "cuda", "draw_all": a.draw_all, "procs": a.procs},
+                                                     {"graph": "cuda", "draw_all": a.draw_all, "procs": a.procs,
+                                                      "minibatch": a.minibatch},
                                                      a.skip_steps)
                 for name in [n for n in ("reference", "current", "same_draws") if n in sp]:
                     r = sp[name]

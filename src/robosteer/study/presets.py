@@ -39,6 +39,7 @@ class StudyPreset:
     rl_beta_kl: float = -1.0  # RLConfig.beta_kl (< 0: the algorithm's default)
     rl_scale_std: bool = False
     rl_reward: str = "progress"
+    rl_minibatch: int = 64  # sequences per forward/backward chunk of the learner
     shared_sft: bool = False  # one SFT warm start (training seed 0's) for the GRPO conditions of every training seed
     ablation_seeds: tuple[int, ...] | None = None  # training seeds that train the buffer ablations (None: all)
 
@@ -66,7 +67,8 @@ STUDY_PRESETS: dict[str, StudyPreset] = {
     "gpu": StudyPreset("gpu", sft_episodes=2000, sft_preset="default", sft_steps=2500, rl_steps=40,
                        group_size=8, groups=64, eval_sets=5, eval_episodes=200, rl_lr=1e-4, rl_init_step=2000,
                        rl_temperature=1.0, rl_freeze="memory", rl_max_groups_drawn=192, train_seeds=(0, 1, 2),
-                       device="cuda", procs=-1, rl_draw_all=True, shared_sft=True, ablation_seeds=(0,)),
+                       device="cuda", procs=-1, rl_draw_all=True, rl_minibatch=512, shared_sft=True,
+                       ablation_seeds=(0,)),
 }
 
 BASELINES = ("oracle", "memoryless", "none")

@@ -133,7 +133,7 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
                            freeze=p.rl_freeze, lr=p.rl_lr, epochs=p.rl_epochs, eval_every=0,
                            save_every=max(1, min(10, p.rl_steps // 4)), threads=threads, seed=ts,
                            device=p.device, procs=procs, draw_all=p.rl_draw_all, beta_kl=p.rl_beta_kl,
-                           scale_std=p.rl_scale_std, reward=p.rl_reward)
+                           scale_std=p.rl_scale_std, reward=p.rl_reward, minibatch=p.rl_minibatch)
             rl_runs[name] = run
             jobs.append({"condition": Condition(name, f"ckpt:{run / 'last'}", memory), "task": p.task, "sets": sets,
                          "out": str(out), "rl": asdict(cfg), "run": str(run), "steps": p.rl_steps, **place})
