@@ -10,7 +10,8 @@ seeds (tests compare them).
 :class:`~robosteer.rollout.group.EpisodeGroup` with its share of the episodes. Each frame crosses the pipe once:
 a request names the frames it shows, and the frames this process has not yet seen travel with it, pooled to the
 planner's own input size when the planner has one (``Planner.frame_size``: the tiny planner reads 64 px), or
-to ``RolloutConfig.frame_size`` when that is set (kept frames too: the SFT dataset build stores 64 px frames). The
+to ``RolloutConfig.frame_size`` when that is set (kept frames too: the SFT dataset build stores 64 px frames).
+A finished episode's kept frames are named the same way (most were sent with its requests). The
 processes (fresh interpreters) are started once and kept for the process. A worker that dies stops the rollout with a
 one-line error; the run's last checkpoint is left as it was.
 """
@@ -112,20 +113,18 @@ class _Packer:
 
         return replace(f, image=downsample(f.image, self.size))
 
-    def results(self, finished: list[tuple[int, EpisodeResult]]) -> list[tuple[int, EpisodeResult]]:
-        """Finished episodes, their kept frames pooled like the requests' (``size`` given for them)."""
-        out = []
-        for j, r in finished:
-            if r.frames and self.size is not None:
-                r = replace(r, frames={k: self.pooled(f) for k, f in r.frames.items()})
-            out.append((j, r))
-        return out
+    def results(self, finished: list[tuple[int, EpisodeResult]], new: dict[int, Any]) -> list[tuple[int, Any]]:
+        """Finished episodes with their kept frames named by id like the requests' (the frames not sent yet go
+        into ``new``)."""
+        return [(j, replace(r, frames={k: self._frame(f, new) for k, f in r.frames.items()}) if r.frames else r)
+                for j, r in finished]
 
-    def pack(self, reqs: dict[int, PlannerRequest]) -> tuple[dict[int, Any], dict[int, Any]]:
+    def pack(self, reqs: dict[int, PlannerRequest], finished: list[tuple[int, EpisodeResult]]) -> tuple:
+        """(requests, finished episodes, the frames first named here) of one step, frames named by id."""
         new: dict[int, Any] = {}
         packed = {i: replace(r, window=[self._frame(f, new) for f in r.window],
                              keyframes=[self._frame(f, new) for f in r.keyframes]) for i, r in reqs.items()}
-        return packed, new
+        return packed, self.results(finished, new), new
 
 
 def _serve(fd: int) -> None:
@@ -147,7 +146,8 @@ def _serve(fd: int) -> None:
                 reply: Any = None
             elif msg == "step":
                 group.answer(arg)
-                reply = (packer.pack(group.requests()), packer.results(group.take_finished()))
+                reqs = group.requests()
+                reply = packer.pack(reqs, group.take_finished())
             elif msg == "close":
                 reply = group.close()
                 group, packer = None, _Packer(None)
@@ -247,12 +247,14 @@ class EnvProcesses:
 
     def recv(self, ws: list[int]) -> list[Reply]:
         out = []
-        for w, ((packed, new), finished) in zip(ws, self._collect(ws)):
+        for w, (packed, finished, new) in zip(ws, self._collect(ws)):
             frames = self.frames[w]
             frames.update(new)
             reqs = {j: replace(r, window=[frames[k] for k in r.window], keyframes=[frames[k] for k in r.keyframes])
                     for j, r in packed.items()}
-            out.append((reqs, finished))
+            done = [(j, replace(r, frames={k: frames[i] for k, i in r.frames.items()}) if r.frames else r)
+                    for j, r in finished]
+            out.append((reqs, done))
         return out
 
     def close(self, n: int) -> list[tuple[int, int]]:
