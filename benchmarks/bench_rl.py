@@ -62,9 +62,13 @@ cfg = RLConfig(algo="grpo", init="ckpt:" + a["init"], task=a["task"], steps=a["s
 t0 = time.perf_counter()
 train_rl(cfg, a["out"])
 ms = [json.loads(x) for x in open(a["out"] + "/metrics.jsonl").read().splitlines()]
-from robosteer.planners.graphs import GraphSteps
+try:
+    from robosteer.planners.graphs import GraphSteps
+    captures = GraphSteps.total_captures
+except ImportError:  # a reference tree from before the graph decode
+    captures = 0
 print("RESULT " + json.dumps({"wall_s": time.perf_counter() - t0, "steps": [m for m in ms if "reward_mean" in m],
-                              "graph_captures": GraphSteps.total_captures}))
+                              "graph_captures": captures}))
 """
 
 
