@@ -394,3 +394,44 @@ def test_scene_points_are_the_objects_and_gripper_in_frame_coordinates():
     pts = env.scene([0, 1])
     assert pts.shape == (2, 7, 2) and pts.dtype == np.float32 and np.abs(pts).max() <= 1.0
     np.testing.assert_allclose((pts[:, 6] + 1) / 2 * 255, env.world.gpos, atol=1e-3)
+
+
+def test_action_ids_follow_a_padded_checkpoints_own_vocabulary(policy, tmp_path):
+    """A checkpoint padded the OpenVLA way (64 embedding rows past its real tokens, ``text_config.vocab_size``
+    counting them, ``pad_to_multiple_of`` 64): its action ids are ``vocab_size - pad_to_multiple_of - 256 ..``,
+    the same tokens as the unpadded model's, never the padding rows."""
+    import copy
+
+    from robosteer.vla.policy import VLAPolicy, action_vocab_size
+
+    n = policy.model.get_input_embeddings().num_embeddings
+    model = copy.deepcopy(policy.model)
+    model.language_model.resize_token_embeddings(n + 64, mean_resizing=False)
+    model.config.text_config = {**model.config.text_config, "vocab_size": n + 64}
+    model.config.pad_to_multiple_of = 64
+    VLAPolicy(model, policy.tokenizer, policy.stats).save(tmp_path / "padded")
+    padded = VLAPolicy.load(tmp_path / "padded")
+    assert padded.model.get_input_embeddings().num_embeddings == n + 64
+    # OpenVLA: vocab_size = text_config.vocab_size - pad_to_multiple_of; action ids vocab_size - 256 .. vocab_size - 1
+    assert padded.actions.vocab_size == (n + 64) - 64 == n
+    assert padded.actions.first_id == policy.actions.first_id == n - 256
+    assert not padded.actions.first_id <= padded.pad_id < padded.actions.vocab_size
+    env = GoalEnv([1, 2, 3], [0, 0, 1])
+    b = padded.encode(env.observe(), env.instructions)
+    np.testing.assert_array_equal(padded.act(b, False)[1], policy.act(b, False)[1])
+    tokens = padded.action_tokens(np.array([[-1.0, 0.0, 1.0]]))
+    assert tokens.max() < n and tokens.min() >= n - 256  # the extreme values map inside the real vocabulary
+    assert padded.decode(tokens)[0, 0] == pytest.approx(policy.decode(tokens)[0, 0])
+
+    class Cfg:
+        text_config = {"vocab_size": 32064}
+        pad_to_multiple_of = 64
+
+    class Tok:
+        vocab_size = 32000
+
+    assert action_vocab_size(Cfg(), Tok(), 32064) == 32000  # OpenVLA-7B: action ids 31,744..31,999
+    with pytest.raises(RobosteerError, match="no room for 256"):
+        action_vocab_size(object(), type("T", (), {"vocab_size": 200})(), 200)
+    with pytest.raises(RobosteerError, match="embeds only"):
+        action_vocab_size(object(), Tok(), 1000)

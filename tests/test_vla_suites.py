@@ -46,3 +46,10 @@ def test_suite_files_round_trip_and_bad_ones_fail_in_one_line(tmp_path):
         suite_of(tmp_path)
     with pytest.raises(RobosteerError, match="unknown suite 'libero'"):
         get_suite("libero")
+
+
+def test_the_cloning_hold_out_states_sit_where_the_suites_say():
+    mt = MEMTABLE
+    assert (mt.train_start, mt.val_start, mt.max_train_state) == (1000, 501_000, 625_999)
+    assert mt.train_start <= mt.val_start and mt.val_start + 49 <= mt.max_train_state  # inside GRPO's range
+    assert "inside GRPO's range" in type(mt).max_train_state.__doc__

@@ -80,7 +80,9 @@ class Suite:
 
     @property
     def max_train_state(self) -> int:
-        """The last state GRPO draws from (the cloning loss's held-out states lie beyond it)."""
+        """The last state GRPO draws from. On MetaWorld the cloning loss's held-out states (:attr:`val_start` on)
+        lie beyond it; on MemTable-Goal they lie inside GRPO's range (501,000-501,049 of 1,000-625,999): no
+        demonstration comes from them, but GRPO may draw them, as it may any training state."""
         if self.name == "memtable":
             from robosteer.envs.memtable.goal import MAX_TRAIN_STATE
 
@@ -89,7 +91,8 @@ class Suite:
 
     @property
     def val_start(self) -> int:
-        """Training-range states no demonstration is drawn from: the cloning loss's held-out demonstrations."""
+        """Training-range states no demonstration is drawn from: the cloning loss's held-out demonstrations
+        (held out from behaviour cloning only; see :attr:`max_train_state`)."""
         return self.train_start + 500_000 if self.name == "memtable" else 950
 
     @property

@@ -285,6 +285,29 @@ def build_tiny_vla(instructions: list[str], spec: TinyVLASpec = TinyVLASpec(), s
     return model_cls(cfg).eval(), tok
 
 
+def action_vocab_size(config: Any, tokenizer: Any, embeddings: int) -> int:
+    """The vocabulary size whose last 256 ids are the action tokens, by the checkpoint's own convention.
+
+    OpenVLA's ``OpenVLAForActionPrediction`` pads its embedding table (32,064 rows for 32,000 tokens) and takes
+    ``config.text_config.vocab_size - config.pad_to_multiple_of`` (its action ids are 31,744..31,999); a model
+    without those fields uses its tokenizer's vocabulary (``vocab_size``: the real tokens, not the padding rows
+    nor tokens added after them, OpenVLA's ``ActionTokenizer``). The embedding table must hold every one."""
+    text = getattr(config, "text_config", None)
+    pad = getattr(config, "pad_to_multiple_of", None)
+    size = None
+    if text is not None and pad:
+        vocab = text.get("vocab_size") if isinstance(text, dict) else getattr(text, "vocab_size", None)
+        size = int(vocab or 0) - int(pad)
+    if not size or size <= 0:
+        size = int(getattr(tokenizer, "vocab_size", 0) or 0) or int(embeddings)
+    if size > embeddings:
+        raise RobosteerError(f"the action ids end at the vocabulary's {size}th token, but the model embeds only "
+                             f"{embeddings} ids")
+    if size < N_BINS:
+        raise RobosteerError(f"a vocabulary of {size} ids has no room for {N_BINS} action tokens")
+    return size
+
+
 # ---------------------------------------------------------------------------------------------------- the interface
 @dataclass
 class Batch:
@@ -310,7 +333,7 @@ class VLAPolicy:
         self.action_dim = int(getattr(cfg, "action_dim", stats.dim))
         if stats.dim != self.action_dim:
             raise RobosteerError(f"action statistics of {stats.dim} dimensions for a policy acting in {self.action_dim}")
-        self.actions = ActionTokenizer(int(model.get_input_embeddings().num_embeddings))
+        self.actions = ActionTokenizer(action_vocab_size(cfg, tokenizer, model.get_input_embeddings().num_embeddings))
         self.bos_id, self.pad_id = int(tokenizer.bos_token_id), int(tokenizer.pad_token_id)
         self.image_size = int(getattr(cfg, "image_size", 224))
         self._ids: dict[str, list[int]] = {}
