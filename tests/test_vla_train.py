@@ -175,3 +175,77 @@ def test_vla_train_command_and_train_split_states(bc_policy, tmp_path):
     assert (tmp_path / "t" / "last" / "module.json").is_file()
     r = cli("train", "--out", str(tmp_path / "u"))
     assert r.returncode == 2 and "--policy is required" in r.stderr
+
+
+REMOTE_MODELING = '''
+from robosteer.vla.policy import tiny_classes
+
+_Config, _Model = tiny_classes()
+
+
+class RemoteVLAConfig(_Config):
+    model_type = "remote-train-vla"
+
+
+class RemoteVLAForActionPrediction(_Model):
+    config_class = RemoteVLAConfig
+'''
+
+
+def _remote(policy_dir, folder):
+    """The cloned policy re-saved as a checkpoint that ships its own modeling code (its own config class and
+    model_type, an auto_map): what a real OpenVLA-style folder looks like to the loader."""
+    import json
+    import shutil
+
+    shutil.copytree(policy_dir, folder)
+    (folder / "modeling_remote.py").write_text(REMOTE_MODELING)
+    cfg = json.loads((folder / "config.json").read_text())
+    cfg.update(model_type="remote-train-vla", architectures=["RemoteVLAForActionPrediction"],
+               auto_map={"AutoConfig": "modeling_remote.RemoteVLAConfig",
+                         "AutoModelForVision2Seq": "modeling_remote.RemoteVLAForActionPrediction"})
+    (folder / "config.json").write_text(json.dumps(cfg))
+    return folder
+
+
+def test_grpo_on_a_remote_code_checkpoint_never_prompts_and_resumes(bc_policy, tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    from safetensors.torch import load_file
+
+    from robosteer.vla.trainer import read_metrics, train_vla
+
+    remote = _remote(bc_policy, tmp_path / "remote")
+
+    def cli(*args):
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "robosteer", "vla", *args], capture_output=True, text=True,
+                           stdin=subprocess.DEVNULL, timeout=300)
+        return r, time.perf_counter() - t0
+
+    base = ["--policy", str(remote), "--tasks", "press_button", "--rollouts", "4", "--per-state", "2",
+            "--steps", "1", "--module", "prefix", "--k", "2"]
+    r, _ = cli("train", *base, "--out", str(tmp_path / "no-flag"))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--trust-remote-code" in r.stderr
+    assert not (tmp_path / "no-flag").exists()
+    r, wall = cli("train", *base, "--trust-remote-code", "--out", str(tmp_path / "cli"))
+    assert r.returncode == 0, r.stderr
+    assert "[y/N]" not in r.stdout + r.stderr and wall < 120  # no question asked (and none timed out)
+    assert (tmp_path / "cli" / "last" / "module.safetensors").exists()
+    r, _ = cli("eval", "--policy", str(remote), "--tasks", "press_button", "--states", "0-1")
+    assert r.returncode == 2 and "--trust-remote-code" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+    cfg = dict(policy=str(remote), trust_remote_code=True, tasks="press_button", rollouts=8, per_state=4, steps=3,
+               save_every=1, max_draws=2, lr=0.05, seed=3, group_by="state", module="prefix", k=2)
+    train_vla(VLATrainConfig(**cfg), tmp_path / "a")
+    train_vla(VLATrainConfig(**cfg), tmp_path / "b", stop_after=1)
+    train_vla(VLATrainConfig(**cfg), tmp_path / "b", resume=True)
+    ma, mb = read_metrics(tmp_path / "a"), read_metrics(tmp_path / "b")
+    assert any(m.get("optimizer_stepped") for m in ma[1:]), "no step after the cut learned"
+    wa = load_file(str(tmp_path / "a" / "last" / "module.safetensors"))
+    wb = load_file(str(tmp_path / "b" / "last" / "module.safetensors"))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    keep = lambda rows: [{k: v for k, v in r.items() if not k.startswith("time_")} for r in rows]  # noqa: E731
+    assert keep(ma) == keep(mb)

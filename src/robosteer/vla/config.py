@@ -69,6 +69,7 @@ class VLATrainConfig:
     Systems", section 4.2.2, eqs. 6-7); defaults are the paper's where it gives them."""
 
     policy: str = ""  # policy folder (`vla bc`)
+    trust_remote_code: bool = False  # run the policy folder's own modeling code (a real OpenVLA-style checkpoint)
     module: str = "soft_prompt"  # soft_prompt | prefix
     k: int = 16  # soft-prompt vectors / prefix slots
     mode: str = "add"  # soft prompt: add (eq. 5) | prepend

@@ -368,7 +368,15 @@ class VLAPolicy:
             from robosteer.vla.remote import load_remote_model
 
             model = load_remote_model(path, trust_remote_code)
-        tok = AutoTokenizer.from_pretrained(path)
+        try:  # trust_remote_code given either way: transformers would otherwise ask on standard input
+            tok = AutoTokenizer.from_pretrained(path, trust_remote_code=trust_remote_code)
+        except ValueError as e:
+            if "trust_remote_code" in str(e):
+                raise RobosteerError(f"{path}: its tokenizer needs the folder's own code; pass --trust-remote-code "
+                                     "to run it") from None
+            raise RobosteerError(f"cannot load the tokenizer in {path}: {str(e).splitlines()[0]}") from None
+        except OSError as e:
+            raise RobosteerError(f"cannot load the tokenizer in {path}: {str(e).splitlines()[0]}") from None
         return cls(model, tok, stats, device)
 
     # ------------------------------------------------------------ inputs
