@@ -435,3 +435,33 @@ def test_action_ids_follow_a_padded_checkpoints_own_vocabulary(policy, tmp_path)
         action_vocab_size(object(), type("T", (), {"vocab_size": 200})(), 200)
     with pytest.raises(RobosteerError, match="embeds only"):
         action_vocab_size(object(), Tok(), 1000)
+
+
+def test_openvla_norm_stats_are_read_by_unnorm_key_and_bad_keys_are_one_line(policy, tmp_path):
+    from robosteer.vla.action_tokenizer import STATS_FILE
+    from robosteer.vla.policy import VLAPolicy
+
+    folder = tmp_path / "openvla-stats"
+    policy.save(folder)
+    (folder / STATS_FILE).unlink()
+    cfg = json.loads((folder / "config.json").read_text())
+    s = policy.stats
+    other = {"q01": [q - 1 for q in s.q01], "q99": [q + 1 for q in s.q99], "mask": s.mask}
+    cfg["norm_stats"] = {"libero_goal": {"action": {"q01": s.q01, "q99": s.q99, "mask": s.mask}},
+                         "bridge_orig": {"action": other}}
+    (folder / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(RobosteerError, match="2 datasets .*bridge_orig, libero_goal.*--unnorm-key") as e:
+        VLAPolicy.load(folder)
+    assert "\n" not in str(e.value)
+    with pytest.raises(RobosteerError, match="'nope'.*bridge_orig, libero_goal"):
+        VLAPolicy.load(folder, unnorm_key="nope")
+    got = VLAPolicy.load(folder, unnorm_key="libero_goal")
+    assert (got.stats.q01, got.stats.q99, got.stats.mask) == (s.q01, s.q99, s.mask)
+    assert VLAPolicy.load(folder, unnorm_key="bridge_orig").stats.q99 == other["q99"]
+    del cfg["norm_stats"]  # OpenVLA also writes them beside the weights, one dataset here: no key needed
+    (folder / "config.json").write_text(json.dumps(cfg))
+    (folder / "dataset_statistics.json").write_text(json.dumps({"libero_goal": {"action": other}}))
+    assert VLAPolicy.load(folder).stats.q01 == other["q01"]
+    (folder / "dataset_statistics.json").unlink()
+    with pytest.raises(RobosteerError, match="no action_stats.json"):
+        VLAPolicy.load(folder)

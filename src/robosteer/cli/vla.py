@@ -45,12 +45,13 @@ def _print_vla_eval(res: dict) -> None:
     console.print(table)
 
 
-def _load_policy(policy: Path, soft_prompt: Optional[Path], prefix: Optional[Path], trust_remote_code: bool) -> Any:
+def _load_policy(policy: Path, soft_prompt: Optional[Path], prefix: Optional[Path], trust_remote_code: bool,
+                 unnorm_key: Optional[str] = None) -> Any:
     from robosteer.vla.policy import VLAPolicy
 
     if soft_prompt is not None and prefix is not None:
         raise RobosteerError("give --soft-prompt or --prefix, not both")
-    pol = VLAPolicy.load(policy, trust_remote_code=trust_remote_code)
+    pol = VLAPolicy.load(policy, trust_remote_code=trust_remote_code, unnorm_key=unnorm_key or None)
     if soft_prompt is not None or prefix is not None:
         from robosteer.vla.modules import load_module
 
@@ -146,6 +147,8 @@ def vla_eval(
     trials: int = typer.Option(1, "--trials", min=1, help="Trials per state (each its own seed)."),
     temperature: float = typer.Option(1.0, "--temperature", min=0.0, help="Sampling temperature (0: greedy)."),
     trust_remote_code: bool = typer.Option(False, "--trust-remote-code", help="Run a checkpoint's own modeling code."),
+    unnorm_key: Optional[str] = typer.Option(None, "--unnorm-key", help="An OpenVLA-style folder's dataset whose "
+                                                                         "action statistics to use."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write per-episode outcomes (for `robosteer compare`)."),
 ) -> None:
     """Success per task with Wilson intervals over tasks x states x trials; --json pairs with `robosteer compare`."""
@@ -156,7 +159,7 @@ def vla_eval(
     out = _out_path(json_path, ".json")
     suite = suite_of(policy)
     task_ids, state_ids = _goal_tasks(tasks_, suite), _goal_states(states, suite)
-    pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code)
+    pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code, unnorm_key)
     res = evaluate_policy(pol, task_ids, state_ids, trials, sample=temperature > 0, temperature=temperature,
                           progress=console.is_terminal, suite=suite)
     res["policy"] = str(policy) + (f" + {soft_prompt or prefix}" if (soft_prompt or prefix) else "")
@@ -180,6 +183,7 @@ def vla_states(
     soft_prompt: Optional[Path] = typer.Option(None, "--soft-prompt"),
     prefix: Optional[Path] = typer.Option(None, "--prefix"),
     trust_remote_code: bool = typer.Option(False, "--trust-remote-code"),
+    unnorm_key: Optional[str] = typer.Option(None, "--unnorm-key"),
     out: Path = typer.Option(Path("runs/states"), "--out", help="Folder for states.json and the bar plot."),
 ) -> None:
     """The initial-state variance diagnostic: per-state success (Wilson), the share of reward variance the
@@ -196,7 +200,7 @@ def vla_states(
     if split == "eval" and states > suite.n_eval_states:
         raise RobosteerError(f"--states {states}: there are {suite.n_eval_states} evaluation states")
     ids = list(range(states)) if split == "eval" else [suite.check_state(suite.train_start + i) for i in range(states)]
-    pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code)
+    pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code, unnorm_key)
     res = write_state_diagnostic(pol, t[0], ids, trials, batch_rollouts, temperature, out,
                                  progress=console.is_terminal, suite=suite)
     v, s = res["variance"], res["batch_spread"]

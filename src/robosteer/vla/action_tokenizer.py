@@ -116,16 +116,59 @@ class ActionStats:
         return p
 
     @classmethod
-    def load(cls, directory: str | Path) -> "ActionStats":
-        p = Path(directory) / STATS_FILE
-        if not p.is_file():
-            raise RobosteerError(f"{directory} has no {STATS_FILE}: a policy folder needs the action statistics its "
-                                 f"outputs are un-normalised with")
+    def load(cls, directory: str | Path, unnorm_key: str | None = None) -> "ActionStats":
+        """A policy folder's statistics: robosteer's ``action_stats.json``, else OpenVLA's per-dataset ones
+        (``config.json``'s ``norm_stats`` or ``dataset_statistics.json``: ``{key: {"action": {q01, q99,
+        mask}}}``), chosen by ``unnorm_key``, which may be left out only where there is one dataset."""
+        d = Path(directory)
+        p = d / STATS_FILE
+        if p.is_file():
+            try:
+                raw: dict[str, Any] = json.loads(p.read_text())
+                return cls([float(x) for x in raw["q01"]], [float(x) for x in raw["q99"]],
+                           [bool(x) for x in raw["mask"]])
+            except (ValueError, KeyError, TypeError):
+                raise RobosteerError(f"{p} is not an action-statistics file (q01, q99, mask)") from None
+        stats, where = _dataset_stats(d)
+        if stats is None:
+            raise RobosteerError(f"{directory} has no {STATS_FILE} (nor OpenVLA's norm_stats): a policy folder "
+                                 f"needs the action statistics its outputs are un-normalised with")
+        keys = sorted(stats)
+        if unnorm_key is None:
+            if len(keys) != 1:
+                raise RobosteerError(f"{where} holds statistics of {len(keys)} datasets ({', '.join(keys)}); "
+                                     "choose one with --unnorm-key")
+            unnorm_key = keys[0]
+        if unnorm_key not in stats:
+            raise RobosteerError(f"--unnorm-key {unnorm_key!r}: {where} has statistics for {', '.join(keys)}")
         try:
-            d: dict[str, Any] = json.loads(p.read_text())
-            return cls([float(x) for x in d["q01"]], [float(x) for x in d["q99"]], [bool(x) for x in d["mask"]])
-        except (ValueError, KeyError, TypeError):
-            raise RobosteerError(f"{p} is not an action-statistics file (q01, q99, mask)") from None
+            a = stats[unnorm_key]["action"]
+            q01 = [float(x) for x in a["q01"]]
+            mask = [bool(x) for x in a.get("mask", [True] * len(q01))]
+            return cls(q01, [float(x) for x in a["q99"]], mask)
+        except (KeyError, TypeError, ValueError):
+            raise RobosteerError(f"{where}: {unnorm_key!r} has no action q01 / q99") from None
+
+
+def _dataset_stats(d: Path) -> tuple[dict[str, Any] | None, str]:
+    """OpenVLA's per-dataset statistics of folder ``d`` and where they were read."""
+    cfg = d / "config.json"
+    if cfg.is_file():
+        try:
+            norm = json.loads(cfg.read_text()).get("norm_stats")
+        except ValueError:
+            norm = None
+        if isinstance(norm, dict) and norm:
+            return norm, f"{cfg} (norm_stats)"
+    ds = d / "dataset_statistics.json"
+    if ds.is_file():
+        try:
+            raw = json.loads(ds.read_text())
+        except ValueError:
+            raise RobosteerError(f"{ds} is not JSON") from None
+        if isinstance(raw, dict) and raw:
+            return raw, str(ds)
+    return None, ""
 
 
 def binarize_gripper(actions: np.ndarray, dim: int = -1) -> np.ndarray:

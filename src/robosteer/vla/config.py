@@ -70,6 +70,7 @@ class VLATrainConfig:
 
     policy: str = ""  # policy folder (`vla bc`)
     trust_remote_code: bool = False  # run the policy folder's own modeling code (a real OpenVLA-style checkpoint)
+    unnorm_key: str = ""  # an OpenVLA-style folder's dataset whose action statistics un-normalise ("": its only one)
     module: str = "soft_prompt"  # soft_prompt | prefix
     k: int = 16  # soft-prompt vectors / prefix slots
     mode: str = "add"  # soft prompt: add (eq. 5) | prepend

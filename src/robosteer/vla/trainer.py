@@ -304,7 +304,8 @@ def train_vla(cfg: VLATrainConfig, out: str | Path, resume: bool = False,
     dist.need(cfg.rollouts, "rollouts per step (--rollouts)")
     dist.agree(cfg)
     pool = train_pool(cfg)
-    policy = VLAPolicy.load(cfg.policy, device=cfg.device, trust_remote_code=cfg.trust_remote_code)
+    policy = VLAPolicy.load(cfg.policy, device=cfg.device, trust_remote_code=cfg.trust_remote_code,
+                            unnorm_key=cfg.unnorm_key or None)
     start = 0
     if resume:
         check_resume(run, VLATrainConfig(**read_config(run)), cfg, PLACEMENT)
