@@ -10,7 +10,8 @@ DOCS = [ROOT / "README.md", ROOT / "benchmarks" / "README.md", *sorted((ROOT / "
 # .json names the docs mention that are not measurements: files robosteer writes into run, model and study
 # folders, files of a Hugging Face folder, and the placeholder names of example commands
 NOT_RESULTS = {"config", "metrics", "run", "study", "states", "action_stats", "suite", "module", "bc_config",
-               "preprocessor_config", "generation_config", "tokenizer", "tokenizer_config", "A", "B", "grpo", "sft"}
+               "preprocessor_config", "generation_config", "tokenizer", "tokenizer_config", "A", "B", "grpo", "sft",
+               "dataset_statistics"}
 NAME = re.compile(r"(?<![\w./-])((?:[\w.-]+/)*)([\w.-]+)\.json\b")
 
 
