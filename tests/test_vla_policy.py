@@ -465,3 +465,64 @@ def test_openvla_norm_stats_are_read_by_unnorm_key_and_bad_keys_are_one_line(pol
     (folder / "dataset_statistics.json").unlink()
     with pytest.raises(RobosteerError, match="no action_stats.json"):
         VLAPolicy.load(folder)
+
+
+TINY_PROCESSOR = '''
+import numpy as np
+import torch
+from transformers.image_processing_utils import BaseImageProcessor, BatchFeature
+
+
+class TinyImageProcessor(BaseImageProcessor):
+    model_input_names = ["pixel_values"]
+
+    def __init__(self, size=64, mean=0.25, std=0.5, **kwargs):
+        super().__init__(**kwargs)
+        self.size, self.mean, self.std = size, mean, std
+
+    def preprocess(self, images, return_tensors=None, **kwargs):
+        x = torch.from_numpy(np.stack([np.asarray(i) for i in images])).permute(0, 3, 1, 2).float() / 255.0
+        x = torch.nn.functional.interpolate(x, size=(self.size, self.size), mode="area")
+        return BatchFeature({"pixel_values": (x - self.mean) / self.std}, tensor_type=return_tensors)
+'''
+
+
+def _remote_with_processor(policy, folder, processor_code=TINY_PROCESSOR):
+    policy.save(folder)
+    (folder / "modeling_remote.py").write_text(REMOTE_MODELING)
+    (folder / "processing_tiny.py").write_text(processor_code)
+    cfg = json.loads((folder / "config.json").read_text())
+    cfg.update(model_type="remote-test-vla", architectures=["RemoteVLAForActionPrediction"],
+               auto_map={"AutoConfig": "modeling_remote.RemoteVLAConfig",
+                         "AutoModelForVision2Seq": "modeling_remote.RemoteVLAForActionPrediction"})
+    (folder / "config.json").write_text(json.dumps(cfg))
+    (folder / "preprocessor_config.json").write_text(json.dumps({
+        "image_processor_type": "TinyImageProcessor", "size": 64, "mean": 0.25, "std": 0.5,
+        "auto_map": {"AutoImageProcessor": "processing_tiny.TinyImageProcessor"}}))
+    return folder
+
+
+def test_a_checkpoints_own_image_processor_makes_its_pixels(policy, tmp_path):
+    from robosteer.vla.policy import VLAPolicy
+
+    folder = _remote_with_processor(policy, tmp_path / "with-processor")
+    with pytest.raises(RobosteerError, match="--trust-remote-code"):
+        VLAPolicy.load(folder)
+    pol = VLAPolicy.load(folder, trust_remote_code=True)
+    assert type(pol.processor).__name__ == "TinyImageProcessor"
+    env = GoalEnv([1, 2], [0, 0])
+    frames = env.observe()
+    got = pol.pixels(frames)
+    x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0  # the processor's transform, by hand
+    want = (torch.nn.functional.interpolate(x, size=(64, 64), mode="area") - 0.25) / 0.5
+    torch.testing.assert_close(got, want)
+    assert not torch.allclose(got, policy.pixels(frames))  # not the embedded preprocessing
+    b = pol.encode(frames, env.instructions)
+    acts, toks, lps = pol.act(b, False)
+    assert toks.shape == (2, pol.action_dim) and np.isfinite(lps).all()
+    pol.save(tmp_path / "again")  # the processor travels with the folder
+    assert (tmp_path / "again" / "preprocessor_config.json").is_file()
+    broken = _remote_with_processor(policy, tmp_path / "broken", "import not_a_module_anywhere\n")
+    with pytest.raises(RobosteerError, match="cannot load the image processor") as e:
+        VLAPolicy.load(broken, trust_remote_code=True)
+    assert "\n" not in str(e.value)

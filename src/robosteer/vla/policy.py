@@ -322,7 +322,9 @@ class Batch:
 class VLAPolicy:
     """A frozen token-action VLA with its tokenizer and action statistics (see the module docstring)."""
 
-    def __init__(self, model: Any, tokenizer: Any, stats: ActionStats, device: str | torch.device = "cpu"):
+    def __init__(self, model: Any, tokenizer: Any, stats: ActionStats, device: str | torch.device = "cpu",
+                 processor: Any = None):
+        self.processor = processor  # a checkpoint's own image processor (None: the embedded preprocessing)
         self.model = model.to(device).eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
@@ -344,6 +346,8 @@ class VLAPolicy:
         path.mkdir(parents=True, exist_ok=True)
         self.model.save_pretrained(path)
         self.tokenizer.save_pretrained(path)
+        if self.processor is not None:
+            self.processor.save_pretrained(path)
         self.stats.save(path)
         return path
 
@@ -370,6 +374,11 @@ class VLAPolicy:
             from robosteer.vla.remote import load_remote_model
 
             model = load_remote_model(path, trust_remote_code)
+        processor = None
+        if model_type != MODEL_TYPE and (path / "preprocessor_config.json").is_file():
+            from robosteer.vla.remote import load_image_processor
+
+            processor = load_image_processor(path, trust_remote_code)
         try:  # trust_remote_code given either way: transformers would otherwise ask on standard input
             tok = AutoTokenizer.from_pretrained(path, trust_remote_code=trust_remote_code)
         except ValueError as e:
@@ -379,7 +388,7 @@ class VLAPolicy:
             raise RobosteerError(f"cannot load the tokenizer in {path}: {str(e).splitlines()[0]}") from None
         except OSError as e:
             raise RobosteerError(f"cannot load the tokenizer in {path}: {str(e).splitlines()[0]}") from None
-        return cls(model, tok, stats, device)
+        return cls(model, tok, stats, device, processor)
 
     # ------------------------------------------------------------ inputs
     def prompt_ids(self, instruction: str) -> list[int]:
@@ -391,8 +400,12 @@ class VLAPolicy:
         return ids
 
     def pixels(self, frames: np.ndarray) -> Tensor:
-        """uint8 ``[B, H, W, 3]`` -> float ``[B, 3, S, S]`` in [-1, 1], area-averaged to the model's size ``S``
-        (``H`` a multiple of it; summed as integers straight from a strided view, no copy first)."""
+        """uint8 ``[B, H, W, 3]`` -> the model's pixel values: the checkpoint's own image processor where the
+        folder ships one, else float ``[B, 3, S, S]`` in [-1, 1], area-averaged to the model's size ``S`` (``H`` a
+        multiple of it; summed as integers straight from a strided view, no copy first)."""
+        if self.processor is not None:
+            out = self.processor(images=list(np.asarray(frames)), return_tensors="pt")
+            return out["pixel_values"].to(self.device)
         x = torch.from_numpy(frames)
         k = x.shape[1] // self.image_size
         if x.shape[1] % self.image_size or x.shape[1] != x.shape[2]:
