@@ -526,3 +526,26 @@ def test_a_checkpoints_own_image_processor_makes_its_pixels(policy, tmp_path):
     with pytest.raises(RobosteerError, match="cannot load the image processor") as e:
         VLAPolicy.load(broken, trust_remote_code=True)
     assert "\n" not in str(e.value)
+
+
+def test_a_sentencepiece_tokenizers_prompt_ends_with_the_empty_piece(policy):
+    """OpenVLA's predict_action appends token 29871 (SentencePiece's "▁" alone) after "Out:" when the prompt does
+    not end with it; a tokenizer that has the piece gets the same, the embedded one (which has not) nothing."""
+    import copy
+
+    from robosteer.vla.policy import EMPTY_PIECE, VLAPolicy
+
+    assert policy.empty_piece is None and EMPTY_PIECE not in policy.tokenizer.get_vocab()
+    tok = copy.deepcopy(policy.tokenizer)
+    tok.add_tokens([EMPTY_PIECE])
+    piece = tok.convert_tokens_to_ids(EMPTY_PIECE)
+    model = copy.deepcopy(policy.model)
+    model.language_model.resize_token_embeddings(piece + 1, mean_resizing=False)
+    model.config.text_config = {**model.config.text_config, "vocab_size": piece + 1}
+    sp = VLAPolicy(model, tok, policy.stats)
+    plain, ended = policy.prompt_ids("press the button"), sp.prompt_ids("press the button")
+    assert ended == plain + [piece] and sp.prompt_ids("press the button") == ended  # once, cached
+    assert sp.actions.first_id == policy.actions.first_id  # an added token is not an action id
+    env = GoalEnv([1], [0])
+    b = sp.encode(env.observe(), env.instructions)
+    assert int(b.input_ids[0, -1]) == piece and np.isfinite(sp.act(b, False)[2]).all()

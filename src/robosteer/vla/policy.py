@@ -37,6 +37,7 @@ from robosteer.vla.action_tokenizer import N_BINS, ActionStats, ActionTokenizer,
 PROMPT = "In: What action should the robot take to {instruction}?\nOut:"
 SPECIALS = ("<pad>", "<s>", "</s>", "<unk>")
 MODEL_TYPE = "robosteer-tiny-vla"
+EMPTY_PIECE = "\u2581"  # SentencePiece's word-boundary piece alone: OpenVLA's token 29871
 
 
 def require_transformers() -> None:
@@ -339,6 +340,11 @@ class VLAPolicy:
         self.bos_id, self.pad_id = int(tokenizer.bos_token_id), int(tokenizer.pad_token_id)
         self.image_size = int(getattr(cfg, "image_size", 224))
         self._ids: dict[str, list[int]] = {}
+        # OpenVLA's predict_action ends every prompt with SentencePiece's empty piece "▁" (id 29871 in its Llama
+        # tokenizer) when the text does not, as in training; a tokenizer without that piece (the embedded one)
+        # adds nothing
+        vocab = tokenizer.get_vocab() if hasattr(tokenizer, "get_vocab") else {}
+        self.empty_piece: int | None = vocab.get(EMPTY_PIECE)
 
     # ------------------------------------------------------------ save / load
     def save(self, path: str | Path) -> Path:
@@ -392,11 +398,14 @@ class VLAPolicy:
 
     # ------------------------------------------------------------ inputs
     def prompt_ids(self, instruction: str) -> list[int]:
-        """``[BOS, text...]`` of the OpenVLA prompt for ``instruction`` (cached per instruction)."""
+        """``[BOS, text...]`` of the OpenVLA prompt for ``instruction``, ending with the empty piece where the
+        tokenizer has one (OpenVLA's convention; cached per instruction)."""
         ids = self._ids.get(instruction)
         if ids is None:
-            ids = self.tokenizer(prompt_text(instruction), add_special_tokens=False)["input_ids"]
-            ids = self._ids[instruction] = [self.bos_id] + list(ids)
+            ids = [self.bos_id] + list(self.tokenizer(prompt_text(instruction), add_special_tokens=False)["input_ids"])
+            if self.empty_piece is not None and ids[-1] != self.empty_piece:
+                ids.append(self.empty_piece)
+            self._ids[instruction] = ids
         return ids
 
     def pixels(self, frames: np.ndarray) -> Tensor:
