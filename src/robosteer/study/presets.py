@@ -63,7 +63,8 @@ STUDY_PRESETS: dict[str, StudyPreset] = {
                          group_size=8, groups=16, eval_sets=5, eval_episodes=200, rl_lr=1e-4, rl_init_step=1000,
                          rl_temperature=0.7, rl_freeze="memory", rl_max_groups_drawn=48, train_seeds=(0, 1, 2)),
     # the main job on one GPU (chosen by itself where CUDA is present): the README's SFT recipe, GRPO from it with
-    # three training seeds and the buffer ablations, every row on 1,000 test seeds; at most 10 minutes on an H100
+    # three training seeds and the buffer ablations, every row on 1,000 test seeds; sized for 10 minutes on an
+    # H100 with a 10x GPU loop (its time not yet measured)
     "gpu": StudyPreset("gpu", sft_episodes=2000, sft_preset="default", sft_steps=2500, rl_steps=40,
                        group_size=8, groups=64, eval_sets=5, eval_episodes=200, rl_lr=1e-4, rl_init_step=2000,
                        rl_temperature=1.0, rl_freeze="memory", rl_max_groups_drawn=192, train_seeds=(0, 1, 2),
