@@ -293,32 +293,14 @@ def test_state_diagnostic_writes_json_and_plot(policy, tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- remote code
-REMOTE_MODELING = '''
-from robosteer.vla.policy import tiny_classes
-
-_Config, _Model = tiny_classes()
-
-
-class RemoteVLAConfig(_Config):
-    model_type = "remote-test-vla"
-
-
-class RemoteVLAForActionPrediction(_Model):
-    config_class = RemoteVLAConfig
-'''
-
-
 def test_a_checkpoint_with_its_own_modeling_code_needs_trust_remote_code(policy, tmp_path):
     from robosteer.vla.policy import VLAPolicy
 
+    from vla_remote import make_remote
+
     folder = tmp_path / "remote"
     policy.save(folder)
-    (folder / "modeling_remote.py").write_text(REMOTE_MODELING)
-    cfg = json.loads((folder / "config.json").read_text())
-    cfg.update(model_type="remote-test-vla", architectures=["RemoteVLAForActionPrediction"],
-               auto_map={"AutoConfig": "modeling_remote.RemoteVLAConfig",
-                         "AutoModelForVision2Seq": "modeling_remote.RemoteVLAForActionPrediction"})
-    (folder / "config.json").write_text(json.dumps(cfg))
+    make_remote(folder)
     with pytest.raises(RobosteerError, match="--trust-remote-code"):
         VLAPolicy.load(folder)
     remote = VLAPolicy.load(folder, trust_remote_code=True)
@@ -488,14 +470,11 @@ class TinyImageProcessor(BaseImageProcessor):
 
 
 def _remote_with_processor(policy, folder, processor_code=TINY_PROCESSOR):
+    from vla_remote import make_remote
+
     policy.save(folder)
-    (folder / "modeling_remote.py").write_text(REMOTE_MODELING)
+    make_remote(folder)
     (folder / "processing_tiny.py").write_text(processor_code)
-    cfg = json.loads((folder / "config.json").read_text())
-    cfg.update(model_type="remote-test-vla", architectures=["RemoteVLAForActionPrediction"],
-               auto_map={"AutoConfig": "modeling_remote.RemoteVLAConfig",
-                         "AutoModelForVision2Seq": "modeling_remote.RemoteVLAForActionPrediction"})
-    (folder / "config.json").write_text(json.dumps(cfg))
     (folder / "preprocessor_config.json").write_text(json.dumps({
         "image_processor_type": "TinyImageProcessor", "size": 64, "mean": 0.25, "std": 0.5,
         "auto_map": {"AutoImageProcessor": "processing_tiny.TinyImageProcessor"}}))

@@ -177,35 +177,13 @@ def test_vla_train_command_and_train_split_states(bc_policy, tmp_path):
     assert r.returncode == 2 and "--policy is required" in r.stderr
 
 
-REMOTE_MODELING = '''
-from robosteer.vla.policy import tiny_classes
-
-_Config, _Model = tiny_classes()
-
-
-class RemoteVLAConfig(_Config):
-    model_type = "remote-train-vla"
-
-
-class RemoteVLAForActionPrediction(_Model):
-    config_class = RemoteVLAConfig
-'''
-
-
 def _remote(policy_dir, folder):
-    """The cloned policy re-saved as a checkpoint that ships its own modeling code (its own config class and
-    model_type, an auto_map): what a real OpenVLA-style folder looks like to the loader."""
-    import json
     import shutil
 
+    from vla_remote import make_remote
+
     shutil.copytree(policy_dir, folder)
-    (folder / "modeling_remote.py").write_text(REMOTE_MODELING)
-    cfg = json.loads((folder / "config.json").read_text())
-    cfg.update(model_type="remote-train-vla", architectures=["RemoteVLAForActionPrediction"],
-               auto_map={"AutoConfig": "modeling_remote.RemoteVLAConfig",
-                         "AutoModelForVision2Seq": "modeling_remote.RemoteVLAForActionPrediction"})
-    (folder / "config.json").write_text(json.dumps(cfg))
-    return folder
+    return make_remote(folder)
 
 
 def test_grpo_on_a_remote_code_checkpoint_never_prompts_and_resumes(bc_policy, tmp_path):

@@ -234,14 +234,13 @@ def demo(
         raise RobosteerError(f"unknown --study {study_!r}; choose memory, prompt or guidance")
     out = out or Path("runs/demo")
     from robosteer.study import run_study
-    from robosteer.study.presets import auto_preset, check_device, get_preset
+    from robosteer.study.presets import auto_preset, get_preset
     from robosteer.study.report import wall_text
 
     if preset == "auto":
         preset, why = auto_preset()
         _say(f"preset {preset}: {why}")
-    p = get_preset(preset)
-    check_device(p)
+    p = get_preset(preset)  # (run_study refuses a CUDA preset without CUDA before it writes anything)
     if p.device != "cpu":  # the conditions share the GPU one after another; the envs use the cores
         workers = workers or 1
     study = run_study(p, out, log=lambda m: console.print(m, markup=False, highlight=False), threads=threads,

@@ -30,6 +30,7 @@ from typing import Any, Callable, Protocol
 
 from robosteer.errors import RobosteerError
 from robosteer.planners.base import Planner, PlannerRequest
+from robosteer.planners.prompt import downsample
 from robosteer.rollout.episode import EpisodeResult
 from robosteer.rollout.group import EpisodeGroup, RolloutConfig, RolloutStats, answer_round
 
@@ -109,8 +110,6 @@ class _Packer:
     def pooled(self, f: Any) -> Any:
         if self.size is None or not hasattr(f, "image") or f.image.shape[0] == self.size:
             return f
-        from robosteer.planners.prompt import downsample
-
         return replace(f, image=downsample(f.image, self.size))
 
     def results(self, finished: list[tuple[int, EpisodeResult]], new: dict[int, Any]) -> list[tuple[int, Any]]:

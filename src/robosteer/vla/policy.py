@@ -373,27 +373,17 @@ class VLAPolicy:
 
         hf_logging.set_verbosity_error()
         hf_logging.disable_progress_bar()  # no per-load weight bar on stderr
+        from robosteer.vla.remote import load_image_processor, load_part, load_remote_model
+
+        processor = None
         if model_type == MODEL_TYPE:
             _, model_cls = tiny_classes()
             model = model_cls.from_pretrained(path)
         else:
-            from robosteer.vla.remote import load_remote_model
-
             model = load_remote_model(path, trust_remote_code)
-        processor = None
-        if model_type != MODEL_TYPE and (path / "preprocessor_config.json").is_file():
-            from robosteer.vla.remote import load_image_processor
-
-            processor = load_image_processor(path, trust_remote_code)
-        try:  # trust_remote_code given either way: transformers would otherwise ask on standard input
-            tok = AutoTokenizer.from_pretrained(path, trust_remote_code=trust_remote_code)
-        except ValueError as e:
-            if "trust_remote_code" in str(e):
-                raise RobosteerError(f"{path}: its tokenizer needs the folder's own code; pass --trust-remote-code "
-                                     "to run it") from None
-            raise RobosteerError(f"cannot load the tokenizer in {path}: {str(e).splitlines()[0]}") from None
-        except OSError as e:
-            raise RobosteerError(f"cannot load the tokenizer in {path}: {str(e).splitlines()[0]}") from None
+            if (path / "preprocessor_config.json").is_file():
+                processor = load_image_processor(path, trust_remote_code)
+        tok = load_part(AutoTokenizer, "tokenizer", path, trust_remote_code)
         return cls(model, tok, stats, device, processor)
 
     # ------------------------------------------------------------ inputs

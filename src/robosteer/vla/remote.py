@@ -39,24 +39,30 @@ def load_remote_model(path: str | Path, trust_remote_code: bool) -> Any:
         raise RobosteerError(f"cannot load the VLA in {path}: {str(e).splitlines()[0]}") from None
 
 
-def load_image_processor(path: str | Path, trust_remote_code: bool) -> Any:
-    """The folder's own image processor (``preprocessor_config.json``; OpenVLA's ``PrismaticImageProcessor``:
-    224 px, its own normalisation), through ``AutoImageProcessor`` with the same ``trust_remote_code``."""
-    from transformers import AutoImageProcessor
-
+def load_part(auto_cls: Any, what: str, path: str | Path, trust_remote_code: bool) -> Any:
+    """A folder's tokenizer or image processor through ``auto_cls.from_pretrained``, always told
+    ``trust_remote_code`` (transformers would otherwise ask on standard input); any failure in one line."""
     try:
-        return AutoImageProcessor.from_pretrained(str(path), trust_remote_code=trust_remote_code)
+        return auto_cls.from_pretrained(str(path), trust_remote_code=trust_remote_code)
     except ValueError as e:
         if "trust_remote_code" in str(e):
-            raise RobosteerError(f"{path}: its image processor is the folder's own code; pass --trust-remote-code "
-                                 "to run it") from None
-        raise RobosteerError(f"cannot load the image processor in {path}: {_first_line(e)}") from None
+            raise RobosteerError(f"{path}: its {what} is the folder's own code; pass --trust-remote-code to run "
+                                 "it") from None
+        raise RobosteerError(f"cannot load the {what} in {path}: {_first_line(e)}") from None
     except Exception as e:  # the folder's code may fail in any way (a missing import, a bad field)
-        raise RobosteerError(f"cannot load the image processor in {path}: {type(e).__name__}: {_first_line(e)}") from None
+        raise RobosteerError(f"cannot load the {what} in {path}: {type(e).__name__}: {_first_line(e)}") from None
+
+
+def load_image_processor(path: str | Path, trust_remote_code: bool) -> Any:
+    """The folder's own image processor (``preprocessor_config.json``; OpenVLA's ``PrismaticImageProcessor``:
+    224 px, its own normalisation), through ``AutoImageProcessor``."""
+    from transformers import AutoImageProcessor
+
+    return load_part(AutoImageProcessor, "image processor", path, trust_remote_code)
 
 
 def _first_line(e: BaseException) -> str:
     return (str(e).strip().splitlines() or [type(e).__name__])[0][:300]
 
 
-__all__ = ["load_image_processor", "load_remote_model"]
+__all__ = ["load_image_processor", "load_part", "load_remote_model"]

@@ -293,15 +293,9 @@ class TinyPlanner(TeacherForced, Planner):
         ids, key_mask = self._prompts(requests)
         mem_kv, mem_mask, share = self._memory_kv(requests, ids, key_mask)
         budget = min(self.cfg.max_new_tokens, self.cfg.max_len - ids.shape[1])
-        if self._use_graph(sample, gens):
-            caches: list[dict] = [{} for _ in self.model.blocks]
-            positions = (key_mask.cumsum(1) - 1).clamp(min=0)
-            last = self._prompt_pass(ids, key_mask, positions, mem_kv, mem_mask, caches, share)
-            rows = None if share is None else self._readers(share)[1]
-            return self._graph().decode(key_mask, mem_kv, mem_mask, caches, last, positions[:, -1], rows, budget,
-                                        sample, temperature, gens)
+        graph = self._use_graph(sample, gens)  # the device decode reads plain caches; the fast loop preallocates
         fast = self.fast_decode
-        caches: list[dict] = [{"cap": ids.shape[1] + budget * (1 + self.DRAFT)} if fast else {}
+        caches: list[dict] = [{"cap": ids.shape[1] + budget * (1 + self.DRAFT)} if fast and not graph else {}
                               for _ in self.model.blocks]
         positions = (key_mask.cumsum(1) - 1).clamp(min=0)
         if fast:
@@ -310,6 +304,10 @@ class TinyPlanner(TeacherForced, Planner):
             logits = self.model.decode(ids, positions, self._self_mask(key_mask, ids.shape[1]), mem_kv, mem_mask,
                                        caches, share=share)
             last = logits[:, -1]
+        if graph:
+            rows = None if share is None else self._readers(share)[1]
+            return self._graph().decode(key_mask, mem_kv, mem_mask, caches, last, positions[:, -1], rows, budget,
+                                        sample, temperature, gens)
         pos = positions[:, -1]
         states = [self.grammar.start() for _ in range(b)] if self.cfg.constrained else None
         loop = self._fast_decode_loop if fast else self._decode_loop
