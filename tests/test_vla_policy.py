@@ -449,36 +449,11 @@ def test_openvla_norm_stats_are_read_by_unnorm_key_and_bad_keys_are_one_line(pol
         VLAPolicy.load(folder)
 
 
-TINY_PROCESSOR = '''
-import numpy as np
-import torch
-from transformers.image_processing_utils import BaseImageProcessor, BatchFeature
-
-
-class TinyImageProcessor(BaseImageProcessor):
-    model_input_names = ["pixel_values"]
-
-    def __init__(self, size=64, mean=0.25, std=0.5, **kwargs):
-        super().__init__(**kwargs)
-        self.size, self.mean, self.std = size, mean, std
-
-    def preprocess(self, images, return_tensors=None, **kwargs):
-        x = torch.from_numpy(np.stack([np.asarray(i) for i in images])).permute(0, 3, 1, 2).float() / 255.0
-        x = torch.nn.functional.interpolate(x, size=(self.size, self.size), mode="area")
-        return BatchFeature({"pixel_values": (x - self.mean) / self.std}, tensor_type=return_tensors)
-'''
-
-
-def _remote_with_processor(policy, folder, processor_code=TINY_PROCESSOR):
-    from vla_remote import make_remote
+def _remote_with_processor(policy, folder, processor_code=None):
+    from vla_remote import TINY_PROCESSOR, make_remote, with_processor
 
     policy.save(folder)
-    make_remote(folder)
-    (folder / "processing_tiny.py").write_text(processor_code)
-    (folder / "preprocessor_config.json").write_text(json.dumps({
-        "image_processor_type": "TinyImageProcessor", "size": 64, "mean": 0.25, "std": 0.5,
-        "auto_map": {"AutoImageProcessor": "processing_tiny.TinyImageProcessor"}}))
-    return folder
+    return with_processor(make_remote(folder), processor_code or TINY_PROCESSOR, size=64)
 
 
 def test_a_checkpoints_own_image_processor_makes_its_pixels(policy, tmp_path):

@@ -45,13 +45,29 @@ def _print_vla_eval(res: dict) -> None:
     console.print(table)
 
 
+def _suite(policy: Path, name: Optional[str]) -> Any:
+    """``--suite NAME``, else the suite the policy folder was cloned on (``suite.json``; MemTable-Goal)."""
+    from robosteer.envs.suites import get_suite, suite_of
+
+    return get_suite(name) if name else suite_of(policy)
+
+
+SUITE_HELP = ("Goal suite: memtable, metaworld, or a LIBERO suite (libero_goal, ...; OpenVLA's conventions). "
+              "Default: the policy folder's (suite.json), else memtable.")
+
+
 def _load_policy(policy: Path, soft_prompt: Optional[Path], prefix: Optional[Path], trust_remote_code: bool,
-                 unnorm_key: Optional[str] = None) -> Any:
+                 unnorm_key: Optional[str] = None, suite: Any = None) -> Any:
     from robosteer.vla.policy import VLAPolicy
 
     if soft_prompt is not None and prefix is not None:
         raise RobosteerError("give --soft-prompt or --prefix, not both")
-    pol = VLAPolicy.load(policy, trust_remote_code=trust_remote_code, unnorm_key=unnorm_key or None)
+    prefer = (suite.name, f"{suite.name}_no_noops") if suite is not None and suite.libero else ()
+    pol = VLAPolicy.load(policy, trust_remote_code=trust_remote_code, unnorm_key=unnorm_key or None,
+                         prefer_keys=prefer)
+    if suite is not None and pol.action_dim != suite.action_dim:
+        raise RobosteerError(f"{policy} acts in {pol.action_dim} dimensions; {suite.name}'s env takes "
+                             f"{suite.action_dim} (choose its suite with --suite)")
     if soft_prompt is not None or prefix is not None:
         from robosteer.vla.modules import load_module
 
@@ -148,18 +164,18 @@ def vla_eval(
     temperature: float = typer.Option(1.0, "--temperature", min=0.0, help="Sampling temperature (0: greedy)."),
     trust_remote_code: bool = typer.Option(False, "--trust-remote-code", help="Run a checkpoint's own modeling code."),
     unnorm_key: Optional[str] = typer.Option(None, "--unnorm-key", help="An OpenVLA-style folder's dataset whose "
-                                                                         "action statistics to use."),
+                                                                         "action statistics to use "
+                                                                         "(a LIBERO suite: its own by default)."),
+    suite_name: Optional[str] = typer.Option(None, "--suite", help=SUITE_HELP),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Write per-episode outcomes (for `robosteer compare`)."),
 ) -> None:
     """Success per task with Wilson intervals over tasks x states x trials; --json pairs with `robosteer compare`."""
     from robosteer.vla.evaluate import evaluate_policy, write_eval
 
-    from robosteer.envs.suites import suite_of
-
     out = _out_path(json_path, ".json")
-    suite = suite_of(policy)
+    suite = _suite(policy, suite_name)
     task_ids, state_ids = _goal_tasks(tasks_, suite), _goal_states(states, suite)
-    pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code, unnorm_key)
+    pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code, unnorm_key, suite)
     res = evaluate_policy(pol, task_ids, state_ids, trials, sample=temperature > 0, temperature=temperature,
                           progress=console.is_terminal, suite=suite)
     res["policy"] = str(policy) + (f" + {soft_prompt or prefix}" if (soft_prompt or prefix) else "")
@@ -184,14 +200,14 @@ def vla_states(
     prefix: Optional[Path] = typer.Option(None, "--prefix"),
     trust_remote_code: bool = typer.Option(False, "--trust-remote-code"),
     unnorm_key: Optional[str] = typer.Option(None, "--unnorm-key"),
+    suite_name: Optional[str] = typer.Option(None, "--suite", help=SUITE_HELP),
     out: Path = typer.Option(Path("runs/states"), "--out", help="Folder for states.json and the bar plot."),
 ) -> None:
     """The initial-state variance diagnostic: per-state success (Wilson), the share of reward variance the
     state explains (ICC), and how far an N-rollout batch's success moves by which states it drew."""
     from robosteer.vla.states import write_state_diagnostic
-    from robosteer.envs.suites import suite_of
 
-    suite = suite_of(policy)
+    suite = _suite(policy, suite_name)
     t = _goal_tasks(task, suite)
     if len(t) != 1:
         raise RobosteerError("--task takes one goal task")
@@ -200,7 +216,7 @@ def vla_states(
     if split == "eval" and states > suite.n_eval_states:
         raise RobosteerError(f"--states {states}: there are {suite.n_eval_states} evaluation states")
     ids = list(range(states)) if split == "eval" else [suite.check_state(suite.train_start + i) for i in range(states)]
-    pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code, unnorm_key)
+    pol = _load_policy(policy, soft_prompt, prefix, trust_remote_code, unnorm_key, suite)
     res = write_state_diagnostic(pol, t[0], ids, trials, batch_rollouts, temperature, out,
                                  progress=console.is_terminal, suite=suite)
     v, s = res["variance"], res["batch_spread"]

@@ -17,6 +17,15 @@ download them at env creation, which fails offline) and keeps ``from libero.libe
   280, goal 300, libero_10 520, libero_90 400), info;
 * ``evaluate(policy, ...)``: success per task and per initial state.
 
+``LiberoBatch(suite, tasks, states)`` holds ``N`` such episodes in the shape of
+:class:`robosteer.envs.memtable.goal.GoalEnv` (``n``, ``done``, ``success``, ``t``, ``instructions``,
+``observe(idx)``, ``step(actions[N, 7])``), so the token-action lever's rollouts, evaluation and diagnostic
+(:func:`robosteer.vla.rollout.run_policy`) drive LIBERO through the goal suite ``libero_goal``
+(:mod:`robosteer.envs.suites`). Its frames are the rotated ``agentview`` camera at 256 px, what OpenVLA's LIBERO
+evaluation renders (a checkpoint's own image processor resizes them to its 224 px); its gripper is inverted
+on the way in (``invert_gripper``): OpenVLA's LIBERO checkpoints say +1 for open, LIBERO closes at +1
+(OpenVLA's ``invert_gripper_action``).
+
 Requires ``bash scripts/setup-sims.sh libero``.
 """
 
@@ -36,8 +45,23 @@ WAIT_STEPS = 10
 DUMMY_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], np.float32)  # no motion, gripper open
 
 
+def _quiet_robosuite() -> None:
+    """robosuite warns on three stderr lines at import when it has no ``macros_private.py``; its defaults are
+    what robosteer uses, so an empty private macro module stands in for the missing one."""
+    import importlib.util
+    import sys
+    import types
+
+    spec = importlib.util.find_spec("robosuite")
+    if spec is None or not spec.submodule_search_locations or "robosuite.macros_private" in sys.modules:
+        return
+    if not any((Path(p) / "macros_private.py").is_file() for p in spec.submodule_search_locations):
+        sys.modules["robosuite.macros_private"] = types.ModuleType("robosuite.macros_private")
+
+
 def _import() -> tuple[Any, Any, Any]:
     os.environ.setdefault("MUJOCO_GL", "egl")
+    _quiet_robosuite()
     cfg = Path(os.environ.setdefault("LIBERO_CONFIG_PATH", str(Path.home() / ".cache" / "robosteer" / "libero")))
     try:
         import libero.libero as lib
@@ -53,6 +77,18 @@ def _import() -> tuple[Any, Any, Any]:
 
 def suites() -> list[str]:
     return sorted(MAX_STEPS)
+
+
+def task_table(suite: str) -> tuple[list[str], list[str]]:
+    """(names, instructions) of ``suite``'s tasks in task-id order (LIBERO's benchmark table; no env is built)."""
+    _lib, benchmark, _env = _import()
+    if suite not in MAX_STEPS:
+        from robosteer.registry import did_you_mean
+
+        raise RobosteerError(f"unknown LIBERO suite {suite!r}{did_you_mean(suite, suites())}")
+    s = benchmark.get_benchmark_dict()[suite]()
+    tasks = [s.get_task(i) for i in range(s.n_tasks)]
+    return [t.name for t in tasks], [t.language for t in tasks]
 
 
 class LiberoEnv:
@@ -146,4 +182,87 @@ def evaluate(policy: Callable[[dict[str, Any], str], np.ndarray], suite: str = "
     return {"suite": suite, "tasks": per_task, "wall_s": time.perf_counter() - t0}
 
 
-__all__ = ["LiberoEnv", "MAX_STEPS", "WAIT_STEPS", "evaluate", "suites"]
+class LiberoBatch:
+    """``N`` LIBERO episodes (task ``tasks[i]`` from fixed initial state ``states[i]``) stepped one after another
+    behind the batched interface of the goal suites (see the module docstring). The envs go back to a pool on
+    ``close`` (building one costs seconds), so the next batch of the same task reuses them."""
+
+    def __init__(self, suite: str, tasks: list[int], states: list[int], image_size: int = 256,
+                 max_steps: int | None = None, invert_gripper: bool = True):
+        if len(tasks) != len(states) or not tasks:
+            raise RobosteerError(f"LiberoBatch needs one task per state, got {len(tasks)} and {len(states)}")
+        self.suite, self.image_size, self.invert_gripper = suite, int(image_size), bool(invert_gripper)
+        self.envs = [_take(suite, int(t), self.image_size) for t in tasks]
+        for e in self.envs:
+            e.max_steps = int(max_steps or MAX_STEPS[suite])
+        self.instructions = [e.instruction for e in self.envs]
+        self.obs = [e.reset(int(s))[0] for e, s in zip(self.envs, states)]
+        self.n = len(self.envs)
+        self._done = np.zeros(self.n, bool)
+        self._success = np.zeros(self.n, bool)
+        self.sent: list[np.ndarray] = []  # the last step's commands as LIBERO received them (per stepped row)
+
+    @property
+    def done(self) -> np.ndarray:
+        return self._done.copy()
+
+    @property
+    def success(self) -> np.ndarray:
+        return self._success.copy()
+
+    @property
+    def t(self) -> np.ndarray:
+        return np.array([e.steps for e in self.envs], np.int64)
+
+    def observe(self, idx: "np.ndarray | list[int] | None" = None) -> np.ndarray:
+        """uint8 ``[len(idx), S, S, 3]``: the rotated agentview frames of episodes ``idx`` (default: running)."""
+        idx = np.nonzero(~self._done)[0] if idx is None else np.asarray(idx, np.int64)
+        return np.stack([self.obs[int(i)]["agentview_image"] for i in idx])
+
+    def step(self, actions: np.ndarray) -> np.ndarray:
+        """Step every running episode with its row of ``actions`` ``[N, 7]`` (the policy's convention);
+        returns the mask that stepped."""
+        a = np.asarray(actions, np.float64)
+        if a.shape != (self.n, 7):
+            raise RobosteerError(f"LiberoBatch.step takes actions [N={self.n}, 7], got {tuple(a.shape)}")
+        act = ~self._done
+        self.sent = []
+        for i in np.nonzero(act)[0]:
+            cmd = a[i].copy()
+            if self.invert_gripper:
+                cmd[-1] = -cmd[-1]
+            self.sent.append(cmd)
+            self.obs[i], _r, ok, truncated, _ = self.envs[i].step(cmd)
+            self._success[i] |= ok
+            self._done[i] = ok or truncated
+        return act
+
+    def close(self) -> None:
+        for e in self.envs:
+            free = _POOL.setdefault((e.suite_name, e.task_id, e.image_size), [])
+            if len(free) < POOL_SIZE:
+                free.append(e)
+            else:
+                e.close()
+        self.envs = []
+
+
+POOL_SIZE = 8  # idle envs kept per (suite, task, frame size)
+_POOL: dict[tuple[str, int, int], list[LiberoEnv]] = {}
+
+
+def release_pool() -> None:
+    """Close every idle env the batches keep for reuse."""
+    for free in _POOL.values():
+        for e in free:
+            e.close()
+    _POOL.clear()
+
+
+def _take(suite: str, task: int, image_size: int) -> LiberoEnv:
+    free = _POOL.get((suite, task, image_size))
+    return free.pop() if free else LiberoEnv(suite, task, image_size)
+
+
+__all__ = ["LiberoBatch", "LiberoEnv", "MAX_STEPS", "WAIT_STEPS", "evaluate", "release_pool", "suites",
+           "task_table"]

@@ -10,6 +10,12 @@ expert, and says how many scene points its env reports for keypoint supervision 
   A state is an MT1 seed: states 0..49 are the 50 goal variations MT1 draws with seed 0, training states 50..949
   further variations (18 more blocks of 50, never an evaluation layout), 950..999 held out for the cloning
   loss. Scene points: the task's object, its goal and the gripper, projected into the camera.
+* ``libero_goal`` (and LIBERO's other suites by their names): LIBERO through
+  :class:`robosteer.envs.libero.LiberoBatch` with OpenVLA's evaluation conventions (the agentview frame rotated
+  180 degrees at 256 px, which a checkpoint's own processor resizes to its 224; 10 settle steps; the gripper
+  inverted; goal's 300-step budget). States are LIBERO's 50 fixed initial states of each task, all of them
+  evaluation states: LIBERO has no others, so the suite evaluates (``vla eval``, ``vla states``) and has no
+  training states and no scripted expert.
 
 A policy folder records its suite (``suite.json``, written by ``robosteer vla bc``), so the trainer, the
 evaluator and the diagnostic rebuild the same suite from the folder alone.
@@ -25,7 +31,8 @@ from typing import Any
 from robosteer.errors import RobosteerError
 
 SUITE_FILE = "suite.json"
-SUITES = ("memtable", "metaworld")
+LIBERO_SUITES = ("libero_goal", "libero_spatial", "libero_object", "libero_10", "libero_90")
+SUITES = ("memtable", "metaworld") + LIBERO_SUITES
 METAWORLD_TASKS = ("button-press-v3", "drawer-close-v3", "plate-slide-v3")
 
 
@@ -36,8 +43,9 @@ class Suite:
     name: str = "memtable"
     tasks: tuple[str, ...] = ()  # metaworld: the tasks of this suite (its task ids index this)
     camera: str = "corner"  # metaworld
-    image_size: int = 64  # metaworld: rendered frame size
-    max_steps: int = 150  # metaworld: step budget of an episode
+    image_size: int = 64  # metaworld: rendered frame size (LIBERO: 256, OpenVLA's; 0 there means that too)
+    max_steps: int = 150  # metaworld: step budget of an episode (LIBERO: 0 = the suite's, goal 300)
+    invert_gripper: bool = True  # LIBERO: the policy's +1 opens the gripper (OpenVLA's data), LIBERO's closes it
     task_names: tuple[str, ...] = field(init=False, default=())
     instructions: tuple[str, ...] = field(init=False, default=())
 
@@ -53,6 +61,17 @@ class Suite:
             self.instructions = tuple(t.instruction for t in GOAL_TASKS)
             self.tasks = ()
             return
+        if self.libero:
+            from robosteer.envs.libero import MAX_STEPS, task_table
+
+            names, instructions = task_table(self.name)
+            self.tasks = self.task_names = tuple(names)
+            self.instructions = tuple(instructions)
+            self.image_size = self.image_size if self.image_size not in (0, 64) else 256
+            self.max_steps = self.max_steps if self.max_steps not in (0, 150) else MAX_STEPS[self.name]
+            if self.image_size < 16 or self.max_steps < 1:
+                raise RobosteerError("LIBERO image_size must be >= 16 and max_steps >= 1")
+            return
         from robosteer.envs.metaworld import CAMERAS, check_name, instruction
 
         self.tasks = tuple(self.tasks) or METAWORLD_TASKS
@@ -64,6 +83,10 @@ class Suite:
             raise RobosteerError("metaworld image_size must be >= 16 and max_steps >= 1")
         self.task_names = self.tasks
         self.instructions = tuple(instruction(t) for t in self.tasks)
+
+    @property
+    def libero(self) -> bool:
+        return self.name in LIBERO_SUITES
 
     # ----------------------------------------------------------------------------------------- states
     @property
@@ -97,18 +120,18 @@ class Suite:
 
     @property
     def action_dim(self) -> int:
-        return 3 if self.name == "memtable" else 4
+        return 3 if self.name == "memtable" else 7 if self.libero else 4
 
     @property
     def scene_points(self) -> int:
         """Points ``env.scene(idx)`` reports per episode (the gripper's is the last)."""
-        return 7 if self.name == "memtable" else 3
+        return 7 if self.name == "memtable" else 0 if self.libero else 3
 
     @property
     def batch(self) -> int:
         """Episodes stepped together in evaluation (MetaWorld holds one MuJoCo env and renderer each, ~115 MB,
         and steps them one after another, so a larger batch would only save policy calls)."""
-        return 256 if self.name == "memtable" else 16
+        return 256 if self.name == "memtable" else 8 if self.libero else 16
 
     def task_id(self, task: "int | str") -> int:
         if self.name == "memtable":
@@ -140,6 +163,11 @@ class Suite:
             from robosteer.envs.memtable.goal import check_state
 
             return check_state(state)
+        if self.libero:
+            if 0 <= state < self.n_eval_states:
+                return state
+            raise RobosteerError(f"unknown initial state {state}: {self.name} has LIBERO's 50 fixed initial states "
+                                 "per task (0..49), all evaluation states, and no training states")
         if 0 <= state <= self.val_start + 49:
             return state
         raise RobosteerError(f"unknown initial state {state}: evaluation states are 0..49, training states "
@@ -170,6 +198,11 @@ class Suite:
             if frame_size is None:
                 return GoalEnv(tasks, states, noise_seeds=noise_seeds)
             return GoalEnv(tasks, states, size=frame_size, noise_seeds=noise_seeds, resample="area")
+        if self.libero:
+            from robosteer.envs.libero import LiberoBatch
+
+            return LiberoBatch(self.name, [self.task_id(int(t)) for t in tasks], [self.check_state(s) for s in states],
+                               frame_size or self.image_size, self.max_steps, self.invert_gripper)
         from robosteer.envs.metaworld import CAMERAS, MetaWorldBatch
 
         camera = camera or self.camera
@@ -184,6 +217,9 @@ class Suite:
             from robosteer.envs.memtable.goal import GoalExpert
 
             return GoalExpert(env)
+        if self.libero:
+            raise RobosteerError(f"{self.name} has no scripted expert: LIBERO's demonstrations are datasets, not "
+                                 "a policy robosteer can run")
         from robosteer.envs.metaworld import MetaWorldBatchExpert
 
         return MetaWorldBatchExpert(env)
@@ -195,13 +231,17 @@ class Suite:
             from robosteer.envs.metaworld import release_pool
 
             release_pool()
+        elif self.libero:
+            from robosteer.envs.libero import release_pool as release_libero
+
+            release_libero()
 
     # ----------------------------------------------------------------------------------------- storage
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         for k in ("task_names", "instructions"):
             d.pop(k)
-        d["tasks"] = list(d["tasks"])
+        d["tasks"] = [] if self.libero else list(d["tasks"])  # LIBERO's come from its benchmark table
         return d
 
     def save(self, folder: str | Path) -> Path:
@@ -224,10 +264,12 @@ def suite_of(policy_dir: "str | Path | None") -> Suite:
     try:
         d = json.loads(path.read_text())
         return Suite(d.pop("name"), tasks=tuple(d.pop("tasks", ())), **d)
+    except RobosteerError:
+        raise
     except (ValueError, KeyError, TypeError) as e:
         raise RobosteerError(f"{path} is not a suite file ({e}); rewrite it or clone the policy again") from None
 
 
 MEMTABLE = Suite()
 
-__all__ = ["MEMTABLE", "METAWORLD_TASKS", "SUITES", "SUITE_FILE", "Suite", "get_suite", "suite_of"]
+__all__ = ["LIBERO_SUITES", "MEMTABLE", "METAWORLD_TASKS", "SUITES", "SUITE_FILE", "Suite", "get_suite", "suite_of"]

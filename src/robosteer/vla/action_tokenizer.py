@@ -116,10 +116,12 @@ class ActionStats:
         return p
 
     @classmethod
-    def load(cls, directory: str | Path, unnorm_key: str | None = None) -> "ActionStats":
+    def load(cls, directory: str | Path, unnorm_key: str | None = None, prefer: tuple[str, ...] = ()) -> "ActionStats":
         """A policy folder's statistics: robosteer's ``action_stats.json``, else OpenVLA's per-dataset ones
         (``config.json``'s ``norm_stats`` or ``dataset_statistics.json``: ``{key: {"action": {q01, q99,
-        mask}}}``), chosen by ``unnorm_key``, which may be left out only where there is one dataset."""
+        mask}}}``), chosen by ``unnorm_key``, which may be left out where there is one dataset or where one of
+        ``prefer`` is present (the first found: a suite's own datasets, as OpenVLA's LIBERO evaluation takes
+        ``libero_goal``, else ``libero_goal_no_noops``)."""
         d = Path(directory)
         p = d / STATS_FILE
         if p.is_file():
@@ -134,6 +136,8 @@ class ActionStats:
             raise RobosteerError(f"{directory} has no {STATS_FILE} (nor OpenVLA's norm_stats): a policy folder "
                                  f"needs the action statistics its outputs are un-normalised with")
         keys = sorted(stats)
+        if unnorm_key is None:
+            unnorm_key = next((k for k in prefer if k in stats), None)
         if unnorm_key is None:
             if len(keys) != 1:
                 raise RobosteerError(f"{where} holds statistics of {len(keys)} datasets ({', '.join(keys)}); "

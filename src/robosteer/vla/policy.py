@@ -359,13 +359,14 @@ class VLAPolicy:
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", trust_remote_code: bool = False,
-             unnorm_key: str | None = None) -> "VLAPolicy":
+             unnorm_key: str | None = None, prefer_keys: tuple[str, ...] = ()) -> "VLAPolicy":
         """A policy folder: the tiny VLA, or (``trust_remote_code``) a checkpoint shipping its own modeling code;
-        ``unnorm_key``: which dataset's action statistics an OpenVLA-style folder is un-normalised with."""
+        ``unnorm_key``: which dataset's action statistics an OpenVLA-style folder is un-normalised with (left
+        out: the first of ``prefer_keys`` it has, else its only one; see :meth:`ActionStats.load`)."""
         path = Path(path)
         if not (path / "config.json").is_file():
             raise RobosteerError(f"{path} is not a policy folder (no config.json); make one with `robosteer vla bc`")
-        stats = ActionStats.load(path, unnorm_key)
+        stats = ActionStats.load(path, unnorm_key, prefer_keys)
         require_transformers()
         model_type = json.loads((path / "config.json").read_text()).get("model_type")
         from transformers import AutoTokenizer
