@@ -53,25 +53,32 @@ def run(policy, tasks: list[int], states: list[int], seeds: list[int]) -> dict:
             "split_s": {k: round(v, 4) for k, v in parts.items()}, "episode_steps": ep.steps.tolist()}
 
 
-def grpo_step(policy, kind: str, task: str, rollouts: int) -> dict:
-    """Seconds of one GRPO step with a ``kind`` module: rollouts (by part) and the update."""
+def grpo_step(policy, kind: str, task: str, rollouts: int, sync=None, minibatch: int = 0) -> dict:
+    """Seconds of one GRPO step with a ``kind`` module: rollouts (by part) and the update (``sync``: called
+    before each clock reading, e.g. ``torch.cuda.synchronize``; ``minibatch``: the update's policy steps per
+    backward pass, 0 for the trainer's default)."""
     import time
 
     from robosteer.vla.config import VLATrainConfig
     from robosteer.vla.modules import make_module
     from robosteer.vla.trainer import collect, grpo_update, train_pool
 
-    cfg = VLATrainConfig(module=kind, tasks=task, rollouts=rollouts, dynamic_sampling=False)
+    cfg = VLATrainConfig(module=kind, tasks=task, rollouts=rollouts, dynamic_sampling=False,
+                         **({"minibatch": minibatch} if minibatch else {}))
     mod = make_module(kind, policy, cfg.k)
     try:
         import torch
 
         opt = torch.optim.AdamW([p for p in mod.parameters() if p.requires_grad], lr=cfg.lr)
         parts: dict[str, float] = {}
+        sync = sync or (lambda: None)
+        sync()
         t0 = time.perf_counter()
         groups, info = collect(policy, cfg, 0, train_pool(cfg), parts)
+        sync()
         t1 = time.perf_counter()
         upd = grpo_update(policy, mod, opt, groups, cfg)
+        sync()
         t2 = time.perf_counter()
     finally:
         mod.detach()
