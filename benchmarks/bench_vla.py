@@ -53,41 +53,6 @@ def run(policy, tasks: list[int], states: list[int], seeds: list[int]) -> dict:
             "split_s": {k: round(v, 4) for k, v in parts.items()}, "episode_steps": ep.steps.tolist()}
 
 
-def grpo_step(policy, kind: str, task: str, rollouts: int, sync=None, minibatch: int = 0) -> dict:
-    """Seconds of one GRPO step with a ``kind`` module: rollouts (by part) and the update (``sync``: called
-    before each clock reading, e.g. ``torch.cuda.synchronize``; ``minibatch``: the update's policy steps per
-    backward pass, 0 for the trainer's default)."""
-    import time
-
-    from robosteer.vla.config import VLATrainConfig
-    from robosteer.vla.modules import make_module
-    from robosteer.vla.trainer import collect, grpo_update, train_pool
-
-    cfg = VLATrainConfig(module=kind, tasks=task, rollouts=rollouts, dynamic_sampling=False,
-                         **({"minibatch": minibatch} if minibatch else {}))
-    mod = make_module(kind, policy, cfg.k)
-    try:
-        import torch
-
-        opt = torch.optim.AdamW([p for p in mod.parameters() if p.requires_grad], lr=cfg.lr)
-        parts: dict[str, float] = {}
-        sync = sync or (lambda: None)
-        sync()
-        t0 = time.perf_counter()
-        groups, info = collect(policy, cfg, 0, train_pool(cfg), parts)
-        sync()
-        t1 = time.perf_counter()
-        upd = grpo_update(policy, mod, opt, groups, cfg)
-        sync()
-        t2 = time.perf_counter()
-    finally:
-        mod.detach()
-    split = {**{k: round(v, 4) for k, v in parts.items()}, "learn": round(t2 - t1, 4)}
-    return {"module": kind, "task": task, "rollouts": rollouts, "policy_steps": upd.get("policy_steps", 0),
-            "seconds": round(t2 - t0, 4), "rollout_s": round(t1 - t0, 4), "split_s": split,
-            "train_success": info["train_success"]}
-
-
 def policy_split(policy, n: int, repeats: int = 20) -> dict:
     """Where one batched ``act`` over ``n`` frames goes: the image encoder alone (``vision_backbone``), the
     whole act (encoder, prefill, two KV-cached decode passes, sampling), and the encoder's multiply-adds per
@@ -162,6 +127,8 @@ def main() -> None:
     sequential = {"episodes": k, "control_steps": seq_steps, "seconds": seq_s, "steps_per_s": seq_steps / seq_s,
                   "split_s": {p: round(sum(r["split_s"][p] for r in seq), 4) for p in seq[0]["split_s"]}}
     same = [r["episode_steps"][0] for r in seq] == batched["episode_steps"][:k]
+    from robosteer.bench.vla import grpo_step
+
     grpo = [grpo_step(policy, kind, args.grpo_task, args.grpo_rollouts) for kind in ("soft_prompt", "prefix")]
     split = policy_split(policy, n)
     out = {"benchmark": "vla control steps", "episodes": n, "threads": args.threads,

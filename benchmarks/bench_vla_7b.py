@@ -156,7 +156,7 @@ def grpo_steps(args: argparse.Namespace) -> None:
     """One ``vla train`` step per module on the 7B-shaped LM inside the embedded VLA's model class."""
     import torch
 
-    from bench_vla import grpo_step
+    from robosteer.bench.vla import grpo_step
     from robosteer.envs.memtable.goal import GOAL_TASKS
     from robosteer.vla.action_tokenizer import ActionStats
     from robosteer.vla.policy import VLAPolicy, build_tokenizer, tiny_classes

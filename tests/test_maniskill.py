@@ -6,7 +6,8 @@ import pytest
 pytest.importorskip("mani_skill")
 pytestmark = pytest.mark.sim
 
-from robosteer.envs.maniskill.vec_env import BUTTON_H, ManiSkillVecEnv  # noqa: E402
+from robosteer.envs.maniskill.permanence import BUTTON_H  # noqa: E402
+from robosteer.envs.maniskill.vec_env import AdapterVecEnv  # noqa: E402
 from robosteer.envs.memtable.spec import CONTAINER  # noqa: E402
 from robosteer.envs.registry import get_task, resolve_tasks  # noqa: E402
 from robosteer.planners import make_planner  # noqa: E402
@@ -28,7 +29,7 @@ def test_oracle_episode_succeeds_through_the_rollout_driver():
 
 
 def test_video_variant_plays_its_prologue_then_succeeds():
-    env = ManiSkillVecEnv("maniskill/VideoUnmask")
+    env = AdapterVecEnv("maniskill/VideoUnmask")
     frames = env.reset([20260601])[0]
     assert len(frames) > 3 and all(f.video for f in frames) and frames[0].key and not frames[-1].key
     assert env.info(0)["stage_verb"] == "pick"  # no button: the video showed the reveal
@@ -37,16 +38,16 @@ def test_video_variant_plays_its_prologue_then_succeeds():
 
 
 def test_grounding_geometry_and_reveal_frames():
-    env = ManiSkillVecEnv("maniskill/ButtonUnmask")
+    env = AdapterVecEnv("maniskill/ButtonUnmask")
     frames = env.reset([20260602])[0]
     assert frames[0].image.shape == (256, 256, 3) and frames[0].key  # the reveal is on screen
     sg = env.oracle_subgoal(0)
     assert sg.verb == "press" and sg.obj == "button"
     pt = env.back_project(0, *sg.pixel_yx, BUTTON_H)
-    true = env.eps[0].button_xy
+    true = env.eps[0].state.button_xy
     assert np.hypot(pt[0] - true[0], pt[1] - true[1]) < 0.01 and abs(pt[2] - BUTTON_H) < 0.01
     # projecting a world point and casting its pixel's ray back onto the same height returns the point
-    y, x = env._project(0, 0.05, -0.1, 0.05)
+    y, x = env.project(0, 0.05, -0.1, 0.05)
     np.testing.assert_allclose(env.ray_plane(0, y, x, 0.05), [0.05, -0.1, 0.05], atol=1e-6)
     new = env.step({0: sg})[0]
     assert env.info(0)["stage"] == 1 and new and not new[-1].key  # pressed; the containers closed
@@ -55,7 +56,7 @@ def test_grounding_geometry_and_reveal_frames():
 
 
 def test_a_wrong_container_fails_the_episode():
-    env = ManiSkillVecEnv("maniskill/ButtonUnmask")
+    env = AdapterVecEnv("maniskill/ButtonUnmask")
     env.reset([20260603])
     env.step({0: env.oracle_subgoal(0)})
     target = env.oracle_subgoal(0).pixel_yx

@@ -143,9 +143,9 @@ def measure_maniskill_permanence(seconds: float, every: int) -> dict:
     """robosteer's ManiSkill3 Permanence scene (maniskill/ButtonUnmaskSwap), the arm holding still, with the
     256x256 front camera (RGB + positions + segmentation) captured every ``every`` steps (0: never)."""
     try:
-        from robosteer.envs.maniskill.vec_env import ManiSkillVecEnv
+        from robosteer.envs.maniskill.vec_env import AdapterVecEnv
 
-        env = ManiSkillVecEnv("maniskill/ButtonUnmaskSwap")
+        env = AdapterVecEnv("maniskill/ButtonUnmaskSwap")
         env.reset([20260601])
         ep = env.eps[0]
         steps = 0

@@ -18,16 +18,18 @@ from robosteer.rl.config import RLConfig
 
 @app.command()
 def tasks() -> None:
-    """List tasks with their suite and difficulties."""
+    """List tasks with their suite, simulator and difficulties: MemTable's, their ManiSkill3 versions and the
+    task adapters installed packages declare (entry points ``robosteer.tasks``); any command also takes a
+    user's adapter as ``--task module:AdapterClass``."""
     from robosteer.envs.registry import TASKS, get_task
 
-    table = Table(title="MemTable tasks")
-    for col in ("task", "suite", "difficulties", "default", "stages (default difficulty)"):
+    table = Table(title="Tasks")
+    for col in ("task", "suite", "simulator", "difficulties", "default", "stages (default difficulty)"):
         table.add_column(col)
     for name in TASKS:
         t = get_task(name)
         spec = t.spec(0)
-        table.add_row(name, t.suite, ", ".join(t.difficulties), t.default_difficulty,
+        table.add_row(name, t.suite, t.simulator, ", ".join(t.difficulties), t.default_difficulty,
                       " > ".join(s.verb for s in spec.stages))
     console.print(table)
 

@@ -8,14 +8,19 @@ from robosteer.envs.registry import TASKS
 def _load_builtin_tasks() -> None:
     from robosteer.envs.maniskill import tasks as _maniskill  # noqa: F401  (maniskill/<Task>; no simulator import)
     from robosteer.envs.memtable.tasks import counting, imitation, permanence, referential  # noqa: F401
+    from robosteer.envs.registry import load_entry_points
+
+    load_entry_points()  # installed packages' task adapters
 
 
 TASKS.load_with(_load_builtin_tasks)
 
 
 def register_gym_envs() -> None:
+    from robosteer.envs.registry import get_task
+
     for name in TASKS:
-        if "/" in name:  # maniskill/<Task>: ManiSkill's own gym registry serves those
+        if get_task(name).simulator != "memtable":  # ManiSkill tasks: ManiSkill's own gym registry serves those
             continue
         env_id = f"robosteer/{name}-v0"
         if env_id not in gym.registry:

@@ -36,8 +36,62 @@ def register_task(name: str, suite: str):
     return deco
 
 
+ENTRY_POINTS = "robosteer.tasks"  # packaging entry-point group: task name -> "module:AdapterClass"
+
+
 def get_task(name: str) -> Any:
+    """The task registered as ``name``; ``module:Class`` imports a user's ManiSkill3 task adapter (a
+    :class:`robosteer.envs.maniskill.adapter.TaskAdapter` subclass) and registers it under that name, as
+    gymnasium's entry points do."""
+    if ":" in name and not name.startswith("suite:") and name not in TASKS:
+        register_adapter(name)
     return TASKS.get(name)()
+
+
+def register_adapter(ref: str, name: str | None = None) -> type:
+    """Import ``module:Class`` and register the adapter class as task ``name`` (default: ``ref``)."""
+    import importlib
+
+    from robosteer.envs.maniskill.adapter import TaskAdapter
+
+    name = name or ref
+    module, _, attr = ref.partition(":")
+    if not module or not attr:
+        raise RobosteerError(f"bad task {ref!r}: expected module:AdapterClass (e.g. mypkg.tasks:StackTwice)")
+    try:
+        mod = importlib.import_module(module)
+    except Exception as e:  # ImportError, or an error the module raises while importing
+        raise RobosteerError(f"task {ref!r}: cannot import module {module!r} ({type(e).__name__}: {e}); put it "
+                             "on PYTHONPATH or install its package") from None
+    cls = getattr(mod, attr, None)
+    if cls is None:
+        have = sorted(k for k, v in vars(mod).items() if isinstance(v, type) and issubclass(v, TaskAdapter)
+                      and v is not TaskAdapter)
+        raise RobosteerError(f"task {ref!r}: module {module!r} has no {attr!r}"
+                             + (f" (its task adapters: {', '.join(have)})" if have else ""))
+    if not (isinstance(cls, type) and issubclass(cls, TaskAdapter)):
+        raise RobosteerError(f"task {ref!r} is not a task adapter: subclass "
+                             "robosteer.envs.maniskill.adapter.TaskAdapter")
+    if name not in TASKS:
+        sub = type(cls.__name__, (cls,), {"name": name, "suite": cls.suite or "user", "__doc__": cls.__doc__,
+                                          "__module__": cls.__module__})
+        TASKS.register(name)(sub)
+    return cls
+
+
+def load_entry_points() -> None:
+    """Register the adapters installed packages declare (``[project.entry-points."robosteer.tasks"]``:
+    ``TaskName = "module:AdapterClass"``); one that does not load is skipped with a warning."""
+    import warnings
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINTS):
+        if ep.name in TASKS._items:
+            continue
+        try:
+            register_adapter(ep.value, ep.name)
+        except RobosteerError as e:
+            warnings.warn(f"robosteer.tasks entry point {ep.name!r}: {e}", stacklevel=2)
 
 
 def resolve_tasks(name: str) -> list[str]:
@@ -89,5 +143,5 @@ def parse_seed_range(text: str) -> list[int]:
 
 
 
-__all__ = ["DIFFICULTIES", "SPLITS", "SUITES", "TASKS", "get_task", "parse_seed_range", "register_task",
-           "resolve_tasks", "split_of", "split_seeds"]
+__all__ = ["DIFFICULTIES", "ENTRY_POINTS", "SPLITS", "SUITES", "TASKS", "get_task", "load_entry_points",
+           "parse_seed_range", "register_adapter", "register_task", "resolve_tasks", "split_of", "split_seeds"]

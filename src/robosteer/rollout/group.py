@@ -34,13 +34,14 @@ class RolloutConfig:
 
 
 def make_vec_env(task: str, difficulty: str | None = None, **kw: Any) -> Any:
-    """The subgoal-level env of ``task``: MemTable, or the ManiSkill3 scene for ``maniskill/<Task>``."""
+    """The subgoal-level env of ``task``: MemTable, or a ManiSkill3 task adapter's (``maniskill/<Task>``, a
+    user's ``module:Class``)."""
     from robosteer.envs.registry import get_task
 
     if get_task(task).simulator == "maniskill":
-        from robosteer.envs.maniskill.vec_env import ManiSkillVecEnv
+        from robosteer.envs.maniskill.vec_env import AdapterVecEnv
 
-        return ManiSkillVecEnv(task, difficulty, **kw)
+        return AdapterVecEnv(task, difficulty, **kw)
     return MemTableVecEnv(task, difficulty, **kw)
 
 
