@@ -503,3 +503,22 @@ def test_a_sentencepiece_tokenizers_prompt_ends_with_the_empty_piece(policy):
     env = GoalEnv([1], [0])
     b = sp.encode(env.observe(), env.instructions)
     assert int(b.input_ids[0, -1]) == piece and np.isfinite(sp.act(b, False)[2]).all()
+
+
+def test_the_kv_cache_goes_by_the_name_the_installed_transformers_uses():
+    """transformers 5.17 names a forward's cache ``past_key_values`` and returns ``out.past_key_values``; later
+    5.x name both ``cache``: robosteer.hf_compat reads which, so both versions reuse the cache."""
+    from types import SimpleNamespace
+
+    from robosteer.hf_compat import cache_kwarg, output_cache
+
+    def old(input_ids=None, past_key_values=None, **kw):
+        return None
+
+    def new(input_ids=None, cache=None, **kw):
+        return None
+
+    assert cache_kwarg(old) == "past_key_values" and cache_kwarg(new) == "cache"
+    kv = object()
+    assert output_cache(SimpleNamespace(past_key_values=kv)) is kv and output_cache(SimpleNamespace(cache=kv)) is kv
+    assert output_cache(SimpleNamespace(cache=None, past_key_values=kv)) is kv

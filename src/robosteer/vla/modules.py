@@ -20,13 +20,13 @@ KINDS = ("soft_prompt", "prefix")
 
 
 def make_module(kind: str, policy: Any, k: int = 16, mode: str = "add", gate: bool = True) -> Any:
-    """A fresh module for ``policy``'s model (``k``: soft-prompt vectors or prefix slots), attached. A prefix's
-    keys come from one activation capture on a sample prompt of the goal suite."""
+    """A fresh module for ``policy``'s model (``k``: soft-prompt vectors or prefix slots), on the policy's device,
+    attached. A prefix's keys come from one activation capture on a sample prompt of the goal suite."""
     if kind == "soft_prompt":
         dim = policy.model.get_input_embeddings().embedding_dim
-        return attach(SoftPromptModule(k, dim, mode), policy)
+        return attach(SoftPromptModule(k, dim, mode).to(policy.device), policy)
     if kind == "prefix":
-        pre = AttentionPrefix.for_model(policy.model, k, gate=gate).attach(policy.model)
+        pre = AttentionPrefix.for_model(policy.model, k, gate=gate).to(policy.device).attach(policy.model)
         import numpy as np
 
         frames = np.zeros((1, policy.image_size, policy.image_size, 3), np.uint8) + 128
@@ -73,11 +73,12 @@ def load_module(path: str | Path, policy: Any) -> Any:
                              f"train`")
     meta = json.loads((path / "module.json").read_text())
     if meta.get("kind") == "soft_prompt":
-        mod = SoftPromptModule(int(meta["k"]), int(meta["dim"]), meta.get("mode", "add"))
+        mod = SoftPromptModule(int(meta["k"]), int(meta["dim"]), meta.get("mode", "add")).to(policy.device)
         attach(mod, policy)
     elif meta.get("kind") == "prefix":
         n_layers, n_kv, n_prefix, d_h = (int(x) for x in meta["shape"])
-        mod = AttentionPrefix(n_layers, n_kv, n_prefix, d_h, gate=bool(meta.get("gate"))).attach(policy.model)
+        mod = AttentionPrefix(n_layers, n_kv, n_prefix, d_h, gate=bool(meta.get("gate"))).to(policy.device)
+        mod.attach(policy.model)
     else:
         raise RobosteerError(f"{path / 'module.json'}: unknown kind {meta.get('kind')!r} (soft_prompt or prefix)")
     state = load_file(str(path / "module.safetensors"))

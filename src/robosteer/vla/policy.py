@@ -32,6 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from robosteer.errors import RobosteerError
+from robosteer.hf_compat import cache_kwarg, output_cache
 from robosteer.vla.action_tokenizer import N_BINS, ActionStats, ActionTokenizer, binarize_gripper
 
 PROMPT = "In: What action should the robot take to {instruction}?\nOut:"
@@ -244,9 +245,9 @@ def tiny_classes() -> tuple[Any, Any]:
                 ones = attention_mask.new_ones(attention_mask.shape[0], patches.shape[1])
                 attention_mask = torch.cat([attention_mask[:, :1], ones, attention_mask[:, 1:]], 1)
             position_ids = (attention_mask.long().cumsum(-1) - 1).clamp(min=0)[:, -embeds.shape[1]:]
-            return self.language_model(inputs_embeds=embeds, attention_mask=attention_mask,
-                                       position_ids=position_ids, cache=cache, use_cache=use_cache,
-                                       logits_to_keep=logits_to_keep, **kw)
+            lm = self.language_model
+            return lm(inputs_embeds=embeds, attention_mask=attention_mask, position_ids=position_ids,
+                      use_cache=use_cache, logits_to_keep=logits_to_keep, **{cache_kwarg(lm.forward): cache}, **kw)
 
     TinyVLAForActionPrediction.__module__ = __name__
     _CLASSES.update(config=TinyVLAConfig, model=TinyVLAForActionPrediction)
@@ -450,7 +451,7 @@ class VLAPolicy:
                           batch.attention_mask[:, 1:]], 1)
         tokens = np.zeros((b, self.action_dim), np.int64)
         logps = np.zeros((b, self.action_dim))
-        logits, past = out.logits[:, -1], out.cache
+        logits, past = out.logits[:, -1], output_cache(out)
         for d in range(self.action_dim):
             lp = self._action_logp(logits, temperature)
             if sample:
@@ -464,7 +465,7 @@ class VLAPolicy:
             if d + 1 < self.action_dim:
                 mask = torch.cat([mask, mask.new_ones(b, 1)], 1)
                 out = self.model(input_ids=tok[:, None], attention_mask=mask, past_key_values=past, use_cache=True)
-                logits, past = out.logits[:, -1], out.cache
+                logits, past = out.logits[:, -1], output_cache(out)
         return self.decode(tokens), tokens, logps
 
     def _n_patches(self) -> int:

@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from robosteer.errors import RobosteerError
+from robosteer.hf_compat import cache_kwarg
 from robosteer.planners.base import PlannerRequest
 from robosteer.planners.graphs import GraphSteps, batch_bucket
 from robosteer.planners.hf.compile import _compile_forwards, _swapped_forwards
@@ -130,8 +131,7 @@ class DecodeLoop(GraphSteps):
             raise RobosteerError("hf decode=graph: sliding-window attention is not supported; use decode=hf")
         self.kv_heads = int(getattr(cfg, "num_key_value_heads", cfg.num_attention_heads))
         self.head_dim = int(getattr(cfg, "head_dim", None) or cfg.hidden_size // cfg.num_attention_heads)
-        params = inspect.signature(self.layers[0].forward).parameters
-        self.cache_kw = "cache" if "cache" in params else "past_key_values"
+        self.cache_kw = cache_kwarg(self.layers[0].forward)
         self._lora = [m for m in model.modules() if hasattr(m, "lora_A")]  # their adapter state keys a graph
         super().__init__(use_graph)
         self.variant: tuple = ()  # what step_context makes of a step (e.g. compiled or not): part of a graph's key

@@ -273,10 +273,9 @@ class HFPlanner(PrefillMixin, DecodeMixin, AdapterMixin, TeacherForced, Planner)
     @functools.cached_property
     def _cache_kwarg(self) -> str:
         """The name ``forward`` gives the KV cache: ``past_key_values`` (5.17) or ``cache`` (later 5.x)."""
-        import inspect
+        from robosteer.hf_compat import cache_kwarg
 
-        params = inspect.signature(self.model.base_model.model.forward).parameters
-        return "cache" if "cache" in params else "past_key_values"
+        return cache_kwarg(self.model.base_model.model.forward)
 
     def _request_key(self, r: PlannerRequest) -> tuple | None:
         """What a decision's prompt is made of (instruction and frame keys), or None if a frame has no key."""

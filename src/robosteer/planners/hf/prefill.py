@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from robosteer.errors import RobosteerError
+from robosteer.hf_compat import output_cache
 from robosteer.planners.base import PlannerRequest
 from robosteer.planners.hf.compile import _compile_forwards, _swapped_forwards
 from robosteer.planners.hf.config import MAX_KEYFRAMES, MAX_WINDOW
@@ -206,7 +207,7 @@ class PrefillMixin:
                              position_ids=torch.from_numpy(pos).to(self.device),
                              pixel_values=inputs["pixel_values"], image_grid_thw=inputs["image_grid_thw"],
                              use_cache=True, logits_to_keep=1)
-        return inputs, getattr(out, "cache", None) or getattr(out, "past_key_values", None), prefix, last
+        return inputs, output_cache(out), prefix, last
 
     def _prefix_store(self) -> Any:
         store = getattr(self, "_prefixes", None)
@@ -265,7 +266,7 @@ class PrefillMixin:
             out = self.model(input_ids=ids_in.to(dev), attention_mask=None if past is None else mask,
                              mm_token_type_ids=(ids_in == self.image_token_id).long().to(dev),
                              position_ids=torch.from_numpy(pos).to(dev), use_cache=True, logits_to_keep=1, **kw)
-        return getattr(out, "cache", None) or getattr(out, "past_key_values", None), mask
+        return output_cache(out), mask
 
     def _prefill_cached(self, reqs: list[PlannerRequest], rows: list[np.ndarray]) -> tuple[dict[str, Tensor], Any, Tensor]:
         """:meth:`_prefill` (right layout) with kept prompt prefixes (``cfg.prefix_cache_gib``), given the
