@@ -115,3 +115,13 @@ def test_the_adapter_env_is_the_subgoal_level_interface():
     assert env.done(1) and env.info(1)["reason"] == "wrong button"
     with pytest.raises(RobosteerError, match="not a ManiSkill3 task adapter"):
         AdapterVecEnv("ButtonUnmaskSwap")
+
+
+def test_the_adapter_runs_in_env_worker_processes_as_in_this_one():
+    from robosteer.planners import make_planner
+    from robosteer.rollout import RolloutConfig, rollout
+
+    seeds = [20260601, 20260602, 20260603]
+    here = rollout(TASK, seeds, make_planner("memoryless"), RolloutConfig())
+    procs = rollout(TASK, seeds, make_planner("memoryless"), RolloutConfig(procs=2))
+    assert [(r.success, r.steps, r.reason) for r in here] == [(r.success, r.steps, r.reason) for r in procs]

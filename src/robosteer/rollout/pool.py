@@ -161,11 +161,17 @@ def _serve(fd: int) -> None:
 
 # ---------------------------------------------------------------------- this process's side
 def _child_env() -> dict[str, str]:
-    """This process's environment, with this robosteer first on the path and one thread per worker."""
+    """This process's environment, with this robosteer first on the path and one thread per worker. The
+    folders this process added to its import path (its working directory, a user's task module's) come too,
+    so a worker imports what a ``module:Class`` task names as this process did; the interpreter's own folders
+    it finds by itself."""
     import robosteer
 
     src = os.path.dirname(os.path.dirname(os.path.abspath(robosteer.__file__)))
-    path = os.pathsep.join(p for p in (src, os.environ.get("PYTHONPATH", "")) if p)
+    own = {os.path.abspath(p) for p in (sys.prefix, sys.base_prefix, sys.exec_prefix)}
+    added = [os.path.abspath(p or os.getcwd()) for p in sys.path
+             if not any(os.path.abspath(p or os.getcwd()).startswith(o) for o in own)]
+    path = os.pathsep.join(dict.fromkeys(p for p in (src, *added, os.environ.get("PYTHONPATH", "")) if p))
     return {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1"}
 
 
