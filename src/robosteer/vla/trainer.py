@@ -205,10 +205,11 @@ def grpo_update(policy: VLAPolicy, module: Any, opt: torch.optim.Optimizer, grou
         tokens += g.tokens
         old += g.logps
     n_eps = sum(len(g.rewards) for g in groups)
-    adv = torch.tensor(adv_rows, dtype=torch.float32)
+    dev = policy.device
+    adv = torch.tensor(adv_rows, dtype=torch.float32, device=dev)
     if tokens:
-        tok = torch.from_numpy(np.stack(tokens))
-        old_t = torch.from_numpy(np.stack(old)).float()
+        tok = torch.from_numpy(np.stack(tokens)).to(dev)
+        old_t = torch.from_numpy(np.stack(old)).float().to(dev)
         frames_a = np.stack(frames)
     params = [p for p in module.parameters() if p.requires_grad]
     totals = {"loss": 0.0, "kl": 0.0, "clip": 0.0, "tokens": 0}
