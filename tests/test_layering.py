@@ -10,7 +10,7 @@ SRC = ROOT / "src" / "robosteer"
 
 # bottom to top; a module may import its own layer and the layers below (docs/design.md, "Layers")
 LAYERS = [
-    {"errors", "registry", "coords", "config", "dist", "runs", "progress", "eval.stats"},
+    {"errors", "registry", "coords", "config", "dist", "runs", "progress", "hf_compat", "eval.stats"},
     {"envs", "actors", "memory"},
     {"planners"},
     {"rollout"},

@@ -8,7 +8,10 @@ world stepping, and lazy 256x256 rendering of every frame a planner consumes, on
 * ``per_task`` / ``suite``: every task with 64 episodes, and all of them pooled (target >= 15,000 env-steps/s);
 * ``maniskill``: ManiSkill3 PickCube-v1 on the CPU with a 128x128 camera, when the ``sims`` extra is installed;
 * ``simulators``: MetaWorld button-press-v3 and LIBERO-Goal with and without frames, and robosteer's ManiSkill3
-  Permanence scene with the 256x256 camera every 5th step and without, beside MemTable in the same run.
+  Permanence scene with the 256x256 camera every 5th step and without, beside MemTable in the same run;
+* ``maniskill_procs``: oracle episodes of ``maniskill/ButtonUnmask`` (the camera every 5th step) in this process
+  against the same episodes in ``--procs`` env worker processes (one scene each; the run is unpinned for it, and
+  the worker count defaults to the cores available): env steps/s and the ratio, same outcomes checked.
 
 Usage: robosteer bench env [--json benchmarks/results/env.json] [--seconds 5] [--episodes 64]
 (or python -m robosteer.bench.env, or python benchmarks/bench_env.py from a checkout)
@@ -151,7 +154,7 @@ def measure_maniskill_permanence(seconds: float, every: int) -> dict:
         steps = 0
         t0 = time.perf_counter()
         while time.perf_counter() - t0 < seconds:
-            env._hold_raised(ep)
+            env.adapter.before_control(ep)
             ep.env.step(env.torch.tensor(np.concatenate([ep.target - ep.base, ep.rotvec, [1.0]])[None],
                                          dtype=env.torch.float32))
             steps += 1
@@ -164,6 +167,35 @@ def measure_maniskill_permanence(seconds: float, every: int) -> dict:
         return {"skipped": f"ManiSkill3 failed: {type(e).__name__}: {str(e)[:160]}"}
 
 
+def measure_maniskill_procs(procs: int, episodes: int) -> dict:
+    """The same ManiSkill3 oracle episodes here and in ``procs`` env worker processes (one scene each)."""
+    try:
+        from robosteer.planners import make_planner
+        from robosteer.rollout import RolloutConfig, RolloutStats, rollout
+
+        seeds = list(range(20260601, 20260601 + episodes))
+        out = {"env": "maniskill/ButtonUnmask", "episodes": episodes, "workers": procs,
+               "frames": "256x256 every 5 steps"}
+        results = {}
+        for name, n in (("local", 0), ("procs", procs)):
+            # warm-up on validation seeds: imports, the worker processes, their scenes
+            rollout("maniskill/ButtonUnmask", list(range(10_000_000, 10_000_000 + episodes)), make_planner("oracle"),
+                    RolloutConfig(procs=n))
+            stats = RolloutStats()
+            t0 = time.perf_counter()
+            res = rollout("maniskill/ButtonUnmask", seeds, make_planner("oracle"), RolloutConfig(procs=n), stats=stats)
+            wall = time.perf_counter() - t0
+            results[name] = [(r.success, r.steps) for r in res]
+            steps = sum(r.steps for r in res)
+            out[name] = {"env_steps": steps, "wall_s": wall, "env_steps_per_s": steps / wall,
+                         "successes": sum(r.success for r in res)}
+        out["speedup"] = out["procs"]["env_steps_per_s"] / out["local"]["env_steps_per_s"]
+        out["same_episodes"] = results["local"] == results["procs"]
+        return out
+    except Exception as e:
+        return {"skipped": f"ManiSkill3 failed: {type(e).__name__}: {str(e)[:160]}"}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", default="benchmarks/results/env.json")
@@ -171,7 +203,14 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=64)
     ap.add_argument("--no-maniskill", action="store_true", help="skip ManiSkill3")
     ap.add_argument("--no-simulators", action="store_true", help="MemTable only (no ManiSkill3, MetaWorld, LIBERO)")
+    ap.add_argument("--procs", type=int, default=0, help="maniskill_procs: env worker processes (0: the cores "
+                    "available)")
+    ap.add_argument("--procs-episodes", type=int, default=0, help="maniskill_procs: episodes (0: 2 per worker)")
     args = ap.parse_args()
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = list(range(os.cpu_count() or 1))
     cpu = pin_one_core()
     from robosteer import __version__
     from robosteer.envs.registry import TASKS
@@ -201,6 +240,12 @@ def main() -> int:
     if not no_ms:
         sims["maniskill_permanence_frames_every_5"] = measure_maniskill_permanence(args.seconds, 5)
         sims["maniskill_permanence_state"] = measure_maniskill_permanence(args.seconds, 0)
+        if hasattr(os, "sched_setaffinity") and cpu is not None:
+            os.sched_setaffinity(0, set(cores))  # the workers take the host's cores
+        n = args.procs or len(cores)
+        sims["maniskill_procs"] = measure_maniskill_procs(n, args.procs_episodes or 2 * n)
+        if cpu is not None:
+            pin_one_core()
     out = {
         "benchmark": "memtable_env",
         "machine": {"python": platform.python_version(), "platform": platform.platform(),
@@ -236,7 +281,14 @@ def main() -> int:
               f"(MemTable x{out['ratios']['vectorized_over_maniskill']:,.0f})")
     else:
         print(f"ManiSkill3: {ms['skipped']}")
+    mp = sims.get("maniskill_procs", {})
+    if "speedup" in mp:
+        print(f"ManiSkill3 oracle episodes, {mp['episodes']} of maniskill/ButtonUnmask: "
+              f"{mp['local']['env_steps_per_s']:,.1f} env-steps/s here, {mp['procs']['env_steps_per_s']:,.1f} in "
+              f"{mp['workers']} worker processes ({mp['speedup']:.2f}x; same episodes: {mp['same_episodes']})")
     for name, r in sims.items():
+        if name == "maniskill_procs":
+            continue
         print(f"{name:38s} " + (f"{r['env_steps_per_s']:>10,.1f} env-steps/s (MemTable x"
                                 f"{vec['env_steps_per_s'] / r['env_steps_per_s']:,.0f})" if "env_steps_per_s" in r
                                 else r["skipped"]))
