@@ -38,6 +38,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from robosteer.envs.task import EpisodeBatch
 from robosteer.errors import RobosteerError
 
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
@@ -182,7 +183,7 @@ def evaluate(policy: Callable[[dict[str, Any], str], np.ndarray], suite: str = "
     return {"suite": suite, "tasks": per_task, "wall_s": time.perf_counter() - t0}
 
 
-class LiberoBatch:
+class LiberoBatch(EpisodeBatch):
     """``N`` LIBERO episodes (task ``tasks[i]`` from fixed initial state ``states[i]``) stepped one after another
     behind the batched interface of the goal suites (see the module docstring). The envs go back to a pool on
     ``close`` (building one costs seconds), so the next batch of the same task reuses them."""
@@ -201,18 +202,6 @@ class LiberoBatch:
         self._done = np.zeros(self.n, bool)
         self._success = np.zeros(self.n, bool)
         self.sent: list[np.ndarray] = []  # the last step's commands as LIBERO received them (per stepped row)
-
-    @property
-    def done(self) -> np.ndarray:
-        return self._done.copy()
-
-    @property
-    def success(self) -> np.ndarray:
-        return self._success.copy()
-
-    @property
-    def t(self) -> np.ndarray:
-        return np.array([e.steps for e in self.envs], np.int64)
 
     def observe(self, idx: "np.ndarray | list[int] | None" = None) -> np.ndarray:
         """uint8 ``[len(idx), S, S, 3]``: the rotated agentview frames of episodes ``idx`` (default: running)."""

@@ -31,6 +31,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from robosteer.envs.task import EpisodeBatch
 from robosteer.errors import RobosteerError
 
 CAMERAS = ("corner", "corner2", "corner3")
@@ -433,7 +434,7 @@ def instruction(task: str) -> str:
     return check_name(task).rsplit("-v", 1)[0].replace("-", " ")
 
 
-class MetaWorldBatch:
+class MetaWorldBatch(EpisodeBatch):
     """``N`` MetaWorld episodes (one env each, its seed its initial state) in the shape of
     :class:`robosteer.envs.memtable.goal.GoalEnv`: ``n``, ``done``, ``success``, ``t``, ``instructions``,
     ``observe(idx)`` and ``step(actions[N, 4])``, so :func:`robosteer.vla.rollout.run_policy` and
@@ -453,18 +454,6 @@ class MetaWorldBatch:
         self.n = len(self.envs)
         self._done = np.zeros(self.n, bool)
         self._success = np.zeros(self.n, bool)
-
-    @property
-    def done(self) -> np.ndarray:
-        return self._done.copy()
-
-    @property
-    def success(self) -> np.ndarray:
-        return self._success.copy()
-
-    @property
-    def t(self) -> np.ndarray:
-        return np.array([e.steps for e in self.envs], np.int64)
 
     def observe(self, idx: "np.ndarray | list[int] | None" = None) -> np.ndarray:
         """uint8 ``[len(idx), S, S, 3]``: the current frames of episodes ``idx`` (default: those running)."""

@@ -8,7 +8,7 @@ An adapter is a task (a registry entry, like MemTable's) that also knows its phy
   backends); the robot is a Panda-like arm with an end-effector pose controller;
 * ``camera``: the sensor uid whose RGB, position (depth) image and segmentation the planner and the grounded
   actor read (``image_size`` its pixels);
-* :meth:`~TaskAdapter.spec`: the episode of a seed as an :class:`~robosteer.envs.memtable.spec.EpisodeSpec`
+* :meth:`~TaskAdapter.make_spec`: the episode of a seed as an :class:`~robosteer.envs.memtable.spec.EpisodeSpec`
   (instruction, stages with their verbs, targets and texts, objects by slot, decision budget): what the SFT
   builder, the evaluator and the planners' prompts read, as on MemTable;
 * :meth:`~TaskAdapter.begin`: lay the scene out for that spec (privileged state allowed);
@@ -36,19 +36,13 @@ import numpy as np
 
 from robosteer.coords import Subgoal
 from robosteer.envs.memtable.spec import EpisodeSpec, Stage
-from robosteer.envs.registry import DIFFICULTIES
-from robosteer.errors import RobosteerError
-from robosteer.registry import did_you_mean
+from robosteer.envs.task import Task
 
 
-class TaskAdapter:
+class TaskAdapter(Task):
     """Base class of a ManiSkill3 task adapter (see the module docstring for the protocol)."""
 
-    name: str = ""
-    suite: str = ""
     simulator: str = "maniskill"
-    difficulties: tuple[str, ...] = DIFFICULTIES
-    default_difficulty: str = "medium"
     oracle_stages: frozenset[str] = frozenset()  # stage verbs the oracle drives by default (need no memory)
     env_id: str = ""
     make_kwargs: dict[str, Any] = {}
@@ -57,19 +51,6 @@ class TaskAdapter:
     verbs: tuple[str, ...] = ("press", "pick", "place")
     home: tuple[float, float, float] = (-0.3, 0.0, 0.3)  # where the gripper waits between subgoals
     max_object_z: float = 0.07  # back-projection: depth above this is the arm or a carried object, not a target
-
-    # ------------------------------------------------------------------ the task (as MemTable's)
-    def check_difficulty(self, difficulty: str | None) -> str:
-        d = difficulty or self.default_difficulty
-        if d not in self.difficulties:
-            raise RobosteerError(f"unknown difficulty {d!r} for {self.name}{did_you_mean(d, list(self.difficulties))}")
-        return d
-
-    def make_spec(self, seed: int, difficulty: str) -> EpisodeSpec:
-        raise NotImplementedError(f"{type(self).__name__} must define spec() or make_spec()")
-
-    def spec(self, seed: int, difficulty: str | None = None) -> EpisodeSpec:
-        return self.make_spec(int(seed), self.check_difficulty(difficulty))
 
     # ------------------------------------------------------------------ the physics
     def register_env(self) -> None:

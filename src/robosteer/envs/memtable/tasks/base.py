@@ -5,34 +5,18 @@ from __future__ import annotations
 import numpy as np
 
 from robosteer.envs.memtable.spec import EpisodeSpec
-from robosteer.envs.registry import DIFFICULTIES
-from robosteer.errors import RobosteerError
-from robosteer.registry import did_you_mean
+from robosteer.envs.task import Task
 
 
-class MemTableTask:
+class MemTableTask(Task):
     """A seeded episode initializer. Subclasses document Task / Randomizations / Success and implement
     :meth:`make_spec`; the vectorized world executes the spec."""
 
-    name: str = ""
-    suite: str = ""
     simulator: str = "memtable"  # "maniskill": the same specs realized in ManiSkill3 (envs/maniskill)
-    difficulties: tuple[str, ...] = DIFFICULTIES
-    default_difficulty: str = "medium"
-    # stage verbs the oracle drives by default (they need no memory); the planner drives the rest
     oracle_stages: frozenset[str] = frozenset({"press", "place"})
-
-    def check_difficulty(self, difficulty: str | None) -> str:
-        d = difficulty or self.default_difficulty
-        if d not in self.difficulties:
-            raise RobosteerError(f"unknown difficulty {d!r} for {self.name}{did_you_mean(d, list(self.difficulties))}")
-        return d
 
     def make_spec(self, seed: int, difficulty: str) -> EpisodeSpec:
         raise NotImplementedError
-
-    def spec(self, seed: int, difficulty: str | None = None) -> EpisodeSpec:
-        return self.make_spec(int(seed), self.check_difficulty(difficulty))
 
 
 def spaced_points(
