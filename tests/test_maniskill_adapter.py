@@ -62,6 +62,11 @@ def test_an_installed_entry_point_registers_the_adapter_by_its_name(tmp_path):
     (dist / "entry_points.txt").write_text(f"[robosteer.tasks]\nRememberButton = {TASK}\n")
     r = _ok(_cli("tasks", path=[tmp_path / "site"]))
     assert "RememberButton" in r.stdout and "maniskill" in r.stdout
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), str(tmp_path / "site")])}
+    r = subprocess.run([sys.executable, "-c", "import sys, robosteer; from robosteer.envs.registry import TASKS; "
+                        "TASKS.names(); print('user_maniskill_task' in sys.modules)"], capture_output=True,
+                       text=True, env=env)
+    assert r.stdout.strip() == "False", r.stderr  # named, not imported, until a command names it
     r = _ok(_cli("eval", "--task", "RememberButton", "--planner", "oracle", "--split", "test", "--episodes", "1",
                  path=[tmp_path / "site"]))
 

@@ -21,13 +21,18 @@ def tasks() -> None:
     """List tasks with their suite, simulator and difficulties: MemTable's, their ManiSkill3 versions and the
     task adapters installed packages declare (entry points ``robosteer.tasks``); any command also takes a
     user's adapter as ``--task module:AdapterClass``."""
-    from robosteer.envs.registry import TASKS, get_task
+    from robosteer.envs.registry import TASKS, entry_point_tasks, get_task
 
     table = Table(title="Tasks")
     for col in ("task", "suite", "simulator", "difficulties", "default", "stages (default difficulty)"):
         table.add_column(col)
-    for name in TASKS:
-        t = get_task(name)
+    names = TASKS.names()
+    for name in names + [n for n in entry_point_tasks() if n not in names]:
+        try:
+            t = get_task(name)
+        except RobosteerError as e:  # an installed package's adapter that does not load
+            table.add_row(name, "", "", "", "", f"does not load: {e}")
+            continue
         spec = t.spec(0)
         table.add_row(name, t.suite, t.simulator, ", ".join(t.difficulties), t.default_difficulty,
                       " > ".join(s.verb for s in spec.stages))

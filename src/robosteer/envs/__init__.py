@@ -10,7 +10,7 @@ def _load_builtin_tasks() -> None:
     from robosteer.envs.memtable.tasks import counting, imitation, permanence, referential  # noqa: F401
     from robosteer.envs.registry import load_entry_points
 
-    load_entry_points()  # installed packages' task adapters
+    load_entry_points()  # installed packages' task adapters (by name; imported when first named)
 
 
 TASKS.load_with(_load_builtin_tasks)

@@ -37,14 +37,19 @@ def register_task(name: str, suite: str):
 
 
 ENTRY_POINTS = "robosteer.tasks"  # packaging entry-point group: task name -> "module:AdapterClass"
+_ENTRY: dict[str, str] = {}  # installed packages' adapters by name, imported when first named
 
 
 def get_task(name: str) -> Any:
     """The task registered as ``name``; ``module:Class`` imports a user's ManiSkill3 task adapter (a
     :class:`robosteer.envs.maniskill.adapter.TaskAdapter` subclass) and registers it under that name, as
-    gymnasium's entry points do."""
-    if ":" in name and not name.startswith("suite:") and name not in TASKS:
-        register_adapter(name)
+    gymnasium's entry points do; a name an installed package declares (:func:`entry_point_tasks`) imports its
+    adapter the same way."""
+    if name not in TASKS:
+        if name in _ENTRY:
+            register_adapter(_ENTRY[name], name)
+        elif ":" in name and not name.startswith("suite:"):
+            register_adapter(name)
     return TASKS.get(name)()
 
 
@@ -80,18 +85,19 @@ def register_adapter(ref: str, name: str | None = None) -> type:
 
 
 def load_entry_points() -> None:
-    """Register the adapters installed packages declare (``[project.entry-points."robosteer.tasks"]``:
-    ``TaskName = "module:AdapterClass"``); one that does not load is skipped with a warning."""
-    import warnings
+    """Note the adapters installed packages declare (``[project.entry-points."robosteer.tasks"]``:
+    ``TaskName = "module:AdapterClass"``) without importing them: :func:`get_task` imports one when it is
+    named, so importing robosteer never imports a user's simulator code."""
     from importlib.metadata import entry_points
 
     for ep in entry_points(group=ENTRY_POINTS):
-        if ep.name in TASKS._items:
-            continue
-        try:
-            register_adapter(ep.value, ep.name)
-        except RobosteerError as e:
-            warnings.warn(f"robosteer.tasks entry point {ep.name!r}: {e}", stacklevel=2)
+        _ENTRY.setdefault(ep.name, ep.value)
+
+
+def entry_point_tasks() -> list[str]:
+    """The task names installed packages declare (not yet imported)."""
+    TASKS.names()  # the loader notes them
+    return list(_ENTRY)
 
 
 def resolve_tasks(name: str) -> list[str]:
@@ -143,5 +149,6 @@ def parse_seed_range(text: str) -> list[int]:
 
 
 
-__all__ = ["DIFFICULTIES", "ENTRY_POINTS", "SPLITS", "SUITES", "TASKS", "get_task", "load_entry_points",
+__all__ = ["DIFFICULTIES", "ENTRY_POINTS", "SPLITS", "SUITES", "TASKS", "entry_point_tasks", "get_task",
+           "load_entry_points",
            "parse_seed_range", "register_adapter", "register_task", "resolve_tasks", "split_of", "split_seeds"]
