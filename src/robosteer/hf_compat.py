@@ -4,13 +4,20 @@ the output that carries it back."""
 
 from __future__ import annotations
 
+import functools
 import inspect
 from typing import Any, Callable
 
 
 def cache_kwarg(forward: Callable[..., Any]) -> str:
-    """``"cache"`` where ``forward`` takes an argument of that name, else ``"past_key_values"``."""
-    return "cache" if "cache" in inspect.signature(forward).parameters else "past_key_values"
+    """``"cache"`` where ``forward`` takes an argument of that name, else ``"past_key_values"`` (read once per
+    function: a forward pass asks on every call)."""
+    return _cache_kwarg(getattr(forward, "__func__", forward))
+
+
+@functools.lru_cache(maxsize=None)
+def _cache_kwarg(fn: Callable[..., Any]) -> str:
+    return "cache" if "cache" in inspect.signature(fn).parameters else "past_key_values"
 
 
 def output_cache(out: Any) -> Any:

@@ -9,13 +9,13 @@ from __future__ import annotations
 import re
 from typing import Any
 
+from robosteer.envs.task import DIFFICULTIES
 from robosteer.errors import RobosteerError
 from robosteer.registry import Registry, did_you_mean
 
 
 TASKS: Registry[type] = Registry("task")
 SUITES = ("counting", "permanence", "referential", "imitation")
-DIFFICULTIES = ("easy", "medium", "hard")
 
 # Disjoint, fixed seed ranges [lo, hi); held-out test seeds start at 20260601.
 SPLITS: dict[str, tuple[int, int]] = {

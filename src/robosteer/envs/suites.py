@@ -43,8 +43,8 @@ class Suite:
     name: str = "memtable"
     tasks: tuple[str, ...] = ()  # metaworld: the tasks of this suite (its task ids index this)
     camera: str = "corner"  # metaworld
-    image_size: int = 64  # metaworld: rendered frame size (LIBERO: 256, OpenVLA's; 0 there means that too)
-    max_steps: int = 150  # metaworld: step budget of an episode (LIBERO: 0 = the suite's, goal 300)
+    image_size: int = 0  # rendered frame size (0: the suite's: metaworld 64, LIBERO 256 as OpenVLA's evaluation)
+    max_steps: int = 0  # step budget of an episode (0: the suite's: metaworld 150, LIBERO's per suite, goal 300)
     invert_gripper: bool = True  # LIBERO: the policy's +1 opens the gripper (OpenVLA's data), LIBERO's closes it
     task_names: tuple[str, ...] = field(init=False, default=())
     instructions: tuple[str, ...] = field(init=False, default=())
@@ -60,6 +60,7 @@ class Suite:
             self.task_names = tuple(t.name for t in GOAL_TASKS)
             self.instructions = tuple(t.instruction for t in GOAL_TASKS)
             self.tasks = ()
+            self.image_size, self.max_steps = self.image_size or 64, self.max_steps or 150
             return
         if self.libero:
             from robosteer.envs.libero import MAX_STEPS, task_table
@@ -67,13 +68,13 @@ class Suite:
             names, instructions = task_table(self.name)
             self.tasks = self.task_names = tuple(names)
             self.instructions = tuple(instructions)
-            self.image_size = self.image_size if self.image_size not in (0, 64) else 256
-            self.max_steps = self.max_steps if self.max_steps not in (0, 150) else MAX_STEPS[self.name]
+            self.image_size, self.max_steps = self.image_size or 256, self.max_steps or MAX_STEPS[self.name]
             if self.image_size < 16 or self.max_steps < 1:
                 raise RobosteerError("LIBERO image_size must be >= 16 and max_steps >= 1")
             return
         from robosteer.envs.metaworld import CAMERAS, check_name, instruction
 
+        self.image_size, self.max_steps = self.image_size or 64, self.max_steps or 150
         self.tasks = tuple(self.tasks) or METAWORLD_TASKS
         for t in self.tasks:
             check_name(t)  # the names alone where MetaWorld is not installed: building an env then says so

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from robosteer.envs.registry import DIFFICULTIES
 from robosteer.errors import RobosteerError
 from robosteer.registry import did_you_mean
+
+DIFFICULTIES = ("easy", "medium", "hard")
 
 
 class Task:
@@ -58,4 +59,4 @@ class EpisodeBatch:
         return np.array([e.steps for e in self.envs], np.int64)
 
 
-__all__ = ["EpisodeBatch", "Task"]
+__all__ = ["DIFFICULTIES", "EpisodeBatch", "Task"]
