@@ -103,10 +103,12 @@ RL_PRESETS: dict[str, RLConfig] = {
     # the settings in which GRPO beats its SFT warm start (docs/results/grpo.md): 16 groups a step, at most 48
     # drawn, temperature 0.7, the frame memory frozen, 160 steps
     "study": RLConfig(steps=160, groups_per_step=16, max_groups_drawn=48, temperature=0.7, freeze="memory"),
-    # one GPU: the study's settings at four times the batch, the whole DAPO budget drawn at once, the learner's
-    # pass in chunks of 512 sequences (add --procs N to step the envs in N processes)
-    "gpu": RLConfig(steps=40, groups_per_step=64, max_groups_drawn=192, temperature=1.0, freeze="memory",
-                    draw_all=True, minibatch=512, device="cuda"),
+    # one GPU: the recipe that lifts the README SFT recipe's warm start (docs/results/grpo.md): 64 groups of 8
+    # kept a step from 192 drawn at once, temperature 1.0, every part trained (the memory encoder too), lr 3e-4,
+    # stage-level credit, 40 steps; the learner's pass in chunks of 512 sequences (add --procs N to step the
+    # envs in N processes)
+    "gpu": RLConfig(steps=40, groups_per_step=64, max_groups_drawn=192, temperature=1.0, freeze="none", lr=3e-4,
+                    credit="stage", draw_all=True, minibatch=512, device="cuda"),
 }
 
 

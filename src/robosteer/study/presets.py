@@ -31,6 +31,7 @@ class StudyPreset:
     rl_init_step: int = 0  # RL starts from this SFT checkpoint (0: the last); the SFT row evaluates the same one
     rl_temperature: float = 1.0
     rl_freeze: str = "none"  # none | encoder | memory (RL trains the decoder only)
+    rl_credit: str = "episode"  # episode | stage (RLConfig.credit)
     rl_max_groups_drawn: int = 0  # DAPO budget per step (0: 3 x groups)
     train_seeds: tuple[int, ...] = (0,)  # one SFT warm start, and GRPO conditions from it, per training seed
     device: str = "cpu"  # where the study's models train and evaluate (the gpu preset: cuda)
@@ -63,11 +64,12 @@ STUDY_PRESETS: dict[str, StudyPreset] = {
                          group_size=8, groups=16, eval_sets=5, eval_episodes=200, rl_lr=1e-4, rl_init_step=1000,
                          rl_temperature=0.7, rl_freeze="memory", rl_max_groups_drawn=48, train_seeds=(0, 1, 2)),
     # the main job on one GPU (chosen by itself where CUDA is present): the README's SFT recipe, GRPO from it with
-    # three training seeds and the buffer ablations, every row on 1,000 test seeds; sized for 10 minutes on an
-    # H100 with a 10x GPU loop (its time not yet measured)
+    # three training seeds and the buffer ablations (RL as `train --preset gpu`), every row on 1,000 test
+    # seeds; sized for 10 minutes on an H100 with a 10x GPU loop (its time not yet measured)
     "gpu": StudyPreset("gpu", sft_episodes=2000, sft_preset="default", sft_steps=2500, rl_steps=40,
-                       group_size=8, groups=64, eval_sets=5, eval_episodes=200, rl_lr=1e-4, rl_init_step=2000,
-                       rl_temperature=1.0, rl_freeze="memory", rl_max_groups_drawn=192, train_seeds=(0, 1, 2),
+                       group_size=8, groups=64, eval_sets=5, eval_episodes=200, rl_lr=3e-4, rl_init_step=2000,
+                       rl_temperature=1.0, rl_freeze="none", rl_credit="stage", rl_max_groups_drawn=192,
+                       train_seeds=(0, 1, 2),
                        device="cuda", procs=-1, rl_draw_all=True, rl_minibatch=512, shared_sft=True,
                        ablation_seeds=(0,)),
 }

@@ -387,7 +387,7 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
              f"oracle episodes per Permanence task, {preset.sft_steps} steps; RL from SFT step "
              f"{preset.rl_init_step or preset.sft_steps} (the `sft` row), {preset.rl_steps} steps of "
              f"{preset.groups} groups x {preset.group_size} episodes, lr {preset.rl_lr:g}, temperature "
-             f"{preset.rl_temperature:g}, frozen: {preset.rl_freeze}; training seeds "
+             f"{preset.rl_temperature:g}, frozen: {preset.rl_freeze}, credit: {preset.rl_credit}; training seeds "
              f"{', '.join(map(str, study.get('train_seeds', [0])))}."]
     success = plot_success(rows, out / "success.png", f"{study['task']}: held-out test seeds")
     sections = [Section(f"Main result ({MEMORY_PAPER}, tables 4 and 6)", table=conditions_table_md(rows),

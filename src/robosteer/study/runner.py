@@ -130,7 +130,7 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
             cfg = RLConfig(algo="grpo", init=f"ckpt:{warm}", task=p.task, memory=memory, steps=p.rl_steps,
                            group_size=p.group_size, groups_per_step=p.groups,
                            max_groups_drawn=p.rl_max_groups_drawn or 3 * p.groups, temperature=p.rl_temperature,
-                           freeze=p.rl_freeze, lr=p.rl_lr, epochs=p.rl_epochs, eval_every=0,
+                           freeze=p.rl_freeze, credit=p.rl_credit, lr=p.rl_lr, epochs=p.rl_epochs, eval_every=0,
                            save_every=max(1, min(10, p.rl_steps // 4)), threads=threads, seed=ts,
                            device=p.device, procs=procs, draw_all=p.rl_draw_all, beta_kl=p.rl_beta_kl,
                            scale_std=p.rl_scale_std, reward=p.rl_reward, minibatch=p.rl_minibatch)

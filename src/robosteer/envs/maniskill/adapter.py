@@ -17,8 +17,9 @@ An adapter is a task (a registry entry, like MemTable's) that also knows its phy
 * :meth:`~TaskAdapter.watch`: after every control step, stage completions and failures (``ep.complete()``,
   ``ep.fail(reason)``);
 * :meth:`~TaskAdapter.oracle`: the current stage's grounded subgoal from privileged state, in camera pixels;
-* optionally ``lookalikes``, ``after_stage`` (scripted events between stages), ``prologue`` (a conditioning
-  video), ``before_control`` (objects held kinematically), ``key_frame``, ``holding``, ``plane_z``.
+* optionally ``lookalikes``, ``alternatives`` (what the memoryless planner guesses among), ``after_stage``
+  (scripted events between stages), ``prologue`` (a conditioning video), ``before_control`` (objects held
+  kinematically), ``key_frame``, ``holding``, ``plane_z``.
 
 Robosteer supplies the rest from it: one scene per episode, the frame cadence, the return to the home pose
 between subgoals, the timeout, progress and success, the info dict, the subgoal-level ``step``, and the
@@ -80,6 +81,11 @@ class TaskAdapter(Task):
         """What the current frame alone suggests for the current stage (default: the oracle's pixel)."""
         o = ep.vec.oracle_subgoal(ep.index)
         return [o.pixel_yx] if o else []
+
+    def alternatives(self, ep: "Episode") -> list[tuple[str, str, float, float]]:
+        """Other subgoals ``(verb, object, y, x)`` the current frame cannot tell from the right one (a count so
+        far unknown: "once more" or "press the button now"); the memoryless planner guesses among them."""
+        return []
 
     def after_stage(self, ep: "Episode", done: int) -> None:
         """Scripted events after stage ``done`` completes."""

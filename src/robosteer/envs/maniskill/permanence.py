@@ -35,13 +35,11 @@ import numpy as np
 
 from robosteer.coords import Subgoal
 from robosteer.envs.maniskill.adapter import Episode, TaskAdapter
+from robosteer.envs.maniskill.scene import IMG, UPRIGHT_Q, box_actor, register_table_scene, set_color, table_to_world
 from robosteer.envs.maniskill.vec_env import import_maniskill
 from robosteer.envs.memtable.spec import BUTTON, COLORS, CONTAINER, CUBE
 from robosteer.errors import RobosteerError
 
-IMG = 256
-TABLE_X = 0.5  # metres of table the 256 px rows span (world x, rows grow toward the robot)
-TABLE_Y = 0.6  # metres the 256 px columns span (world y)
 C_HALF, C_HEIGHT, C_WALL = 0.028, 0.05, 0.005
 CUBE_HALF = 0.012
 BUTTON_R, BUTTON_H = 0.025, 0.012
@@ -55,77 +53,26 @@ HOME = (-0.3, 0.0, 0.3)  # where the gripper waits between subgoals (out of most
 PLANE_Z = {"press": BUTTON_H, "pick": C_HEIGHT, "place": C_HEIGHT}  # fallback heights for back-projection
 
 
-def table_to_world(y: float, x: float) -> tuple[float, float]:
-    return (128.0 - y) / IMG * TABLE_X, (x - 128.0) / IMG * TABLE_Y
+def _load(env: Any, scene: Any) -> None:
+    """The Permanence scene's actors: containers (a lid and four walls, open at the bottom), cubes, a button."""
+    from mani_skill.utils.building import actors
+
+    _, sapien, _ = import_maniskill()
+    w = C_HALF - C_WALL / 2
+    walls = [((sx * w, sy * w, C_HEIGHT / 2), (hx, hy, C_HEIGHT / 2))
+             for sx, sy, hx, hy in ((1, 0, C_WALL / 2, C_HALF), (-1, 0, C_WALL / 2, C_HALF),
+                                    (0, 1, C_HALF, C_WALL / 2), (0, -1, C_HALF, C_WALL / 2))]
+    lid = ((0.0, 0.0, C_HEIGHT - C_WALL / 2), (C_HALF, C_HALF, C_WALL / 2))
+    env.containers = [box_actor(scene, f"container{i}", [lid, *walls], (0.62, 0.5, 0.38))
+                      for i in range(MAX_CONTAINERS)]
+    env.cubes = [actors.build_cube(scene, half_size=CUBE_HALF, color=[1, 0, 0, 1], name=f"cube{i}",
+                                   initial_pose=sapien.Pose([2, 0.3 * (i + 1), 0])) for i in range(2)]
+    env.button = actors.build_cylinder(scene, radius=BUTTON_R, half_length=BUTTON_H / 2, color=[0.85, 0.12, 0.12, 1],
+                                       name="button", body_type="kinematic", initial_pose=sapien.Pose([2, -0.3, 0]))
 
 
 def _register_scene() -> None:
-    gym, sapien, torch = import_maniskill()
-    if ENV_ID in gym.registry:
-        return
-    from mani_skill.envs.sapien_env import BaseEnv
-    from mani_skill.sensors.camera import CameraConfig
-    from mani_skill.utils import sapien_utils
-    from mani_skill.utils.building import actors
-    from mani_skill.utils.registration import register_env
-    from mani_skill.utils.scene_builder.table import TableSceneBuilder
-
-    def container(scene: Any, name: str) -> Any:
-        b = scene.create_actor_builder()
-        mat = sapien.render.RenderMaterial(base_color=[0.62, 0.5, 0.38, 1.0])
-        top = sapien.Pose([0, 0, C_HEIGHT - C_WALL / 2])
-        b.add_box_collision(top, [C_HALF, C_HALF, C_WALL / 2], density=150)
-        b.add_box_visual(top, [C_HALF, C_HALF, C_WALL / 2], material=mat)
-        for sx, sy, hx, hy in ((1, 0, C_WALL / 2, C_HALF), (-1, 0, C_WALL / 2, C_HALF),
-                               (0, 1, C_HALF, C_WALL / 2), (0, -1, C_HALF, C_WALL / 2)):
-            p = sapien.Pose([sx * (C_HALF - C_WALL / 2), sy * (C_HALF - C_WALL / 2), C_HEIGHT / 2])
-            b.add_box_collision(p, [hx, hy, C_HEIGHT / 2], density=150)
-            b.add_box_visual(p, [hx, hy, C_HEIGHT / 2], material=mat)
-        b.initial_pose = sapien.Pose([2, 0, 0])
-        return b.build(name=name)
-
-    @register_env(ENV_ID, max_episode_steps=100_000)
-    class PermanenceScene(BaseEnv):
-        SUPPORTED_ROBOTS = ["panda"]
-
-        def __init__(self, *args: Any, **kwargs: Any):
-            super().__init__(*args, robot_uids="panda", **kwargs)
-
-        @property
-        def _default_sensor_configs(self):
-            pose = sapien_utils.look_at(eye=[0.28, 0.0, 0.72], target=[-0.05, 0.0, 0.0])
-            return [CameraConfig("front", pose, IMG, IMG, math.radians(48), 0.01, 10)]
-
-        def _load_agent(self, options: dict):
-            super()._load_agent(options, sapien.Pose(p=[-0.615, 0, 0]))
-
-        def _load_scene(self, options: dict):
-            self.table_scene = TableSceneBuilder(self, robot_init_qpos_noise=0.0)
-            self.table_scene.build()
-            self.containers = [container(self.scene, f"container{i}") for i in range(MAX_CONTAINERS)]
-            self.cubes = [actors.build_cube(self.scene, half_size=CUBE_HALF, color=[1, 0, 0, 1], name=f"cube{i}",
-                                            initial_pose=sapien.Pose([2, 0.3 * (i + 1), 0])) for i in range(2)]
-            self.button = actors.build_cylinder(self.scene, radius=BUTTON_R, half_length=BUTTON_H / 2,
-                                                color=[0.85, 0.12, 0.12, 1], name="button", body_type="kinematic",
-                                                initial_pose=sapien.Pose([2, -0.3, 0]))
-
-        def _initialize_episode(self, env_idx: Any, options: dict):
-            self.table_scene.initialize(env_idx)
-
-        def evaluate(self) -> dict:
-            return {}
-
-        def _get_obs_extra(self, info: dict) -> dict:
-            return {}
-
-        def compute_dense_reward(self, obs: Any, action: Any, info: dict) -> Any:
-            return torch.zeros(1)
-
-        def compute_normalized_dense_reward(self, obs: Any, action: Any, info: dict) -> Any:
-            return torch.zeros(1)
-
-
-UPRIGHT_Q = [0.7071068, 0.0, 0.7071068, 0.0]  # the cylinder's axis (x) turned to world z
+    register_table_scene(ENV_ID, _load)
 
 
 @dataclass
@@ -187,12 +134,7 @@ class PermanenceAdapter(TaskAdapter):
                 wx, wy = table_to_world(o.y, o.x)
                 ep.set_pose(actor, wx, wy, CUBE_HALF)
                 st.slot_actor[cubes[j]] = actor
-                rgb = np.asarray(COLORS[o.color], np.float32) / 255.0
-                for comp in actor._objs[0].components:
-                    if hasattr(comp, "render_shapes"):
-                        for shape in comp.render_shapes:
-                            for part in getattr(shape, "parts", [shape]):
-                                part.material.set_base_color([*rgb.tolist(), 1.0])
+                set_color(actor, COLORS[o.color])
             else:
                 ep.set_pose(actor, 2.0, -1.0 - j, CUBE_HALF)
         btn = [k for k, o in enumerate(spec.objects) if o.kind == BUTTON]

@@ -351,7 +351,8 @@ class _WorldView:
         return [ep.spec for ep in self.env.eps]
 
     def alternatives(self, i: int) -> list:
-        return []
+        ep = self.env.eps[i]
+        return self.env.adapter.alternatives(ep) if ep.current is not None else []
 
 
 __all__ = ["AdapterVecEnv", "import_maniskill", "rotvec"]
