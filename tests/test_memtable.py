@@ -23,6 +23,16 @@ def test_registry_has_the_four_permanence_tasks():
         get_task("ButtonUnmaskSwp")
 
 
+def test_lockstep_batches_are_capped_per_process_only_for_tasks_that_hold_a_scene_per_episode():
+    from robosteer.envs.task import lockstep_batch
+
+    memtable, physics = get_task("ButtonUnmaskSwap"), get_task("maniskill/ButtonUnmaskSwap")
+    assert memtable.max_lockstep == 0 and physics.max_lockstep == 8
+    assert lockstep_batch(memtable, 128, 2) == 128
+    assert lockstep_batch(physics, 128, 2) == 16 and lockstep_batch(physics, 128, 0) == 8
+    assert lockstep_batch(physics, 5, 2) == 5
+
+
 def test_seed_splits_are_disjoint_and_parsed():
     ranges = sorted(SPLITS.values())
     assert all(a[1] <= b[0] for a, b in zip(ranges, ranges[1:]))

@@ -22,6 +22,9 @@ class Task:
     default_difficulty: str = "medium"
     # stage verbs the oracle drives by default (they need no memory); the planner drives the rest
     oracle_stages: frozenset[str] = frozenset()
+    # episodes one process steps in lock-step at most (0: no limit); a simulator that holds a scene per episode
+    # bounds its memory with it
+    max_lockstep: int = 0
 
     def check_difficulty(self, difficulty: str | None) -> str:
         d = difficulty or self.default_difficulty
@@ -34,6 +37,12 @@ class Task:
 
     def spec(self, seed: int, difficulty: str | None = None) -> Any:
         return self.make_spec(int(seed), self.check_difficulty(difficulty))
+
+
+def lockstep_batch(task: Task, want: int, procs: int = 0) -> int:
+    """Episodes to run in one lock-step batch: ``want``, at most the task's ``max_lockstep`` per process."""
+    cap = task.max_lockstep * max(1, procs) if task.max_lockstep else want
+    return max(1, min(want, cap))
 
 
 class EpisodeBatch:
@@ -59,4 +68,4 @@ class EpisodeBatch:
         return np.array([e.steps for e in self.envs], np.int64)
 
 
-__all__ = ["DIFFICULTIES", "EpisodeBatch", "Task"]
+__all__ = ["DIFFICULTIES", "EpisodeBatch", "Task", "lockstep_batch"]

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from robosteer.envs.registry import get_task, split_of
+from robosteer.envs.task import lockstep_batch
 from robosteer.eval.stats import wilson
 from robosteer.planners.base import Planner
 from robosteer.rollout import RolloutConfig, RolloutStats, oracle_stages_for, rollout
@@ -98,7 +99,7 @@ def evaluate(
     stats = RolloutStats()
     results: list[EpisodeResult] = []
     t0 = time.perf_counter()
-    batch = spec.batch_size if task.simulator == "memtable" else min(spec.batch_size, 8)  # a scene per episode
+    batch = lockstep_batch(task, spec.batch_size, cfg.procs)
     for lo in range(0, len(spec.seeds), batch):
         chunk = spec.seeds[lo : lo + batch]
         results += rollout(

@@ -28,6 +28,7 @@ import numpy as np
 from robosteer import __version__
 from robosteer.envs.memtable.spec import without_swaps
 from robosteer.envs.registry import SPLITS, get_task
+from robosteer.envs.task import lockstep_batch
 from robosteer.envs.memtable.world import episode_rng
 from robosteer.errors import RobosteerError
 from robosteer.planners.base import PlannerRequest
@@ -108,15 +109,22 @@ def _collect(task: str, seeds: list[int], difficulty: str | None, size: int, cfg
              frames: list[np.ndarray], progress: Callable[[int], None] | None,
              swap_free: float = 0.0) -> list[SFTRow]:
     rows: list[SFTRow] = []
-    results = []
     still = {s for s in seeds if swap_free_seed(s, swap_free) and _has_swaps(get_task(task).spec(s, difficulty))}
 
-    batch = 64 * max(1, cfg.procs)  # worker processes: a batch of 64 episodes each
+    batch = lockstep_batch(get_task(task), 64 * max(1, cfg.procs), cfg.procs)  # worker processes: 64 episodes each
     for lo in range(0, len(seeds), batch):
-        results += rollout(task, seeds[lo : lo + batch], OraclePlanner(), replace(cfg, frame_size=size), difficulty,
-                           keep_frames=True, spec_transform=_SwapFree(frozenset(still)) if still else None)
+        results = rollout(task, seeds[lo : lo + batch], OraclePlanner(), replace(cfg, frame_size=size), difficulty,
+                          keep_frames=True, spec_transform=_SwapFree(frozenset(still)) if still else None)
+        rows += _rows(task, difficulty, size, results, frames, still)  # the batch's frames pooled, then dropped
         if progress:
             progress(len(seeds[lo : lo + batch]))
+    return rows
+
+
+def _rows(task: str, difficulty: str | None, size: int, results: list, frames: list[np.ndarray],
+          still: set[int]) -> list[SFTRow]:
+    """The SFT rows of oracle episodes, their frames pooled to ``size`` and appended to ``frames``."""
+    rows: list[SFTRow] = []
     for res in results:
         ids: dict[int, int] = {}
 

@@ -52,6 +52,7 @@ class TaskAdapter(Task):
     verbs: tuple[str, ...] = ("press", "pick", "place")
     home: tuple[float, float, float] = (-0.3, 0.0, 0.3)  # where the gripper waits between subgoals
     max_object_z: float = 0.07  # back-projection: depth above this is the arm or a carried object, not a target
+    max_lockstep: int = 8  # a ManiSkill scene per episode (about 70 MB each): at most this many per process
 
     # ------------------------------------------------------------------ the physics
     def register_env(self) -> None:
