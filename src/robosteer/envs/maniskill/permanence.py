@@ -34,8 +34,8 @@ from typing import Any
 import numpy as np
 
 from robosteer.coords import Subgoal
-from robosteer.envs.maniskill.adapter import Episode, TaskAdapter
-from robosteer.envs.maniskill.scene import IMG, UPRIGHT_Q, box_actor, register_table_scene, set_color, table_to_world
+from robosteer.envs.maniskill.adapter import Episode
+from robosteer.envs.maniskill.scene import IMG, UPRIGHT_Q, TableSceneAdapter, box_actor, set_color, table_to_world
 from robosteer.envs.maniskill.vec_env import import_maniskill
 from robosteer.envs.memtable.spec import BUTTON, COLORS, CONTAINER, CUBE
 from robosteer.errors import RobosteerError
@@ -49,7 +49,6 @@ LIFTED = 0.04  # a pick counts at this height above the table
 CLOSE_STEPS, SWAP_STEPS = 20, 30
 MAX_CONTAINERS = 4
 ENV_ID = "RobosteerPermanence-v1"
-HOME = (-0.3, 0.0, 0.3)  # where the gripper waits between subgoals (out of most of the camera's view)
 PLANE_Z = {"press": BUTTON_H, "pick": C_HEIGHT, "place": C_HEIGHT}  # fallback heights for back-projection
 
 
@@ -71,10 +70,6 @@ def _load(env: Any, scene: Any) -> None:
                                        name="button", body_type="kinematic", initial_pose=sapien.Pose([2, -0.3, 0]))
 
 
-def _register_scene() -> None:
-    register_table_scene(ENV_ID, _load)
-
-
 @dataclass
 class _State:
     """A Permanence episode's scene state (the adapter's ``ep.state``)."""
@@ -91,22 +86,14 @@ class _State:
     button_xy: tuple[float, float] | None = None
 
 
-class PermanenceAdapter(TaskAdapter):
+class PermanenceAdapter(TableSceneAdapter):
     """The Permanence scene (see the module docstring); the task classes of ``maniskill/<Task>`` mix it with
     MemTable's Permanence tasks, which make the episode specs."""
 
     env_id = ENV_ID
-    camera = "front"
-    image_size = IMG
-    verbs = ("press", "pick", "place")
-    home = HOME
+    load = staticmethod(_load)
+    plane = PLANE_Z
     max_object_z = C_HEIGHT + 0.02
-
-    def register_env(self) -> None:
-        _register_scene()
-
-    def plane_z(self, verb: str) -> float | None:
-        return PLANE_Z.get(verb)
 
     # ------------------------------------------------------------------ layout
     def begin(self, ep: Episode) -> None:

@@ -11,6 +11,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from robosteer.envs.maniskill.adapter import TaskAdapter
 from robosteer.envs.maniskill.vec_env import import_maniskill
 
 IMG = 256
@@ -75,6 +76,27 @@ def register_table_scene(env_id: str, load: Callable[[Any, Any], None]) -> None:
     TableScene.__name__ = TableScene.__qualname__ = env_id.split("-")[0] + "Scene"
 
 
+class TableSceneAdapter(TaskAdapter):
+    """An adapter whose scene is the shared table (:func:`register_table_scene` of ``env_id`` with ``load``):
+    the front camera, the waiting point, and each verb's fallback height for back-projection (``plane``)."""
+
+    camera = CAMERA
+    image_size = IMG
+    verbs = ("press", "pick", "place")
+    home = (-0.3, 0.0, 0.3)  # out of most of the camera's view
+    plane: dict[str, float] = {}
+
+    @staticmethod
+    def load(env: Any, scene: Any) -> None:
+        raise NotImplementedError
+
+    def register_env(self) -> None:
+        register_table_scene(self.env_id, type(self).load)
+
+    def plane_z(self, verb: str) -> float | None:
+        return self.plane.get(verb)
+
+
 def box_actor(scene: Any, name: str, parts: list[tuple[tuple[float, float, float], tuple[float, float, float]]],
               rgb: tuple[float, float, float], density: float = 150.0, kinematic: bool = False) -> Any:
     """An actor of boxes (``(centre, half-size)`` in the actor's frame, collision and visual), parked off the
@@ -102,5 +124,5 @@ def set_color(actor: Any, rgb: Any) -> None:
                     part.material.set_base_color([*rgb.tolist(), 1.0])
 
 
-__all__ = ["CAMERA", "IMG", "TABLE_X", "TABLE_Y", "UPRIGHT_Q", "box_actor", "register_table_scene", "set_color",
+__all__ = ["CAMERA", "IMG", "TABLE_X", "TABLE_Y", "UPRIGHT_Q", "TableSceneAdapter", "box_actor", "register_table_scene", "set_color",
            "table_to_world"]

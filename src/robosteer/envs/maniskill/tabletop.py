@@ -32,8 +32,8 @@ from typing import Any
 import numpy as np
 
 from robosteer.coords import Subgoal
-from robosteer.envs.maniskill.adapter import Episode, TaskAdapter
-from robosteer.envs.maniskill.scene import IMG, UPRIGHT_Q, box_actor, register_table_scene, set_color, table_to_world
+from robosteer.envs.maniskill.adapter import Episode
+from robosteer.envs.maniskill.scene import IMG, UPRIGHT_Q, TableSceneAdapter, box_actor, set_color, table_to_world
 from robosteer.envs.maniskill.vec_env import import_maniskill
 from robosteer.envs.memtable.spec import BIN, BUTTON, COLORS, CUBE, PAD
 from robosteer.errors import RobosteerError
@@ -48,7 +48,6 @@ LIFTED = 0.05  # a pick counts when the cube's centre is this high
 LIMITS = {CUBE: 5, BUTTON: 9, PAD: 2, BIN: 1}
 BUTTON_RGB, PRESSED_RGB, GLOW_RGB = (0.85, 0.12, 0.12), (0.32, 0.05, 0.05), (1.0, 0.93, 0.35)
 PAD_RGB, BIN_RGB = (0.35, 0.62, 0.38), (0.45, 0.45, 0.52)
-HOME = (-0.3, 0.0, 0.3)
 AJAR = 0.4  # the gripper's opening while it goes down around a cube: 5 cm (fully open, 8 cm, its fingers can
 # land on a neighbouring cube or the bin's wall)
 PLANE_Z = {"press": BUTTON_H, "pick": 2 * CUBE_HALF, "place": PLACE_Z}  # fallback heights for back-projection
@@ -88,22 +87,14 @@ class _State:
     key_pending: bool = False
 
 
-class TabletopAdapter(TaskAdapter):
+class TabletopAdapter(TableSceneAdapter):
     """The tabletop scene (see the module docstring); ``maniskill/<Task>`` mixes it with MemTable's counting,
     referential and imitation tasks, which make the episode specs."""
 
     env_id = ENV_ID
-    camera = "front"
-    image_size = IMG
-    verbs = ("press", "pick", "place")
-    home = HOME
+    load = staticmethod(_load)
+    plane = PLANE_Z
     max_object_z = BIN_H + 0.02
-
-    def register_env(self) -> None:
-        register_table_scene(ENV_ID, _load)
-
-    def plane_z(self, verb: str) -> float | None:
-        return PLANE_Z.get(verb)
 
     # ------------------------------------------------------------------ layout
     def begin(self, ep: Episode) -> None:
