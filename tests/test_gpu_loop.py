@@ -151,7 +151,7 @@ def test_draw_all_draws_the_budget_and_keeps_the_first_informative_groups(warm):
 
     pl = load_planner(str(warm))
     cfg = _cfg(warm, draw_all=True, groups_per_step=1)
-    kept, info = collect_groups(pl, cfg, 3)  # step 3 of seed 0 draws two mixed groups
+    kept, info = collect_groups(pl, cfg, 0)  # step 0 of seed 0 draws two mixed groups
     assert info["groups_drawn"] == 6  # the whole budget, in one batch
     groups = [info["rewards"][i : i + 4] for i in range(0, 24, 4)]
     informative = [g for g in groups if len(set(g)) > 1]
@@ -166,7 +166,7 @@ def test_a_run_with_every_lever_resumes_to_the_uninterrupted_result(warm, tmp_pa
     from robosteer.rl.trainer import train_rl
 
     monkeypatch.setattr(TinyPlanner, "graph_decode", "always")
-    levers = dict(draw_all=True, procs=2, steps=3)
+    levers = dict(draw_all=True, procs=2, steps=3, seed=2)
     train_rl(_cfg(warm, **levers), tmp_path / "full")
     train_rl(_cfg(warm, **levers), tmp_path / "cut", stop_after=1)
     train_rl(_cfg(warm, **levers), tmp_path / "cut", resume=True)

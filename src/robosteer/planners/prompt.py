@@ -8,6 +8,7 @@ to). The tiny backend consumes these parts as structured inputs; text backends r
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -66,3 +67,34 @@ def downsample(image: np.ndarray, size: int) -> np.ndarray:
     for j in range(1, f):
         out += cols[:, :, j]
     return ((out + (f * f) // 2) // (f * f)).astype(np.uint8)  # rounded mean, integer arithmetic
+
+
+def keep_on(f: Any, name: str, value: Any) -> None:
+    """Store a derived value on a frame object (a bare array cannot hold one: nothing is kept)."""
+    if hasattr(f, "image"):
+        try:
+            setattr(f, name, value)
+        except AttributeError:
+            pass
+
+
+def pooled(f: Any, size: int) -> np.ndarray:
+    """A frame (or bare image) pooled to ``size`` px, kept on the frame object (``f._small``) for its next use."""
+    small = getattr(f, "_small", None) if hasattr(f, "image") else None
+    if small is None or small.shape[0] != size:
+        small = downsample(np.asarray(f.image if hasattr(f, "image") else f), size)
+        keep_on(f, "_small", small)
+    return small
+
+
+def frame_key(f: Any, size: int) -> bytes:
+    """A 16-byte digest of a frame's pixels pooled to ``size`` px (equal frames in different objects get equal
+    keys), kept on the frame beside the pooled pixels it was computed from. Env worker processes compute it
+    where they pool a frame (it travels with the frame), so the planner's process only reads it."""
+    small = pooled(f, size)
+    c = getattr(f, "_key", None)
+    if c is not None and c[0] is small:
+        return c[1]
+    key = hashlib.blake2b(small.tobytes(), digest_size=16).digest()
+    keep_on(f, "_key", (small, key))
+    return key

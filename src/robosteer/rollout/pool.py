@@ -30,7 +30,7 @@ from typing import Any, Callable, Protocol
 
 from robosteer.errors import RobosteerError
 from robosteer.planners.base import Planner, PlannerRequest
-from robosteer.planners.prompt import downsample
+from robosteer.planners.prompt import downsample, frame_key
 from robosteer.rollout.episode import EpisodeResult
 from robosteer.rollout.group import EpisodeGroup, RolloutConfig, RolloutStats, answer_round
 
@@ -108,9 +108,14 @@ class _Packer:
         return k
 
     def pooled(self, f: Any) -> Any:
-        if self.size is None or not hasattr(f, "image") or f.image.shape[0] == self.size:
+        """The frame as sent: pooled to ``size`` px when given, with the digest of those pixels computed here
+        (:func:`~robosteer.planners.prompt.frame_key`: the planner's process finds identical requests by it)."""
+        if self.size is None or not hasattr(f, "image"):
             return f
-        return replace(f, image=downsample(f.image, self.size))
+        if f.image.shape[0] != self.size:
+            f = replace(f, image=downsample(f.image, self.size))
+        frame_key(f, self.size)
+        return f
 
     def results(self, finished: list[tuple[int, EpisodeResult]], new: dict[int, Any]) -> list[tuple[int, Any]]:
         """Finished episodes with their kept frames named by id like the requests' (the frames not sent yet go

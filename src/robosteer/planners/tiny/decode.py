@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from robosteer.planners.base import Completion
+from robosteer.planners.noise import exp_noise, race, token_codes
 from robosteer.planners.tokenizer import EOS, PAD
 
 DRAFT = 2  # forced tokens drafted after a row's last one (the grammar's longest forced run)
@@ -36,19 +37,23 @@ class _decode_threads:
 
 
 def decode_loop(pl: Any, b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, states, budget, sample,
-                 temperature, gens, share=None) -> list[Completion]:
+                 temperature, keys, share=None) -> list[Completion]:
+    """One token a pass for every row. ``keys``: each row's sampling key (:func:`robosteer.planners.noise.row_keys`:
+    token ``t`` of a row is its exponential race over the noise of ``(key, t)``), or None: greedy, or one
+    generator for the batch (``pl._gen``)."""
+    codes = token_codes(last.shape[-1]) if keys is not None else None
     out_ids: list[list[int]] = [[] for _ in range(b)]
     out_lp: list[list[float]] = [[] for _ in range(b)]
     done = torch.zeros(b, dtype=torch.bool, device=pl.device)
-    for _ in range(budget):
+    for step in range(budget):
         scaled = last / (temperature if sample else 1.0)
         if states is not None:
             scaled = scaled + pl.grammar.mask(states).to(scaled.device)
         logp = F.log_softmax(scaled.float(), dim=-1).cpu()  # sampling stays on the CPU generators
         if not sample:
             nxt = logp.argmax(-1)
-        elif gens is not None:
-            nxt = torch.stack([torch.multinomial(logp[i].exp(), 1, generator=gens[i])[0] for i in range(b)])
+        elif keys is not None:
+            nxt = race(logp.exp(), exp_noise(keys, step, codes))
         else:
             nxt = torch.multinomial(logp.exp(), 1, generator=pl._gen)[:, 0]
         ended = done.cpu()
@@ -71,7 +76,7 @@ def decode_loop(pl: Any, b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, 
 
 
 def fast_decode_loop(pl: Any, b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, states, budget, sample,
-                      temperature, gens, share=None) -> list[Completion]:
+                      temperature, keys, share=None) -> list[Completion]:
     """:func:`decode_loop`'s tokens and log-probabilities in fewer, cheaper passes.
 
     * Jump-forward with a check: after each sampled token the tokens the output grammar forces next (`` at <``
@@ -80,8 +85,8 @@ def fast_decode_loop(pl: Any, b, ids, key_mask, mem_kv, mem_mask, caches, last, 
       with its own generator, exactly as one token a pass would; a draft counts only where the sample equals
       it, and the first sample that differs is kept and fed next. An unconstrained model is checked like any
       other: drafts steer nothing, they only let one pass read the memory for several tokens.
-    * The self-attention caches are written in place (``caches`` preallocated); a seeded sample draws
-      torch.multinomial's own noise (``argmax(p / Exp(1))`` from the row's generator).
+    * The self-attention caches are written in place (``caches`` preallocated); a seeded sample is the row's
+      exponential race over the noise of its key and token index, as in the plain loop.
     * Once at least half of the rows in the batch have ended they leave it (their caches, and the memories no
       live row reads, are dropped).
 
@@ -95,7 +100,8 @@ def fast_decode_loop(pl: Any, b, ids, key_mask, mem_kv, mem_mask, caches, last, 
     ended = [False] * b  # per row in the batch
     gst = [g.start() for _ in range(b)]  # grammar state after each original row's tokens
     inverse = list(range(b)) if share is None else pl._readers(share)[1].tolist()  # row -> memory
-    exact = not sample or gens is not None  # every row's draws its own: drafts and compaction are safe
+    exact = not sample or keys is not None  # every row's draws its own: drafts and compaction are safe
+    codes = token_codes(last.shape[-1]) if keys is not None else None
     div = temperature if sample else 1.0
     logits = last[:, None]  # [B, L, V]: the distributions of this pass's positions
     drafts: list[list[int]] = [[] for _ in range(b)]  # fed after each row's last token in this pass
@@ -113,7 +119,7 @@ def fast_decode_loop(pl: Any, b, ids, key_mask, mem_kv, mem_mask, caches, last, 
                 rows.append(g.mask(seq + [seq[-1]] * (length - len(seq))))
             scaled = scaled + torch.stack(rows).to(scaled.device)
         logp = F.log_softmax(scaled.float(), dim=-1).cpu()  # sampling stays on the CPU generators
-        probs = logp.exp() if sample and gens is not None else None
+        probs = logp.exp() if sample and keys is not None else None
         going = [j for j in range(n) if not ended[j]]
         feed: list[int] = [EOS] * n  # the token each row feeds next
         accepted = [0] * n
@@ -122,11 +128,10 @@ def fast_decode_loop(pl: Any, b, ids, key_mask, mem_kv, mem_mask, caches, last, 
                 break
             if not sample:
                 toks = logp[going, k].argmax(-1).tolist()
-            elif gens is not None:
-                noise = torch.empty(len(going), logp.shape[-1])
-                for q, j in enumerate(going):
-                    noise[q].exponential_(generator=gens[live[j]])
-                toks = (probs[going, k] / noise).argmax(-1).tolist()
+            elif keys is not None:
+                rows = [live[j] for j in going]
+                index = torch.tensor([len(out_ids[i]) for i in rows])  # each row's token index
+                toks = race(probs[going, k], exp_noise(keys[rows], index, codes)).tolist()
             else:  # one generator for the batch: every row draws, as in the plain loop (no drafts here)
                 every = torch.multinomial(logp[:, 0].exp(), 1, generator=pl._gen)[:, 0].tolist()
                 toks = [every[j] for j in going]

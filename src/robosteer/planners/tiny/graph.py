@@ -10,9 +10,10 @@ decode loop uses):
   slot held in a device tensor, cross-attend to the row's frame memory (copied per row, padded to a bucket of
   frames and masked), the head;
 * choose the next token the way :func:`~robosteer.planners.tiny.decode.fast_decode_loop` does: greedy
-  ``argmax``, or a seeded draw ``argmax(p / E)`` where ``E`` is the row's own ``Exp(1)`` noise, drawn up front
-  from the row's CPU generator in the order the plain loop draws it (so the same seeds pick the same tokens, up
-  to the logits' last bits); the grammar, when constrained, as tables of masks and transitions;
+  ``argmax``, or a seeded draw ``argmax(p / E)`` where ``E`` is the counter-based ``Exp(1)`` noise of the row's
+  key and the token index (:mod:`robosteer.planners.noise`), computed inside the step from the device-held
+  index (so the same seeds pick the same tokens as the host loops, up to the logits' last bits); the grammar,
+  when constrained, as tables of masks and transitions;
 * record the token and its log-probability in ``[B, budget]`` buffers.
 
 The host reads the outputs once at the end (and checks every ``check_every`` steps whether every row has
@@ -31,6 +32,7 @@ from torch import Tensor
 
 from robosteer.planners.base import Completion
 from robosteer.planners.graphs import GraphSteps, pow2_bucket
+from robosteer.planners.noise import exp_noise, race, token_codes
 from robosteer.planners.tokenizer import EOS
 
 FRAME_BUCKET = 4  # frame memories are padded to at least this many frames (64 tokens each), then powers of two
@@ -62,8 +64,7 @@ class TinyDecodeGraph(GraphSteps):
             scaled = scaled + st["gmask"].index_select(0, st["gstate"])
         logp = F.log_softmax(scaled.float(), dim=-1)
         if st["sample"]:
-            noise = st["noise"].index_select(1, st["t"])[:, 0]
-            nxt = (logp.exp() / noise).argmax(-1)
+            nxt = race(logp.exp(), exp_noise(st["keys"], st["t"], st["codes"]))
         else:
             nxt = logp.argmax(-1)
         st["out_tok"].index_copy_(1, st["t"], nxt[:, None])
@@ -89,7 +90,7 @@ class TinyDecodeGraph(GraphSteps):
         cfg, vocab = self.pl.cfg, self.pl.model.head.out_features
         h, dh, layers = cfg.n_heads, cfg.d_model // cfg.n_heads, cfg.n_layers
         size = torch.empty((), dtype=dtype).element_size()
-        nbytes = (2 * layers * b * h * (length + mem) * dh + (b * budget * vocab if sample else 0)) * size
+        nbytes = 2 * layers * b * h * (length + mem) * dh * size
 
         def build() -> dict[str, Any]:
             slot = torch.zeros(1, dtype=torch.long, device=device)
@@ -108,7 +109,8 @@ class TinyDecodeGraph(GraphSteps):
                 "out_lp": torch.zeros((b, budget + 1), dtype=torch.float32, device=device),
                 "div": torch.ones((), dtype=torch.float32, device=device),
                 "sample": sample, "constrained": constrained,
-                "noise": torch.ones((b, budget + 1, vocab), dtype=torch.float32, device=device) if sample else None,
+                "keys": torch.zeros(b, dtype=torch.long, device=device) if sample else None,
+                "codes": token_codes(vocab, device) if sample else None,
             }
             if constrained:
                 tab = self._grammar(device)
@@ -123,11 +125,11 @@ class TinyDecodeGraph(GraphSteps):
     @torch.no_grad()
     def decode(self, key_mask: Tensor, mem_kv: list, mem_mask: Tensor, caches: list[dict], last: Tensor,
                pos: Tensor, rows: Tensor | None, budget: int, sample: bool, temperature: float,
-               gens: list[torch.Generator] | None) -> list[Completion]:
+               keys: Tensor | None) -> list[Completion]:
         """Decode the batch whose prompt pass left ``caches`` (per layer ``k``/``v`` [B, h, P, dh], one row per
         request), the prompt mask ``key_mask`` [B, P], the logits ``last`` [B, V] and each row's last prompt
         position ``pos`` [B]; ``mem_kv`` / ``mem_mask`` hold R memories, ``rows`` [B] which one each request reads
-        (None: row order). ``gens``: one CPU generator per row (seeded sampling), None for greedy."""
+        (None: row order). ``keys`` [B]: each row's sampling key (seeded sampling), None for greedy."""
         n, p = key_mask.shape
         dev = last.device
         b = pow2_bucket(n)
@@ -138,7 +140,8 @@ class TinyDecodeGraph(GraphSteps):
         constrained = bool(self.pl.cfg.constrained)
         st = self._buffers(b, length, mem, budget, sample, constrained, dtype, dev)
         graphed = self.graphed(st)  # a capture's warm-up step runs before the buffers are filled
-        fill = torch.cat([torch.arange(n), torch.zeros(b - n, dtype=torch.long)]).to(dev)  # padding copies row 0
+        fill_host = torch.cat([torch.arange(n), torch.zeros(b - n, dtype=torch.long)])  # padding copies row 0
+        fill = fill_host.to(dev)
         mrows = fill if rows is None else rows.to(dev).index_select(0, fill)
         for k in range(len(caches)):
             st["caches"][k]["k"][:, :, :p].copy_(caches[k]["k"].index_select(0, fill))
@@ -156,11 +159,7 @@ class TinyDecodeGraph(GraphSteps):
         if constrained:
             st["gstate"].fill_(int(self._grammar(dev)["start"]))
         if sample:
-            vocab = st["noise"].shape[-1]
-            drawn = torch.ones((b, budget + 1, vocab))
-            for i, g in enumerate(gens):  # the t-th token of row i reads the row's t-th Exp(1) vector
-                drawn[i, :budget].exponential_(generator=g)
-            st["noise"].copy_(drawn)
+            st["keys"].copy_(keys.index_select(0, fill_host))
         self._pick(st, last.index_select(0, fill))  # the first token, from the prompt's last position
         steps = 1
         while steps < budget:

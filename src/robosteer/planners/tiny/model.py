@@ -108,6 +108,23 @@ class TemporalAttention(nn.Module):
         return x + a
 
 
+SHORT_QUERY = 4  # on CUDA, attention of at most this many query tokens runs as two matrix products (_attend)
+
+
+def _attend(q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
+    """``softmax(q k^T / sqrt(dh), masked) v`` for q [B, h, T, dh], k / v [B, h, S, dh], mask [B, 1, T|1, S].
+
+    On CUDA a decode step's few queries go through two batched matrix products: the fused attention kernels
+    tile 64 queries at a time, so one query pays for 64 (measured: 95% of a graph-decoded step of 1,024 rows over
+    a 1,024-token memory); the products read every key and value once. Elsewhere, and for longer queries,
+    ``scaled_dot_product_attention``. The two agree to float rounding."""
+    if q.is_cuda and q.shape[2] <= SHORT_QUERY:
+        s = torch.matmul(q, k.transpose(-1, -2)) * (q.shape[-1] ** -0.5)
+        s = s.masked_fill(~mask, float("-inf"))
+        return torch.matmul(torch.softmax(s, dim=-1), v)
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+
+
 class Block(nn.Module):
     def __init__(self, d: int, heads: int, mlp: int):
         super().__init__()
@@ -160,17 +177,17 @@ class Block(nn.Module):
                     k = torch.cat([cache["k"], k], dim=2)
                     v = torch.cat([cache["v"], v], dim=2)
                 cache["k"], cache["v"] = k, v
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=self_mask)
+        a = _attend(q, k, v, self_mask)
         x = x + self.proj(a.transpose(1, 2).reshape(b, t, d))
         xq = self._split(self.xq(self.ln2(x)))  # [B, h, T, dh]
         if share is None:
-            a = F.scaled_dot_product_attention(xq, mem_kv[0], mem_kv[1], attn_mask=mem_mask)
+            a = _attend(xq, mem_kv[0], mem_kv[1], mem_mask)
         else:
             groups, where = share
             r, n = groups.shape
             h, dh = xq.shape[1], xq.shape[3]
             qg = xq[groups.flatten()].view(r, n, h, t, dh).transpose(1, 2).reshape(r, h, n * t, dh)
-            a = F.scaled_dot_product_attention(qg, mem_kv[0], mem_kv[1], attn_mask=mem_mask)
+            a = _attend(qg, mem_kv[0], mem_kv[1], mem_mask)
             a = a.view(r, h, n, t, dh).transpose(1, 2).reshape(r * n, h, t, dh)[where]
         x = x + self.xproj(a.transpose(1, 2).reshape(b, t, d))
         return x + self.mlp(self.ln3(x))

@@ -6,7 +6,6 @@ teacher-forced pass of the RL losses, freezing, save and load. The network is
 from __future__ import annotations
 
 import copy
-import hashlib
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -19,42 +18,13 @@ from robosteer.errors import RobosteerError
 from robosteer.planners.base import (Completion, Planner, PlannerRequest, read_planner_config, register_planner,
                                      write_planner_config)
 from robosteer.planners.grammar import OutputGrammar
-from robosteer.planners.prompt import downsample
+from robosteer.planners.noise import row_keys
+from robosteer.planners.prompt import frame_key, keep_on, pooled
 from robosteer.planners.scoring import TeacherForced
 from robosteer.planners.tiny.decode import DRAFT, _decode_threads, decode_loop, fast_decode_loop
 from robosteer.planners.tiny.model import MAX_KEYFRAMES, MAX_WINDOW, TinyVLM
 from robosteer.planners.tiny_config import TinyConfig
 from robosteer.planners.tokenizer import EOS, PAD, Tokenizer
-
-def _keep(f: Any, name: str, value: Any) -> None:
-    """Store a derived value on a frame object (a bare array cannot hold one: nothing is kept)."""
-    if hasattr(f, "image"):
-        try:
-            setattr(f, name, value)
-        except AttributeError:
-            pass
-
-
-def _small_of(f: Any, size: int) -> np.ndarray:
-    """A frame pooled to ``size`` px, kept on the frame object (``f._small``) for its next use."""
-    small = getattr(f, "_small", None) if hasattr(f, "image") else None
-    if small is None or small.shape[0] != size:
-        small = downsample(np.asarray(f.image if hasattr(f, "image") else f), size)
-        _keep(f, "_small", small)
-    return small
-
-
-def _frame_key(f: Any, size: int) -> bytes:
-    """A 16-byte digest of a frame's pooled pixels (equal frames in different objects get equal keys), kept
-    on the frame beside the pooled pixels it was computed from."""
-    small = _small_of(f, size)
-    c = getattr(f, "_tiny_key", None)
-    if c is not None and c[0] is small:
-        return c[1]
-    key = hashlib.blake2b(small.tobytes(), digest_size=16).digest()
-    _keep(f, "_tiny_key", (small, key))
-    return key
-
 
 def _normalize(pix: np.ndarray, device: torch.device) -> Tensor:
     """uint8 [N, 64, 64, 3] -> float [N, 3, 64, 64]: each frame minus its background (per-channel median),
@@ -127,12 +97,12 @@ class TinyPlanner(TeacherForced, Planner):
         if todo:
             size = self.cfg.image_size
             blank = np.zeros((size, size, 3), np.uint8)
-            pix = np.stack([blank if frames[j] is None else _small_of(frames[j], size) for j in todo])
+            pix = np.stack([blank if frames[j] is None else pooled(frames[j], size) for j in todo])
             enc = self.model.encoder(_normalize(pix, self.device))
             for j, e in zip(todo, enc):
                 out[j] = e
                 if tag is not None and frames[j] is not None:
-                    _keep(frames[j], "_tiny_patch", (tag, frames[j]._small, e))
+                    keep_on(frames[j], "_tiny_patch", (tag, frames[j]._small, e))
         return torch.stack(out)
 
     def _layout(self, requests: list[PlannerRequest]) -> dict[str, Any]:
@@ -210,7 +180,7 @@ class TinyPlanner(TeacherForced, Planner):
         reps, inverse = [], []
         for i, r in enumerate(requests):
             kf, win = r.keyframes[-MAX_KEYFRAMES:], r.window[-MAX_WINDOW:]
-            key = (r.instruction, len(kf), *(_frame_key(f, size) for f in list(kf) + list(win)))
+            key = (r.instruction, len(kf), *(frame_key(f, size) for f in list(kf) + list(win)))
             if key not in kind:
                 kind[key] = len(reps)
                 reps.append(i)
@@ -289,11 +259,11 @@ class TinyPlanner(TeacherForced, Planner):
 
     def _generate(self, requests, sample, temperature, seeds) -> list[Completion]:
         b = len(requests)
-        gens = [torch.Generator().manual_seed(int(s)) for s in seeds] if (sample and seeds is not None) else None
+        keys = row_keys(seeds) if (sample and seeds is not None) else None  # seeded: noise from (seed, t, token)
         ids, key_mask = self._prompts(requests)
         mem_kv, mem_mask, share = self._memory_kv(requests, ids, key_mask)
         budget = min(self.cfg.max_new_tokens, self.cfg.max_len - ids.shape[1])
-        graph = self._use_graph(sample, gens)  # the device decode reads plain caches; the fast loop preallocates
+        graph = self._use_graph(sample, keys)  # the device decode reads plain caches; the fast loop preallocates
         fast = self.fast_decode
         caches: list[dict] = [{"cap": ids.shape[1] + budget * (1 + self.DRAFT)} if fast and not graph else {}
                               for _ in self.model.blocks]
@@ -307,21 +277,21 @@ class TinyPlanner(TeacherForced, Planner):
         if graph:
             rows = None if share is None else self._readers(share)[1]
             return self._graph().decode(key_mask, mem_kv, mem_mask, caches, last, positions[:, -1], rows, budget,
-                                        sample, temperature, gens)
+                                        sample, temperature, keys)
         pos = positions[:, -1]
         states = [self.grammar.start() for _ in range(b)] if self.cfg.constrained else None
         loop = self._fast_decode_loop if fast else self._decode_loop
         with _decode_threads(self.device, b):
             return loop(b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, states, budget, sample, temperature,
-                        gens, share)
+                        keys, share)
 
-    def _use_graph(self, sample: bool, gens: list | None) -> bool:
+    def _use_graph(self, sample: bool, keys: Tensor | None) -> bool:
         """Whether this call decodes on the device: greedy or seeded sampling (an unseeded draw shares one
         generator across the batch, which only the host loop reproduces), on CUDA unless told otherwise."""
         mode = self.graph_decode
         if mode not in ("cuda", "always", "never"):
             raise RobosteerError(f"TinyPlanner.graph_decode must be cuda, always or never, got {mode!r}")
-        if (sample and gens is None) or not self.fast_decode or mode == "never":
+        if (sample and keys is None) or not self.fast_decode or mode == "never":
             return False
         return mode == "always" or self.device.type == "cuda"
 
