@@ -49,5 +49,13 @@ class Tokenizer:
         return "".join(self.vocab[i] for i in ids if i >= len(SPECIALS) and i < len(self.vocab))
 
     def encode_prompt(self, instruction: str) -> list[int]:
-        """``<bos> Task: <instruction lower-cased> <sep>``."""
-        return [BOS] + self.encode("task: " + instruction.lower()) + [SEP]
+        """``<bos> Task: <instruction lower-cased> <sep>`` (kept per instruction: a rollout asks for the same few
+        many times; a copy is returned)."""
+        cache = self.__dict__.setdefault("_prompts", {})
+        ids = cache.get(instruction)
+        if ids is None:
+            ids = cache[instruction] = [BOS] + self.encode("task: " + instruction.lower()) + [SEP]
+            if len(cache) > 4096:
+                cache.clear()
+                cache[instruction] = ids
+        return list(ids)

@@ -55,6 +55,7 @@ from robosteer.rl.advantages import (
 )
 from robosteer.rl.losses import clipped_pg_loss, kl_k3, token_entropy, value_loss
 from robosteer.rollout import RolloutConfig, RolloutStats, rollout
+from robosteer.rollout.driver import collector_paused
 from robosteer.runs import (MetricsLogger, check_resume, due, open_run, read_config, resolve_device,
                             restore_train_state, save_checkpoint, step_range, write_config)
 
@@ -101,7 +102,13 @@ def collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group]
     Under torchrun every rank draws the same seeds, rolls out its share of each draw's groups
     (:meth:`robosteer.dist.World.shard`) and learns what the others drew (rewards, validity), so all ranks keep
     the same groups and stop drawing together; the groups returned are this rank's kept ones and
-    ``info["groups_kept"]`` counts every rank's."""
+    ``info["groups_kept"]`` counts every rank's. The cyclic garbage collector is off meanwhile (see
+    :func:`robosteer.rollout.driver.collector_paused`)."""
+    with collector_paused():
+        return _collect_groups(planner, cfg, step)
+
+
+def _collect_groups(planner: Any, cfg: RLConfig, step: int) -> tuple[list[_Group], dict[str, Any]]:
     rng = np.random.default_rng([cfg.seed, step])
     rcfg = RolloutConfig(memory=MemoryMode.parse(cfg.memory), sample=True, temperature=cfg.temperature,
                          workers=cfg.workers, procs=cfg.procs)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable
+import contextlib
+import gc
+from typing import Any, Callable, Iterator
 
 from robosteer.planners.base import Planner, PlannerRequest
 from robosteer.rollout.episode import EpisodeResult
@@ -10,6 +12,21 @@ from robosteer.rollout.group import EpisodeGroup, RolloutConfig, RolloutStats, a
 from robosteer.rollout.pool import process_rollout
 from robosteer.rollout.ray_pool import ray_rollout
 from robosteer.errors import RobosteerError
+
+
+@contextlib.contextmanager
+def collector_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector off while a rollout runs (on again after, where it was on). A rollout
+    makes tens of thousands of objects that live until it ends (frames, requests, completions), and each full
+    collection they set off walks every object of the process: on one GPU, 10-15% of a step. What they free is
+    freed by reference counts; the cycles wait for the next collection."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 def rollout(
@@ -31,9 +48,9 @@ def rollout(
     ``record``: if given, ``record[i]`` receives every ``(request, completion)`` of episode ``i`` in order (what
     the RL losses recompute log-probabilities on). ``stats.generate_s`` accumulates time inside the planner.
 
-    ``sample_seeds`` (one per episode, when sampling): decision ``d`` of episode ``i`` samples from its own
-    generator seeded by ``(sample_seeds[i], d)``, so an episode's outputs do not depend on which other episodes
-    share its batch (batched equals sequential).
+    ``sample_seeds`` (one per episode, when sampling): decision ``d`` of episode ``i`` samples with its own seed
+    (``request_seed(sample_seeds[i], d)``), so an episode's outputs do not depend on which other episodes share
+    its batch (batched equals sequential). The cyclic garbage collector is off while it runs.
 
     ``cfg.workers > 0`` runs the envs in that many Ray workers (:mod:`robosteer.rollout.ray_pool`) with the
     planner batched here, ``cfg.procs > 0`` in that many processes of this host (:mod:`robosteer.rollout.pool`):
@@ -41,6 +58,13 @@ def rollout(
     """
     if sample_seeds is not None and len(sample_seeds) != len(seeds):
         raise ValueError(f"{len(sample_seeds)} sample seeds for {len(seeds)} episodes")
+    with collector_paused():
+        return _rollout(task, seeds, planner, cfg, difficulty, keep_frames, record_every, stats, on_done,
+                        spec_transform, record, sample_seeds)
+
+
+def _rollout(task, seeds, planner, cfg, difficulty, keep_frames, record_every, stats, on_done, spec_transform,
+             record, sample_seeds) -> list[EpisodeResult]:
     if record is not None:
         record[:] = [[] for _ in seeds]
     cfg = cfg or RolloutConfig()
@@ -76,4 +100,4 @@ def rollout(
     return [r for r in group.results if r is not None]
 
 
-__all__ = ["rollout"]
+__all__ = ["collector_paused", "rollout"]

@@ -19,6 +19,7 @@ one-line error; the run's last checkpoint is left as it was.
 from __future__ import annotations
 
 import atexit
+import gc
 import os
 import socket
 import subprocess
@@ -143,6 +144,7 @@ def _serve(fd: int) -> None:
             return
         try:
             if msg == "start":
+                gc.disable()  # as in this process's rollout (driver.collector_paused): on again at "close"
                 task, seeds, cfg, difficulty, keep_frames, record_every, spec_transform, grounded, size = arg
                 group = EpisodeGroup(task, seeds, cfg, difficulty, keep_frames, record_every, spec_transform,
                                      grounded)
@@ -155,6 +157,7 @@ def _serve(fd: int) -> None:
             elif msg == "close":
                 reply = group.close()
                 group, packer = None, _Packer(None)
+                gc.enable()
             else:  # "exit"
                 conn.send(("ok", None))
                 return

@@ -46,7 +46,7 @@ class TinyDecodeGraph(GraphSteps):
     def __init__(self, planner: Any, use_graph: bool = True):
         super().__init__(use_graph)
         self.pl = planner
-        self.check_every = 8  # steps between checks whether every row has ended (each one waits for the device)
+        self.check_every = 4  # steps between checks whether every row has ended (each one waits for the device)
         self._tables: dict[str, Tensor] | None = None
 
     def _grammar(self, device: torch.device) -> dict[str, Tensor]:
