@@ -325,6 +325,8 @@ def main() -> None:
                  "torch_threads": torch.get_num_threads(),
                  "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                              "python": platform.python_version(), "torch": torch.__version__}}
+    if a.device == "cuda" and torch.cuda.is_available():
+        res["machine"]["gpu"] = torch.cuda.get_device_name()
     with tempfile.TemporaryDirectory() as t:
         init = _planner_path(a.planner, Path(t))
         try:

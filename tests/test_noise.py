@@ -57,3 +57,16 @@ def test_the_extreme_integers_give_finite_positive_draws():
     assert torch.isfinite(e).all() and (e > 0).all()  # an Exp draw of 0 would let a token of probability 0 win
     p = torch.tensor([[0.0, 1.0, 0.0]])
     assert race(p, e[3:4, None].expand(1, 3)).item() == 1
+
+
+def test_the_cpu_and_the_tensor_paths_draw_the_same_noise():
+    """On the CPU the integers go through numpy, on a device through torch ops (the graph decode's): both, on the
+    same keys, give the same draws to the bit."""
+    import robosteer.planners.noise as nz
+
+    keys, codes, t = row_keys(range(64)), token_codes(201), torch.arange(64) % 9
+    fast = exp_noise(keys, t, codes)
+    r = nz._mix(keys ^ ((t * nz._GOLD) & nz.M32))
+    slow = -torch.log(nz._uniform(nz._mix(nz._mix(r[:, None] ^ codes[None, :]))))
+    assert torch.equal(fast, slow)
+    assert torch.equal(exp_noise(keys, 3, codes), exp_noise(keys, torch.full((64,), 3), codes))

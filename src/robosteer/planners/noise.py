@@ -14,8 +14,9 @@ Every product below stays under 2**63 (a 32-bit value times a constant under 2**
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -25,8 +26,8 @@ _GOLD = 0x9E3779B1  # spreads token indices
 _TOKEN = 0x85EBCA6B  # spreads token ids
 
 
-def _mix(x: Tensor) -> Tensor:
-    """A 32-bit integer mix of ``x`` (int64 holding values in [0, 2**32))."""
+def _mix(x: Any) -> Any:
+    """A 32-bit integer mix of ``x`` (an int64 tensor or uint64 array holding values in [0, 2**32))."""
     x = (((x >> 16) ^ x) * _MUL) & M32
     x = (((x >> 16) ^ x) * _MUL) & M32
     return (x >> 16) ^ x
@@ -46,6 +47,13 @@ def token_codes(vocab: int, device: torch.device | str = "cpu") -> Tensor:
 def exp_noise(keys: Tensor, t: Tensor | int, codes: Tensor) -> Tensor:
     """float32 [B, V]: the ``Exp(1)`` noise of token index ``t`` (an int, or a [B] or [1] tensor) of rows with
     ``keys`` [B], over the token ids whose :func:`token_codes` are ``codes`` [V]."""
+    if keys.device.type == "cpu":  # the same integers through numpy: about half the time of small torch ops
+        k, c = keys.numpy().astype(np.uint64), codes.numpy().astype(np.uint64)
+        tt = np.asarray(t.numpy() if isinstance(t, Tensor) else int(t), dtype=np.uint64)
+        r = _mix(k ^ ((tt * np.uint64(_GOLD)) & np.uint64(M32)))
+        x = _mix(_mix(r[:, None] ^ c[None, :]))
+        u = ((x >> np.uint64(9)).astype(np.float32) + np.float32(0.5)) * np.float32(1.0 / 2**23)
+        return -torch.log(torch.from_numpy(u))
     if not isinstance(t, Tensor):
         t = torch.tensor(int(t), dtype=torch.long, device=keys.device)
     r = _mix(keys ^ ((t * _GOLD) & M32))
