@@ -65,7 +65,7 @@ STUDY_PRESETS: dict[str, StudyPreset] = {
                          rl_temperature=0.7, rl_freeze="memory", rl_max_groups_drawn=48, train_seeds=(0, 1, 2)),
     # the main job on one GPU (chosen by itself where CUDA is present): the README's SFT recipe, GRPO from it with
     # three training seeds and the buffer ablations (RL as `train --preset gpu`), every row on 1,000 test
-    # seeds; sized for 10 minutes on an H100 with a 10x GPU loop (its time not yet measured)
+    # seeds; about 17 minutes on an H100 by its stage times (docs/benchmarks.md), the GRPO conditions most of it
     "gpu": StudyPreset("gpu", sft_episodes=2000, sft_preset="default", sft_steps=2500, rl_steps=40,
                        group_size=8, groups=64, eval_sets=5, eval_episodes=200, rl_lr=3e-4, rl_init_step=2000,
                        rl_temperature=1.0, rl_freeze="none", rl_credit="stage", rl_max_groups_drawn=192,
