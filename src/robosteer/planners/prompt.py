@@ -78,23 +78,34 @@ def keep_on(f: Any, name: str, value: Any) -> None:
             pass
 
 
-def pooled(f: Any, size: int) -> np.ndarray:
-    """A frame (or bare image) pooled to ``size`` px, kept on the frame object (``f._small``) for its next use."""
+def pooled(f: Any, size: int, memo: dict | None = None) -> np.ndarray:
+    """A frame (or bare image) pooled to ``size`` px, kept on the frame object (``f._small``) for its next use.
+    ``memo`` (one call's, while its frames live): frames that share an image object share its pooled pixels."""
     small = getattr(f, "_small", None) if hasattr(f, "image") else None
     if small is None or small.shape[0] != size:
-        small = downsample(np.asarray(f.image if hasattr(f, "image") else f), size)
+        src = np.asarray(f.image if hasattr(f, "image") else f)
+        small = memo.get(id(src)) if memo is not None else None
+        if small is None:
+            small = downsample(src, size)
+            if memo is not None:
+                memo[id(src)] = small
         keep_on(f, "_small", small)
     return small
 
 
-def frame_key(f: Any, size: int) -> bytes:
+def frame_key(f: Any, size: int, memo: dict | None = None) -> bytes:
     """A 16-byte digest of a frame's pixels pooled to ``size`` px (equal frames in different objects get equal
     keys), kept on the frame beside the pooled pixels it was computed from. Env worker processes compute it
-    where they pool a frame (it travels with the frame), so the planner's process only reads it."""
-    small = pooled(f, size)
+    where they pool a frame (it travels with the frame), so the planner's process only reads it. ``memo``: as
+    :func:`pooled`'s (frames sharing pooled pixels share their digest)."""
+    small = pooled(f, size, memo)
     c = getattr(f, "_key", None)
     if c is not None and c[0] is small:
         return c[1]
-    key = hashlib.blake2b(small.tobytes(), digest_size=16).digest()
+    key = memo.get(("key", id(small))) if memo is not None else None
+    if key is None:
+        key = hashlib.blake2b(small.tobytes(), digest_size=16).digest()
+        if memo is not None:
+            memo[("key", id(small))] = key
     keep_on(f, "_key", (small, key))
     return key

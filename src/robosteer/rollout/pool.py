@@ -31,7 +31,7 @@ from typing import Any, Callable, Protocol
 
 from robosteer.errors import RobosteerError
 from robosteer.planners.base import Planner, PlannerRequest
-from robosteer.planners.prompt import downsample, frame_key
+from robosteer.planners.prompt import downsample, frame_key, keep_on
 from robosteer.rollout.episode import EpisodeResult
 from robosteer.rollout.group import EpisodeGroup, RolloutConfig, RolloutStats, answer_round
 
@@ -48,8 +48,15 @@ class Workers(Protocol):
 
 
 def chunks_of(n_episodes: int, n_workers: int) -> list[list[int]]:
-    """The episode indices each worker runs (round-robin)."""
-    return [list(range(n_episodes))[w::n_workers] for w in range(n_workers)]
+    """The episode indices each worker runs: contiguous runs of nearly equal length, so the K episodes of an RL
+    group (consecutive, one seed) mostly share a worker, where episodes in the same state share their frames."""
+    base, extra = divmod(n_episodes, n_workers)
+    out, start = [], 0
+    for w in range(n_workers):
+        n = base + (w < extra)
+        out.append(list(range(start, start + n)))
+        start += n
+    return out
 
 
 def drive(workers: Workers, chunks: list[list[int]], planner: Planner, cfg: RolloutConfig, stats: RolloutStats,
@@ -99,6 +106,7 @@ class _Packer:
         self.size = size
         self.ids: dict[int, int] = {}  # id(frame) -> frame id
         self.alive: list[Any] = []  # the frames named, kept alive so their ids stay unique
+        self.pools: dict[int, tuple[Any, Any]] = {}  # id(image) -> (pooled image, its digest) of frames named
 
     def _frame(self, f: Any, new: dict[int, Any]) -> int:
         k = self.ids.get(id(f))
@@ -113,10 +121,16 @@ class _Packer:
         (:func:`~robosteer.planners.prompt.frame_key`: the planner's process finds identical requests by it)."""
         if self.size is None or not hasattr(f, "image"):
             return f
-        if f.image.shape[0] != self.size:
-            f = replace(f, image=downsample(f.image, self.size))
-        frame_key(f, self.size)
-        return f
+        done = self.pools.get(id(f.image))  # frames of episodes in the same state share their image
+        if done is None:
+            small = f.image if f.image.shape[0] == self.size else downsample(f.image, self.size)
+            g = f if small is f.image else replace(f, image=small)
+            done = self.pools[id(f.image)] = (small, frame_key(g, self.size))
+        small, key = done
+        g = f if small is f.image else replace(f, image=small)
+        keep_on(g, "_small", small)
+        keep_on(g, "_key", (small, key))  # what frame_key finds (and so does the planner's process)
+        return g
 
     def results(self, finished: list[tuple[int, EpisodeResult]], new: dict[int, Any]) -> list[tuple[int, Any]]:
         """Finished episodes with their kept frames named by id like the requests' (the frames not sent yet go

@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 from robosteer.coords import CoordError, Subgoal, format_subgoal, parse_subgoal
-from robosteer.envs.memtable.render import SIZE, render
+from robosteer.envs.memtable.render import SIZE, render, render_distinct
 from robosteer.envs.memtable.spec import EpisodeSpec
 from robosteer.envs.registry import get_task
 from robosteer.envs.memtable.world import STATUS_NAMES, SUCCESS, World
@@ -107,11 +107,13 @@ class MemTableVecEnv:
             due = np.nonzero(stepped & (t % every == 0))[0]
             if due.size == 0:
                 continue
-            imgs = render(self.world, due)
+            imgs, which = render_distinct(self.world, due)  # episodes in the same state share one image
+            views = list(imgs)
             self.frames_rendered += len(due)
             key = self.world.key_frame()
             for o, i in enumerate(due):
-                frames[i].append(Frame(int(t[i] // self.frame_subsample), int(t[i]), imgs[o], bool(key[i]), False))
+                frames[i].append(Frame(int(t[i] // self.frame_subsample), int(t[i]), views[which[o]], bool(key[i]),
+                                       False))
             if frames is self.frames:
                 self.world.key_pending[due] = False  # a completed key stage marks the next kept frame only
 

@@ -114,24 +114,35 @@ def _disc(img: np.ndarray, cy: int, cx: int, color: np.ndarray, r: int = _R) -> 
 
 def render(world: World, idx: "list[int] | np.ndarray | None" = None) -> np.ndarray:
     """Frames of episodes ``idx`` (default all): uint8 [len(idx), 256, 256, 3]."""
+    frames, which = render_distinct(world, idx)
+    return frames if len(frames) == len(which) else frames[which]
+
+
+def render_distinct(world: World, idx: "list[int] | np.ndarray | None" = None) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct frames of episodes ``idx`` (default all), uint8 [K, 256, 256, 3], and which of them each
+    episode shows, int64 [len(idx)]. Episodes whose drawn state is equal (everything below reads, compared
+    exactly) are drawn once: the K episodes of an RL group share a seed, and until their choices differ they
+    share every frame (about four in five of a GRPO rollout's frames on ButtonUnmaskSwap)."""
     idx = np.arange(world.n) if idx is None else np.asarray(idx, np.int64)
-    out = np.empty((len(idx), SIZE, SIZE, 3), np.uint8)
-    out[:] = BASE
     if len(idx) == 0:
-        return out
-    covered = world.covered()[idx].tolist()
-    kinds = world.kind[idx].tolist()
-    pos = np.rint(world.pos[idx]).astype(np.int64).tolist()
-    home = np.rint(world.home[idx]).astype(np.int64).tolist()
-    halves = np.rint(world.half[idx]).astype(np.int64).tolist()
-    raised = np.rint(world.raise_[idx]).astype(np.int64).tolist()
-    pressed = (world.pressed[idx] > 0).tolist()
-    held_all = world.held[idx].tolist()
-    gpos = np.rint(world.gpos[idx]).astype(np.int64).tolist()
-    gclosed = world.gclosed[idx].tolist()
-    lit = world.lit[idx].tolist()
-    lifted = world.lifted[idx].tolist()
+        return np.empty((0, SIZE, SIZE, 3), np.uint8), np.zeros(0, np.int64)
+    state = [world.covered()[idx], world.kind[idx], np.rint(world.pos[idx]).astype(np.int64),
+             np.rint(world.home[idx]).astype(np.int64), np.rint(world.half[idx]).astype(np.int64),
+             np.rint(world.raise_[idx]).astype(np.int64), world.pressed[idx] > 0, world.held[idx],
+             np.rint(world.gpos[idx]).astype(np.int64), world.gclosed[idx], world.lit[idx], world.lifted[idx]]
+    rows = np.concatenate([np.ascontiguousarray(a).reshape(len(idx), -1).view(np.uint8) for a in state], 1)
+    first: dict[bytes, int] = {}
+    which = np.empty(len(idx), np.int64)
     for o, i in enumerate(idx.tolist()):
+        key = rows[o].tobytes() + "\0".join(world.color[i]).encode()
+        which[o] = first.setdefault(key, len(first))
+    keep = np.unique(which, return_index=True)[1]  # the first episode showing each distinct frame
+    sel = idx[keep]
+    out = np.empty((len(sel), SIZE, SIZE, 3), np.uint8)
+    out[:] = BASE
+    covered, kinds, pos, home, halves, raised, pressed, held_all, gpos, gclosed, lit, lifted = (
+        a[keep].tolist() for a in state)
+    for o, i in enumerate(sel.tolist()):
         img = out[o]
         kind, p, half, held, cov = kinds[o], pos[o], halves[o], held_all[o], covered[o]
         colors = world.color[i]
@@ -180,4 +191,4 @@ def render(world: World, idx: "list[int] | np.ndarray | None" = None) -> np.ndar
         _fill(img, gy - 5, gx - w - 1, gy + 6, gx - w + 2, _GRIPPER)
         _fill(img, gy - 5, gx + w - 1, gy + 6, gx + w + 2, _GRIPPER)
         _fill(img, gy - 7, gx - w - 1, gy - 4, gx + w + 2, _GRIPPER)
-    return out
+    return out, which

@@ -84,7 +84,8 @@ class TinyPlanner(TeacherForced, Planner):
     def _patches(self, frames: list[Any]) -> Tensor:
         """The encoder's patch tokens [N, 64, d] of each frame (None: a blank frame). A frame object keeps
         its encoding while the encoder's weights are unchanged, so a frame shown again in a later call (the
-        keyframe buffer, the window that slides by a few frames) or scored by the learner is encoded once."""
+        keyframe buffer, the window that slides by a few frames) or scored by the learner is encoded once; frames
+        that share one image (episodes in the same state) are encoded once in a call."""
         tag = self._cache_tag(self.model.encoder)
         out: list[Tensor | None] = [None] * len(frames)
         todo = []
@@ -97,9 +98,17 @@ class TinyPlanner(TeacherForced, Planner):
         if todo:
             size = self.cfg.image_size
             blank = np.zeros((size, size, 3), np.uint8)
-            pix = np.stack([blank if frames[j] is None else pooled(frames[j], size) for j in todo])
-            enc = self.model.encoder(_normalize(pix, self.device))
-            for j, e in zip(todo, enc):
+            distinct: dict[int, int] = {}  # id(pooled pixels) -> row: frames sharing an image are encoded once
+            pix, row = [], []
+            for j in todo:
+                img = blank if frames[j] is None else pooled(frames[j], size)
+                r = distinct.setdefault(id(img), len(pix))
+                if r == len(pix):
+                    pix.append(img)
+                row.append(r)
+            enc = self.model.encoder(_normalize(np.stack(pix), self.device))
+            for j, r in zip(todo, row):
+                e = enc[r]
                 out[j] = e
                 if tag is not None and frames[j] is not None:
                     keep_on(frames[j], "_tiny_patch", (tag, frames[j]._small, e))
@@ -178,9 +187,10 @@ class TinyPlanner(TeacherForced, Planner):
         size = self.cfg.image_size
         kind: dict[tuple, int] = {}
         reps, inverse = [], []
+        memo: dict = {}  # frames sharing an image (episodes in the same state) pool and digest it once
         for i, r in enumerate(requests):
             kf, win = r.keyframes[-MAX_KEYFRAMES:], r.window[-MAX_WINDOW:]
-            key = (r.instruction, len(kf), *(frame_key(f, size) for f in list(kf) + list(win)))
+            key = (r.instruction, len(kf), *(frame_key(f, size, memo) for f in list(kf) + list(win)))
             if key not in kind:
                 kind[key] = len(reps)
                 reps.append(i)
