@@ -15,6 +15,9 @@
   frame memory frozen (``--freeze memory``, the study preset's setting), frame memories on the requests
   (``TinyPlanner.cache_frames``, the default) against rebuilding them on every call (``False``, as before),
   for ``freeze`` none and memory;
+* ``frames``: the same GRPO steps (temperature 0.7; same seeds, so the same rewards) with episodes in the same
+  drawn state sharing one frame (``MemTableVecEnv.share_frames``, the default: drawn, pooled, digested and
+  encoded once) and with every episode drawing its own, with the frames delivered and drawn a step;
 * ``downsample``: the frame pooling (256 -> 64 px) against the plain one-``sum`` version it replaced;
 * ``batched`` vs ``per_episode``: the same sampled rollouts (same seeds, same per-episode sample seeds, so the
   same outputs) run by the lock-step driver (one ``generate`` answers every pending request) and with one
@@ -231,6 +234,40 @@ def grpo_steps(init: str, groups: int, k: int, steps: int, task: str, out: Path,
             "rewards": [m["rewards"] for m in ms]}
 
 
+def shared_frames_comparison(init: str, groups: int, k: int, steps: int, task: str, tmp: Path) -> dict:
+    """GRPO steps at temperature 0.7 with episodes in the same drawn state sharing one frame
+    (``MemTableVecEnv.share_frames``, the default) and with every episode drawing its own: the same seeds, so the
+    same rewards; the envs in this process, where the frames delivered and drawn are counted."""
+    import robosteer.envs.memtable.env as env_mod
+
+    real = env_mod.render_distinct
+    counts = {"frames": 0, "drawn": 0}
+
+    def counting(world, idx=None, share=True):
+        imgs, which = real(world, idx, share)
+        counts["frames"] += len(which)
+        counts["drawn"] += len(imgs)
+        return imgs, which
+
+    grpo_steps(init, groups, k, 1, task, tmp / "frames-warm-up", temperature=0.7)
+    out = {}
+    env_mod.render_distinct = counting
+    try:
+        for mode in ("each_drawn", "shared"):
+            env_mod.MemTableVecEnv.share_frames = mode == "shared"
+            counts.update(frames=0, drawn=0)
+            row = grpo_steps(init, groups, k, steps, task, tmp / f"frames-{mode}", temperature=0.7)
+            row["frames_per_step"], row["frames_drawn_per_step"] = counts["frames"] / steps, counts["drawn"] / steps
+            out[mode] = row
+    finally:
+        env_mod.render_distinct = real
+        env_mod.MemTableVecEnv.share_frames = True
+    for part in ("step", "env", "generate"):
+        out[f"speedup_{part}"] = out["each_drawn"][f"time_{part}_s"] / out["shared"][f"time_{part}_s"]
+    out["same_rewards"] = out["each_drawn"]["rewards"] == out["shared"]["rewards"]
+    return out
+
+
 def driver_comparison(init: str, n: int, task: str) -> dict:
     from robosteer.planners.base import load_planner
     from robosteer.rollout import RolloutConfig, RolloutStats, rollout
@@ -301,7 +338,7 @@ def main() -> None:
     ap.add_argument("--group-size", type=int, default=8)
     ap.add_argument("--steps", type=int, default=2, help="GRPO steps per run (the older sections)")
     ap.add_argument("--episodes", type=int, default=64, help="episodes for the driver comparison")
-    ap.add_argument("--sections", default="speed", help="comma-separated: speed, shared, cache, downsample, driver, decode")
+    ap.add_argument("--sections", default="speed", help="comma-separated: speed, shared, cache, downsample, driver, decode, frames")
     ap.add_argument("--against", default=REFERENCE, help="git ref of the reference code, or off: this tree with "
                                                         "the GPU loop's levers off (speed)")
     ap.add_argument("--rounds", type=int, default=2, help="alternating runs per tree (speed)")
@@ -318,7 +355,7 @@ def main() -> None:
     import torch
 
     sections = set(a.sections.split(","))
-    unknown = sections - {"speed", "shared", "cache", "downsample", "driver", "decode"}
+    unknown = sections - {"speed", "shared", "cache", "downsample", "driver", "decode", "frames"}
     if unknown:
         raise SystemExit(f"unknown --sections {sorted(unknown)}")
     res: dict = {"benchmark": "rl", "planner": a.planner or "fresh tiny (constrained)", "task": a.task,
@@ -371,6 +408,14 @@ def main() -> None:
                     print(f"decode {kind}, {dec['requests']} requests: same tokens {d['same_tokens']}/{d['of']}, "
                           f"max logprob diff {d['max_logprob_diff']:.1e}; host loop {d['host_loop_s']:.3f}s, "
                           f"graph {d['graph_s']:.3f}s ({d['speedup']:.1f}x)")
+            if "frames" in sections:
+                fr = res["shared_frames"] = shared_frames_comparison(init, a.groups, a.group_size, a.steps, a.task,
+                                                                     Path(t))
+                e, sh = fr["each_drawn"], fr["shared"]
+                print(f"shared frames ({sh['frames_drawn_per_step']:.0f} of {sh['frames_per_step']:.0f} frames a step "
+                      f"drawn): a step {e['time_step_s']:.2f}s -> "
+                      f"{sh['time_step_s']:.2f}s ({fr['speedup_step']:.2f}x; env {fr['speedup_env']:.2f}x, generate "
+                      f"{fr['speedup_generate']:.2f}x); same rewards: {fr['same_rewards']}")
             if "driver" in sections:
                 drv = res["driver"] = driver_comparison(init, a.episodes, a.task)
                 print(f"driver, {a.episodes} sampled episodes: batched {drv['batched']['wall_s']:.1f}s vs one call "

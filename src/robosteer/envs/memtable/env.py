@@ -51,6 +51,8 @@ def _stage_info(w: World, i: int) -> dict[str, Any]:
 class MemTableVecEnv:
     """N MemTable episodes at the subgoal level, stepped together."""
 
+    share_frames = True  # episodes in the same drawn state share one image (False: each drawn; benchmarks)
+
     def __init__(
         self,
         task: str,
@@ -107,7 +109,7 @@ class MemTableVecEnv:
             due = np.nonzero(stepped & (t % every == 0))[0]
             if due.size == 0:
                 continue
-            imgs, which = render_distinct(self.world, due)  # episodes in the same state share one image
+            imgs, which = render_distinct(self.world, due, self.share_frames)  # equal states: one image
             views = list(imgs)
             self.frames_rendered += len(due)
             key = self.world.key_frame()

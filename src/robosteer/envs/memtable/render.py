@@ -118,11 +118,13 @@ def render(world: World, idx: "list[int] | np.ndarray | None" = None) -> np.ndar
     return frames if len(frames) == len(which) else frames[which]
 
 
-def render_distinct(world: World, idx: "list[int] | np.ndarray | None" = None) -> tuple[np.ndarray, np.ndarray]:
+def render_distinct(world: World, idx: "list[int] | np.ndarray | None" = None,
+                    share: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The distinct frames of episodes ``idx`` (default all), uint8 [K, 256, 256, 3], and which of them each
     episode shows, int64 [len(idx)]. Episodes whose drawn state is equal (everything below reads, compared
     exactly) are drawn once: the K episodes of an RL group share a seed, and until their choices differ they
-    share every frame (about four in five of a GRPO rollout's frames on ButtonUnmaskSwap)."""
+    share most frames (``benchmarks/bench_rl.py --sections frames``). ``share=False``: every episode drawn
+    (benchmarks)."""
     idx = np.arange(world.n) if idx is None else np.asarray(idx, np.int64)
     if len(idx) == 0:
         return np.empty((0, SIZE, SIZE, 3), np.uint8), np.zeros(0, np.int64)
@@ -134,7 +136,7 @@ def render_distinct(world: World, idx: "list[int] | np.ndarray | None" = None) -
     first: dict[bytes, int] = {}
     which = np.empty(len(idx), np.int64)
     for o, i in enumerate(idx.tolist()):
-        key = rows[o].tobytes() + "\0".join(world.color[i]).encode()
+        key = rows[o].tobytes() + "\0".join(world.color[i]).encode() if share else o
         which[o] = first.setdefault(key, len(first))
     keep = np.unique(which, return_index=True)[1]  # the first episode showing each distinct frame
     sel = idx[keep]
