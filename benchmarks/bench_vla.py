@@ -60,14 +60,13 @@ def policy_split(policy, n: int, repeats: int = 20) -> dict:
     import statistics
     import time
 
-    import numpy as np
     import torch
 
     from robosteer.envs.memtable.goal import GOAL_TASKS, GoalEnv
 
     env = GoalEnv([i % 10 for i in range(n)], [1000 + i for i in range(n)])
     batch = policy.encode(env.observe(), [GOAL_TASKS[i % 10].instruction for i in range(n)])
-    rngs = [np.random.default_rng(i) for i in range(n)]
+    seeds = list(range(n))
     vision = policy.model.vision_backbone
     macs = 0
 
@@ -92,7 +91,7 @@ def policy_split(policy, n: int, repeats: int = 20) -> dict:
 
     with torch.no_grad():
         t_vision = timed(lambda: vision(batch.pixel_values))
-    t_act = timed(lambda: policy.act(batch, True, 1.0, rngs))
+    t_act = timed(lambda: policy.act(batch, True, 1.0, seeds))
     return {"frames": n, "act_ms": round(1e3 * t_act, 2), "vision_ms": round(1e3 * t_vision, 2),
             "vision_share": round(t_vision / t_act, 3), "vision_mmacs_per_frame": round(macs / 1e6, 2),
             "vision_gflops": round(2 * macs * n / t_vision / 1e9, 1),

@@ -93,8 +93,7 @@ def test_prompt_is_openvlas_and_action_tokens_are_the_last_256_ids(policy):
 def test_sampled_logprobs_equal_teacher_forced_ones(policy):
     env = GoalEnv(list(range(10)), list(range(10)))
     b = policy.encode(env.observe(), env.instructions)
-    rngs = [np.random.default_rng(i) for i in range(10)]
-    _, toks, lp = policy.act(b, True, 1.3, rngs)
+    _, toks, lp = policy.act(b, True, 1.3, list(range(10)), [3] * 10)
     tf = policy.logprobs(b, torch.from_numpy(toks), temperature=1.3)
     np.testing.assert_allclose(lp, tf.double().numpy(), atol=1e-4)
     assert policy.actions.is_action(toks).all()
@@ -104,12 +103,15 @@ def test_batched_acting_equals_one_episode_at_a_time(policy):
     env = GoalEnv(list(range(10)), list(range(10)))
     frames = env.observe()
     b = policy.encode(frames, env.instructions)
-    _, toks, lp = policy.act(b, True, 1.0, [np.random.default_rng(i) for i in range(10)])
+    steps = [7 * i for i in range(10)]
+    _, toks, lp = policy.act(b, True, 1.0, list(range(10)), steps)
     for i in (0, 4, 9):
         bi = policy.encode(frames[i:i + 1], env.instructions[i:i + 1])
-        _, ti, li = policy.act(bi, True, 1.0, [np.random.default_rng(i)])
+        _, ti, li = policy.act(bi, True, 1.0, [i], [steps[i]])
         np.testing.assert_array_equal(ti[0], toks[i])
         np.testing.assert_allclose(li[0], lp[i], atol=1e-5)
+    _, later, _ = policy.act(b, True, 1.0, list(range(10)), [s + 1 for s in steps])
+    assert not np.array_equal(later, toks)  # the control step is part of the noise's index
 
 
 def test_policy_round_trips_through_its_folder(policy, tmp_path):
@@ -205,8 +207,7 @@ def test_sampled_logps_equal_teacher_forced_ones_with_a_trained_module(policy, k
                 p.normal_(0, 0.5)
         frames = GoalEnv([6, 0, 1], [0, 1, 2]).observe()
         b = policy.encode(frames, [GOAL_TASKS[t].instruction for t in (6, 0, 1)])
-        rngs = [np.random.default_rng(i) for i in range(3)]
-        _, toks, lps = policy.act(b, True, 1.3, rngs)
+        _, toks, lps = policy.act(b, True, 1.3, [0, 1, 2])
         tf = policy.logprobs(b, torch.from_numpy(toks), 1.3).detach().double().numpy()
         np.testing.assert_allclose(tf, lps, atol=1e-4)
     finally:

@@ -61,10 +61,10 @@ def test_grpo_update_moves_the_module_towards_the_rewarded_episode(bc_policy):
 def test_resume_after_a_stop_equals_the_uninterrupted_run(bc_policy, tmp_path):
     from robosteer.vla.trainer import read_metrics, train_vla
 
-    cfg = _cfg(bc_policy, group_by="state")
+    cfg = _cfg(bc_policy, group_by="state", seed=1)  # a seed whose later steps keep mixed groups
     full = train_vla(cfg, tmp_path / "a")
-    train_vla(_cfg(bc_policy, group_by="state"), tmp_path / "b", stop_after=1)
-    part = train_vla(_cfg(bc_policy, group_by="state"), tmp_path / "b", resume=True)
+    train_vla(cfg, tmp_path / "b", stop_after=1)
+    part = train_vla(cfg, tmp_path / "b", resume=True)
     assert full["step"] == part["step"] == 3
     ma, mb = read_metrics(tmp_path / "a"), read_metrics(tmp_path / "b")
     keep = lambda rows: [{k: v for k, v in r.items() if not k.startswith("time_")} for r in rows]  # noqa: E731
@@ -216,7 +216,7 @@ def test_grpo_on_a_remote_code_checkpoint_never_prompts_and_resumes(bc_policy, t
     assert r.returncode == 2 and "--trust-remote-code" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
     cfg = dict(policy=str(remote), trust_remote_code=True, tasks="press_button", rollouts=8, per_state=4, steps=3,
-               save_every=1, max_draws=2, lr=0.05, seed=3, group_by="state", module="prefix", k=2)
+               save_every=1, max_draws=2, lr=0.05, seed=6, group_by="state", module="prefix", k=2)
     train_vla(VLATrainConfig(**cfg), tmp_path / "a")
     train_vla(VLATrainConfig(**cfg), tmp_path / "b", stop_after=1)
     train_vla(VLATrainConfig(**cfg), tmp_path / "b", resume=True)

@@ -54,9 +54,8 @@ def exp_noise(keys: Tensor, t: Tensor | int, codes: Tensor) -> Tensor:
         x = _mix(_mix(r[:, None] ^ c[None, :]))
         u = ((x >> np.uint64(9)).astype(np.float32) + np.float32(0.5)) * np.float32(1.0 / 2**23)
         return -torch.log(torch.from_numpy(u))
-    if not isinstance(t, Tensor):
-        t = torch.tensor(int(t), dtype=torch.long, device=keys.device)
-    r = _mix(keys ^ ((t * _GOLD) & M32))
+    spread = ((t * _GOLD) & M32) if isinstance(t, Tensor) else (int(t) * _GOLD) & M32  # an int stays on the host
+    r = _mix(keys ^ spread)
     return -torch.log(_uniform(_mix(_mix(r[:, None] ^ codes[None, :]))))
 
 

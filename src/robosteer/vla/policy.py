@@ -11,13 +11,14 @@ folder holds ``config.json`` + ``model.safetensors`` beside the tokenizer and ``
 
 * ``encode(frames, instructions)``: token ids ``[BOS, pad..., text]`` (padding sits between BOS and the text,
   so every row's last token is its last prompt token), the attention mask and pixel values;
-* ``act(batch, sample, temperature, rngs)``: ``D`` action tokens by KV-cached decoding, the raw actions they
+* ``act(batch, sample, temperature, seeds, steps)``: ``D`` action tokens by KV-cached decoding, the raw actions they
   decode to (bin centres, un-normalised with the saved q01 / q99, gripper binarised) and their log-probs;
 * ``logprobs(batch, tokens)``: the same log-probs teacher-forced, with gradient through an attached steering
   module only (every model weight is frozen).
 
-Decoding is restricted to the 256 action ids (a token outside them decodes to no action), and sampling draws
-Gumbel noise from each episode's own generator, so an episode samples the same tokens alone or in any batch.
+Decoding is restricted to the 256 action ids (a token outside them decodes to no action), and sampling races
+over counter-based noise of each episode's seed and the token's index (:mod:`robosteer.planners.noise`), so an
+episode samples the same tokens alone or in any batch, on the CPU or a GPU.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from torch import Tensor, nn
 
 from robosteer.errors import RobosteerError
 from robosteer.hf_compat import cache_kwarg, output_cache
+from robosteer.planners.noise import exp_noise, race, row_keys, token_codes
 from robosteer.vla.action_tokenizer import N_BINS, ActionStats, ActionTokenizer, binarize_gripper
 
 PROMPT = "In: What action should the robot take to {instruction}?\nOut:"
@@ -439,12 +441,19 @@ class VLAPolicy:
 
     # ------------------------------------------------------------ acting
     @torch.no_grad()
-    def act(self, batch: Batch, sample: bool = True, temperature: float = 1.0,
-            rngs: list[np.random.Generator] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(raw actions [B, D], tokens [B, D], log-probs [B, D]) for one control step."""
+    def act(self, batch: Batch, sample: bool = True, temperature: float = 1.0, seeds: list[int] | None = None,
+            steps: "np.ndarray | list[int] | None" = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(raw actions [B, D], tokens [B, D], log-probs [B, D]) for one control step. Sampling: one seed per row
+        and each row's control step (``steps``, default 0); dimension ``d`` of step ``t`` races over the noise of
+        (seed, ``t * D + d``) (:mod:`robosteer.planners.noise`)."""
         b = batch.input_ids.shape[0]
-        if sample and (rngs is None or len(rngs) != b):
-            raise RobosteerError("sampling needs one generator per row")
+        if sample and (seeds is None or len(seeds) != b):
+            raise RobosteerError("sampling needs one seed per row")
+        if sample:
+            keys = row_keys(seeds, self.device)
+            codes = token_codes(N_BINS, self.device)
+            base = torch.as_tensor(np.zeros(b, np.int64) if steps is None else np.asarray(steps, np.int64),
+                                   device=self.device) * self.action_dim
         out = self.model(input_ids=batch.input_ids, attention_mask=batch.attention_mask,
                          pixel_values=batch.pixel_values, use_cache=True, logits_to_keep=1)
         mask = torch.cat([batch.attention_mask[:, :1], batch.attention_mask.new_ones(b, self._n_patches()),
@@ -455,8 +464,7 @@ class VLAPolicy:
         for d in range(self.action_dim):
             lp = self._action_logp(logits, temperature)
             if sample:
-                g = torch.from_numpy(np.stack([r.gumbel(size=N_BINS) for r in rngs])).to(lp)
-                choice = (lp + g).argmax(-1)
+                choice = race(lp.exp(), exp_noise(keys, base + d, codes))
             else:
                 choice = lp.argmax(-1)
             logps[:, d] = lp.gather(1, choice[:, None])[:, 0].double().cpu().numpy()

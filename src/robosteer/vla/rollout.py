@@ -35,12 +35,17 @@ class Episodes:
     videos: dict[int, list[np.ndarray]] = field(default_factory=dict)  # episode -> frames (``video_of``)
 
 
+def policy_seed(seed: int) -> int:
+    """The sampling seed of an episode's policy: its own stream, apart from the world's chance events."""
+    return int(episode_rng(int(seed), "policy").integers(2**62))
+
+
 def run_policy(env: Any, policy: Any, seeds: list[int], sample: bool = True, temperature: float = 1.0,
                record: bool = False, video_of: tuple[int, ...] = (), progress: Callable[[int], None] | None = None,
                timings: dict[str, float] | None = None) -> Episodes:
     """Run every episode of ``env`` to its end with ``policy`` (a :class:`robosteer.vla.policy.VLAPolicy`).
     ``timings``: seconds spent rendering, encoding, in the policy and in the env are added to it."""
-    rngs = [episode_rng(int(s), "policy") for s in seeds]
+    keys = [policy_seed(s) for s in seeds]
     out = Episodes(np.zeros(env.n, bool), np.zeros(env.n, np.int64))
     d = policy.action_dim
     clock = time.perf_counter
@@ -52,7 +57,8 @@ def run_policy(env: Any, policy: Any, seeds: list[int], sample: bool = True, tem
         t1 = clock()
         batch = policy.encode(frames, [env.instructions[i] for i in idx])
         t2 = clock()
-        acts, toks, lps = policy.act(batch, sample, temperature, [rngs[i] for i in idx] if sample else None)
+        acts, toks, lps = policy.act(batch, sample, temperature, [keys[i] for i in idx] if sample else None,
+                                     env.t[idx])
         t3 = clock()
         full = np.zeros((env.n, d))
         full[idx] = acts
@@ -99,14 +105,15 @@ def obs_policy(policy: Any, image_key: str = "agentview_image", sample: bool = F
     """``fn(obs, instruction) -> action [D]`` for a one-episode simulator wrapper (LIBERO's and MetaWorld's
     ``evaluate``): the frame ``obs[image_key]`` and the instruction through the same ``encode`` / ``act`` as the
     batched rollouts, so a steering module attached to ``policy`` steers it too."""
-    rng = episode_rng(int(seed), "policy")
+    key, step = policy_seed(seed), [0]
 
     def act(obs: dict, instruction: str) -> np.ndarray:
         batch = policy.encode(np.asarray(obs[image_key])[None], [instruction])
-        acts, _tok, _lp = policy.act(batch, sample, temperature, [rng] if sample else None)
+        acts, _tok, _lp = policy.act(batch, sample, temperature, [key] if sample else None, step)
+        step[0] += 1
         return acts[0]
 
     return act
 
 
-__all__ = ["Episodes", "obs_policy", "run_expert", "run_policy"]
+__all__ = ["Episodes", "obs_policy", "policy_seed", "run_expert", "run_policy"]

@@ -7,7 +7,7 @@ implements the trainable planner interface, so SFT, ``train``, ``eval`` and ``pr
   template; each frame becomes ``<|vision_start|><|image_pad|>*n<|vision_end|>`` with ``n`` the merged patch
   count, and pixels are patchified in NumPy (:mod:`.vision`);
 * ``generate`` is batched and returns token ids with per-token log-probabilities; sampling draws from
-  per-request generators when seeds are given (a group's episodes are reproducible alone or batched);
+  per-request counter-based noise when seeds are given (a group's episodes are reproducible alone or batched);
   ``decode=graph`` runs robosteer's own decode loop (:mod:`.decode`) after a prefill (:mod:`.prefill`);
 * ``logprobs`` / ``token_stats`` recompute them with gradient (only the completion positions get logits);
 * LoRA (:mod:`.adapters`) on the language model's attention projections; the vision tower stays frozen unless

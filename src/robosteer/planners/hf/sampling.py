@@ -7,6 +7,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from robosteer.planners.noise import exp_noise, race, row_keys, token_codes
+
 
 BANNED = -1e9  # logit added to tokens the policy may not emit (finite: entropy stays defined)
 
@@ -22,22 +24,20 @@ class _Pick:
     per-row generator) and records its log-probability under ``log_softmax(logits / temperature)``; it masks
     every other token so the greedy step of ``generate`` takes the choice.
 
-    Choices stay on the logits' device (no copy to the host per step) except where sampling draws on CPU
-    generators: on CPU always, and on CUDA when no seeds are given. Seeded sampling on CUDA uses one CUDA
-    generator per row (Gumbel-max with exponential noise), so a row's tokens depend on its seed only, never on
-    the batch around it; they differ from the CPU draws of the same seed."""
+    Seeded sampling is the exponential race over the counter-based noise of :mod:`robosteer.planners.noise`
+    (token ``t`` of a row reads the noise of its seed and ``t``), the tiny backend's: a row's tokens depend on its
+    seed only, never on the batch around it, and are the same on the CPU and on a GPU up to the logits; on a GPU
+    the noise is computed there, so choices stay on the device. An unseeded sample draws from one CPU generator
+    for the batch."""
 
     def __init__(self, sample: bool, temperature: float, seeds: list[int] | None,
                  shared: torch.Generator, banned: Tensor):
         self.sample, self.t, self.seeds, self.shared, self.banned = sample, temperature, seeds, shared, banned
-        self.gens: list[torch.Generator] | None = None
+        self.keys: Tensor | None = None
+        self.codes: Tensor | None = None
+        self.step = 0  # the token index every row draws next
         self.ids: list[Tensor] = []
         self.lps: list[Tensor] = []
-
-    def _generators(self, device: torch.device) -> list[torch.Generator] | None:
-        if self.gens is None and self.seeds is not None:
-            self.gens = [torch.Generator(device=device).manual_seed(int(s)) for s in self.seeds]
-        return self.gens
 
     def __call__(self, input_ids: Tensor, scores: Tensor) -> Tensor:
         nxt = self.choose(scores)
@@ -53,19 +53,14 @@ class _Pick:
         logp = F.log_softmax(scores / (self.t if self.sample else 1.0), dim=-1)
         if not self.sample:  # greedy
             nxt = logp.argmax(-1)
-        elif logp.is_cuda and self.seeds is not None:  # argmax(log p - log E), E ~ Exp(1): a draw from p
-            gens = self._generators(logp.device)
-            noise = torch.stack([torch.empty(logp.shape[1], device=logp.device).exponential_(generator=g)
-                                 for g in gens])
-            nxt = (logp - noise.log()).argmax(-1)
-        else:  # CPU generators (the same tokens on any device, up to the logits)
-            cpu = logp.cpu()
-            gens = self._generators(torch.device("cpu"))
-            if gens is not None:
-                nxt = torch.stack([torch.multinomial(cpu[i].exp(), 1, generator=g)[0] for i, g in enumerate(gens)])
-            else:
-                nxt = torch.multinomial(cpu.exp(), 1, generator=self.shared)[:, 0]
-            nxt = nxt.to(logp.device)
+        elif self.seeds is not None:  # the race over each row's noise of (seed, token index): a draw from p
+            if self.keys is None or self.keys.device != logp.device or self.codes.numel() != logp.shape[1]:
+                self.keys = row_keys(self.seeds, logp.device)
+                self.codes = token_codes(logp.shape[1], logp.device)
+            nxt = race(logp.exp(), exp_noise(self.keys, self.step, self.codes))
+        else:  # one CPU generator for the batch
+            nxt = torch.multinomial(logp.cpu().exp(), 1, generator=self.shared)[:, 0].to(logp.device)
+        self.step += 1
         self.ids.append(nxt)
         self.lps.append(logp.gather(1, nxt[:, None])[:, 0])
         return nxt
