@@ -104,8 +104,13 @@ def frame_key(f: Any, size: int, memo: dict | None = None) -> bytes:
         return c[1]
     key = memo.get(("key", id(small))) if memo is not None else None
     if key is None:
-        key = hashlib.blake2b(small.tobytes(), digest_size=16).digest()
+        key = digest(small)
         if memo is not None:
             memo[("key", id(small))] = key
     keep_on(f, "_key", (small, key))
     return key
+
+
+def digest(pixels: np.ndarray) -> bytes:
+    """The 16-byte digest :func:`frame_key` keeps: equal pixels, equal digests."""
+    return hashlib.blake2b(pixels.tobytes(), digest_size=16).digest()

@@ -31,7 +31,7 @@ from typing import Any, Callable, Protocol
 
 from robosteer.errors import RobosteerError
 from robosteer.planners.base import Planner, PlannerRequest
-from robosteer.planners.prompt import downsample, frame_key, keep_on
+from robosteer.planners.prompt import digest, downsample, keep_on
 from robosteer.rollout.episode import EpisodeResult
 from robosteer.rollout.group import EpisodeGroup, RolloutConfig, RolloutStats, answer_round
 
@@ -118,14 +118,13 @@ class _Packer:
 
     def pooled(self, f: Any) -> Any:
         """The frame as sent: pooled to ``size`` px when given, with the digest of those pixels computed here
-        (:func:`~robosteer.planners.prompt.frame_key`: the planner's process finds identical requests by it)."""
+        (what :func:`~robosteer.planners.prompt.frame_key` reads: the planner's process finds identical requests by it)."""
         if self.size is None or not hasattr(f, "image"):
             return f
         done = self.pools.get(id(f.image))  # frames of episodes in the same state share their image
         if done is None:
             small = f.image if f.image.shape[0] == self.size else downsample(f.image, self.size)
-            g = f if small is f.image else replace(f, image=small)
-            done = self.pools[id(f.image)] = (small, frame_key(g, self.size))
+            done = self.pools[id(f.image)] = (small, digest(small))
         small, key = done
         g = f if small is f.image else replace(f, image=small)
         keep_on(g, "_small", small)

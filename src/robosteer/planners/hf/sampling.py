@@ -20,8 +20,8 @@ def _ban(logits: Tensor, banned: Tensor) -> Tensor:
 
 
 class _Pick:
-    """A logits processor for ``generate`` that chooses each next token itself (greedy, or sampled from a
-    per-row generator) and records its log-probability under ``log_softmax(logits / temperature)``; it masks
+    """A logits processor for ``generate`` that chooses each next token itself (greedy, or sampled with each
+    row's own seed) and records its log-probability under ``log_softmax(logits / temperature)``; it masks
     every other token so the greedy step of ``generate`` takes the choice.
 
     Seeded sampling is the exponential race over the counter-based noise of :mod:`robosteer.planners.noise`

@@ -49,7 +49,7 @@ def decode_loop(pl: Any, b, ids, key_mask, mem_kv, mem_mask, caches, last, pos, 
         scaled = last / (temperature if sample else 1.0)
         if states is not None:
             scaled = scaled + pl.grammar.mask(states).to(scaled.device)
-        logp = F.log_softmax(scaled.float(), dim=-1).cpu()  # sampling stays on the CPU generators
+        logp = F.log_softmax(scaled.float(), dim=-1).cpu()  # the choice is made on the host
         if not sample:
             nxt = logp.argmax(-1)
         elif keys is not None:
@@ -82,7 +82,7 @@ def fast_decode_loop(pl: Any, b, ids, key_mask, mem_kv, mem_mask, caches, last, 
     * Jump-forward with a check: after each sampled token the tokens the output grammar forces next (`` at <``
       after the object, ``>", "keyframe_positions": [`` after the last digit, the end after ``]}``) are fed
       in the same pass as drafts. The row samples each position in order from the model's own distribution,
-      with its own generator, exactly as one token a pass would; a draft counts only where the sample equals
+      with its own noise, exactly as one token a pass would; a draft counts only where the sample equals
       it, and the first sample that differs is kept and fed next. An unconstrained model is checked like any
       other: drafts steer nothing, they only let one pass read the memory for several tokens.
     * The self-attention caches are written in place (``caches`` preallocated); a seeded sample is the row's
@@ -118,7 +118,7 @@ def fast_decode_loop(pl: Any, b, ids, key_mask, mem_kv, mem_mask, caches, last, 
                     seq.append(st)
                 rows.append(g.mask(seq + [seq[-1]] * (length - len(seq))))
             scaled = scaled + torch.stack(rows).to(scaled.device)
-        logp = F.log_softmax(scaled.float(), dim=-1).cpu()  # sampling stays on the CPU generators
+        logp = F.log_softmax(scaled.float(), dim=-1).cpu()  # the choice is made on the host
         probs = logp.exp() if sample and keys is not None else None
         going = [j for j in range(n) if not ended[j]]
         feed: list[int] = [EOS] * n  # the token each row feeds next
