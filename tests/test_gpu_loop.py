@@ -113,6 +113,50 @@ def test_process_rollout_equals_the_local_one_with_pooled_frames(warm, cohorts):
     assert (pl._patches([local_frame]) == pl._patches([sent_frame])).all()
 
 
+@pytest.mark.parametrize("frame_size", [None, 64])
+def test_kept_frames_and_videos_cross_from_the_workers_once(frame_size):
+    """A finished episode's video (without record_every: its kept frames in time order) comes back as the
+    same frame objects as its kept frames, not a second full-size copy of each."""
+    import pickle
+
+    from robosteer.planners.scripted import OraclePlanner
+    from robosteer.rollout import RolloutConfig, rollout
+    from robosteer.rollout.group import EpisodeGroup
+    from robosteer.rollout.pool import _Packer
+
+    seeds = [3, 4, 5]
+    cfg = RolloutConfig(frame_size=frame_size)
+    here = rollout("ButtonUnmaskSwap", seeds, OraclePlanner(), cfg, keep_frames=True)
+    there = rollout("ButtonUnmaskSwap", seeds, OraclePlanner(), RolloutConfig(frame_size=frame_size, procs=2),
+                    keep_frames=True)
+    for a, b in zip(here, there):
+        assert (a.seed, a.progress, a.steps) == (b.seed, b.progress, b.steps)
+        assert [f.t for f in a.video] == [f.t for f in b.video] and len(b.video) == len(b.frames) > 0
+        kept = {id(f) for f in b.frames.values()}
+        assert all(id(f) in kept for f in b.video)  # the video's frames are the kept ones
+        for f in b.video:
+            want = next(g for g in a.video if g.t == f.t).image
+            assert f.image.shape[0] == (frame_size or 256)
+            if frame_size is None:
+                assert (f.image == want).all()
+    # what a worker sends for a finished episode: each frame once (a second copy would double the bytes)
+    group = EpisodeGroup("ButtonUnmaskSwap", [3], RolloutConfig(), None, True, None, None, True)
+    packer, answers, sent = _Packer(None), {}, 0
+    while True:
+        group.answer(answers)
+        reqs, finished = group.requests(), group.take_finished()
+        msg = packer.pack(reqs, finished)
+        sent += len(pickle.dumps(msg))
+        if not reqs:
+            break
+        from robosteer.rollout.group import RolloutStats, answer_round
+
+        answers = answer_round(OraclePlanner(), reqs, RolloutConfig(), RolloutStats(), None)
+    (_, res), = finished
+    images = sum(f.image.nbytes for f in res.frames.values())
+    assert sent < 1.2 * images
+
+
 def test_a_dead_env_worker_stops_the_rollout_in_one_line(warm):
     from robosteer.planners.base import load_planner
     from robosteer.rollout import RolloutConfig, rollout

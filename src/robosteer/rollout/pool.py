@@ -11,7 +11,7 @@ seeds (tests compare them).
 a request names the frames it shows, and the frames this process has not yet seen travel with it, pooled to the
 planner's own input size when the planner has one (``Planner.frame_size``: the tiny planner reads 64 px), or
 to ``RolloutConfig.frame_size`` when that is set (kept frames too: the SFT dataset build stores 64 px frames).
-A finished episode's kept frames are named the same way (most were sent with its requests). The
+A finished episode's kept frames and video frames are named the same way (most were sent with its requests). The
 processes (fresh interpreters) are started once and kept for the process. A worker that dies stops the rollout with a
 one-line error; the run's last checkpoint is left as it was.
 """
@@ -132,10 +132,16 @@ class _Packer:
         return g
 
     def results(self, finished: list[tuple[int, EpisodeResult]], new: dict[int, Any]) -> list[tuple[int, Any]]:
-        """Finished episodes with their kept frames named by id like the requests' (the frames not sent yet go
-        into ``new``)."""
-        return [(j, replace(r, frames={k: self._frame(f, new) for k, f in r.frames.items()}) if r.frames else r)
-                for j, r in finished]
+        """Finished episodes with their kept frames and video frames named by id like the requests' (the frames
+        not sent yet go into ``new``; a video without ``record_every`` is the kept frames again, sent once)."""
+        out = []
+        for j, r in finished:
+            if r.frames:
+                r = replace(r, frames={k: self._frame(f, new) for k, f in r.frames.items()})
+            if r.video:
+                r = replace(r, video=[self._frame(f, new) for f in r.video])
+            out.append((j, r))
+        return out
 
     def pack(self, reqs: dict[int, PlannerRequest], finished: list[tuple[int, EpisodeResult]]) -> tuple:
         """(requests, finished episodes, the frames first named here) of one step, frames named by id."""
@@ -278,8 +284,13 @@ class EnvProcesses:
             frames.update(new)
             reqs = {j: replace(r, window=[frames[k] for k in r.window], keyframes=[frames[k] for k in r.keyframes])
                     for j, r in packed.items()}
-            done = [(j, replace(r, frames={k: frames[i] for k, i in r.frames.items()}) if r.frames else r)
-                    for j, r in finished]
+            done = []
+            for j, r in finished:
+                if r.frames:
+                    r = replace(r, frames={k: frames[i] for k, i in r.frames.items()})
+                if r.video:
+                    r = replace(r, video=[frames[i] for i in r.video])
+                done.append((j, r))
             out.append((reqs, done))
         return out
 
