@@ -197,3 +197,24 @@ def test_the_seed_is_a_training_seed_initialization_and_batch_order():
     assert not torch.equal(wa, wb)
     assert torch.equal(wa, new_planner(preset("quick")).model.head.weight)  # the same seed, the same start
     assert not np.array_equal(batch_indices(1000, 16, a.seed, 0), batch_indices(1000, 16, b.seed, 0))
+
+
+def test_a_run_trained_until_a_saved_step_has_the_full_schedules_checkpoint_there(data, tmp_path):
+    """The study stops its SFT run at the step RL starts from: that checkpoint equals the one an uninterrupted
+    run of the whole schedule saves at that step, a cut run resumes to it (not past it), a rerun skips it."""
+    from safetensors.torch import load_file
+
+    from robosteer.runs import last_step, train_or_resume
+
+    cfg = preset("quick", data=str(data), steps=12, eval_every=4, save_every=4, batch_size=8)
+    train_sft(cfg, tmp_path / "full")
+    train_sft(cfg, tmp_path / "cut", stop_after=6)  # last checkpoint: step 4
+    assert train_or_resume(train_sft, cfg, tmp_path / "cut", 12, until=8)["step"] == 8
+    assert train_or_resume(train_sft, cfg, tmp_path / "fresh", 12, until=8)["step"] == 8
+    assert train_or_resume(train_sft, cfg, tmp_path / "fresh", 12, until=8) is None
+    want = load_file(str(tmp_path / "full" / "checkpoints" / "000008" / "model.safetensors"))
+    for run in ("cut", "fresh"):
+        assert last_step(tmp_path / run) == 8
+        got = load_file(str(tmp_path / run / "last" / "model.safetensors"))
+        assert all(torch.equal(want[k], got[k]) for k in want)
+        assert [x["step"] for x in _metrics(tmp_path / run)] == list(range(1, 9))

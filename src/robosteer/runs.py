@@ -326,16 +326,21 @@ def due(done: int, every: int, total: int) -> bool:
     return bool(every) and (done % every == 0 or done == total)
 
 
-def train_or_resume(fn: Callable[..., Any], cfg: Any, run: Path, steps: int) -> Any:
+def train_or_resume(fn: Callable[..., Any], cfg: Any, run: Path, steps: int, until: int | None = None) -> Any:
     """Train ``run`` to ``steps`` with ``fn(cfg, run, resume=...)``: fresh, resumed from its last checkpoint, or
-    skipped when already done. A folder that was started but never checkpointed is started again."""
+    skipped when already done. A folder that was started but never checkpointed is started again.
+
+    ``until``: stop at that step of the ``steps``-step schedule (``fn(..., stop_after=...)``; the learning-rate
+    schedule is still the one of ``steps``), where only that checkpoint is needed; it must be a saved step."""
+    end = steps if until is None else min(steps, until)
     if (run / "last").exists():
-        if last_step(run) >= steps:
+        done = last_step(run)
+        if done >= end:
             return None
-        return fn(cfg, run, resume=True)
+        return fn(cfg, run, resume=True, **({} if end == steps else {"stop_after": end - done}))
     if run.exists():
         shutil.rmtree(run)
-    return fn(cfg, run)
+    return fn(cfg, run, **({} if end == steps else {"stop_after": end}))
 
 
 __all__ = ["MetricsLogger", "PLACEMENT_FIELDS", "check_resume", "due", "last_step", "load_train_state", "open_run", "restore_train_state",

@@ -384,10 +384,11 @@ def write_report(out: Path, study: dict[str, Any], runs: dict[str, Path], preset
              f"({sets[0][0]}-{sets[-1][1]}); greedy decoding; the oracle drives press and put-down, the planner "
              f"every pick. Success is over valid episodes (well-formed outputs), as the paper reports; mean ± std "
              f"across the seed sets, with a Wilson interval on the pooled episodes. SFT: {preset.sft_episodes} "
-             f"oracle episodes per Permanence task, {preset.sft_steps} steps; RL from SFT step "
-             f"{preset.rl_init_step or preset.sft_steps} (the `sft` row), {preset.rl_steps} steps of "
-             f"{preset.groups} groups x {preset.group_size} episodes, lr {preset.rl_lr:g}, temperature "
-             f"{preset.rl_temperature:g}, frozen: {preset.rl_freeze}, credit: {preset.rl_credit}; training seeds "
+             f"oracle episodes per Permanence task, a {preset.sft_steps}-step schedule"
+             + (f" trained to its step {preset.rl_init_step}" if preset.rl_init_step else "")
+             + f"; RL from SFT step {preset.rl_init_step or preset.sft_steps} (the `sft` row), "
+             f"{preset.rl_steps} steps of {preset.groups} groups x {preset.group_size} episodes, lr "
+             f"{preset.rl_lr:g}, temperature {preset.rl_temperature:g}, frozen: {preset.rl_freeze}, credit: {preset.rl_credit}; training seeds "
              f"{', '.join(map(str, study.get('train_seeds', [0])))}."]
     success = plot_success(rows, out / "success.png", f"{study['task']}: held-out test seeds")
     sections = [Section(f"Main result ({MEMORY_PAPER}, tables 4 and 6)", table=conditions_table_md(rows),

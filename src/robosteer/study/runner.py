@@ -117,7 +117,9 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
         if sft_seed == ts:
             sft_cfg = sft_preset(p.sft_preset, data=str(data), steps=p.sft_steps, threads=threads, seed=ts,
                                  device=p.device)
-            stages.run(seeded("sft", ts), lambda c=sft_cfg, r=sft_run: train_or_resume(train_sft, c, r, p.sft_steps))
+            # RL and the SFT row read step rl_init_step only: the run stops there (the schedule stays sft_steps')
+            stages.run(seeded("sft", ts), lambda c=sft_cfg, r=sft_run: train_or_resume(train_sft, c, r, p.sft_steps,
+                                                                                     p.rl_init_step or None))
         warm = sft_run / "last" if not p.rl_init_step else sft_run / "checkpoints" / f"{p.rl_init_step:06d}"
         if sft_seed == ts:
             jobs.append({"condition": Condition(seeded("sft", ts), f"ckpt:{warm}"), "task": p.task, "sets": sets,
