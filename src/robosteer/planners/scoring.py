@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -11,10 +12,10 @@ from robosteer.planners.base import Completion, PlannerRequest
 
 def pad_targets(seqs: list[list[int]], t: int) -> Tensor:
     """[B, t] target ids, -1 past each sequence's end."""
-    tgt = torch.full((len(seqs), t), -1, dtype=torch.long)
+    tgt = np.full((len(seqs), t), -1, np.int64)
     for i, s in enumerate(seqs):
-        tgt[i, : len(s)] = torch.tensor(s, dtype=torch.long)
-    return tgt
+        tgt[i, : len(s)] = s
+    return torch.from_numpy(tgt)
 
 
 class TeacherForced:

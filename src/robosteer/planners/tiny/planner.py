@@ -107,10 +107,13 @@ class TinyPlanner(TeacherForced, Planner):
                     pix.append(img)
                 row.append(r)
             enc = self.model.encoder(_normalize(np.stack(pix), self.device))
+            if tag is None:  # nothing cached (the encoder trains): one gather, not a select per frame (under
+                # autograd each select's backward writes a zero tensor of the whole batch's patches)
+                return enc[torch.tensor(row, device=self.device)] if len(pix) < len(row) else enc
             for j, r in zip(todo, row):
                 e = enc[r]
                 out[j] = e
-                if tag is not None and frames[j] is not None:
+                if frames[j] is not None:
                     keep_on(frames[j], "_tiny_patch", (tag, frames[j]._small, e))
         return torch.stack(out)
 
@@ -239,12 +242,12 @@ class TinyPlanner(TeacherForced, Planner):
         """Left-padded prompt ids [B, P] and their mask."""
         enc = [self.tokenizer.encode_prompt(r.instruction) for r in requests]
         p = max(len(e) for e in enc)
-        ids = torch.full((len(enc), p), PAD, dtype=torch.long)
-        mask = torch.zeros((len(enc), p), dtype=torch.bool)
+        ids = np.full((len(enc), p), PAD, np.int64)
+        mask = np.zeros((len(enc), p), bool)
         for i, e in enumerate(enc):
-            ids[i, p - len(e) :] = torch.tensor(e)
+            ids[i, p - len(e) :] = e
             mask[i, p - len(e) :] = True
-        return ids.to(self.device), mask.to(self.device)
+        return torch.from_numpy(ids).to(self.device), torch.from_numpy(mask).to(self.device)
 
     @staticmethod
     def _self_mask(key_mask: Tensor, t_new: int) -> Tensor:
@@ -354,12 +357,12 @@ class TinyPlanner(TeacherForced, Planner):
         if p + t > self.cfg.max_len:
             t = self.cfg.max_len - p
             seqs = [s[:t] for s in seqs]
-        comp = torch.full((b, t), PAD, dtype=torch.long)
-        cmask = torch.zeros((b, t), dtype=torch.bool)
+        comp_np = np.full((b, t), PAD, np.int64)
+        cmask_np = np.zeros((b, t), bool)
         for i, s in enumerate(seqs):
-            comp[i, : len(s)] = torch.tensor(s[:t], dtype=torch.long)
-            cmask[i, : len(s)] = True
-        comp, cmask = comp.to(self.device), cmask.to(self.device)
+            comp_np[i, : len(s[:t])] = s[:t]
+            cmask_np[i, : len(s[:t])] = True
+        comp, cmask = torch.from_numpy(comp_np).to(self.device), torch.from_numpy(cmask_np).to(self.device)
         key_mask = torch.cat([pmask, torch.ones(b, t - 1, dtype=torch.bool, device=self.device)], 1)
         positions = (key_mask.cumsum(1) - 1).clamp(min=0)
         if share is not None and self.fast_decode:
