@@ -231,3 +231,16 @@ def test_gpu_preset_without_cuda_is_one_line_and_writes_nothing(tmp_path):
                         str(out)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "CUDA" in r.stderr
     assert not out.exists()
+
+
+def test_conditions_side_by_side_share_the_env_processes():
+    import dataclasses
+
+    from robosteer.study import STUDY_PRESETS
+    from robosteer.study.presets import env_procs
+
+    twelve = dataclasses.replace(MICRO, procs=12)
+    assert [env_procs(twelve, k) for k in (1, 2, 5, 20)] == [12, 6, 2, 1]
+    assert env_procs(MICRO, 5) == 0  # envs in the job's own process stay there
+    gpu = STUDY_PRESETS["gpu"]  # its five GRPO conditions (3 training seeds, 2 ablations) train at once
+    assert gpu.workers == len(gpu.train_seeds) + len(gpu.ablations) * len(gpu.ablation_seeds) == 5

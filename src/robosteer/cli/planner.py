@@ -204,7 +204,7 @@ def demo(
                                     "GRPO on the frozen tiny VLA | guidance: samplers of a frozen video planner"),
     preset: str = typer.Option("auto", "--preset",
                                help="memory: auto (gpu where CUDA is present, else default) | quick (about 3 min, "
-                                    "CI) | default (the CPU preset, at most 20 min) | gpu (one GPU; about 17 "
+                                    "CI) | default (the CPU preset, at most 20 min) | gpu (one GPU; at most 10 "
                                     "min on an H100) | lite (all SFT data, about 23 min) | study (GRPO at 16 "
                                     "groups a step from SFT step 1,000: hours). prompt: quick (about 3 min) | "
                                     "default (at most 25 min). guidance: quick | default"),
@@ -213,7 +213,8 @@ def demo(
     threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: torch's default)."),
     workers: int = typer.Option(0, "--workers", min=0,
                                 help="memory study: processes that train and evaluate the GRPO conditions side "
-                                     "by side (0: one per CPU core, at most 4; 1: all in this process)."),
+                                     "by side (0: the gpu preset's 5, else one per CPU core, at most 4; 1: all "
+                                     "in this process)."),
 ) -> None:
     """The main job on the embedded default. --study memory (the default): baselines, SFT warm start,
     streaming GRPO and the buffer ablations trained the same way, each evaluated on held-out test seeds over 5
@@ -248,8 +249,8 @@ def demo(
         preset, why = auto_preset()
         _say(f"preset {preset}: {why}")
     p = get_preset(preset)  # (run_study refuses a CUDA preset without CUDA before it writes anything)
-    if p.device != "cpu":  # the conditions share the GPU one after another; the envs use the cores
-        workers = workers or 1
+    if p.device != "cpu":  # the conditions share the GPU (the preset's number side by side) and the cores
+        workers = workers or p.workers or 1
     study = run_study(p, out, log=lambda m: console.print(m, markup=False, highlight=False), threads=threads,
                      workers=workers or max(1, min(4, os.cpu_count() or 1)))
     table = Table(title=f"{study['task']}: held-out test seeds, {len(study['eval_seed_sets'])} seed sets")

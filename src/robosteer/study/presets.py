@@ -43,6 +43,8 @@ class StudyPreset:
     rl_minibatch: int = 64  # sequences per forward/backward chunk of the learner
     shared_sft: bool = False  # one SFT warm start (training seed 0's) for the GRPO conditions of every training seed
     ablation_seeds: tuple[int, ...] | None = None  # training seeds that train the buffer ablations (None: all)
+    workers: int = 0  # processes training the GRPO conditions side by side (0: the caller's choice); the env
+    # worker processes (procs) are shared among them
 
 
 STUDY_PRESETS: dict[str, StudyPreset] = {
@@ -65,13 +67,13 @@ STUDY_PRESETS: dict[str, StudyPreset] = {
                          rl_temperature=0.7, rl_freeze="memory", rl_max_groups_drawn=48, train_seeds=(0, 1, 2)),
     # the main job on one GPU (chosen by itself where CUDA is present): the README's SFT recipe, GRPO from it with
     # three training seeds and the buffer ablations (RL as `train --preset gpu`), every row on 1,000 test
-    # seeds; about 17 minutes on an H100 by its stage times (docs/benchmarks.md), the GRPO conditions most of it
+    # seeds; the five GRPO conditions train side by side on the one GPU (a tiny planner leaves it mostly idle)
     "gpu": StudyPreset("gpu", sft_episodes=2000, sft_preset="default", sft_steps=2500, rl_steps=40,
                        group_size=8, groups=64, eval_sets=5, eval_episodes=200, rl_lr=3e-4, rl_init_step=2000,
                        rl_temperature=1.0, rl_freeze="none", rl_credit="stage", rl_max_groups_drawn=192,
                        train_seeds=(0, 1, 2),
                        device="cuda", procs=-1, rl_draw_all=True, rl_minibatch=512, shared_sft=True,
-                       ablation_seeds=(0,)),
+                       ablation_seeds=(0,), workers=5),
 }
 
 BASELINES = ("oracle", "memoryless", "none")
@@ -91,11 +93,13 @@ def get_preset(preset: str | StudyPreset) -> StudyPreset:
     return STUDY_PRESETS[preset]
 
 
-def env_procs(p: StudyPreset) -> int:
-    """The preset's env worker processes on this host."""
+def env_procs(p: StudyPreset, sharing: int = 1) -> int:
+    """The preset's env worker processes on this host; with ``sharing`` jobs side by side, each job's share
+    (at least one where the preset uses them)."""
     import os
 
-    return p.procs if p.procs >= 0 else max(0, min(12, (os.cpu_count() or 1) - 2))
+    n = p.procs if p.procs >= 0 else max(0, min(12, (os.cpu_count() or 1) - 2))
+    return n if sharing <= 1 or n == 0 else max(1, n // sharing)
 
 
 def auto_preset() -> tuple[str, str]:

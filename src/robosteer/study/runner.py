@@ -32,11 +32,12 @@ from robosteer.study.stages import StageLedger, run_jobs
 
 
 def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], None] = print,
-              threads: int = 0, workers: int = 1) -> dict[str, Any]:
+              threads: int = 0, workers: int | None = None) -> dict[str, Any]:
     """Run (or resume) the study into ``out``; returns what ``study.json`` holds.
 
-    ``workers > 1``: the SFT evaluation and the GRPO conditions (train, then evaluate) run in that many
-    processes side by side, each with ``threads // workers`` torch threads (one when ``threads`` is 0). The
+    ``workers > 1`` (None: the preset's ``workers``, else 1): the SFT evaluation and the GRPO conditions
+    (train, then evaluate) run in that many processes side by side, each with ``threads // workers`` torch
+    threads (one when ``threads`` is 0) and its share of the preset's env worker processes. The
     conditions are independent, so only their wall time changes; their numbers differ from a one-process run
     only by the thread count's effect on floating-point sums."""
     import torch
@@ -53,6 +54,8 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
 
     p = get_preset(preset)
     check_device(p)  # before anything is written
+    if workers is None:
+        workers = p.workers or 1
     if workers < 1:
         raise RobosteerError(f"--workers must be >= 1, got {workers}")
     if not p.train_seeds or len(set(p.train_seeds)) != len(p.train_seeds) or min(p.train_seeds) < 0:
@@ -110,7 +113,10 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
                                                         procs=procs))
     jobs = []
     rl_runs = {}
-    place = {"device": p.device, "procs": procs}  # where a job's evaluation runs
+    rl_jobs = len(p.train_seeds) + len(p.ablations) * len(p.ablation_seeds if p.ablation_seeds is not None
+                                                         else p.train_seeds)
+    job_procs = env_procs(p, min(workers, rl_jobs))  # side by side, the jobs share the env processes
+    place = {"device": p.device, "procs": job_procs}  # where a job's evaluation runs
     for ts in p.train_seeds:
         sft_seed = p.train_seeds[0] if p.shared_sft else ts
         sft_run = out / seeded("sft", sft_seed)
@@ -134,7 +140,7 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
                            max_groups_drawn=p.rl_max_groups_drawn or 3 * p.groups, temperature=p.rl_temperature,
                            freeze=p.rl_freeze, credit=p.rl_credit, lr=p.rl_lr, epochs=p.rl_epochs, eval_every=0,
                            save_every=max(1, min(10, p.rl_steps // 4)), threads=threads, seed=ts,
-                           device=p.device, procs=procs, draw_all=p.rl_draw_all, beta_kl=p.rl_beta_kl,
+                           device=p.device, procs=job_procs, draw_all=p.rl_draw_all, beta_kl=p.rl_beta_kl,
                            scale_std=p.rl_scale_std, reward=p.rl_reward, minibatch=p.rl_minibatch)
             rl_runs[name] = run
             jobs.append({"condition": Condition(name, f"ckpt:{run / 'last'}", memory), "task": p.task, "sets": sets,
