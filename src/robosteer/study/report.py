@@ -60,9 +60,11 @@ def conditions_table_md(rows: list[dict[str, Any]]) -> str:
 
 
 def ablation_table_md(rows: list[dict[str, Any]]) -> str:
-    """Buffer condition against success, for the RL-trained planners."""
-    return md_table(["buffer condition", "success (mean ± std)", "pooled 95% CI", "what the planner sees"],
-                    [[LABELS.get(r["memory"], r["memory"]), _fmt(r["success_mean"], r["success_std"]),
+    """Buffer condition against success, for the RL-trained planners (one row per condition: a training seed's
+    standard run is its own row)."""
+    return md_table(["condition", "buffer condition", "success (mean ± std)", "pooled 95% CI",
+                     "what the planner sees"],
+                    [[r["name"], LABELS.get(r["memory"], r["memory"]), _fmt(r["success_mean"], r["success_std"]),
                       _ci(r["pooled_ci95"]), MEMORY_SEES.get(r["memory"], "")]
                      for r in rows if r["name"].startswith("grpo")])
 
