@@ -2,9 +2,9 @@
 
 * ``speed`` (the default section): training episodes per second of GRPO at the study's settings (16 groups of
   8, at most 48 drawn, temperature 0.7, the frame memory frozen) for this tree and for a reference commit
-  checked out in a git worktree (``--against``, default the code before the faster decode loop), run in
-  alternating child processes on the same planner, seeds and thread count, each step split into env /
-  generate / learn / other;
+  checked out in a git worktree or given as a folder (``--against``, default the code before the faster
+  decode loop), run in alternating child processes on the same planner, seeds and thread count, each step
+  split into env / generate / learn / other;
 * ``grpo_step``: full GRPO optimizer steps (rollouts of B groups of K episodes, DAPO filtering, the clipped
   loss, AdamW) at K=8, B=8 by default on ButtonUnmaskSwap, with the time split into env / generate / learn;
 * ``shared_memory``: the same GRPO steps (same seeds, so the same rewards) with the tiny planner building
@@ -86,6 +86,14 @@ def _planner_path(spec: str | None, tmp: Path) -> str:
 
 
 def _reference_tree(ref: str, tmp: Path) -> Path:
+    """The reference's checkout: a folder given as ``ref`` (holding ``src/robosteer``; where this copy of the
+    repository has no git history, e.g. ``git archive REF src | tar -x -C DIR`` made elsewhere), or a git worktree
+    of the ref made in ``tmp``."""
+    given = Path(ref)
+    if given.is_dir():
+        if not (given / "src" / "robosteer").is_dir():
+            raise SystemExit(f"--against {ref}: a reference folder must hold src/robosteer")
+        return given
     tree = tmp / f"ref-{ref}"
     made = subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-f", str(tree), ref],
                           capture_output=True, text=True)
@@ -339,8 +347,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=2, help="GRPO steps per run (the older sections)")
     ap.add_argument("--episodes", type=int, default=64, help="episodes for the driver comparison")
     ap.add_argument("--sections", default="speed", help="comma-separated: speed, shared, cache, downsample, driver, decode, frames")
-    ap.add_argument("--against", default=REFERENCE, help="git ref of the reference code, or off: this tree with "
-                                                        "the GPU loop's levers off (speed)")
+    ap.add_argument("--against", default=REFERENCE, help="git ref of the reference code, a folder holding its "
+                                                        "src/, or off: this tree with the GPU loop's levers off "
+                                                        "(speed)")
     ap.add_argument("--rounds", type=int, default=2, help="alternating runs per tree (speed)")
     ap.add_argument("--speed-steps", type=int, default=2, help="GRPO steps per run (speed)")
     ap.add_argument("--speed-groups", type=int, default=16, help="groups per step (speed; the study's 16)")
