@@ -523,3 +523,21 @@ def test_the_kv_cache_goes_by_the_name_the_installed_transformers_uses():
     kv = object()
     assert output_cache(SimpleNamespace(past_key_values=kv)) is kv and output_cache(SimpleNamespace(cache=kv)) is kv
     assert output_cache(SimpleNamespace(cache=None, past_key_values=kv)) is kv
+
+
+@pytest.mark.parametrize("k", [1, 2, 4])
+def test_the_embedded_preprocessing_is_the_exact_mean_of_each_block(policy, k):
+    """Frames k times the policy's size average k x k blocks (integer sums, one rounding), scaled to [-1, 1];
+    a view with negative strides (a frame rotated 180 degrees) reads the same as its copy."""
+    s = policy.image_size
+    rng = np.random.default_rng(k)
+    frames = rng.integers(0, 256, (3, s * k, s * k, 3), dtype=np.uint8)
+    frames[0] = 255  # the extremes stay exact
+    frames[1] = 0
+    got = policy.pixels(frames)
+    blocks = frames.astype(np.int64).reshape(3, s, k, s, k, 3).sum(axis=(2, 4))
+    want = torch.from_numpy(blocks).permute(0, 3, 1, 2).float().div_(127.5 * k * k).sub_(1.0)
+    assert got.shape == (3, 3, s, s) and torch.equal(got, want)
+    assert float(got[0].min()) == 1.0 and float(got[1].max()) == -1.0
+    rotated = frames[:, ::-1, ::-1]
+    assert torch.equal(policy.pixels(rotated), policy.pixels(np.ascontiguousarray(rotated)))

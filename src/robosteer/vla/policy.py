@@ -405,19 +405,18 @@ class VLAPolicy:
     def pixels(self, frames: np.ndarray) -> Tensor:
         """uint8 ``[B, H, W, 3]`` -> the model's pixel values: the checkpoint's own image processor where the
         folder ships one, else float ``[B, 3, S, S]`` in [-1, 1], area-averaged to the model's size ``S`` (``H`` a
-        multiple of it; summed as integers straight from a strided view, no copy first)."""
+        multiple of it; summed as integers, rows then columns)."""
         if self.processor is not None:
             out = self.processor(images=list(np.asarray(frames)), return_tensors="pt")
             return out["pixel_values"].to(self.device)
-        x = torch.from_numpy(frames)
+        x = torch.from_numpy(np.ascontiguousarray(frames))
         k = x.shape[1] // self.image_size
         if x.shape[1] % self.image_size or x.shape[1] != x.shape[2]:
             raise RobosteerError(f"frames of {x.shape[1]}x{x.shape[2]} px for a policy that reads {self.image_size} px")
-        if k > 1:
-            acc = torch.zeros((x.shape[0], self.image_size, self.image_size, 3), dtype=torch.int32)
-            for dy in range(k):
-                for dx in range(k):
-                    acc += x[:, dy::k, dx::k]
+        if k > 1:  # rows of k, then columns of k, summed as integers (exact: at most 255 k^2 < 2^15 for k <= 11)
+            b, s = x.shape[0], self.image_size
+            acc = x.view(b, s, k, s * k * 3).sum(dim=2, dtype=torch.int16 if k <= 11 else torch.int32)
+            acc = acc.view(b, s, s, k, 3).sum(dim=3, dtype=acc.dtype)
             y = acc.to(self.device).permute(0, 3, 1, 2).float().div_(127.5 * k * k)
         else:
             y = x.to(self.device).permute(0, 3, 1, 2).float().div_(127.5)
@@ -426,12 +425,13 @@ class VLAPolicy:
     def encode(self, frames: np.ndarray, instructions: list[str]) -> Batch:
         seqs = [self.prompt_ids(s) for s in instructions]
         t = max(len(s) for s in seqs)
-        ids = torch.full((len(seqs), t), self.pad_id, dtype=torch.long)
-        mask = torch.zeros((len(seqs), t), dtype=torch.long)
+        ids = np.full((len(seqs), t), self.pad_id, np.int64)
+        mask = np.zeros((len(seqs), t), np.int64)
         for i, s in enumerate(seqs):
-            ids[i, 0], ids[i, t - len(s) + 1:] = s[0], torch.tensor(s[1:])
+            ids[i, 0], ids[i, t - len(s) + 1:] = s[0], s[1:]
             mask[i, 0], mask[i, t - len(s) + 1:] = 1, 1
-        return Batch(ids.to(self.device), mask.to(self.device), self.pixels(frames))
+        return Batch(torch.from_numpy(ids).to(self.device), torch.from_numpy(mask).to(self.device),
+                     self.pixels(frames))
 
     def _action_logp(self, logits: Tensor, temperature: float) -> Tensor:
         """log-probs over the 256 action ids (ordered by id) at ``temperature`` (1 when 0: greedy)."""
