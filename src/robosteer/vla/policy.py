@@ -405,18 +405,22 @@ class VLAPolicy:
     def pixels(self, frames: np.ndarray) -> Tensor:
         """uint8 ``[B, H, W, 3]`` -> the model's pixel values: the checkpoint's own image processor where the
         folder ships one, else float ``[B, 3, S, S]`` in [-1, 1], area-averaged to the model's size ``S`` (``H`` a
-        multiple of it; summed as integers, rows then columns)."""
+        multiple of it; summed as integers straight from a strided view, no copy first)."""
         if self.processor is not None:
             out = self.processor(images=list(np.asarray(frames)), return_tensors="pt")
             return out["pixel_values"].to(self.device)
-        x = torch.from_numpy(np.ascontiguousarray(frames))
+        frames = np.asarray(frames)
+        if any(st < 0 for st in frames.strides):  # a flipped view (LIBERO's rotated frame): torch needs a copy
+            frames = np.ascontiguousarray(frames)
+        x = torch.from_numpy(frames)
         k = x.shape[1] // self.image_size
         if x.shape[1] % self.image_size or x.shape[1] != x.shape[2]:
             raise RobosteerError(f"frames of {x.shape[1]}x{x.shape[2]} px for a policy that reads {self.image_size} px")
-        if k > 1:  # rows of k, then columns of k, summed as integers (exact: at most 255 k^2 < 2^15 for k <= 11)
-            b, s = x.shape[0], self.image_size
-            acc = x.view(b, s, k, s * k * 3).sum(dim=2, dtype=torch.int16 if k <= 11 else torch.int32)
-            acc = acc.view(b, s, s, k, 3).sum(dim=3, dtype=acc.dtype)
+        if k > 1:  # strided adds read the env's frames (themselves strided views) without a copy first
+            acc = torch.zeros((x.shape[0], self.image_size, self.image_size, 3), dtype=torch.int32)
+            for dy in range(k):
+                for dx in range(k):
+                    acc += x[:, dy::k, dx::k]
             y = acc.to(self.device).permute(0, 3, 1, 2).float().div_(127.5 * k * k)
         else:
             y = x.to(self.device).permute(0, 3, 1, 2).float().div_(127.5)
