@@ -204,8 +204,8 @@ def demo(
                                     "GRPO on the frozen tiny VLA | guidance: samplers of a frozen video planner"),
     preset: str = typer.Option("auto", "--preset",
                                help="memory: auto (gpu where CUDA is present, else default) | quick (about 3 min, "
-                                    "CI) | default (the CPU preset, at most 20 min) | gpu (one GPU; about 6 "
-                                    "min on an H200) | lite (all SFT data, about 23 min) | study (GRPO at 16 "
+                                    "CI) | default (the CPU preset, at most 20 min) | gpu (one GPU; about 7 "
+                                    "min on an H100) | lite (all SFT data, about 23 min) | study (GRPO at 16 "
                                     "groups a step from SFT step 1,000: hours). prompt: quick (about 3 min) | "
                                     "default (at most 25 min). guidance: quick | default"),
     out: Optional[Path] = typer.Option(None, "--out", help="Study folder (a rerun resumes it; default "
