@@ -97,6 +97,16 @@ def drive(workers: Workers, chunks: list[list[int]], planner: Planner, cfg: Roll
     return [r for r in results if r is not None]
 
 
+def _map_frames(r: Any, fn: Callable[[Any], Any]) -> Any:
+    """Episode result ``r`` with each kept frame and video frame passed through ``fn`` (a worker names them by
+    id, this process turns the ids back into frames)."""
+    if r.frames:
+        r = replace(r, frames={k: fn(f) for k, f in r.frames.items()})
+    if r.video:
+        r = replace(r, video=[fn(f) for f in r.video])
+    return r
+
+
 # ---------------------------------------------------------------------- the worker process
 class _Packer:
     """Worker side: requests with their frames named by id; each frame sent once per rollout, pooled to
@@ -134,14 +144,7 @@ class _Packer:
     def results(self, finished: list[tuple[int, EpisodeResult]], new: dict[int, Any]) -> list[tuple[int, Any]]:
         """Finished episodes with their kept frames and video frames named by id like the requests' (the frames
         not sent yet go into ``new``; a video without ``record_every`` is the kept frames again, sent once)."""
-        out = []
-        for j, r in finished:
-            if r.frames:
-                r = replace(r, frames={k: self._frame(f, new) for k, f in r.frames.items()})
-            if r.video:
-                r = replace(r, video=[self._frame(f, new) for f in r.video])
-            out.append((j, r))
-        return out
+        return [(j, _map_frames(r, lambda f: self._frame(f, new))) for j, r in finished]
 
     def pack(self, reqs: dict[int, PlannerRequest], finished: list[tuple[int, EpisodeResult]]) -> tuple:
         """(requests, finished episodes, the frames first named here) of one step, frames named by id."""
@@ -284,14 +287,7 @@ class EnvProcesses:
             frames.update(new)
             reqs = {j: replace(r, window=[frames[k] for k in r.window], keyframes=[frames[k] for k in r.keyframes])
                     for j, r in packed.items()}
-            done = []
-            for j, r in finished:
-                if r.frames:
-                    r = replace(r, frames={k: frames[i] for k, i in r.frames.items()})
-                if r.video:
-                    r = replace(r, video=[frames[i] for i in r.video])
-                done.append((j, r))
-            out.append((reqs, done))
+            out.append((reqs, [(j, _map_frames(r, frames.__getitem__)) for j, r in finished]))
         return out
 
     def close(self, n: int) -> list[tuple[int, int]]:

@@ -46,6 +46,10 @@ class StudyPreset:
     workers: int = 0  # processes training the GRPO conditions side by side (0: the caller's choice); the env
     # worker processes (procs) are shared among them
 
+    def ablations_for(self, seed: int) -> tuple[str, ...]:
+        """The buffer ablations training seed ``seed`` trains (beside its standard GRPO run)."""
+        return tuple(self.ablations) if self.ablation_seeds is None or seed in self.ablation_seeds else ()
+
 
 STUDY_PRESETS: dict[str, StudyPreset] = {
     # CI and first contact: every stage in a few minutes on two cores; the numbers are not meaningful

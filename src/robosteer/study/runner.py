@@ -113,8 +113,7 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
                                                         procs=procs))
     jobs = []
     rl_runs = {}
-    rl_jobs = len(p.train_seeds) + len(p.ablations) * len(p.ablation_seeds if p.ablation_seeds is not None
-                                                         else p.train_seeds)
+    rl_jobs = sum(1 + len(p.ablations_for(ts)) for ts in p.train_seeds)
     job_procs = env_procs(p, min(workers, rl_jobs))  # side by side, the jobs share the env processes
     place = {"device": p.device, "procs": job_procs}  # where a job's evaluation runs
     for ts in p.train_seeds:
@@ -130,8 +129,7 @@ def run_study(preset: str | StudyPreset, out: str | Path, log: Callable[[str], N
         if sft_seed == ts:
             jobs.append({"condition": Condition(seeded("sft", ts), f"ckpt:{warm}"), "task": p.task, "sets": sets,
                          "out": str(out), **place})
-        ablations = tuple(p.ablations) if p.ablation_seeds is None or ts in p.ablation_seeds else ()
-        for memory in ("standard",) + ablations:
+        for memory in ("standard",) + p.ablations_for(ts):
             name = condition_name(memory, ts)
             run = out / name
             # the budget written out (not 0): each condition's saved config names the number it ran with
