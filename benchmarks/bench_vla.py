@@ -16,8 +16,12 @@ counts). The ratio inside one run is the figure to trust; absolute rates depend 
   (``grpo_update``: encode, teacher-forced log-probs, backward through the module, optimizer step). Dynamic
   sampling is off so the update runs even when every reward is equal (a random-weight policy never succeeds).
 
-Usage: python benchmarks/bench_vla.py [--policy DIR] [--episodes 64] [--threads 2]
-                                      [--json benchmarks/results/vla.json]
+* ``--act-loops graph,cache``: each act loop (``robosteer.vla.policy``: the shared static-buffer decode loop,
+  CUDA graphs on a GPU, against transformers' growing cache) measured the same way over the same episodes in
+  one run, with the ratio of each to the first and whether their episodes took the same number of steps.
+
+Usage: python benchmarks/bench_vla.py [--policy DIR] [--episodes 64] [--threads 2] [--device cuda]
+                                      [--act-loops graph,cache] [--json benchmarks/results/vla.json]
 """
 
 from __future__ import annotations
@@ -29,15 +33,20 @@ from pathlib import Path
 
 
 
-def _policy(path: str | None):
+def _policy(path: str | None, device: str, act_loop: str, base=None):
+    """The policy folder (default: the tiny VLA, random weights) on ``device``; ``base``: a policy whose model,
+    tokenizer and statistics are reused (one model timed with each act loop)."""
     from robosteer.envs.memtable.goal import GOAL_TASKS
     from robosteer.vla.action_tokenizer import ActionStats
     from robosteer.vla.policy import VLAPolicy, build_tiny_vla
 
+    if base is not None:
+        return VLAPolicy(base.model, base.tokenizer, base.stats, device, base.processor, act_loop)
     if path:
-        return VLAPolicy.load(path)
+        return VLAPolicy.load(path, device=device, act_loop=act_loop)
     model, tok = build_tiny_vla([t.instruction for t in GOAL_TASKS])
-    return VLAPolicy(model, tok, ActionStats([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0], [True, True, False]))
+    return VLAPolicy(model, tok, ActionStats([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0], [True, True, False]), device,
+                     act_loop=act_loop)
 
 
 def run(policy, tasks: list[int], states: list[int], seeds: list[int]) -> dict:
@@ -80,12 +89,16 @@ def policy_split(policy, n: int, repeats: int = 20) -> dict:
     for h in hooks:
         h.remove()
 
+    sync = torch.cuda.synchronize if policy.device.type == "cuda" else (lambda: None)
+
     def timed(fn) -> float:
         fn()
         out = []
         for _ in range(repeats):
+            sync()
             t0 = time.perf_counter()
             fn()
+            sync()
             out.append(time.perf_counter() - t0)
         return statistics.median(out)
 
@@ -98,26 +111,15 @@ def policy_split(policy, n: int, repeats: int = 20) -> dict:
             "bound_steps_per_s": round(n / t_act, 0)}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--policy", default=None, help="A policy folder (default: the tiny VLA, random weights).")
-    ap.add_argument("--episodes", type=int, default=64)
-    ap.add_argument("--sequential-episodes", type=int, default=8,
-                    help="How many of the episodes the one-at-a-time run repeats (it is slow).")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--grpo-task", default="blue_on_pad", help="The task of the timed GRPO steps.")
-    ap.add_argument("--grpo-rollouts", type=int, default=8)
-    ap.add_argument("--json", default="benchmarks/results/vla.json")
-    args = ap.parse_args()
+def measure(policy, args) -> dict:
+    """Every figure of the benchmark for one policy (one act loop)."""
     import torch
 
-    torch.set_num_threads(args.threads)
-    policy = _policy(args.policy)
     n = args.episodes
     tasks = [i % 10 for i in range(n)]
     states = [1000 + i for i in range(n)]
     seeds = [7_000 + i for i in range(n)]
-    run(policy, [6], [1000], [1])  # warm-up: first-call costs out of both
+    run(policy, tasks, states, seeds)  # warm-up: first-call costs (and a GPU's graph captures) out of both
     batched = run(policy, tasks, states, seeds)
     k = min(args.sequential_episodes, n)
     seq = [run(policy, [tasks[i]], [states[i]], [seeds[i]]) for i in range(k)]
@@ -128,25 +130,67 @@ def main() -> None:
     same = [r["episode_steps"][0] for r in seq] == batched["episode_steps"][:k]
     from robosteer.bench.vla import grpo_step
 
-    grpo = [grpo_step(policy, kind, args.grpo_task, args.grpo_rollouts) for kind in ("soft_prompt", "prefix")]
-    split = policy_split(policy, n)
-    out = {"benchmark": "vla control steps", "episodes": n, "threads": args.threads,
-           "policy": args.policy or "tiny VLA (random weights)",
-           "parameters": int(sum(p.numel() for p in policy.model.parameters())),
+    sync = torch.cuda.synchronize if policy.device.type == "cuda" else None
+    grpo_step(policy, "soft_prompt", args.grpo_task, args.grpo_rollouts, sync)  # warm-up: first backward's costs
+    grpo = [grpo_step(policy, kind, args.grpo_task, args.grpo_rollouts, sync) for kind in ("soft_prompt", "prefix")]
+    return {"act_loop": policy.act_loop, "batched": batched, "sequential": sequential,
+            "speedup": batched["steps_per_s"] / sequential["steps_per_s"], "same_episodes": same, "grpo_step": grpo,
+            "policy_split": policy_split(policy, n)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--policy", default=None, help="A policy folder (default: the tiny VLA, random weights).")
+    ap.add_argument("--episodes", type=int, default=64)
+    ap.add_argument("--sequential-episodes", type=int, default=8,
+                    help="How many of the episodes the one-at-a-time run repeats (it is slow).")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--act-loops", default="auto", help="Comma-separated act loops (auto, graph, cache) timed "
+                    "over the same episodes in this run; the first gives the headline figures.")
+    ap.add_argument("--grpo-task", default="blue_on_pad", help="The task of the timed GRPO steps.")
+    ap.add_argument("--grpo-rollouts", type=int, default=8)
+    ap.add_argument("--json", default="benchmarks/results/vla.json")
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(args.threads)
+    loops = [x.strip() for x in args.act_loops.split(",") if x.strip()]
+    first = _policy(args.policy, args.device, loops[0])
+    results = [measure(first, args)] + [measure(_policy(args.policy, args.device, lp, first), args) for lp in loops[1:]]
+    head = results[0]
+    batched, sequential, split, grpo = head["batched"], head["sequential"], head["policy_split"], head["grpo_step"]
+    n = args.episodes
+    out = {"benchmark": "vla control steps", "episodes": n, "threads": args.threads, "device": str(first.device),
+           "act_loop": head["act_loop"], "policy": args.policy or "tiny VLA (random weights)",
+           "parameters": int(sum(p.numel() for p in first.model.parameters())),
            "batched": {k_: v for k_, v in batched.items() if k_ != "episode_steps"}, "sequential": sequential,
-           "speedup": batched["steps_per_s"] / sequential["steps_per_s"], "same_episodes": same, "grpo_step": grpo,
+           "speedup": head["speedup"], "same_episodes": head["same_episodes"], "grpo_step": grpo,
            "policy_split": split,
            "machine": {"cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
-                       "torch": torch.__version__, "transformers": __import__("transformers").__version__}}
+                       "torch": torch.__version__, "transformers": __import__("transformers").__version__,
+                       "gpu": torch.cuda.get_device_name() if first.device.type == "cuda" else None}}
+    if len(results) > 1:
+        out["act_loops"] = [{"act_loop": r["act_loop"], "steps_per_s": r["batched"]["steps_per_s"],
+                             "split_s": r["batched"]["split_s"], "sequential_steps_per_s": r["sequential"]["steps_per_s"],
+                             "act_ms": r["policy_split"]["act_ms"],
+                             "grpo_step_s": {g["module"]: g["seconds"] for g in r["grpo_step"]},
+                             "grpo_rollout_s": {g["module"]: g["rollout_s"] for g in r["grpo_step"]},
+                             "batched_vs_first": r["batched"]["steps_per_s"] / batched["steps_per_s"],
+                             "same_episode_steps_as_first": r["batched"]["episode_steps"] == batched["episode_steps"]}
+                            for r in results]
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
-    print(f"batched x{n}: {batched['steps_per_s']:.0f} control steps/s {batched['split_s']}; one at a time: "
-          f"{sequential['steps_per_s']:.0f}/s; speedup {out['speedup']:.1f}x; same episodes: {same}")
-    print(f"one act over {n} frames: {split['act_ms']} ms, of which the image encoder {split['vision_ms']} ms "
-          f"({split['vision_mmacs_per_frame']} M multiply-adds a frame, {split['vision_gflops']} GFLOP/s); the policy "
-          f"alone bounds the loop at {split['bound_steps_per_s']:.0f} steps/s")
-    for g in grpo:
-        print(f"one GRPO step, {g['module']}: {g['seconds']:.2f}s {g['split_s']}")
+    for r in results:
+        b, sp = r["batched"], r["policy_split"]
+        print(f"act loop {r['act_loop']}: batched x{n}: {b['steps_per_s']:.0f} control steps/s {b['split_s']}; one at "
+              f"a time: {r['sequential']['steps_per_s']:.0f}/s; speedup {r['speedup']:.1f}x; same episodes: "
+              f"{r['same_episodes']}")
+        print(f"  one act over {n} frames: {sp['act_ms']} ms, of which the image encoder {sp['vision_ms']} ms "
+              f"({sp['vision_mmacs_per_frame']} M multiply-adds a frame, {sp['vision_gflops']} GFLOP/s); the policy "
+              f"alone bounds the loop at {sp['bound_steps_per_s']:.0f} steps/s")
+        for g in r["grpo_step"]:
+            print(f"  one GRPO step, {g['module']}: {g['seconds']:.2f}s {g['split_s']}")
     print(f"wrote {args.json}")
 
 

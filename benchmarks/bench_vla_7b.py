@@ -43,6 +43,8 @@ def main() -> None:
     ap.add_argument("--grpo-step", action="store_true", help="One full vla-train GRPO step per module instead.")
     ap.add_argument("--rollouts", type=int, default=16, help="--grpo-step: episodes of the step's rollouts.")
     ap.add_argument("--task", default="blue_on_pad", help="--grpo-step: the MemTable-Goal task.")
+    ap.add_argument("--act-loop", default="cache", help="--grpo-step: how the policy acts (cache, the loop "
+                    "vla_7b_grpo_h200.json was measured with; graph: CUDA graphs of the prefill and decode steps).")
     args = ap.parse_args()
     if args.grpo_step:
         return grpo_steps(args)
@@ -176,7 +178,8 @@ def grpo_steps(args: argparse.Namespace) -> None:
     torch.manual_seed(0)
     with torch.device(dev):
         model = model_cls(cfg).to(torch.bfloat16).eval()
-    policy = VLAPolicy(model, tok, ActionStats([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0], [True, True, False]), dev)
+    policy = VLAPolicy(model, tok, ActionStats([-1.0, -1.0, 0.0], [1.0, 1.0, 1.0], [True, True, False]), dev,
+                       act_loop=args.act_loop)
     rows = []
     for kind in ("soft_prompt", "prefix"):
         if cuda:

@@ -150,6 +150,59 @@ def test_policy_episodes_are_reproducible_by_seed(policy):
     np.testing.assert_array_equal(np.stack(b.tokens), np.stack([a.tokens[k] for k in mine]))
 
 
+def _act_both_ways(policy, kinds=()):
+    """(cache, graph) results of one sampled and one greedy act over a mixed batch (rows padded between BOS and
+    the text) with the modules ``kinds`` attached, trained away from their initialisation."""
+    from robosteer.vla.modules import make_module
+    from robosteer.vla.policy import VLAPolicy
+
+    graph = VLAPolicy(policy.model, policy.tokenizer, STATS, act_loop="graph")
+    assert policy.act_loop == "cache" and graph.act_loop == "graph"  # auto on the CPU: cache
+    mods = [make_module(k, policy, k=48 if k == "soft_prompt" else 4) for k in kinds]
+    try:
+        with torch.no_grad():
+            for m in mods:
+                for p in m.parameters():
+                    p.normal_(0, 0.5)
+        env = GoalEnv([6, 0, 1, 3, 9], [0, 1, 2, 3, 4])
+        b = policy.encode(env.observe(), env.instructions)
+        out = []
+        for pol in (policy, graph):
+            sampled = pol.act(b, True, 1.3, [0, 1, 2, 3, 4], [5, 0, 2, 9, 1])
+            greedy = pol.act(b, False)
+            out.append((sampled, greedy))
+        return out, graph
+    finally:
+        for m in mods:
+            m.detach()
+
+
+@pytest.mark.parametrize("kinds", [(), ("soft_prompt",), ("prefix",)])
+def test_the_graph_decode_loop_acts_as_transformers_cache_does(policy, kinds):
+    """act_loop=graph (the planners' static-buffer decode loop, run eagerly here as a GPU replays it) against
+    transformers' growing cache: the same tokens and log-probs, sampled and greedy, with a module attached."""
+    (cache, graph), pol = _act_both_ways(policy, kinds)
+    for a, g in zip(cache, graph):
+        np.testing.assert_array_equal(a[1], g[1])
+        np.testing.assert_allclose(a[2], g[2], atol=1e-5)
+        np.testing.assert_array_equal(a[0], g[0])
+    assert pol._loop is not None and pol._loop.allocations >= 1  # the decode loop ran
+
+
+def test_the_graph_decode_loop_reuses_its_buffers_as_a_rollout_shrinks(policy):
+    from robosteer.vla.policy import VLAPolicy
+
+    graph = VLAPolicy(policy.model, policy.tokenizer, STATS, act_loop="graph")
+    env = GoalEnv(list(range(10)), list(range(10)))
+    frames = env.observe()
+    for n in (10, 9, 12, 16):  # one bucket of 16 rows
+        b = graph.encode(np.concatenate([frames, frames])[:n], (env.instructions * 2)[:n])
+        graph.act(b, True, 1.0, list(range(n)))
+    assert graph._loop.allocations == 1
+    with pytest.raises(RobosteerError, match="unknown act loop"):
+        VLAPolicy(policy.model, policy.tokenizer, STATS, act_loop="fast")
+
+
 # ---------------------------------------------------------------------------------------------- steering modules
 def test_soft_prompt_is_bit_identical_at_init_and_prefix_transparent_on_the_vla(policy):
     from robosteer.vla.modules import make_module

@@ -175,6 +175,11 @@ def test_vla_train_command_and_train_split_states(bc_policy, tmp_path):
     assert (tmp_path / "t" / "last" / "module.json").is_file()
     r = cli("train", "--out", str(tmp_path / "u"))
     assert r.returncode == 2 and "--policy is required" in r.stderr
+    r = cli("train", "--policy", str(bc_policy), "--out", str(tmp_path / "v"), "--act-loop", "fast")
+    assert r.returncode == 2 and "unknown --act-loop 'fast'" in r.stderr and not (tmp_path / "v").exists()
+    if not torch.cuda.is_available():  # the device option reaches the trainer: no CUDA here, one line, nothing written
+        r = cli("train", "--policy", str(bc_policy), "--out", str(tmp_path / "w"), "--device", "cuda")
+        assert r.returncode == 2 and "no CUDA device" in r.stderr and not (tmp_path / "w").exists()
 
 
 def _remote(policy_dir, folder):

@@ -123,6 +123,7 @@ def vla_train(
     policy: Optional[Path] = typer.Option(None, "--policy", help="Frozen policy folder (`vla bc`)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
     threads: int = typer.Option(0, "--threads", min=0, help="Torch threads (0: torch's default)."),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda | auto (default: cpu)."),
     devices: int = typer.Option(1, "--devices", help=DEVICES_HELP),
     overrides: dict = None,
 ) -> None:
@@ -134,14 +135,14 @@ def vla_train(
     from robosteer.vla.trainer import PLACEMENT, train_vla
 
     over = {k: v for k, v in (overrides or {}).items() if v is not None}
+    place = {"threads": threads, **({"device": device} if device else {})}
     if resume and (out / "config.json").exists():
-        cfg = apply(VLATrainConfig(**read_config(out)), {k: v for k, v in over.items() if k in PLACEMENT})
-        cfg.threads = threads
+        cfg = apply(VLATrainConfig(**read_config(out)), {**{k: v for k, v in over.items() if k in PLACEMENT}, **place})
     else:
         if policy is None:
             raise RobosteerError("--policy is required (a folder written by `robosteer vla bc`)")
         over = {**over, "module": over.get("module", "soft_prompt").replace("-", "_")}
-        cfg = apply(VLATrainConfig(), {**over, "policy": str(policy), "threads": threads})
+        cfg = apply(VLATrainConfig(), {**over, "policy": str(policy), **place})
     cfg.check()
 
     def info(m: dict) -> str:

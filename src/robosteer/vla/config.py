@@ -102,6 +102,7 @@ class VLATrainConfig:
     seed: int = 0
     threads: int = 0
     device: str = "cpu"
+    act_loop: str = "auto"  # auto | graph | cache: how act decodes (graph: CUDA graphs of the prefill and decode steps)
 
     def check(self) -> "VLATrainConfig":
         from robosteer.registry import did_you_mean
@@ -111,6 +112,8 @@ class VLATrainConfig:
                                  f"{did_you_mean(self.module, ['soft_prompt', 'prefix'])}")
         if self.group_by not in GROUP_BY:
             raise RobosteerError(f"unknown --group-by {self.group_by!r}; choose batch or state")
+        if self.act_loop not in ("auto", "graph", "cache"):
+            raise RobosteerError(f"unknown --act-loop {self.act_loop!r}; choose auto, graph or cache")
         for k in ("k", "rollouts", "steps", "max_draws", "epochs", "minibatch", "eval_states"):
             if getattr(self, k) < 1:
                 raise RobosteerError(f"vla train {k} must be >= 1, got {getattr(self, k)}")

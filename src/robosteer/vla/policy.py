@@ -19,6 +19,17 @@ folder holds ``config.json`` + ``model.safetensors`` beside the tokenizer and ``
 Decoding is restricted to the 256 action ids (a token outside them decodes to no action), and sampling races
 over counter-based noise of each episode's seed and the token's index (:mod:`robosteer.planners.noise`), so an
 episode samples the same tokens alone or in any batch, on the CPU or a GPU.
+
+``act`` runs one of two ways (``act_loop``):
+
+* ``cache``: the model's ``forward`` over the prompt (image encoder, steering modules, transformers' KV cache),
+  then once per further action token over transformers' growing cache;
+* ``graph``: the same ``forward`` over static input buffers (:class:`PrefillGraph`), then the planners' decode
+  loop over static KV buffers (:class:`robosteer.planners.hf.decode.DecodeLoop`), each replayed as a CUDA graph
+  per batch bucket on a GPU, where a call of this small model is launch-bound (the same code runs eagerly on
+  the CPU, where tests compare it with ``cache``); token choice stays outside the graphs;
+* ``auto`` (the default): ``graph`` on CUDA for a model that says how it numbers positions (the embedded VLA
+  counts the unmasked tokens before each one), ``cache`` otherwise.
 """
 
 from __future__ import annotations
@@ -34,12 +45,14 @@ from torch import Tensor, nn
 
 from robosteer.errors import RobosteerError
 from robosteer.hf_compat import cache_kwarg, output_cache
+from robosteer.planners.graphs import GraphSteps, batch_bucket
 from robosteer.planners.noise import exp_noise, race, row_keys, token_codes
 from robosteer.vla.action_tokenizer import N_BINS, ActionStats, ActionTokenizer, binarize_gripper
 
 PROMPT = "In: What action should the robot take to {instruction}?\nOut:"
 SPECIALS = ("<pad>", "<s>", "</s>", "<unk>")
 MODEL_TYPE = "robosteer-tiny-vla"
+ACT_LOOPS = ("auto", "graph", "cache")
 EMPTY_PIECE = "\u2581"  # SentencePiece's word-boundary piece alone: OpenVLA's token 29871
 
 
@@ -204,6 +217,7 @@ def tiny_classes() -> tuple[Any, Any]:
         base_model_prefix = "tiny_vla"
         _supports_sdpa = True
         main_input_name = "input_ids"
+        positions_skip_padding = True  # a token's position counts the unmasked tokens before it (act_loop=graph)
 
         def __init__(self, config: Any):
             super().__init__(config)
@@ -313,6 +327,77 @@ def action_vocab_size(config: Any, tokenizer: Any, embeddings: int) -> int:
 
 
 # ---------------------------------------------------------------------------------------------------- the interface
+def _steering_key(model: Any) -> tuple:
+    """What steers the model now: the hooks on its input embeddings (a soft prompt) and the attention prefixes
+    attached. A graph captured with a module attached replays it, so this keys every graph of ``act``."""
+    from robosteer.vla.prefix import attached_prefixes
+
+    return tuple(model.get_input_embeddings()._forward_hooks), tuple(id(p) for p in attached_prefixes())
+
+
+class PrefillGraph(GraphSteps):
+    """The prefill of ``act_loop=graph``: the model's own ``forward`` over static input buffers (ids, mask and
+    pixels of a batch bucket), replayed as a CUDA graph per (bucket, prompt length, steering) on a GPU
+    (transformers builds its masks without reading the device while a graph is captured). Rows past the batch
+    copy row 0. Elsewhere the same call runs eagerly."""
+
+    name = "vla prefill graph"
+
+    def __init__(self, model: Any):
+        super().__init__(use_graph=True)
+        self.model = model
+
+    def _step(self, st: dict[str, Any]) -> None:
+        out = self.model(input_ids=st["ids"], attention_mask=st["mask"], pixel_values=st["px"], use_cache=True,
+                         logits_to_keep=1)
+        st["logits"], st["cache"] = out.logits[:, -1], output_cache(out)
+
+    def __call__(self, batch: "Batch", variant: tuple) -> tuple[Tensor, Any]:
+        """(last-position logits ``[B, V]``, the KV cache of the bucket's rows) of ``batch``'s prompts."""
+        ids, mask, px = batch.input_ids, batch.attention_mask, batch.pixel_values
+        n, t = ids.shape
+        b = batch_bucket(n)
+        lm = getattr(self.model, "language_model", self.model).config
+        width = t + int(getattr(self.model, "num_patches", 0))
+        kv = 2 * lm.num_hidden_layers * b * width * lm.hidden_size * px.element_size()  # at most this
+        st = self._keep_state((b, t, tuple(px.shape[1:]), px.dtype, variant), kv + b * px[0].nbytes,
+                              lambda: {"ids": ids.new_zeros((b, t)), "mask": mask.new_zeros((b, t)),
+                                       "px": px.new_zeros((b,) + tuple(px.shape[1:]))})
+        for name, x in (("ids", ids), ("mask", mask), ("px", px)):
+            st[name][:n].copy_(x)
+            st[name][n:].copy_(x[:1].expand((b - n,) + tuple(x.shape[1:])))
+        self.run(st, self.graphed(st))
+        return st["logits"][:n], st["cache"]
+
+
+class _ActionPick:
+    """Each decode step's choice among the 256 action ids (greedy, or a race over the row's counter noise), its
+    log-prob, and the id fed to the next step; the ``d``-th call chooses dimension ``d``."""
+
+    def __init__(self, policy: "VLAPolicy", b: int, sample: bool, temperature: float, seeds: list[int] | None,
+                 steps: Any):
+        self.policy, self.sample, self.temperature = policy, sample, temperature
+        self.tokens: list[Tensor] = []
+        self.logps: list[Tensor] = []
+        if sample:  # every dimension's noise in one pass: index t * D + d of row i is row i * D + d here
+            d, dev = policy.action_dim, policy.device
+            base = (np.zeros(b, np.int64) if steps is None else np.asarray(steps, np.int64)) * d
+            index = torch.from_numpy((base[:, None] + np.arange(d)).reshape(-1)).to(dev)
+            keys = row_keys(seeds, dev).repeat_interleave(d)
+            self.noise = exp_noise(keys, index, token_codes(N_BINS, dev)).view(b, d, N_BINS)
+
+    def __call__(self, logits: Tensor) -> Tensor:
+        lp = self.policy._action_logp(logits, self.temperature)
+        if self.sample:
+            choice = race(lp.exp(), self.noise[:, len(self.tokens)])
+        else:
+            choice = lp.argmax(-1)
+        self.logps.append(lp.gather(1, choice[:, None])[:, 0])
+        tok = choice + self.policy.actions.first_id
+        self.tokens.append(tok)
+        return tok
+
+
 @dataclass
 class Batch:
     input_ids: Tensor  # [B, T] BOS, padding, prompt text
@@ -327,7 +412,9 @@ class VLAPolicy:
     """A frozen token-action VLA with its tokenizer and action statistics (see the module docstring)."""
 
     def __init__(self, model: Any, tokenizer: Any, stats: ActionStats, device: str | torch.device = "cpu",
-                 processor: Any = None):
+                 processor: Any = None, act_loop: str = "auto"):
+        if act_loop not in ACT_LOOPS:
+            raise RobosteerError(f"unknown act loop {act_loop!r}; choose {', '.join(ACT_LOOPS)}")
         self.processor = processor  # a checkpoint's own image processor (None: the embedded preprocessing)
         self.model = model.to(device).eval()
         for p in self.model.parameters():
@@ -348,6 +435,14 @@ class VLAPolicy:
         # adds nothing
         vocab = tokenizer.get_vocab() if hasattr(tokenizer, "get_vocab") else {}
         self.empty_piece: int | None = vocab.get(EMPTY_PIECE)
+        graphable = bool(getattr(model, "positions_skip_padding", False)) and hasattr(model, "language_model")
+        if act_loop == "graph" and not graphable:
+            raise RobosteerError(f"act_loop=graph needs a model that says how it numbers positions (the embedded "
+                                 f"VLA does); {type(model).__name__} acts with act_loop=cache")
+        self.act_loop = act_loop if act_loop != "auto" else ("graph" if graphable and self.device.type == "cuda"
+                                                             else "cache")
+        self._loop: Any = None  # the decode loop of act_loop=graph (built on first use)
+        self._prefill: Any = None  # ... and its prefill
 
     # ------------------------------------------------------------ save / load
     def save(self, path: str | Path) -> Path:
@@ -362,7 +457,7 @@ class VLAPolicy:
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", trust_remote_code: bool = False,
-             unnorm_key: str | None = None, prefer_keys: tuple[str, ...] = ()) -> "VLAPolicy":
+             unnorm_key: str | None = None, prefer_keys: tuple[str, ...] = (), act_loop: str = "auto") -> "VLAPolicy":
         """A policy folder: the tiny VLA, or (``trust_remote_code``) a checkpoint shipping its own modeling code;
         ``unnorm_key``: which dataset's action statistics an OpenVLA-style folder is un-normalised with (left
         out: the first of ``prefer_keys`` it has, else its only one; see :meth:`ActionStats.load`)."""
@@ -388,7 +483,7 @@ class VLAPolicy:
             if (path / "preprocessor_config.json").is_file():
                 processor = load_image_processor(path, trust_remote_code)
         tok = load_part(AutoTokenizer, "tokenizer", path, trust_remote_code)
-        return cls(model, tok, stats, device, processor)
+        return cls(model, tok, stats, device, processor, act_loop)
 
     # ------------------------------------------------------------ inputs
     def prompt_ids(self, instruction: str) -> list[int]:
@@ -405,7 +500,7 @@ class VLAPolicy:
     def pixels(self, frames: np.ndarray) -> Tensor:
         """uint8 ``[B, H, W, 3]`` -> the model's pixel values: the checkpoint's own image processor where the
         folder ships one, else float ``[B, 3, S, S]`` in [-1, 1], area-averaged to the model's size ``S`` (``H`` a
-        multiple of it; summed as integers straight from a strided view, no copy first)."""
+        multiple of it; summed as integers straight from a strided view, no copy first, on the policy's device)."""
         if self.processor is not None:
             out = self.processor(images=list(np.asarray(frames)), return_tensors="pt")
             return out["pixel_values"].to(self.device)
@@ -416,8 +511,10 @@ class VLAPolicy:
         k = x.shape[1] // self.image_size
         if x.shape[1] % self.image_size or x.shape[1] != x.shape[2]:
             raise RobosteerError(f"frames of {x.shape[1]}x{x.shape[2]} px for a policy that reads {self.image_size} px")
+        if self.device.type != "cpu":  # a GPU sums the blocks: the upload is the uint8 frames, the same integers
+            x = x.to(self.device)
         if k > 1:  # strided adds read the env's frames (themselves strided views) without a copy first
-            acc = torch.zeros((x.shape[0], self.image_size, self.image_size, 3), dtype=torch.int32)
+            acc = torch.zeros((x.shape[0], self.image_size, self.image_size, 3), dtype=torch.int32, device=x.device)
             for dy in range(k):
                 for dx in range(k):
                     acc += x[:, dy::k, dx::k]
@@ -449,36 +546,47 @@ class VLAPolicy:
             steps: "np.ndarray | list[int] | None" = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(raw actions [B, D], tokens [B, D], log-probs [B, D]) for one control step. Sampling: one seed per row
         and each row's control step (``steps``, default 0); dimension ``d`` of step ``t`` races over the noise of
-        (seed, ``t * D + d``) (:mod:`robosteer.planners.noise`)."""
+        (seed, ``t * D + d``) (:mod:`robosteer.planners.noise`). The tokens stay on the device until the last
+        one is chosen (one copy to the host a call)."""
         b = batch.input_ids.shape[0]
         if sample and (seeds is None or len(seeds) != b):
             raise RobosteerError("sampling needs one seed per row")
-        if sample:
-            keys = row_keys(seeds, self.device)
-            codes = token_codes(N_BINS, self.device)
-            base = torch.as_tensor(np.zeros(b, np.int64) if steps is None else np.asarray(steps, np.int64),
-                                   device=self.device) * self.action_dim
-        out = self.model(input_ids=batch.input_ids, attention_mask=batch.attention_mask,
-                         pixel_values=batch.pixel_values, use_cache=True, logits_to_keep=1)
+        pick = _ActionPick(self, b, sample, temperature, seeds, steps)
         mask = torch.cat([batch.attention_mask[:, :1], batch.attention_mask.new_ones(b, self._n_patches()),
                           batch.attention_mask[:, 1:]], 1)
-        tokens = np.zeros((b, self.action_dim), np.int64)
-        logps = np.zeros((b, self.action_dim))
-        logits, past = out.logits[:, -1], output_cache(out)
-        for d in range(self.action_dim):
-            lp = self._action_logp(logits, temperature)
-            if sample:
-                choice = race(lp.exp(), exp_noise(keys, base + d, codes))
-            else:
-                choice = lp.argmax(-1)
-            logps[:, d] = lp.gather(1, choice[:, None])[:, 0].double().cpu().numpy()
-            tok = choice + self.actions.first_id
-            tokens[:, d] = tok.cpu().numpy()
-            if d + 1 < self.action_dim:
+        if self.act_loop == "graph":
+            key = _steering_key(self.model)
+            if self._prefill is None:
+                self._prefill = PrefillGraph(self.model)
+            logits, past = self._prefill(batch, key)
+            tok = pick(logits)
+            if self.action_dim > 1:
+                loop = self._decode_loop()
+                loop.variant = key
+                # the first action token's position: the unmasked tokens before it (positions_skip_padding)
+                loop.prepare(tok, mask, past, torch.arange(b, device=self.device), mask.sum(1), self.action_dim - 1)
+                loop.decode(pick, [])
+        else:
+            out = self.model(input_ids=batch.input_ids, attention_mask=batch.attention_mask,
+                             pixel_values=batch.pixel_values, use_cache=True, logits_to_keep=1)
+            tok, past = pick(out.logits[:, -1]), output_cache(out)
+            for _ in range(self.action_dim - 1):
                 mask = torch.cat([mask, mask.new_ones(b, 1)], 1)
                 out = self.model(input_ids=tok[:, None], attention_mask=mask, past_key_values=past, use_cache=True)
-                logits, past = out.logits[:, -1], output_cache(out)
+                tok, past = pick(out.logits[:, -1]), output_cache(out)
+        tokens = torch.stack(pick.tokens, 1).cpu().numpy()
+        logps = torch.stack(pick.logps, 1).double().cpu().numpy()
         return self.decode(tokens), tokens, logps
+
+    def _decode_loop(self) -> Any:
+        """The static-buffer decode loop of ``act_loop=graph`` over the language model's decoder layers."""
+        if self._loop is None:
+            from robosteer.planners.hf.decode import DecodeLoop
+
+            lm = self.model.language_model
+            self._loop = DecodeLoop(self.model, lm.model, lm.lm_head, use_graph=True, rope_axes=1)
+            self._loop.name = "vla act_loop=graph"
+        return self._loop
 
     def _n_patches(self) -> int:
         n = getattr(self.model, "num_patches", None)
@@ -507,5 +615,5 @@ class VLAPolicy:
         return self.actions.encode(self.stats.normalize(a))
 
 
-__all__ = ["Batch", "MODEL_TYPE", "PROMPT", "TinyVLASpec", "VLAPolicy", "build_tiny_vla", "build_tokenizer",
+__all__ = ["ACT_LOOPS", "Batch", "MODEL_TYPE", "PROMPT", "TinyVLASpec", "VLAPolicy", "build_tiny_vla", "build_tokenizer",
            "prompt_text", "require_transformers", "tiny_classes"]

@@ -107,6 +107,11 @@ def _patched_sdpa(query: Tensor, key: Tensor, value: Tensor, attn_mask: Tensor |
     return frozen + prefix.gate[layer].to(out.dtype) * (out - frozen)
 
 
+def attached_prefixes() -> tuple["AttentionPrefix", ...]:
+    """The prefixes attached now, in attach order."""
+    return tuple(_ATTACHED)
+
+
 class AttentionPrefix(nn.Module):
     """``k``, ``v``: ``[n_layers, n_kv, n_prefix, d_h]``; ``gate`` (with ``gate=True``): ``[n_layers]``, zeros."""
 
@@ -200,4 +205,4 @@ class AttentionPrefix(nn.Module):
         return self
 
 
-__all__ = ["AttentionPrefix"]
+__all__ = ["AttentionPrefix", "attached_prefixes"]

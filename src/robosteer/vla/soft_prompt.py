@@ -78,11 +78,9 @@ class SoftPromptModule(nn.Module):
 
     def _add(self, module: nn.Module, inputs: tuple, out: Tensor) -> Tensor:
         ids = inputs[0]
-        if ids.dim() != 2:
-            return out
-        is_bos = ids == self.bos_id
-        if not bool(is_bos.any()):  # a decode step: nothing to steer
-            return out
+        if ids.dim() != 2 or ids.shape[1] == 1:  # one token per row (a decode step) holds no token after a BOS;
+            return out  # said without reading the ids, so a CUDA graph can capture the step
+        is_bos = ids == self.bos_id  # a row without BOS adds nothing (no host read: a CUDA graph may capture it)
         seen = is_bos.int().cumsum(1)
         after = (seen > 0) & ~(is_bos & (seen == 1))  # after the first BOS
         if self.pad_id is not None:

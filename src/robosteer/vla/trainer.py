@@ -55,7 +55,7 @@ from robosteer.vla.rollout import run_policy
 from robosteer.envs.suites import Suite, suite_of
 
 # placement fields of a vla run: they may change on resume
-PLACEMENT = ("steps", "threads", "device", "eval_every", "save_every", "trust_remote_code")
+PLACEMENT = ("steps", "threads", "device", "eval_every", "save_every", "trust_remote_code", "act_loop")
 
 
 @dataclass
@@ -305,8 +305,8 @@ def train_vla(cfg: VLATrainConfig, out: str | Path, resume: bool = False,
     dist.need(cfg.rollouts, "rollouts per step (--rollouts)")
     dist.agree(cfg)
     pool = train_pool(cfg)
-    policy = VLAPolicy.load(cfg.policy, device=cfg.device, trust_remote_code=cfg.trust_remote_code,
-                            unnorm_key=cfg.unnorm_key or None)
+    policy = VLAPolicy.load(cfg.policy, device=str(device), trust_remote_code=cfg.trust_remote_code,
+                            unnorm_key=cfg.unnorm_key or None, act_loop=cfg.act_loop)
     start = 0
     if resume:
         check_resume(run, VLATrainConfig(**read_config(run)), cfg, PLACEMENT)

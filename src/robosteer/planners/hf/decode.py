@@ -14,7 +14,9 @@ model on an H100, against about 5 ms of GPU work (docs/hf-backend.md). This loop
   few microseconds whatever the number of layers and LoRA modules. Elsewhere the same step runs eagerly.
 
 Positions follow the Qwen-VL rule: the last prompt token is text, so its three M-RoPE components are equal
-(taken from the model's ``get_rope_index``, see :func:`rope_positions`) and every generated token adds one. Step 0 feeds that last prompt
+(taken from the model's ``get_rope_index``, see :func:`rope_positions`) and every generated token adds one. A
+language model with plain RoPE (``rope_axes=1``: Llama, the language model of OpenVLA and of the embedded VLA,
+:mod:`robosteer.vla.policy`) takes one position per row the same way. Step 0 feeds that last prompt
 token; step t feeds the token chosen at step t-1. Token choice (greedy / seeded sampling / log-probabilities)
 is the same :class:`~robosteer.planners.hf.sampling._Pick` the ``generate`` path uses, outside the graph.
 
@@ -104,6 +106,17 @@ def _layer_kv(cache: Any, i: int) -> tuple[Tensor, Tensor]:
     return cache.key_cache[i], cache.value_cache[i]
 
 
+def _active_adapters(model: Any) -> tuple[str, ...]:
+    """The adapters a model runs with: peft's ``active_adapters`` property; a transformers model without peft
+    (whose ``active_adapters`` is a method that fails when no adapter is loaded) has none."""
+    act = getattr(model, "active_adapters", None)
+    if callable(act):
+        if not getattr(model, "_hf_peft_config_loaded", False):
+            return ()
+        act = act()
+    return tuple(sorted(act or []))
+
+
 class DecodeLoop(GraphSteps):
     """Greedy / sampled decoding of a batch over a static KV cache, CUDA-graph captured on CUDA.
 
@@ -114,7 +127,8 @@ class DecodeLoop(GraphSteps):
       distinct prompts, laid out left-padded (``W = P - 1``) or right-padded (each prompt from slot 0);
     * ``prefix_mask``: ``[B, W]`` which of those slots hold prompt tokens (1) and which padding (0), per request;
     * ``rows``: ``[B]`` which of the ``U`` cache rows each request reads (``arange(B)`` without sharing);
-    * ``positions``: ``[B]`` the M-RoPE position of each row's last prompt token;
+    * ``positions``: ``[B]`` the position of each row's last prompt token (its M-RoPE components are equal;
+      ``rope_axes`` is 3 for M-RoPE, 1 for a model with one position per token);
     * ``pick``: called with the float logits ``[B, V]`` of each step, returns the chosen ids ``[B]``.
 
     The buffers (and the graph) are built for :func:`batch_bucket` ``(B)`` rows; the rows past ``B`` copy row 0
@@ -123,8 +137,9 @@ class DecodeLoop(GraphSteps):
 
     name = "hf decode=graph"
 
-    def __init__(self, model: Any, language_model: Any, lm_head: Any, use_graph: bool):
+    def __init__(self, model: Any, language_model: Any, lm_head: Any, use_graph: bool, rope_axes: int = 3):
         self.model, self.lm, self.lm_head = model, language_model, lm_head
+        self.rope_axes = int(rope_axes)  # the rotary embedding's position_ids: [3, B, 1] (M-RoPE) or [B, 1]
         self.layers = list(language_model.layers)
         cfg = language_model.config
         if getattr(cfg, "use_sliding_window", False):
@@ -140,7 +155,7 @@ class DecodeLoop(GraphSteps):
     # ------------------------------------------------------------------ one step
     def _step(self, st: dict[str, Any]) -> Tensor:
         h = self.lm.embed_tokens(st["tok"][:, None])
-        pe = self.lm.rotary_emb(h, st["pos3"])
+        pe = self.lm.rotary_emb(h, st["pos"])
         with gqa_decode_attention():
             for layer in self.layers:
                 out = layer(h, attention_mask=st["mask"], position_ids=None, position_embeddings=pe,
@@ -165,7 +180,7 @@ class DecodeLoop(GraphSteps):
         return self._keep_state((b, need) + ident, size, lambda: {
             "kv": StaticKV(len(self.layers), (b, self.kv_heads, need, self.head_dim), dtype, device),
             "tok": torch.zeros(b, dtype=torch.long, device=device),
-            "pos3": torch.zeros((3, b, 1), dtype=torch.long, device=device),
+            "pos": torch.zeros((3, b, 1) if self.rope_axes == 3 else (b, 1), dtype=torch.long, device=device),
             "mask": torch.zeros((b, 1, 1, need), dtype=dtype, device=device)})
 
     # ------------------------------------------------------------------ the loop
@@ -185,7 +200,7 @@ class DecodeLoop(GraphSteps):
         device = last_tokens.device
         dtype = _layer_kv(cache, 0)[0].dtype
         length = -(-(w + 1 + max_new) // 64) * 64  # rounded up: one graph serves prompts of similar length
-        adapters = tuple(sorted(getattr(self.model, "active_adapters", None) or []))
+        adapters = _active_adapters(self.model)
         disabled = any(getattr(m, "disable_adapters", False) for m in self._lora)
         lora_dtypes = tuple(sorted({str(p.dtype) for m in self._lora[:1] for p in m.parameters()}))
         # which storage the first adapted layer's base weight reads (its own, or a merged rollout copy)
@@ -206,7 +221,8 @@ class DecodeLoop(GraphSteps):
         mask[:, :w] = torch.where(prefix_mask.to(device).bool(), 0.0, neg).to(dtype)
         mask[:, w] = 0.0  # step 0 writes the last prompt token here
         st["mask"].copy_(mask[:, None, None, :])
-        st["pos3"].copy_(positions.to(device).view(1, b, 1).expand(3, b, 1))
+        st["pos"].copy_(positions.to(device).view(1, b, 1).expand(3, b, 1) if self.rope_axes == 3
+                        else positions.to(device).view(b, 1))
         st["tok"].copy_(last_tokens)
         kv.pos.fill_(w)
         st["steps_left"] = max_new
@@ -239,7 +255,7 @@ class DecodeLoop(GraphSteps):
             if t + 1 == max_new or ((t + 1) % self.check_every == 0 and bool(done.all())):
                 break
             st["tok"][:n].copy_(nxt)
-            st["pos3"].add_(1)
+            st["pos"].add_(1)
             kv.pos.add_(1)
             st["mask"].index_fill_(3, kv.pos, 0.0)
         return steps
